@@ -1,0 +1,141 @@
+//! Sobel gradients and slope.
+//!
+//! The 3 x 3 Sobel kernels as OpenCV's `Sobel(ksize = 3)` applies them, with
+//! OpenCV's default border (reflect-101), so that the gradient images match
+//! those GA SLAM's matcher computes. `gx` grows to the east (increasing
+//! column), `gy` to the south (increasing row). A cell is NaN when any cell
+//! with non-zero kernel weight is NaN.
+
+use crate::error::Result;
+use crate::raster::Raster;
+use rayon::prelude::*;
+
+/// Horizontal and vertical Sobel responses of a raster (unnormalised kernel
+/// sums, as OpenCV returns them).
+#[derive(Debug, Clone)]
+pub struct Gradients {
+    /// Response of `[[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]]`.
+    pub gx: Raster,
+    /// Response of `[[-1, -2, -1], [0, 0, 0], [1, 2, 1]]`.
+    pub gy: Raster,
+}
+
+/// Reflect-101 index (…, 2, 1 | 0, 1, 2, …, n-2, n-1 | n-2, …).
+#[inline]
+fn reflect101(i: isize, n: usize) -> usize {
+    let n = n as isize;
+    if n == 1 {
+        return 0;
+    }
+    let mut i = i;
+    if i < 0 {
+        i = -i;
+    }
+    if i >= n {
+        i = 2 * n - 2 - i;
+    }
+    i.clamp(0, n - 1) as usize
+}
+
+/// Sobel gradients of `raster`.
+pub fn sobel(raster: &Raster) -> Result<Gradients> {
+    let w = raster.width();
+    let h = raster.height();
+    let data = raster.data();
+    let mut gx = vec![0.0f32; w * h];
+    let mut gy = vec![0.0f32; w * h];
+    let cols: Vec<(usize, usize)> = (0..w as isize)
+        .map(|c| (reflect101(c - 1, w), reflect101(c + 1, w)))
+        .collect();
+    gx.par_chunks_mut(w)
+        .zip(gy.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(r, (gxr, gyr))| {
+            let up = &data[reflect101(r as isize - 1, h) * w..][..w];
+            let mid = &data[r * w..][..w];
+            let down = &data[reflect101(r as isize + 1, h) * w..][..w];
+            for c in 0..w {
+                let (l, rt) = cols[c];
+                gxr[c] = (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]);
+                gyr[c] = (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]);
+            }
+        });
+    Ok(Gradients {
+        gx: raster.with_data(gx)?,
+        gy: raster.with_data(gy)?,
+    })
+}
+
+/// Gradient magnitude `sqrt(gx^2 + gy^2)` of the raw Sobel responses: the
+/// image GA SLAM correlates.
+pub fn sobel_magnitude(raster: &Raster) -> Result<Raster> {
+    let g = sobel(raster)?;
+    let mag =
+        g.gx.data()
+            .iter()
+            .zip(g.gy.data())
+            .map(|(x, y)| x.hypot(*y))
+            .collect();
+    raster.with_data(mag)
+}
+
+/// Slope as rise over run (metres per metre): the Sobel gradient divided by
+/// `8 * pixel size`, which is Horn's finite difference.
+pub fn slope(raster: &Raster) -> Result<Raster> {
+    let g = sobel(raster)?;
+    let t = raster.transform();
+    let kx = 1.0 / (8.0 * t.pixel_width()) as f32;
+    let ky = 1.0 / (8.0 * t.pixel_height()) as f32;
+    let s =
+        g.gx.data()
+            .iter()
+            .zip(g.gy.data())
+            .map(|(x, y)| (x * kx).hypot(y * ky))
+            .collect();
+    raster.with_data(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::raster::GeoTransform;
+
+    #[test]
+    fn plane_has_constant_gradient() {
+        let t = GeoTransform::with_resolution(2.0).unwrap();
+        // z = 0.5 * x_m - 0.25 * y_m with x_m = 2 col, y_m = -2 row (north up).
+        let r =
+            Raster::from_fn(6, 5, t, |c, row| (1.0 * c as f64 + 0.5 * row as f64) as f32).unwrap();
+        let g = sobel(&r).unwrap();
+        // Interior: gx = 8 * dz/dcol = 8, gy = 8 * dz/drow = 4.
+        assert_eq!(g.gx.get(2, 2), 8.0);
+        assert_eq!(g.gy.get(2, 2), 4.0);
+        // Reflect-101 at the border cancels the difference, as OpenCV does.
+        assert_eq!(g.gx.get(0, 2), 0.0);
+        let s = slope(&r).unwrap();
+        assert!((s.get(3, 2) - (0.5f32.hypot(0.25))).abs() < 1e-6);
+        let m = sobel_magnitude(&r).unwrap();
+        assert!((m.get(3, 2) - 80f32.sqrt()).abs() < 1e-5);
+    }
+
+    #[test]
+    fn nan_spreads_to_its_neighbours_only() {
+        let t = GeoTransform::with_resolution(1.0).unwrap();
+        let mut r = Raster::filled(7, 7, 1.0, t).unwrap();
+        r.set(3, 3, f32::NAN);
+        let g = sobel(&r).unwrap();
+        assert!(g.gx.get(2, 3).is_nan() && g.gy.get(3, 2).is_nan());
+        // The centre column has zero weight in gx.
+        assert!(!g.gx.get(3, 3).is_nan());
+        assert_eq!(g.gx.get(0, 0), 0.0);
+        assert_eq!(g.gx.get(5, 3), 0.0);
+    }
+
+    #[test]
+    fn reflect101_matches_opencv() {
+        assert_eq!(reflect101(-1, 5), 1);
+        assert_eq!(reflect101(5, 5), 3);
+        assert_eq!(reflect101(-1, 1), 0);
+        assert_eq!(reflect101(2, 2), 0);
+    }
+}

@@ -1,0 +1,30 @@
+//! # marsloc-core
+//!
+//! The part of marsloc a flight-software team embeds: elevation rasters, DEM
+//! and point-cloud I/O, and the terrain operations the localizers build on.
+//! It has no machine-learning dependency.
+//!
+//! The pipeline is terrain -> simulation -> matching -> search -> report; this
+//! crate holds the terrain layer. A [`Raster`] is plain data (f32 cells, NaN
+//! for no data, a north-up [`GeoTransform`]); each operation on it lives in
+//! its own module as a function over that data:
+//!
+//! - [`window`]: sub-pixel windows (OpenCV `getRectSubPix` semantics, NaN-aware),
+//! - [`resample`]: area-averaging resample (OpenCV `INTER_AREA`, NaN-aware),
+//! - [`gradient`]: Sobel gradients, gradient magnitude and slope,
+//! - [`inpaint`]: smooth filling of no-data holes,
+//! - [`io`]: GeoTIFF, PDS3, PLY and NPY readers and writers,
+//! - [`render`]: shaded-relief PNG pictures.
+#![deny(missing_docs)]
+
+pub mod error;
+pub mod gradient;
+pub mod inpaint;
+pub mod io;
+pub mod raster;
+pub mod render;
+pub mod resample;
+pub mod window;
+
+pub use error::{Error, Result};
+pub use raster::{Crs, GeoTransform, Raster, Stats};

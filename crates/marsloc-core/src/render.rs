@@ -1,0 +1,367 @@
+//! Pictures of rasters: hillshade blended with a perceptual colour map, a
+//! colour bar in metres and a scale bar, written as PNG.
+//!
+//! The map is drawn cell by cell into an RGB buffer (nearest-neighbour
+//! upscaling for small rasters, area-averaged downscaling for large ones);
+//! text and bars are drawn with `plotters` using the DejaVu Sans Mono font
+//! embedded in the crate, so rendering needs no system fonts.
+
+use crate::error::{Error, Result};
+use crate::gradient::sobel;
+use crate::io::write_atomic;
+use crate::raster::Raster;
+use crate::resample::resample_area;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+use std::path::Path;
+use std::sync::OnceLock;
+
+static FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSansMono.ttf");
+
+/// The font family name registered with plotters.
+pub const FONT_FAMILY: &str = "marsloc-mono";
+
+/// Registers the embedded font with plotters once per process; every picture
+/// marsloc draws uses [`FONT_FAMILY`].
+pub fn ensure_font() {
+    static DONE: OnceLock<()> = OnceLock::new();
+    DONE.get_or_init(|| {
+        // The font is compiled in; parsing it cannot fail at run time unless
+        // the file in the repository is corrupt, which the tests catch.
+        let _ = plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, FONT);
+    });
+}
+
+/// Options for [`render_dem`].
+#[derive(Debug, Clone)]
+pub struct RenderOptions {
+    /// Longest side of the map in pixels; rasters are scaled to fit it.
+    pub max_size_px: usize,
+    /// Shortest side below which small rasters are enlarged.
+    pub min_size_px: usize,
+    /// Sun azimuth, degrees clockwise from north.
+    pub sun_azimuth_deg: f64,
+    /// Sun elevation above the horizon, degrees.
+    pub sun_elevation_deg: f64,
+    /// Vertical exaggeration of the hillshade.
+    pub z_factor: f64,
+    /// Title printed above the map.
+    pub title: String,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self {
+            max_size_px: 1200,
+            min_size_px: 400,
+            sun_azimuth_deg: 315.0,
+            sun_elevation_deg: 45.0,
+            z_factor: 1.0,
+            title: String::new(),
+        }
+    }
+}
+
+/// Hillshade in [0, 1] (NaN where the slope is undefined), Horn's method on
+/// the Sobel gradients.
+pub fn hillshade(
+    raster: &Raster,
+    azimuth_deg: f64,
+    elevation_deg: f64,
+    z_factor: f64,
+) -> Result<Vec<f32>> {
+    let g = sobel(raster)?;
+    let t = raster.transform();
+    let (az, el) = (azimuth_deg.to_radians(), elevation_deg.to_radians());
+    // Light direction: x east, y north, z up.
+    let l = [az.sin() * el.cos(), az.cos() * el.cos(), el.sin()];
+    let kx = z_factor / (8.0 * t.pixel_width());
+    let ky = z_factor / (8.0 * t.pixel_height());
+    Ok(g.gx
+        .data()
+        .iter()
+        .zip(g.gy.data())
+        .map(|(&gx, &gy)| {
+            let dzdx = f64::from(gx) * kx;
+            let dzdn = -f64::from(gy) * ky; // rows grow southward
+            let n = [-dzdx, -dzdn, 1.0];
+            let norm = (n[0] * n[0] + n[1] * n[1] + 1.0).sqrt();
+            (((n[0] * l[0] + n[1] * l[1] + n[2] * l[2]) / norm).max(0.0)) as f32
+        })
+        .collect())
+}
+
+fn nice_step(range: f64, target: usize) -> f64 {
+    let raw = range / target.max(1) as f64;
+    if !(raw > 0.0 && raw.is_finite()) {
+        return 1.0;
+    }
+    let mag = 10f64.powf(raw.log10().floor());
+    let f = raw / mag;
+    let nice = if f < 1.5 {
+        1.0
+    } else if f < 3.0 {
+        2.0
+    } else if f < 7.0 {
+        5.0
+    } else {
+        10.0
+    };
+    nice * mag
+}
+
+fn fmt_metres(v: f64, step: f64) -> String {
+    let decimals = if step >= 1.0 {
+        0
+    } else {
+        (-step.log10().floor()) as usize
+    };
+    format!("{v:.decimals$}")
+}
+
+/// An RGB image in memory.
+#[derive(Debug, Clone)]
+pub struct RgbImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Pixels, row-major, 3 bytes each.
+    pub pixels: Vec<u8>,
+}
+
+impl RgbImage {
+    /// Encodes the image as PNG bytes.
+    pub fn to_png(&self) -> Result<Vec<u8>> {
+        let img =
+            image::RgbImage::from_raw(self.width as u32, self.height as u32, self.pixels.clone())
+                .ok_or_else(|| Error::invalid("image buffer size mismatch"))?;
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png)
+            .map_err(|e| Error::invalid(format!("PNG encoding failed: {e}")))?;
+        Ok(out.into_inner())
+    }
+
+    /// Writes the image as a PNG file (atomically).
+    pub fn save_png(&self, path: impl AsRef<Path>) -> Result<()> {
+        write_atomic(path, &self.to_png()?)
+    }
+}
+
+/// The map colour of a normalised elevation `t` in [0, 1], shaded by `shade`
+/// in [0, 1]: a multiply blend that keeps 40 % of the colour in full shadow.
+fn shaded_colour(t: f64, shade: f32) -> [u8; 3] {
+    let c = colorous::VIRIDIS.eval_continuous(t.clamp(0.0, 1.0));
+    let k = 0.4 + 0.6 * f64::from(shade);
+    [c.r, c.g, c.b].map(|v| (f64::from(v) * k).round().clamp(0.0, 255.0) as u8)
+}
+
+/// Renders `raster` as a shaded relief map with colour bar and scale bar.
+pub fn render_dem(raster: &Raster, opts: &RenderOptions) -> Result<RgbImage> {
+    ensure_font();
+    let stats = raster.stats();
+    if stats.valid == 0 {
+        return Err(Error::invalid("the raster has no valid cell to render"));
+    }
+    // Fit the map: shrink big rasters by area averaging, enlarge small ones by repetition.
+    let longest = raster.width().max(raster.height());
+    let shown = if longest > opts.max_size_px {
+        let factor = longest as f64 / opts.max_size_px as f64;
+        resample_area(raster, raster.resolution_m() * factor)?
+    } else {
+        raster.clone()
+    };
+    let shortest = shown.width().min(shown.height());
+    let zoom = (opts.min_size_px / shortest.max(1))
+        .max(1)
+        .min(opts.max_size_px / shown.width().max(shown.height()).max(1))
+        .max(1);
+    let map_w = shown.width() * zoom;
+    let map_h = shown.height() * zoom;
+    let shade = hillshade(
+        &shown,
+        opts.sun_azimuth_deg,
+        opts.sun_elevation_deg,
+        opts.z_factor,
+    )?;
+
+    let (left, top, right, bottom) = (
+        16usize,
+        if opts.title.is_empty() { 16 } else { 40 },
+        130usize,
+        56usize,
+    );
+    let width = left + map_w + right;
+    let height = top + map_h + bottom;
+    let mut pixels = vec![255u8; width * height * 3];
+    let range = (stats.max - stats.min).max(1e-9);
+    for r in 0..map_h {
+        for c in 0..map_w {
+            let k = (r / zoom) * shown.width() + c / zoom;
+            let v = shown.data()[k];
+            let rgb = if v.is_nan() {
+                [205, 205, 205]
+            } else {
+                let s = shade[k];
+                shaded_colour(
+                    (f64::from(v) - stats.min) / range,
+                    if s.is_nan() { 1.0 } else { s },
+                )
+            };
+            let o = ((top + r) * width + left + c) * 3;
+            pixels[o..o + 3].copy_from_slice(&rgb);
+        }
+    }
+    // Colour bar.
+    let bar_x = left + map_w + 18;
+    let bar_w = 22usize;
+    let (bar_top, bar_bottom) = (top + 8, top + map_h.max(120) - 8);
+    let bar_bottom = bar_bottom.min(height - 8);
+    for y in bar_top..bar_bottom {
+        let t = 1.0 - (y - bar_top) as f64 / (bar_bottom - bar_top - 1).max(1) as f64;
+        let c = colorous::VIRIDIS.eval_continuous(t);
+        for x in bar_x..bar_x + bar_w {
+            let o = (y * width + x) * 3;
+            pixels[o..o + 3].copy_from_slice(&[c.r, c.g, c.b]);
+        }
+    }
+    {
+        let area = BitMapBackend::with_buffer(&mut pixels, (width as u32, height as u32))
+            .into_drawing_area();
+        let font = (FONT_FAMILY, 13).into_font();
+        let draw_err =
+            |e: DrawingAreaErrorKind<_>| Error::invalid(format!("drawing failed: {e:?}"));
+        if !opts.title.is_empty() {
+            area.draw(&Text::new(
+                opts.title.clone(),
+                (left as i32, 12),
+                (FONT_FAMILY, 16).into_font(),
+            ))
+            .map_err(draw_err)?;
+        }
+        area.draw(&Rectangle::new(
+            [
+                (bar_x as i32, bar_top as i32),
+                ((bar_x + bar_w) as i32, bar_bottom as i32),
+            ],
+            BLACK.stroke_width(1),
+        ))
+        .map_err(draw_err)?;
+        let step = nice_step(range, 5);
+        let mut v = (stats.min / step).ceil() * step;
+        while v <= stats.max + 1e-9 {
+            let t = (v - stats.min) / range;
+            let y = bar_bottom as f64 - t * (bar_bottom - bar_top) as f64;
+            let y = y.round() as i32;
+            let x = (bar_x + bar_w) as i32;
+            area.draw(&PathElement::new([(x, y), (x + 5, y)], BLACK))
+                .map_err(draw_err)?;
+            area.draw(&Text::new(
+                format!("{} m", fmt_metres(v, step)),
+                (x + 8, y - 7),
+                font.clone(),
+            ))
+            .map_err(draw_err)?;
+            v += step;
+        }
+        // Scale bar: a nice length near a quarter of the map width.
+        let metres_per_px = shown.transform().pixel_width() / zoom as f64;
+        let map_m = map_w as f64 * metres_per_px;
+        let len_m = nice_step(map_m / 4.0, 1);
+        let len_px = (len_m / metres_per_px).round() as i32;
+        let (sx, sy) = (left as i32, (top + map_h + 20) as i32);
+        area.draw(&Rectangle::new(
+            [(sx, sy), (sx + len_px / 2, sy + 8)],
+            BLACK.filled(),
+        ))
+        .map_err(draw_err)?;
+        area.draw(&Rectangle::new(
+            [(sx + len_px / 2, sy), (sx + len_px, sy + 8)],
+            BLACK.stroke_width(1),
+        ))
+        .map_err(draw_err)?;
+        area.draw(&Text::new(
+            format!("{} m", fmt_metres(len_m, len_m)),
+            (sx + len_px + 8, sy - 3),
+            font.clone(),
+        ))
+        .map_err(draw_err)?;
+        let res = raster.resolution_m();
+        area.draw(&Text::new(
+            format!(
+                "{} x {} cells, {} m/cell",
+                raster.width(),
+                raster.height(),
+                fmt_metres(res, nice_step(res, 1) / 10.0)
+            ),
+            (left as i32, sy + 16),
+            font,
+        ))
+        .map_err(draw_err)?;
+        area.present().map_err(draw_err)?;
+    }
+    Ok(RgbImage {
+        width,
+        height,
+        pixels,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::raster::GeoTransform;
+
+    #[test]
+    fn flat_terrain_is_lit_by_the_sun_elevation() {
+        let t = GeoTransform::with_resolution(1.0).unwrap();
+        let r = Raster::filled(5, 5, 3.0, t).unwrap();
+        let h = hillshade(&r, 315.0, 30.0, 1.0).unwrap();
+        assert!((h[12] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn slopes_facing_the_sun_are_brighter() {
+        let t = GeoTransform::with_resolution(1.0).unwrap();
+        // Rising to the east: faces west, away from a sun in the east.
+        let r = Raster::from_fn(7, 7, t, |c, _| c as f32).unwrap();
+        let lit_from_west = hillshade(&r, 270.0, 45.0, 1.0).unwrap()[24];
+        let lit_from_east = hillshade(&r, 90.0, 45.0, 1.0).unwrap()[24];
+        assert!(lit_from_west > lit_from_east);
+    }
+
+    #[test]
+    fn render_draws_map_and_bars() {
+        let t = GeoTransform::with_resolution(2.0).unwrap();
+        let mut r = Raster::from_fn(50, 40, t, |c, row| {
+            ((c as f32) * 0.3).sin() * 4.0 + row as f32 * 0.1
+        })
+        .unwrap();
+        r.set(0, 0, f32::NAN);
+        let img = render_dem(
+            &r,
+            &RenderOptions {
+                title: "test".into(),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert!(img.width > 400 && img.height > 320);
+        // The map area holds colour, the margin is white, the NaN cell grey.
+        let px = |x: usize, y: usize| &img.pixels[(y * img.width + x) * 3..][..3];
+        assert_eq!(px(2, 2), [255, 255, 255]);
+        assert_eq!(px(17, 41), [205, 205, 205]);
+        assert_ne!(px(200, 200), [255, 255, 255]);
+        let png = img.to_png().unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let all_nan = Raster::filled(3, 3, f32::NAN, t).unwrap();
+        assert!(render_dem(&all_nan, &RenderOptions::default()).is_err());
+    }
+
+    #[test]
+    fn nice_steps() {
+        assert_eq!(nice_step(30.0, 5), 5.0);
+        assert_eq!(nice_step(1870.0, 5), 500.0);
+        assert_eq!(nice_step(0.8, 4), 0.2);
+    }
+}

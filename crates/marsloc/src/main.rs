@@ -1,0 +1,36 @@
+//! `marsloc`: global localization for planetary rovers, from the command line.
+//!
+//! Each verb lives in its own module under `commands`; this file only parses
+//! the command line and turns errors into one line on stderr and exit code 1
+//! (clap uses 2 for usage errors).
+
+mod commands;
+
+use clap::{Parser, Subcommand};
+
+/// Tells a planetary rover where it is by matching its local elevation map
+/// against an orbital DEM.
+#[derive(Debug, Parser)]
+#[command(name = "marsloc", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Inspect, convert and picture DEMs and point clouds.
+    #[command(subcommand)]
+    Dem(commands::dem::DemCommand),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Dem(cmd) => commands::dem::run(cmd),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {}", commands::one_line(&e));
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,299 @@
+//! `marsloc dem` run as a user runs it: the real binary on the real files.
+
+use assert_cmd::Command;
+use predicates::prelude::*;
+use std::path::{Path, PathBuf};
+
+fn data(name: &str) -> PathBuf {
+    let root = std::env::var_os("MARSLOC_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    root.join(name)
+}
+
+fn marsloc() -> Command {
+    Command::cargo_bin("marsloc").unwrap()
+}
+
+fn info_json(path: &Path, extra: &[&str]) -> serde_json::Value {
+    let out = marsloc()
+        .args(["dem", "info", "--json"])
+        .arg(path)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn files_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn info_json_has_the_documented_fields() {
+    let j = info_json(&data("gale_hirise_1m.IMG"), &[]);
+    assert_eq!(j["format"], "PDS3");
+    assert_eq!(j["width"], 348);
+    assert_eq!(j["height"], 337);
+    assert_eq!(j["resolution_m"], 1.0);
+    assert_eq!(j["origin"], serde_json::json!([8142405.5, -276454.5]));
+    assert_eq!(j["missing_cells"], 820);
+    assert!((j["valid_fraction"].as_f64().unwrap() - 0.993008).abs() < 5e-7);
+    assert!((j["min"].as_f64().unwrap() + 4472.670).abs() < 5e-4);
+    assert!((j["max"].as_f64().unwrap() + 4437.883).abs() < 5e-4);
+    assert!((j["mean"].as_f64().unwrap() + 4455.757).abs() < 5e-4);
+
+    let g = info_json(&data("quebec_lidar_points.ply"), &["--ground-only"]);
+    assert_eq!(g["valid_cells"], 7753);
+    let c = info_json(&data("quebec_lidar_points.ply"), &["--resolution", "3"]);
+    assert_eq!(
+        (c["width"].as_u64(), c["valid_cells"].as_u64()),
+        (Some(96), Some(8105))
+    );
+}
+
+#[test]
+fn info_table_is_readable() {
+    marsloc()
+        .args(["dem", "info"])
+        .arg(data("mtsthelens_10m.tif"))
+        .assert()
+        .success()
+        .stdout(
+            predicate::str::contains("979 x 1400 cells").and(predicate::str::contains("0.977625")),
+        );
+}
+
+#[test]
+fn convert_to_geotiff_and_npy_reads_back_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = data("gale_hirise_1m.IMG");
+    let tif = dir.path().join("gale.tif");
+    let npy = dir.path().join("gale.npy");
+    for out in [&tif, &npy] {
+        marsloc()
+            .args(["dem", "convert"])
+            .arg(&src)
+            .arg(out)
+            .assert()
+            .success();
+    }
+    let a = info_json(&src, &[]);
+    for out in [&tif, &npy] {
+        let b = info_json(out, &[]);
+        for key in [
+            "width",
+            "height",
+            "origin",
+            "resolution_m",
+            "valid_cells",
+            "min",
+            "max",
+            "mean",
+            "crs",
+        ] {
+            assert_eq!(
+                a[key],
+                b[key],
+                "{key} differs after converting to {}",
+                out.display()
+            );
+        }
+    }
+    // With GDAL installed, it reads the same placement and CRS.
+    if let Ok(out) = std::process::Command::new("gdalinfo").arg(&tif).output() {
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            text.contains("Origin = (8142405.500000000000000,-276454.500000000000000)"),
+            "{text}"
+        );
+        assert!(text.contains("EQUIRECTANGULAR MARS"), "{text}");
+        assert!(text.contains("NoData Value=nan"), "{text}");
+    }
+}
+
+#[test]
+fn convert_point_cloud_with_filter_resolution_and_colour() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ground.tif");
+    let png = dir.path().join("colour.png");
+    marsloc()
+        .args(["dem", "convert"])
+        .arg(data("quebec_lidar_points.ply"))
+        .arg(&out)
+        .args(["--filter", "classification=2", "--color"])
+        .arg(&png)
+        .assert()
+        .success();
+    let j = info_json(&out, &[]);
+    assert_eq!(j["valid_cells"], 7753);
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    // Resampling a raster on conversion.
+    let coarse = dir.path().join("coarse.tif");
+    marsloc()
+        .args(["dem", "convert"])
+        .arg(data("mtsthelens_10m.tif"))
+        .arg(&coarse)
+        .args(["--resolution", "20"])
+        .assert()
+        .success();
+    let c = info_json(&coarse, &[]);
+    assert_eq!(
+        (c["width"].as_u64(), c["height"].as_u64()),
+        (Some(490), Some(700))
+    );
+    assert_eq!(c["resolution_m"], 20.0);
+}
+
+#[test]
+fn render_writes_a_png() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("gale.png");
+    marsloc()
+        .args(["dem", "render"])
+        .arg(data("gale_hirise_1m.IMG"))
+        .arg("-o")
+        .arg(&out)
+        .assert()
+        .success();
+    let img = std::fs::read(&out).unwrap();
+    assert_eq!(&img[1..4], b"PNG");
+    assert_eq!(files_in(dir.path()), ["gale.png"]);
+}
+
+/// Runs `args` expecting a one-line error naming `name` and no file in `dir`
+/// but the inputs.
+fn expect_clean_failure(dir: &Path, args: &[&std::ffi::OsStr], name: &str, what: &str) {
+    let before = files_in(dir);
+    let out = marsloc().args(args).output().unwrap();
+    assert!(!out.status.success(), "{what}: should fail");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "{what}: error is not one line: {err}"
+    );
+    assert!(
+        err.starts_with("error: ") && err.contains(name),
+        "{what}: {err}"
+    );
+    assert!(!err.contains("panicked"), "{what}: {err}");
+    assert_eq!(files_in(dir), before, "{what}: left files behind");
+}
+
+#[test]
+fn bad_inputs_fail_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let write = |name: &str, bytes: &[u8]| {
+        let p = d.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        p
+    };
+    let tif = std::fs::read(data("mtsthelens_10m.tif")).unwrap();
+    let img = std::fs::read(data("gale_hirise_1m.IMG")).unwrap();
+    let ply = std::fs::read(data("quebec_lidar_points.ply")).unwrap();
+    let img_text = String::from_utf8_lossy(&img[..2784]).to_string();
+    let cases = [
+        ("truncated.tif", tif[..tif.len() / 2].to_vec(), "truncated GeoTIFF"),
+        ("truncated.IMG", img[..img.len() - 1000].to_vec(), "truncated PDS3"),
+        ("truncated.ply", ply[..ply.len() / 3].to_vec(), "truncated PLY"),
+        (
+            "past_end.IMG",
+            [img_text.replace("^IMAGE                    = 3", "^IMAGE                    = 9").as_bytes(), &img[2784..]].concat(),
+            "label pointing past the end",
+        ),
+        (
+            "unknown_type.IMG",
+            [img_text.replace("SAMPLE_TYPE             = PC_REAL", "SAMPLE_TYPE             = VAX_BCD").as_bytes(), &img[2784..]].concat(),
+            "unknown sample type",
+        ),
+        (
+            "zero.IMG",
+            [img_text.replace("LINES                   = 337", "LINES                   = 0  ").as_bytes(), &img[2784..]].concat(),
+            "zero-sized raster",
+        ),
+        (
+            "no_z.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nend_header\n1 2\n3 4\n".to_vec(),
+            "PLY without z",
+        ),
+        ("empty.tif", Vec::new(), "empty file"),
+    ];
+    for (name, bytes, what) in cases {
+        let p = write(name, &bytes);
+        let out = d.join("out.tif");
+        expect_clean_failure(
+            d,
+            &["dem".as_ref(), "info".as_ref(), p.as_os_str()],
+            name,
+            what,
+        );
+        expect_clean_failure(
+            d,
+            &[
+                "dem".as_ref(),
+                "convert".as_ref(),
+                p.as_os_str(),
+                out.as_os_str(),
+            ],
+            name,
+            what,
+        );
+        let png = d.join("out.png");
+        expect_clean_failure(
+            d,
+            &[
+                "dem".as_ref(),
+                "render".as_ref(),
+                p.as_os_str(),
+                "-o".as_ref(),
+                png.as_os_str(),
+            ],
+            name,
+            what,
+        );
+    }
+    // A missing file and a bad output extension.
+    let missing = d.join("missing.tif");
+    expect_clean_failure(
+        d,
+        &["dem".as_ref(), "info".as_ref(), missing.as_os_str()],
+        "missing.tif",
+        "missing",
+    );
+    let src = data("gale_hirise_1m.tif");
+    let bad_out = d.join("out.jpg");
+    expect_clean_failure(
+        d,
+        &[
+            "dem".as_ref(),
+            "convert".as_ref(),
+            src.as_os_str(),
+            bad_out.as_os_str(),
+        ],
+        "out.jpg",
+        "bad output extension",
+    );
+}
+
+#[test]
+fn help_explains_every_verb() {
+    for verb in ["info", "convert", "render"] {
+        marsloc()
+            .args(["dem", verb, "--help"])
+            .assert()
+            .success()
+            .stdout(predicate::str::contains("Usage: marsloc dem"));
+    }
+}
