@@ -32,7 +32,9 @@ fn big_raster(n: usize) -> Raster {
 
 fn single_thread() {
     // Ignore the error when another benchmark already built the pool.
-    let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build_global();
 }
 
 fn readers(c: &mut Criterion) {
@@ -57,9 +59,11 @@ fn raster_ops(c: &mut Criterion) {
     let mut g = c.benchmark_group("raster_4096");
     g.sample_size(10);
     for res in [2.0, 1.5, 0.5] {
-        g.bench_with_input(BenchmarkId::new("resample_area_to_m", res), &res, |b, &res| {
-            b.iter(|| black_box(resample_area(&r, res).unwrap()))
-        });
+        g.bench_with_input(
+            BenchmarkId::new("resample_area_to_m", res),
+            &res,
+            |b, &res| b.iter(|| black_box(resample_area(&r, res).unwrap())),
+        );
     }
     g.bench_function("sobel", |b| b.iter(|| black_box(sobel(&r).unwrap())));
     g.bench_function("slope", |b| b.iter(|| black_box(slope(&r).unwrap())));

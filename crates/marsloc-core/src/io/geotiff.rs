@@ -301,7 +301,7 @@ pub fn encode(raster: &Raster) -> Result<Vec<u8>, ParseError> {
                     .map_err(tiff_err)?;
             }
             if !keys.ascii.is_empty() {
-                d.write_tag(Tag::GeoAsciiParamsTag, keys.ascii.as_str())
+                d.write_tag(Tag::GeoAsciiParamsTag, ascii_safe(&keys.ascii).as_str())
                     .map_err(tiff_err)?;
             }
             d.write_tag(Tag::GdalNodata, "nan").map_err(tiff_err)?;
@@ -309,6 +309,20 @@ pub fn encode(raster: &Raster) -> Result<Vec<u8>, ParseError> {
         img.write_data(raster.data()).map_err(tiff_err)?;
     }
     Ok(buf.into_inner())
+}
+
+/// `s` with every byte that TIFF ASCII cannot hold (NUL, non-ASCII) replaced
+/// by `?`, byte for byte, so GeoKey offsets into the text stay valid.
+fn ascii_safe(s: &str) -> String {
+    s.bytes()
+        .map(|b| {
+            if b.is_ascii() && b != 0 {
+                b as char
+            } else {
+                '?'
+            }
+        })
+        .collect()
 }
 
 /// The GeoKeys to write: the source's (marked PixelIsArea, since the written
@@ -377,6 +391,22 @@ mod tests {
         // Written again, the kept keys give the same CRS.
         let again = decode(&encode(&back).unwrap(), 1 << 20).unwrap().0;
         assert_eq!(again.crs(), back.crs());
+    }
+
+    #[test]
+    fn non_ascii_crs_text_is_written_safely() {
+        let t = GeoTransform::with_resolution(1.0).unwrap();
+        let keys = GeoKeys {
+            directory: vec![1, 1, 0, 1, KEY_GT_CITATION, 34737, 9, 0],
+            doubles: vec![],
+            ascii: "Zo\u{371}ne\0 |".into(),
+        };
+        let r = Raster::filled(2, 2, 1.0, t).unwrap().with_crs(Some(Crs {
+            text: "x".into(),
+            geokeys: Some(keys),
+        }));
+        let (back, _) = decode(&encode(&r).unwrap(), 100).unwrap();
+        assert_eq!(back.crs().unwrap().text, "Zo??ne? ");
     }
 
     #[test]
