@@ -24,6 +24,7 @@ pub mod io;
 pub mod raster;
 pub mod render;
 pub mod resample;
+pub mod sim;
 pub mod window;
 
 pub use error::{Error, Result};

@@ -13,7 +13,9 @@ fn testdata(name: &str) -> PathBuf {
 }
 
 /// (file, width, height, origin x, origin y, pixel, valid cells, mean) from GDAL.
-const GDAL: &[(&str, usize, usize, f64, f64, f64, usize, f64)] = &[
+type GdalRow = (&'static str, usize, usize, f64, f64, f64, usize, f64);
+
+const GDAL: &[GdalRow] = &[
     (
         "f32_deflate_pred3_tiled.tif",
         32,

@@ -1,0 +1,209 @@
+//! Local-map distortion: smooth simplex noise and a small perspective warp.
+//!
+//! A rover's map is never the orbital map. The thesis adds imgaug simplex
+//! noise scaled to 0.2 m (smooth, so it adds no unnatural pixel-to-pixel
+//! gradients) and a small random perspective transform. Noise comes from the
+//! `noise` crate's simplex generator, evaluated on a lattice at a quarter of
+//! the feature size and interpolated bilinearly (the noise is smooth at that
+//! scale, and this keeps a patch well under a millisecond); each patch reads
+//! a different, randomly offset region of one generator, so no per-patch
+//! permutation table is built.
+
+use noise::{NoiseFn, Simplex};
+use rand_distr::{Distribution, StandardNormal};
+
+/// Adds simplex noise in `[0, amplitude_m]` with features of about
+/// `feature_m` metres to a `w x h` patch of cells `resolution_m` wide.
+/// `offset` picks the region of the noise field (random per patch).
+#[allow(clippy::too_many_arguments)]
+pub fn add_simplex_noise(
+    z: &mut [f32],
+    w: usize,
+    h: usize,
+    resolution_m: f64,
+    amplitude_m: f64,
+    feature_m: f64,
+    offset: (f64, f64),
+    noise: &Simplex,
+    lattice: &mut Vec<f32>,
+) {
+    if amplitude_m == 0.0 || feature_m <= 0.0 {
+        return;
+    }
+    // Lattice spacing in cells: a quarter feature, at least one cell.
+    let spacing = (feature_m / resolution_m / 4.0).max(1.0);
+    let lw = (w as f64 / spacing).ceil() as usize + 2;
+    let lh = (h as f64 / spacing).ceil() as usize + 2;
+    lattice.clear();
+    let step = spacing * resolution_m / feature_m;
+    for j in 0..lh {
+        for i in 0..lw {
+            let v = noise.get([offset.0 + i as f64 * step, offset.1 + j as f64 * step]);
+            lattice.push(((v + 1.0) * 0.5 * amplitude_m) as f32);
+        }
+    }
+    let inv = 1.0 / spacing;
+    for r in 0..h {
+        let fy = r as f64 * inv;
+        let y0 = fy as usize;
+        let ty = (fy - y0 as f64) as f32;
+        let row0 = &lattice[y0 * lw..(y0 + 1) * lw];
+        let row1 = &lattice[(y0 + 1) * lw..(y0 + 2) * lw];
+        for c in 0..w {
+            let fx = c as f64 * inv;
+            let x0 = fx as usize;
+            let tx = (fx - x0 as f64) as f32;
+            let top = row0[x0] + (row0[x0 + 1] - row0[x0]) * tx;
+            let bottom = row1[x0] + (row1[x0 + 1] - row1[x0]) * tx;
+            z[r * w + c] += top + (bottom - top) * ty;
+        }
+    }
+}
+
+/// A 3 x 3 homography, row-major, mapping output pixel positions to input ones.
+pub type Homography = [f64; 9];
+
+/// Solves the homography taking the four `src` points to `dst`
+/// (direct linear transform with h33 = 1, Gaussian elimination).
+pub fn homography(src: [(f64, f64); 4], dst: [(f64, f64); 4]) -> Option<Homography> {
+    let mut a = [[0.0f64; 9]; 8];
+    for k in 0..4 {
+        let (x, y) = src[k];
+        let (u, v) = dst[k];
+        a[2 * k] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
+        a[2 * k + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
+    }
+    for col in 0..8 {
+        let pivot = (col..8).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[pivot][col].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(col, pivot);
+        let pivot_row = a[col];
+        for (r, row) in a.iter_mut().enumerate() {
+            if r != col {
+                let f = row[col] / pivot_row[col];
+                for (v, p) in row.iter_mut().zip(&pivot_row).skip(col) {
+                    *v -= f * p;
+                }
+            }
+        }
+    }
+    let mut h = [0.0; 9];
+    for i in 0..8 {
+        h[i] = a[i][8] / a[i][i];
+    }
+    h[8] = 1.0;
+    Some(h)
+}
+
+/// A random perspective warp in the manner of imgaug's `PerspectiveTransform`:
+/// each corner moves by a normal offset of `scale` times the patch size.
+pub fn random_perspective(
+    rng: &mut impl rand::Rng,
+    w: usize,
+    h: usize,
+    scale: f64,
+) -> Option<Homography> {
+    if scale <= 0.0 {
+        return None;
+    }
+    let (fw, fh) = ((w - 1) as f64, (h - 1) as f64);
+    let corners = [(0.0, 0.0), (fw, 0.0), (fw, fh), (0.0, fh)];
+    let mut moved = corners;
+    for c in &mut moved {
+        let nx: f64 = StandardNormal.sample(rng);
+        let ny: f64 = StandardNormal.sample(rng);
+        c.0 += nx * scale * fw;
+        c.1 += ny * scale * fh;
+    }
+    // Output corners `corners` read the input at the displaced corners.
+    homography(corners, moved)
+}
+
+/// Resamples `src` (`w x h`) through `hmg` bilinearly into `dst`; cells that
+/// map outside `src` take the nearest edge value, as a warp of a larger map
+/// would have data there.
+pub fn warp(src: &[f32], dst: &mut [f32], w: usize, h: usize, hmg: &Homography) {
+    let at = |x: usize, y: usize| src[y * w + x];
+    for r in 0..h {
+        for c in 0..w {
+            let (x, y) = (c as f64, r as f64);
+            let den = hmg[6] * x + hmg[7] * y + hmg[8];
+            let sx = ((hmg[0] * x + hmg[1] * y + hmg[2]) / den).clamp(0.0, (w - 1) as f64);
+            let sy = ((hmg[3] * x + hmg[4] * y + hmg[5]) / den).clamp(0.0, (h - 1) as f64);
+            let (x0, y0) = (sx as usize, sy as usize);
+            let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+            let (tx, ty) = ((sx - x0 as f64) as f32, (sy - y0 as f64) as f32);
+            let top = at(x0, y0) + (at(x1, y0) - at(x0, y0)) * tx;
+            let bottom = at(x0, y1) + (at(x1, y1) - at(x0, y1)) * tx;
+            dst[r * w + c] = top + (bottom - top) * ty;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn noise_is_bounded_and_smooth() {
+        let mut z = vec![0.0f32; 80 * 80];
+        let n = Simplex::new(0);
+        add_simplex_noise(
+            &mut z,
+            80,
+            80,
+            1.0,
+            0.2,
+            8.0,
+            (13.0, 7.0),
+            &n,
+            &mut Vec::new(),
+        );
+        assert!(z.iter().all(|&v| (0.0..=0.2 + 1e-6).contains(&v)));
+        let spread =
+            z.iter().cloned().fold(f32::MIN, f32::max) - z.iter().cloned().fold(f32::MAX, f32::min);
+        assert!(spread > 0.05, "noise too flat: {spread}");
+        // Neighbouring cells differ by much less than the amplitude.
+        let worst = z
+            .chunks(80)
+            .flat_map(|row| row.windows(2).map(|p| (p[1] - p[0]).abs()))
+            .fold(0.0f32, f32::max);
+        assert!(worst < 0.06, "noise not smooth: {worst}");
+    }
+
+    #[test]
+    fn homography_maps_the_corners() {
+        let src = [(0.0, 0.0), (10.0, 0.0), (10.0, 10.0), (0.0, 10.0)];
+        let dst = [(1.0, 0.5), (9.0, -0.2), (10.5, 10.0), (-0.3, 9.0)];
+        let h = homography(src, dst).unwrap();
+        for k in 0..4 {
+            let (x, y) = src[k];
+            let d = h[6] * x + h[7] * y + h[8];
+            let u = (h[0] * x + h[1] * y + h[2]) / d;
+            let v = (h[3] * x + h[4] * y + h[5]) / d;
+            assert!((u - dst[k].0).abs() < 1e-9 && (v - dst[k].1).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn identity_warp_copies_and_small_warps_stay_close() {
+        let w = 20;
+        let src: Vec<f32> = (0..w * w).map(|i| (i % w) as f32 * 0.5).collect();
+        let mut dst = vec![0.0; w * w];
+        let id = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        warp(&src, &mut dst, w, w, &id);
+        assert_eq!(src, dst);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let h = random_perspective(&mut rng, w, w, 0.01).unwrap();
+        warp(&src, &mut dst, w, w, &h);
+        let worst = src
+            .iter()
+            .zip(&dst)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst > 0.0 && worst < 1.0, "{worst}");
+    }
+}

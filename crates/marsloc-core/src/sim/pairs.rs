@@ -1,0 +1,558 @@
+//! Training pairs: a simulated rover local map, a patch of the orbital map
+//! near it, and the distance between their centres (thesis section 2.1).
+//!
+//! [`PairGenerator`] holds a DEM (resampled once to the local and the global
+//! patch resolution, which may differ) and makes pair `i` of a seed from its
+//! own random stream (ChaCha8, stream `i`), so any pair can be rebuilt alone,
+//! batches come out identical whatever the thread count, and generation
+//! parallelises over pairs with rayon. Sampling retries are bounded: a DEM
+//! that cannot yield a valid patch gives an error saying why, never a loop.
+
+use crate::error::{Error, Result};
+use crate::gradient::slope;
+use crate::inpaint::inpaint;
+use crate::raster::Raster;
+use crate::resample::resample_area;
+use crate::sim::distort::{add_simplex_noise, random_perspective, warp};
+use crate::sim::occlusion::OcclusionPlan;
+use crate::window::window_at_world;
+use noise::Simplex;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// How the global patch is shifted from the local one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ShiftMode {
+    /// Each axis ~ N(0, shift_std_m).
+    Normal,
+    /// The thesis's boolean mode: half the pairs unshifted, half shifted by
+    /// exactly `shift_std_m` in a random direction.
+    Boolean,
+}
+
+/// Everything that shapes a pair; the TOML a user writes (`[sim]` table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Side of the local map, metres (thesis: 80).
+    pub map_length_m: f64,
+    /// Cell size of the local map, metres (thesis: 1).
+    pub resolution_m: f64,
+    /// Side of the global patch, metres (default: same as the local map).
+    pub global_map_length_m: Option<f64>,
+    /// Cell size of the global patch, metres (default: same as the local map).
+    pub global_resolution_m: Option<f64>,
+    /// Reject a patch with more NaN than this fraction (thesis: 0.05).
+    pub max_nan: f64,
+    /// Apply the slope filter.
+    pub slope_filter: bool,
+    /// Slope (rise over run) above which a cell counts as steep.
+    pub min_slope: f64,
+    /// Fewest steep cells a patch may have, as a fraction.
+    pub min_slope_fraction: f64,
+    /// Most steep cells a patch may have, as a fraction.
+    pub max_slope_fraction: f64,
+    /// Simplex noise amplitude, metres (thesis: 0.2).
+    pub noise_m: f64,
+    /// Simplex noise feature size, metres.
+    pub noise_feature_m: f64,
+    /// Perspective warp scale (thesis: 0.01); 0 disables it.
+    pub perspective_scale: f64,
+    /// Apply ray-cast occlusion.
+    pub occlusion: bool,
+    /// Sensor height above the terrain, metres (thesis: 2).
+    pub mast_height_m: f64,
+    /// Cells farther than this from the sensor are not seen, metres.
+    pub max_range_m: Option<f64>,
+    /// Shift standard deviation, metres (thesis: 15).
+    pub shift_std_m: f64,
+    /// Normal or boolean shifts.
+    pub shift_mode: ShiftMode,
+    /// Tries per pair before giving up with an error.
+    pub max_tries: usize,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            map_length_m: 80.0,
+            resolution_m: 1.0,
+            global_map_length_m: None,
+            global_resolution_m: None,
+            max_nan: 0.05,
+            slope_filter: false,
+            min_slope: 0.5,
+            min_slope_fraction: 0.10,
+            max_slope_fraction: 0.40,
+            noise_m: 0.2,
+            noise_feature_m: 10.0,
+            perspective_scale: 0.01,
+            occlusion: true,
+            mast_height_m: 2.0,
+            max_range_m: None,
+            shift_std_m: 15.0,
+            shift_mode: ShiftMode::Normal,
+            max_tries: 200,
+        }
+    }
+}
+
+/// Size of a square patch: side in cells and cell size.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PatchSize {
+    /// Cells per side.
+    pub cells: usize,
+    /// Cell size in metres.
+    pub resolution_m: f64,
+}
+
+impl SimConfig {
+    /// The local map's size.
+    pub fn local_size(&self) -> PatchSize {
+        PatchSize {
+            cells: (self.map_length_m / self.resolution_m).round().max(1.0) as usize,
+            resolution_m: self.resolution_m,
+        }
+    }
+
+    /// The global patch's size.
+    pub fn global_size(&self) -> PatchSize {
+        let res = self.global_resolution_m.unwrap_or(self.resolution_m);
+        let len = self.global_map_length_m.unwrap_or(self.map_length_m);
+        PatchSize {
+            cells: (len / res).round().max(1.0) as usize,
+            resolution_m: res,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |s: &str| Err(Error::invalid(format!("sim config: {s}")));
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !pos(self.map_length_m) || !pos(self.resolution_m) {
+            return bad("map_length_m and resolution_m must be positive");
+        }
+        if self.global_map_length_m.is_some_and(|v| !pos(v))
+            || self.global_resolution_m.is_some_and(|v| !pos(v))
+        {
+            return bad("global_map_length_m and global_resolution_m must be positive");
+        }
+        if self.local_size().cells < 3 || self.global_size().cells < 3 {
+            return bad("patches need at least 3 cells per side");
+        }
+        if self.local_size().cells > 4096 || self.global_size().cells > 4096 {
+            return bad("patches may have at most 4096 cells per side");
+        }
+        if !(0.0..=1.0).contains(&self.max_nan) {
+            return bad("max_nan must be within 0..1");
+        }
+        if !(self.shift_std_m >= 0.0
+            && self.noise_m >= 0.0
+            && self.mast_height_m >= 0.0
+            && self.perspective_scale >= 0.0)
+        {
+            return bad(
+                "shift_std_m, noise_m, mast_height_m and perspective_scale must not be negative",
+            );
+        }
+        if self.max_tries == 0 {
+            return bad("max_tries must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// One training pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pair {
+    /// The simulated local map, mean removed, NaN where unseen (`local_cells^2`).
+    pub local: Vec<f32>,
+    /// The orbital patch, inpainted and mean removed (`global_cells^2`).
+    pub global: Vec<f32>,
+    /// World position of the local map's centre.
+    pub x: f64,
+    /// World position of the local map's centre.
+    pub y: f64,
+    /// Shift of the global patch's centre from the local one, east, metres.
+    pub dx: f64,
+    /// Shift of the global patch's centre from the local one, north, metres.
+    pub dy: f64,
+    /// `sqrt(dx^2 + dy^2)`: the label the network learns.
+    pub distance_m: f64,
+}
+
+/// Why a sampling attempt was rejected, counted for the error message.
+#[derive(Debug, Default, Clone, Copy)]
+struct Rejections {
+    local_nan: usize,
+    global_nan: usize,
+    slope: usize,
+}
+
+/// Makes training pairs from one DEM.
+pub struct PairGenerator {
+    config: SimConfig,
+    local_dem: Raster,
+    global_dem: Raster,
+    plan: OcclusionPlan,
+    noise: Simplex,
+    /// Centres are drawn from this world box (min_x, min_y, max_x, max_y).
+    bounds: (f64, f64, f64, f64),
+}
+
+impl std::fmt::Debug for PairGenerator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PairGenerator")
+            .field("config", &self.config)
+            .field("bounds", &self.bounds)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PairGenerator {
+    /// Prepares a generator: checks the config and that the DEM can hold a
+    /// patch, resamples it to the patch resolutions.
+    pub fn new(dem: &Raster, config: SimConfig) -> Result<Self> {
+        config.validate()?;
+        if dem.stats().valid == 0 {
+            return Err(Error::invalid("the DEM has no valid cell"));
+        }
+        let (l, g) = (config.local_size(), config.global_size());
+        let need_m = (l.cells as f64 * l.resolution_m).max(g.cells as f64 * g.resolution_m);
+        let (x0, y0, x1, y1) = dem.extent();
+        if x1 - x0 < need_m || y1 - y0 < need_m {
+            return Err(Error::invalid(format!(
+                "the DEM is {:.1} x {:.1} m, smaller than one {need_m:.1} m patch",
+                x1 - x0,
+                y1 - y0
+            )));
+        }
+        let at = |res: f64| -> Result<Raster> {
+            if (res - dem.resolution_m()).abs() < 1e-9 * res {
+                Ok(dem.clone())
+            } else {
+                resample_area(dem, res)
+            }
+        };
+        let local_dem = at(l.resolution_m)?;
+        let global_dem = if (g.resolution_m - l.resolution_m).abs() < 1e-12 {
+            local_dem.clone()
+        } else {
+            at(g.resolution_m)?
+        };
+        let half = 0.5 * l.cells as f64 * l.resolution_m;
+        let bounds = (x0 + half, y0 + half, x1 - half, y1 - half);
+        let plan = OcclusionPlan::centered(l.cells, l.cells)?;
+        Ok(Self {
+            config,
+            local_dem,
+            global_dem,
+            plan,
+            noise: Simplex::new(0x6d61_7273),
+            bounds,
+        })
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    /// The DEM at the local resolution (for pictures and overlays).
+    pub fn local_dem(&self) -> &Raster {
+        &self.local_dem
+    }
+
+    /// Pair `index` of `seed`; the same arguments always give the same pair.
+    pub fn pair(&self, seed: u64, index: u64) -> Result<Pair> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(index);
+        let mut rej = Rejections::default();
+        for _ in 0..self.config.max_tries {
+            let x = rng.random_range(self.bounds.0..=self.bounds.2);
+            let y = rng.random_range(self.bounds.1..=self.bounds.3);
+            let (dx, dy) = self.draw_shift(&mut rng);
+            match self.try_pair(&mut rng, x, y, dx, dy, &mut rej)? {
+                Some(p) => return Ok(p),
+                None => continue,
+            }
+        }
+        Err(Error::invalid(format!(
+            "no valid pair in {} tries: {} local patches over max_nan {}, {} global patches over max_nan, \
+             {} outside the slope filter; the DEM may hold too little valid data for {} m patches",
+            self.config.max_tries,
+            rej.local_nan,
+            self.config.max_nan,
+            rej.global_nan,
+            rej.slope,
+            self.config.map_length_m
+        )))
+    }
+
+    /// Pairs `start..start + count` of `seed`, made in parallel.
+    pub fn batch(&self, seed: u64, start: u64, count: usize) -> Result<Vec<Pair>> {
+        (0..count as u64)
+            .into_par_iter()
+            .map(|i| self.pair(seed, start + i))
+            .collect()
+    }
+
+    /// A local map as the rover would see it at world (`x`, `y`): the patch
+    /// there, inpainted, distorted, occluded, mean removed. `None` when the
+    /// patch holds too much no-data.
+    pub fn local_map_at(&self, rng: &mut ChaCha8Rng, x: f64, y: f64) -> Result<Option<Vec<f32>>> {
+        let l = self.config.local_size();
+        let patch = window_at_world(&self.local_dem, x, y, l.cells, l.cells)?;
+        if patch.nan_fraction() > self.config.max_nan {
+            return Ok(None);
+        }
+        let patch = if patch.nan_fraction() > 0.0 {
+            inpaint(&patch)?
+        } else {
+            patch
+        };
+        Ok(Some(self.distort(rng, patch.data())?))
+    }
+
+    fn draw_shift(&self, rng: &mut ChaCha8Rng) -> (f64, f64) {
+        let s = self.config.shift_std_m;
+        match self.config.shift_mode {
+            ShiftMode::Normal => {
+                let n = Normal::new(0.0, s.max(1e-300)).expect("positive std");
+                if s == 0.0 {
+                    (0.0, 0.0)
+                } else {
+                    (n.sample(rng), n.sample(rng))
+                }
+            }
+            ShiftMode::Boolean => {
+                if rng.random_bool(0.5) {
+                    (0.0, 0.0)
+                } else {
+                    let a = rng.random_range(0.0..std::f64::consts::TAU);
+                    (s * a.cos(), s * a.sin())
+                }
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn try_pair(
+        &self,
+        rng: &mut ChaCha8Rng,
+        x: f64,
+        y: f64,
+        dx: f64,
+        dy: f64,
+        rej: &mut Rejections,
+    ) -> Result<Option<Pair>> {
+        let (l, g) = (self.config.local_size(), self.config.global_size());
+        let local = window_at_world(&self.local_dem, x, y, l.cells, l.cells)?;
+        if local.nan_fraction() > self.config.max_nan {
+            rej.local_nan += 1;
+            return Ok(None);
+        }
+        let local = if local.nan_fraction() > 0.0 {
+            inpaint(&local)?
+        } else {
+            local
+        };
+        if self.config.slope_filter {
+            let s = slope(&local)?;
+            let steep = s
+                .data()
+                .iter()
+                .filter(|&&v| f64::from(v) > self.config.min_slope)
+                .count();
+            let frac = steep as f64 / s.data().len() as f64;
+            if frac < self.config.min_slope_fraction || frac > self.config.max_slope_fraction {
+                rej.slope += 1;
+                return Ok(None);
+            }
+        }
+        let global = window_at_world(&self.global_dem, x + dx, y + dy, g.cells, g.cells)?;
+        if global.nan_fraction() > self.config.max_nan {
+            rej.global_nan += 1;
+            return Ok(None);
+        }
+        let mut global = if global.nan_fraction() > 0.0 {
+            inpaint(&global)?
+        } else {
+            global
+        };
+        global.subtract_mean();
+        let local_map = self.distort(rng, local.data())?;
+        Ok(Some(Pair {
+            local: local_map,
+            global: global.into_data(),
+            x,
+            y,
+            dx,
+            dy,
+            distance_m: dx.hypot(dy),
+        }))
+    }
+
+    /// Occlusion from the true patch, noise and warp on a copy, the unseen
+    /// cells then removed, mean subtracted.
+    fn distort(&self, rng: &mut ChaCha8Rng, truth: &[f32]) -> Result<Vec<f32>> {
+        let l = self.config.local_size();
+        let n = l.cells;
+        let mut seen = truth.to_vec();
+        if self.config.occlusion {
+            let zs = self
+                .plan
+                .sensor_elevation(truth, self.config.mast_height_m)?;
+            self.plan.apply(
+                &mut seen,
+                l.resolution_m,
+                zs,
+                self.config.max_range_m,
+                &mut Vec::new(),
+            );
+        } else if let Some(r) = self.config.max_range_m {
+            // Range limit without occlusion: a plan with the mast high above everything.
+            self.plan.apply(
+                &mut seen,
+                l.resolution_m,
+                f32::INFINITY,
+                Some(r),
+                &mut Vec::new(),
+            );
+        }
+        let mut noisy = truth.to_vec();
+        let offset = (rng.random_range(0.0..1e4), rng.random_range(0.0..1e4));
+        add_simplex_noise(
+            &mut noisy,
+            n,
+            n,
+            l.resolution_m,
+            self.config.noise_m,
+            self.config.noise_feature_m,
+            offset,
+            &self.noise,
+            &mut Vec::new(),
+        );
+        let mut out = match random_perspective(rng, n, n, self.config.perspective_scale) {
+            Some(h) => {
+                let mut w = vec![0.0; n * n];
+                warp(&noisy, &mut w, n, n, &h);
+                w
+            }
+            None => noisy,
+        };
+        for (o, s) in out.iter_mut().zip(&seen) {
+            if s.is_nan() {
+                *o = f32::NAN;
+            }
+        }
+        let (sum, cnt) = out
+            .iter()
+            .filter(|v| !v.is_nan())
+            .fold((0.0f64, 0usize), |(s, c), &v| (s + f64::from(v), c + 1));
+        if cnt > 0 {
+            let m = (sum / cnt as f64) as f32;
+            out.iter_mut().for_each(|v| *v -= m);
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::terrain::{TerrainConfig, synthesize};
+
+    fn dem() -> Raster {
+        synthesize(&TerrainConfig {
+            width: 200,
+            height: 160,
+            seed: 2,
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
+    /// Bit-for-bit equality, NaN included.
+    fn same(a: &Pair, b: &Pair) -> bool {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        bits(&a.local) == bits(&b.local)
+            && bits(&a.global) == bits(&b.global)
+            && (a.x, a.y, a.dx, a.dy) == (b.x, b.y, b.dx, b.dy)
+    }
+
+    #[test]
+    fn pairs_are_reproducible_and_labelled() {
+        let g = PairGenerator::new(&dem(), SimConfig::default()).unwrap();
+        let a = g.pair(9, 3).unwrap();
+        let b = g.pair(9, 3).unwrap();
+        assert!(same(&a, &b));
+        let c = g.pair(9, 4).unwrap();
+        assert_ne!(a.x, c.x);
+        assert_eq!(a.local.len(), 6400);
+        assert_eq!(a.global.len(), 6400);
+        assert!((a.distance_m - a.dx.hypot(a.dy)).abs() < 1e-12);
+        // Some cells occluded, the rest finite; the global patch is complete.
+        assert!(a.local.iter().any(|v| v.is_nan()));
+        assert!(a.global.iter().all(|v| v.is_finite()));
+        let batch = g.batch(9, 2, 3).unwrap();
+        assert!(same(&batch[1], &a));
+    }
+
+    #[test]
+    fn boolean_mode_shifts_by_zero_or_exactly_the_std() {
+        let cfg = SimConfig {
+            shift_mode: ShiftMode::Boolean,
+            ..SimConfig::default()
+        };
+        let g = PairGenerator::new(&dem(), cfg).unwrap();
+        let d: Vec<f64> = (0..40).map(|i| g.pair(1, i).unwrap().distance_m).collect();
+        assert!(d.iter().all(|&v| v == 0.0 || (v - 15.0).abs() < 1e-9));
+        let zeros = d.iter().filter(|&&v| v == 0.0).count();
+        assert!((8..=32).contains(&zeros), "{zeros} of 40 unshifted");
+    }
+
+    #[test]
+    fn different_local_and_global_sizes() {
+        let cfg = SimConfig {
+            global_map_length_m: Some(60.0),
+            global_resolution_m: Some(2.0),
+            ..SimConfig::default()
+        };
+        let g = PairGenerator::new(&dem(), cfg).unwrap();
+        let p = g.pair(0, 0).unwrap();
+        assert_eq!((p.local.len(), p.global.len()), (6400, 900));
+    }
+
+    #[test]
+    fn impossible_dems_give_errors_not_loops() {
+        let t = crate::GeoTransform::with_resolution(1.0).unwrap();
+        let small = Raster::filled(50, 50, 0.0, t).unwrap();
+        assert!(
+            PairGenerator::new(&small, SimConfig::default())
+                .unwrap_err()
+                .to_string()
+                .contains("smaller")
+        );
+        let nan = Raster::filled(200, 200, f32::NAN, t).unwrap();
+        assert!(PairGenerator::new(&nan, SimConfig::default()).is_err());
+        // Mostly NaN: valid cells exist but no 80 m patch is 95 % valid.
+        let mut sparse = Raster::filled(200, 200, f32::NAN, t).unwrap();
+        for i in (0..200).step_by(7) {
+            sparse.set(i, i, 1.0);
+        }
+        let g = PairGenerator::new(
+            &sparse,
+            SimConfig {
+                max_tries: 20,
+                ..SimConfig::default()
+            },
+        )
+        .unwrap();
+        let e = g.pair(0, 0).unwrap_err().to_string();
+        assert!(e.contains("no valid pair in 20 tries"), "{e}");
+    }
+}

@@ -1,0 +1,414 @@
+//! Mars-like terrain synthesis: fractal relief, craters and rocks.
+//!
+//! For unlimited training data, tests and the demo. Three layers, all seeded
+//! and deterministic for a given [`TerrainConfig`]:
+//!
+//! - **fractal relief**: fractional Brownian motion made by spectral
+//!   synthesis (white noise shaped by `|k|^-(H + 1)` in the Fourier domain,
+//!   `rustfft` for the inverse transform), scaled to `relief_std_m`;
+//! - **craters**: diameters drawn from a power-law cumulative size-frequency
+//!   distribution `N(>D) ~ D^-slope`, each a parabolic bowl of depth
+//!   `depth_ratio * D` inside a raised rim of `rim_ratio * D`, with ejecta
+//!   falling off as `r^-3` out to three radii; a random degradation factor
+//!   makes older craters shallower and softer;
+//! - **rocks**: power-law sized boulders, each a smooth dome.
+//!
+//! Sizes are in metres, so the same config gives the same landscape sampled
+//! at any resolution.
+
+use crate::error::{Error, Result};
+use crate::raster::{GeoTransform, Raster};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
+use rustfft::FftPlanner;
+use rustfft::num_complex::Complex;
+use serde::{Deserialize, Serialize};
+
+/// Parameters of [`synthesize`]; the defaults look like a HiRISE DTM of a
+/// cratered Martian plain at 1 m/px.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TerrainConfig {
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+    /// Cell size in metres.
+    pub resolution_m: f64,
+    /// Random seed: the same seed gives the same terrain.
+    pub seed: u64,
+    /// Hurst exponent of the fractal relief (0 rough .. 1 smooth).
+    pub hurst: f64,
+    /// Standard deviation of the fractal relief, metres.
+    pub relief_std_m: f64,
+    /// Longest wavelength of the relief, metres (longer ones are flattened).
+    pub relief_max_wavelength_m: f64,
+    /// Craters per square kilometre larger than `crater_min_diameter_m`.
+    pub crater_density_per_km2: f64,
+    /// Smallest crater diameter, metres.
+    pub crater_min_diameter_m: f64,
+    /// Largest crater diameter, metres.
+    pub crater_max_diameter_m: f64,
+    /// Exponent of the cumulative size-frequency distribution.
+    pub crater_sfd_slope: f64,
+    /// Depth of a fresh crater over its diameter.
+    pub crater_depth_ratio: f64,
+    /// Rim height of a fresh crater over its diameter.
+    pub crater_rim_ratio: f64,
+    /// Rocks per square metre.
+    pub rock_density_per_m2: f64,
+    /// Smallest rock diameter, metres.
+    pub rock_min_diameter_m: f64,
+    /// Largest rock diameter, metres.
+    pub rock_max_diameter_m: f64,
+}
+
+impl Default for TerrainConfig {
+    fn default() -> Self {
+        Self {
+            width: 512,
+            height: 512,
+            resolution_m: 1.0,
+            seed: 0,
+            hurst: 0.8,
+            relief_std_m: 4.0,
+            relief_max_wavelength_m: 600.0,
+            crater_density_per_km2: 400.0,
+            crater_min_diameter_m: 4.0,
+            crater_max_diameter_m: 150.0,
+            crater_sfd_slope: 2.0,
+            crater_depth_ratio: 0.18,
+            crater_rim_ratio: 0.035,
+            rock_density_per_m2: 0.004,
+            rock_min_diameter_m: 0.6,
+            rock_max_diameter_m: 3.0,
+        }
+    }
+}
+
+impl TerrainConfig {
+    fn validate(&self) -> Result<()> {
+        let bad = |what: &str| Err(Error::invalid(format!("terrain config: {what}")));
+        if self.width < 2 || self.height < 2 {
+            return bad("width and height must be at least 2");
+        }
+        if self.width.saturating_mul(self.height) > 1 << 28 {
+            return bad("at most 2^28 cells");
+        }
+        if !(self.resolution_m > 0.0 && self.resolution_m.is_finite()) {
+            return bad("resolution_m must be positive");
+        }
+        if !(0.0..=1.5).contains(&self.hurst) {
+            return bad("hurst must be within 0..1.5");
+        }
+        if !(self.crater_min_diameter_m > 0.0
+            && self.crater_max_diameter_m >= self.crater_min_diameter_m)
+        {
+            return bad("need 0 < crater_min_diameter_m <= crater_max_diameter_m");
+        }
+        if !(self.rock_min_diameter_m > 0.0 && self.rock_max_diameter_m >= self.rock_min_diameter_m)
+        {
+            return bad("need 0 < rock_min_diameter_m <= rock_max_diameter_m");
+        }
+        if self.crater_density_per_km2 < 0.0
+            || self.rock_density_per_m2 < 0.0
+            || self.relief_std_m < 0.0
+        {
+            return bad("densities and relief must not be negative");
+        }
+        if self.crater_sfd_slope <= 0.0 {
+            return bad("crater_sfd_slope must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// A diameter from a truncated Pareto distribution: `N(>D) ~ D^-slope` between `lo` and `hi`.
+fn power_law(rng: &mut ChaCha8Rng, lo: f64, hi: f64, slope: f64) -> f64 {
+    let u: f64 = rng.random();
+    let r = (lo / hi).powf(slope);
+    lo * (1.0 - u * (1.0 - r)).powf(-1.0 / slope)
+}
+
+fn poisson_count(rng: &mut ChaCha8Rng, mean: f64) -> usize {
+    if mean <= 0.0 {
+        return 0;
+    }
+    // Normal approximation for large means, exact for small ones.
+    if mean > 50.0 {
+        let z: f64 = StandardNormal.sample(rng);
+        return (mean + z * mean.sqrt()).round().max(0.0) as usize;
+    }
+    let l = (-mean).exp();
+    let mut k = 0;
+    let mut p = 1.0;
+    loop {
+        p *= rng.random::<f64>();
+        if p <= l {
+            return k;
+        }
+        k += 1;
+    }
+}
+
+/// Fractal relief by spectral synthesis, zero mean, standard deviation `std_m`.
+fn fractal_relief(cfg: &TerrainConfig, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let (w, h) = (cfg.width, cfg.height);
+    let mut spec = vec![Complex::new(0.0f64, 0.0); w * h];
+    let beta = cfg.hurst + 1.0; // amplitude exponent for 2-D fBm
+    let k_min = cfg.resolution_m / cfg.relief_max_wavelength_m.max(cfg.resolution_m);
+    for r in 0..h {
+        let fy = if r <= h / 2 {
+            r as f64
+        } else {
+            r as f64 - h as f64
+        } / h as f64;
+        for c in 0..w {
+            let fx = if c <= w / 2 {
+                c as f64
+            } else {
+                c as f64 - w as f64
+            } / w as f64;
+            let k = (fx * fx + fy * fy).sqrt().max(k_min);
+            let a = if r == 0 && c == 0 { 0.0 } else { k.powf(-beta) };
+            let re: f64 = StandardNormal.sample(rng);
+            let im: f64 = StandardNormal.sample(rng);
+            spec[r * w + c] = Complex::new(re * a, im * a);
+        }
+    }
+    let mut planner = FftPlanner::<f64>::new();
+    let row_fft = planner.plan_fft_inverse(w);
+    spec.par_chunks_mut(w).for_each(|row| row_fft.process(row));
+    let col_fft = planner.plan_fft_inverse(h);
+    let mut col = vec![Complex::new(0.0, 0.0); h];
+    for c in 0..w {
+        for r in 0..h {
+            col[r] = spec[r * w + c];
+        }
+        col_fft.process(&mut col);
+        for r in 0..h {
+            spec[r * w + c] = col[r];
+        }
+    }
+    let n = (w * h) as f64;
+    let mean = spec.iter().map(|v| v.re).sum::<f64>() / n;
+    let var = spec.iter().map(|v| (v.re - mean).powi(2)).sum::<f64>() / n;
+    let scale = if var > 0.0 {
+        cfg.relief_std_m / var.sqrt()
+    } else {
+        0.0
+    };
+    spec.iter()
+        .map(|v| ((v.re - mean) * scale) as f32)
+        .collect()
+}
+
+/// One crater: centre (metres from the upper-left corner), radius, depth, rim.
+struct Crater {
+    x: f64,
+    y: f64,
+    radius: f64,
+    depth: f64,
+    rim: f64,
+}
+
+impl Crater {
+    /// Elevation change at distance `d` from the centre.
+    fn profile(&self, d: f64) -> f64 {
+        let r = d / self.radius;
+        if r <= 1.0 {
+            -self.depth + (self.depth + self.rim) * r * r
+        } else if r < 3.0 {
+            // r^-3 ejecta, blended to zero at three radii.
+            let taper = 1.0 - ((r - 1.0) / 2.0).powi(2);
+            self.rim * r.powi(-3) * taper.max(0.0)
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Synthesizes a terrain raster (metres) with its corner at (0, height * res).
+pub fn synthesize(cfg: &TerrainConfig) -> Result<Raster> {
+    cfg.validate()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let (w, h, res) = (cfg.width, cfg.height, cfg.resolution_m);
+    let mut z = fractal_relief(cfg, &mut rng);
+    let area_m2 = w as f64 * h as f64 * res * res;
+
+    // Craters, largest footprint 3 radii: margin so edge craters cut in naturally.
+    let n_craters = poisson_count(&mut rng, cfg.crater_density_per_km2 * area_m2 / 1e6);
+    let mut craters: Vec<Crater> = (0..n_craters)
+        .map(|_| {
+            let d = power_law(
+                &mut rng,
+                cfg.crater_min_diameter_m,
+                cfg.crater_max_diameter_m,
+                cfg.crater_sfd_slope,
+            );
+            let fresh: f64 = rng.random_range(0.25..1.0);
+            Crater {
+                x: rng.random_range(-0.1..1.1) * w as f64 * res,
+                y: rng.random_range(-0.1..1.1) * h as f64 * res,
+                radius: d / 2.0,
+                depth: cfg.crater_depth_ratio * d * fresh,
+                rim: cfg.crater_rim_ratio * d * fresh,
+            }
+        })
+        .collect();
+    // Big craters first, so small fresh ones are stamped on top of them.
+    craters.sort_by(|a, b| b.radius.total_cmp(&a.radius));
+    for cr in &craters {
+        stamp(&mut z, w, h, res, cr.x, cr.y, 3.0 * cr.radius, |d| {
+            cr.profile(d)
+        });
+    }
+
+    // Rocks: smooth domes, height half the diameter.
+    let n_rocks = poisson_count(&mut rng, cfg.rock_density_per_m2 * area_m2);
+    for _ in 0..n_rocks {
+        let d = power_law(
+            &mut rng,
+            cfg.rock_min_diameter_m,
+            cfg.rock_max_diameter_m,
+            2.5,
+        );
+        let (x, y) = (
+            rng.random_range(0.0..w as f64 * res),
+            rng.random_range(0.0..h as f64 * res),
+        );
+        let r = d / 2.0;
+        let height = 0.5 * d;
+        stamp(&mut z, w, h, res, x, y, r.max(res), |dist| {
+            let t = (dist / r.max(res)).min(1.0);
+            height * (1.0 - t * t).powi(2)
+        });
+    }
+    let t = GeoTransform::new(0.0, h as f64 * res, res, res)?;
+    Raster::new(w, h, z, t)
+}
+
+/// Adds `f(distance)` to every cell whose centre lies within `reach` metres of (x, y).
+#[allow(clippy::too_many_arguments)]
+fn stamp(
+    z: &mut [f32],
+    w: usize,
+    h: usize,
+    res: f64,
+    x: f64,
+    y: f64,
+    reach: f64,
+    f: impl Fn(f64) -> f64,
+) {
+    let c0 = ((x - reach) / res - 0.5).floor().max(0.0) as usize;
+    let c1 = (((x + reach) / res - 0.5).ceil().max(0.0) as usize).min(w.saturating_sub(1));
+    let r0 = ((y - reach) / res - 0.5).floor().max(0.0) as usize;
+    let r1 = (((y + reach) / res - 0.5).ceil().max(0.0) as usize).min(h.saturating_sub(1));
+    if x + reach < 0.0 || y + reach < 0.0 || c0 > c1 || r0 > r1 {
+        return;
+    }
+    for r in r0..=r1 {
+        let cy = (r as f64 + 0.5) * res;
+        for c in c0..=c1 {
+            let cx = (c as f64 + 0.5) * res;
+            let d = ((cx - x).powi(2) + (cy - y).powi(2)).sqrt();
+            if d < reach {
+                z[r * w + c] += f(d) as f32;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small(seed: u64) -> TerrainConfig {
+        TerrainConfig {
+            width: 128,
+            height: 96,
+            seed,
+            ..TerrainConfig::default()
+        }
+    }
+
+    #[test]
+    fn same_seed_same_terrain_other_seed_other_terrain() {
+        let a = synthesize(&small(7)).unwrap();
+        let b = synthesize(&small(7)).unwrap();
+        let c = synthesize(&small(8)).unwrap();
+        assert_eq!(a.data(), b.data());
+        assert_ne!(a.data(), c.data());
+        assert_eq!((a.width(), a.height()), (128, 96));
+        assert!(a.data().iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn relief_has_the_requested_spread() {
+        let cfg = TerrainConfig {
+            crater_density_per_km2: 0.0,
+            rock_density_per_m2: 0.0,
+            relief_std_m: 3.0,
+            ..small(1)
+        };
+        let s = synthesize(&cfg).unwrap().stats();
+        assert!((s.std - 3.0).abs() < 1e-3, "std {}", s.std);
+        assert!(s.mean.abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_crater_is_a_bowl_with_a_rim() {
+        let cr = Crater {
+            x: 0.0,
+            y: 0.0,
+            radius: 10.0,
+            depth: 4.0,
+            rim: 1.0,
+        };
+        assert_eq!(cr.profile(0.0), -4.0);
+        assert_eq!(cr.profile(10.0), 1.0);
+        assert!(cr.profile(15.0) > 0.0 && cr.profile(15.0) < 1.0);
+        assert_eq!(cr.profile(31.0), 0.0);
+        // A flat plain with craters only: the deepest point lies in a bowl.
+        let cfg = TerrainConfig {
+            relief_std_m: 0.0,
+            rock_density_per_m2: 0.0,
+            crater_density_per_km2: 2000.0,
+            ..small(3)
+        };
+        let s = synthesize(&cfg).unwrap().stats();
+        assert!(s.min < -0.5 && s.max > 0.05, "{s:?}");
+    }
+
+    #[test]
+    fn power_law_stays_in_range_and_favours_small_sizes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let d: Vec<f64> = (0..10_000)
+            .map(|_| power_law(&mut rng, 4.0, 100.0, 2.0))
+            .collect();
+        assert!(d.iter().all(|&v| (4.0..=100.0).contains(&v)));
+        // N(>8) / N(>4) = 1/4 for slope 2 (minus the truncation).
+        let frac = d.iter().filter(|&&v| v > 8.0).count() as f64 / d.len() as f64;
+        assert!((frac - 0.2481).abs() < 0.02, "{frac}");
+    }
+
+    #[test]
+    fn bad_config_is_refused() {
+        assert!(
+            synthesize(&TerrainConfig {
+                width: 1,
+                ..small(0)
+            })
+            .is_err()
+        );
+        assert!(
+            synthesize(&TerrainConfig {
+                resolution_m: 0.0,
+                ..small(0)
+            })
+            .is_err()
+        );
+    }
+}
