@@ -156,8 +156,76 @@ fn shaded_colour(t: f64, shade: f32) -> [u8; 3] {
     [c.r, c.g, c.b].map(|v| (f64::from(v) * k).round().clamp(0.0, 255.0) as u8)
 }
 
+/// Where a rendered map lies in its picture, to draw world-placed marks on it.
+#[derive(Debug, Clone, Copy)]
+pub struct MapPlacement {
+    left: f64,
+    top: f64,
+    origin_x: f64,
+    origin_y: f64,
+    px_per_m_x: f64,
+    px_per_m_y: f64,
+}
+
+impl MapPlacement {
+    /// Picture coordinates (pixels) of a world point.
+    pub fn to_px(&self, x: f64, y: f64) -> (i32, i32) {
+        (
+            (self.left + (x - self.origin_x) * self.px_per_m_x).round() as i32,
+            (self.top + (self.origin_y - y) * self.px_per_m_y).round() as i32,
+        )
+    }
+}
+
+/// A polyline or closed outline in world coordinates, drawn over a map.
+#[derive(Debug, Clone)]
+pub struct Overlay {
+    /// World points.
+    pub points: Vec<(f64, f64)>,
+    /// Close the outline back to its first point.
+    pub closed: bool,
+    /// RGB colour.
+    pub color: [u8; 3],
+    /// Line width, pixels.
+    pub width: u32,
+}
+
+/// Draws world-placed lines over a picture made by [`render_dem_placed`].
+pub fn draw_overlays(
+    img: &mut RgbImage,
+    placement: &MapPlacement,
+    overlays: &[Overlay],
+) -> Result<()> {
+    let (w, h) = (img.width as u32, img.height as u32);
+    let area = BitMapBackend::with_buffer(&mut img.pixels, (w, h)).into_drawing_area();
+    for o in overlays {
+        let mut pts: Vec<(i32, i32)> = o
+            .points
+            .iter()
+            .map(|&(x, y)| placement.to_px(x, y))
+            .collect();
+        if o.closed && !pts.is_empty() {
+            pts.push(pts[0]);
+        }
+        let style = RGBColor(o.color[0], o.color[1], o.color[2]).stroke_width(o.width);
+        area.draw(&PathElement::new(pts, style))
+            .map_err(|e| Error::invalid(format!("drawing failed: {e:?}")))?;
+    }
+    area.present()
+        .map_err(|e| Error::invalid(format!("drawing failed: {e:?}")))?;
+    Ok(())
+}
+
 /// Renders `raster` as a shaded relief map with colour bar and scale bar.
 pub fn render_dem(raster: &Raster, opts: &RenderOptions) -> Result<RgbImage> {
+    render_dem_placed(raster, opts).map(|(img, _)| img)
+}
+
+/// [`render_dem`], also saying where the map lies in the picture.
+pub fn render_dem_placed(
+    raster: &Raster,
+    opts: &RenderOptions,
+) -> Result<(RgbImage, MapPlacement)> {
     ensure_font();
     let stats = raster.stats();
     if stats.valid == 0 {
@@ -298,6 +366,114 @@ pub fn render_dem(raster: &Raster, opts: &RenderOptions) -> Result<RgbImage> {
             font,
         ))
         .map_err(draw_err)?;
+        area.present().map_err(draw_err)?;
+    }
+    let st = shown.transform();
+    let placement = MapPlacement {
+        left: left as f64,
+        top: top as f64,
+        origin_x: st.origin_x(),
+        origin_y: st.origin_y(),
+        px_per_m_x: zoom as f64 / st.pixel_width(),
+        px_per_m_y: zoom as f64 / st.pixel_height(),
+    };
+    Ok((
+        RgbImage {
+            width,
+            height,
+            pixels,
+        },
+        placement,
+    ))
+}
+
+/// One labelled picture in a grid of [`render_panels`].
+#[derive(Debug, Clone)]
+pub struct Panel {
+    /// The raster to draw (its cell size sets the hillshade slopes).
+    pub raster: Raster,
+    /// Caption under the panel.
+    pub caption: String,
+    /// Colour range in metres; `None` uses the panel's own min and max.
+    pub range: Option<(f64, f64)>,
+}
+
+/// Draws panels in a grid of `columns`, each scaled to `panel_px` pixels
+/// across, with its caption below: for previews of local/global pairs.
+pub fn render_panels(
+    panels: &[Panel],
+    columns: usize,
+    panel_px: usize,
+    title: &str,
+) -> Result<RgbImage> {
+    ensure_font();
+    if panels.is_empty() || columns == 0 || panel_px < 8 {
+        return Err(Error::invalid("nothing to draw"));
+    }
+    let rows = panels.len().div_ceil(columns);
+    let (gap, caption_h, top) = (10usize, 22usize, if title.is_empty() { 8 } else { 34 });
+    let width = gap + columns * (panel_px + gap);
+    let height = top + rows * (panel_px + caption_h + gap);
+    let mut pixels = vec![255u8; width * height * 3];
+    for (k, p) in panels.iter().enumerate() {
+        let (col, row) = (k % columns, k / columns);
+        let (x0, y0) = (
+            gap + col * (panel_px + gap),
+            top + row * (panel_px + caption_h + gap),
+        );
+        let r = &p.raster;
+        let s = r.stats();
+        let (lo, hi) = p.range.unwrap_or((s.min, s.max));
+        let span = if hi > lo { hi - lo } else { 1.0 };
+        let shade = hillshade(r, 315.0, 45.0, 1.0)?;
+        let scale = panel_px as f64 / r.width().max(r.height()) as f64;
+        for py in 0..panel_px {
+            for px in 0..panel_px {
+                let (c, rr) = ((px as f64 / scale) as usize, (py as f64 / scale) as usize);
+                if c >= r.width() || rr >= r.height() {
+                    continue;
+                }
+                let v = r.get(c, rr);
+                let sh = shade[rr * r.width() + c];
+                let rgb = if v.is_nan() {
+                    [205, 205, 205]
+                } else {
+                    shaded_colour(
+                        (f64::from(v) - lo) / span,
+                        if sh.is_nan() { 1.0 } else { sh },
+                    )
+                };
+                let o = ((y0 + py) * width + x0 + px) * 3;
+                pixels[o..o + 3].copy_from_slice(&rgb);
+            }
+        }
+    }
+    {
+        let area = BitMapBackend::with_buffer(&mut pixels, (width as u32, height as u32))
+            .into_drawing_area();
+        let draw_err =
+            |e: DrawingAreaErrorKind<_>| Error::invalid(format!("drawing failed: {e:?}"));
+        if !title.is_empty() {
+            area.draw(&Text::new(
+                title.to_string(),
+                (gap as i32, 10),
+                (FONT_FAMILY, 16).into_font(),
+            ))
+            .map_err(draw_err)?;
+        }
+        for (k, p) in panels.iter().enumerate() {
+            let (col, row) = (k % columns, k / columns);
+            let (x0, y0) = (
+                gap + col * (panel_px + gap),
+                top + row * (panel_px + caption_h + gap),
+            );
+            area.draw(&Text::new(
+                p.caption.clone(),
+                (x0 as i32, (y0 + panel_px + 4) as i32),
+                (FONT_FAMILY, 12).into_font(),
+            ))
+            .map_err(draw_err)?;
+        }
         area.present().map_err(draw_err)?;
     }
     Ok(RgbImage {

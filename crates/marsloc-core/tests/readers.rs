@@ -151,3 +151,15 @@ fn fuzz_regressions_round_trip() {
         (raster.width(), raster.height())
     );
 }
+
+#[test]
+fn fuzz_regression_ply_grid_rounding() {
+    // Found by fuzz/run.sh ply: a zero-width grid from rounding at huge coordinates.
+    let bytes = std::fs::read(testdata("regression_ply_rounding.ply")).unwrap();
+    let cloud = marsloc_core::io::ply::read_points(&bytes[..]).unwrap();
+    for res in [1.0, 0.37] {
+        let filter = marsloc_core::io::PointFilter::ground();
+        let _ = marsloc_core::io::ply::rasterize(&cloud, res, Some(&filter), 1 << 20);
+        let _ = marsloc_core::io::ply::rasterize(&cloud, res, None, 1 << 20);
+    }
+}

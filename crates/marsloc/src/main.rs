@@ -22,12 +22,20 @@ enum Command {
     /// Inspect, convert and picture DEMs and point clouds.
     #[command(subcommand)]
     Dem(commands::dem::DemCommand),
+    /// Synthesize terrain, simulate occlusion and rover traverses.
+    #[command(subcommand)]
+    Sim(commands::sim::SimCommand),
+    /// Preview and export training pairs.
+    #[command(subcommand)]
+    Dataset(commands::dataset::DatasetCommand),
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dem(cmd) => commands::dem::run(cmd),
+        Command::Sim(cmd) => commands::sim::run(cmd),
+        Command::Dataset(cmd) => commands::dataset::run(cmd),
     };
     if let Err(e) = result {
         eprintln!("error: {}", commands::one_line(&e));

@@ -311,13 +311,7 @@ fn read_npy(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<Dem> {
 /// so that readers never see a partial file and a failure leaves nothing.
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     let path = path.as_ref();
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::invalid(format!("{}: not a file path", path.display())))?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".{}.tmp", std::process::id()));
-    let tmp = path.with_file_name(tmp_name);
+    let tmp = temporary_path(path)?;
     let result = std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path));
     if let Err(e) = result {
         let _ = std::fs::remove_file(&tmp);
@@ -388,6 +382,91 @@ pub fn write_npy_f32(path: impl AsRef<Path>, shape: &[u64], data: &[f32]) -> Res
     write_atomic(path, &bytes)
 }
 
+/// The temporary name a file is written under before it is renamed into place.
+fn temporary_path(path: &Path) -> Result<PathBuf> {
+    let name = path
+        .file_name()
+        .ok_or_else(|| Error::invalid(format!("{}: not a file path", path.display())))?;
+    let mut tmp_name = std::ffi::OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(".{}.tmp", std::process::id()));
+    Ok(path.with_file_name(tmp_name))
+}
+
+/// Streams a float32 NPY array of known shape to disk in chunks, for arrays
+/// too large to hold in memory. The data goes to a temporary file that
+/// [`NpyStreamWriter::finish`] renames into place; dropped unfinished, the
+/// temporary file is removed.
+pub struct NpyStreamWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    writer: Option<npyz::NpyWriter<f32, std::io::BufWriter<std::fs::File>>>,
+    remaining: u64,
+}
+
+impl NpyStreamWriter {
+    /// Starts writing an array of `shape` to `path`.
+    pub fn create(path: impl AsRef<Path>, shape: &[u64]) -> Result<Self> {
+        use npyz::WriterBuilder;
+        let path = path.as_ref().to_path_buf();
+        let tmp = temporary_path(&path)?;
+        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&path, e))?;
+        let writer = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(shape)
+            .writer(std::io::BufWriter::new(file))
+            .begin_nd()
+            .map_err(|e| {
+                let _ = std::fs::remove_file(&tmp);
+                Error::io(&path, e)
+            })?;
+        Ok(Self {
+            path,
+            tmp,
+            writer: Some(writer),
+            remaining: shape.iter().product(),
+        })
+    }
+
+    /// Appends values in C order.
+    pub fn write(&mut self, values: &[f32]) -> Result<()> {
+        if values.len() as u64 > self.remaining {
+            return Err(Error::invalid(format!(
+                "{}: more values than the shape holds",
+                self.path.display()
+            )));
+        }
+        let w = self.writer.as_mut().expect("writer present until finish");
+        w.extend(values.iter().copied())
+            .map_err(|e| Error::io(&self.path, e))?;
+        self.remaining -= values.len() as u64;
+        Ok(())
+    }
+
+    /// Checks that the array is complete and moves it into place.
+    pub fn finish(mut self) -> Result<()> {
+        if self.remaining != 0 {
+            return Err(Error::invalid(format!(
+                "{}: {} values missing",
+                self.path.display(),
+                self.remaining
+            )));
+        }
+        let w = self.writer.take().expect("writer present until finish");
+        w.finish().map_err(|e| Error::io(&self.path, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))
+    }
+}
+
+impl Drop for NpyStreamWriter {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            self.writer = None;
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -413,6 +492,27 @@ mod tests {
         names.sort();
         assert_eq!(names, ["a.npy", "a.npy.geo.json", "a.tif"]);
         assert!(write_raster(&r, dir.path().join("a.png")).is_err());
+    }
+
+    #[test]
+    fn streamed_npy_appears_only_when_complete() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.npy");
+        let mut w = NpyStreamWriter::create(&p, &[2, 2, 3]).unwrap();
+        w.write(&[0.0; 6]).unwrap();
+        assert!(!p.exists());
+        w.write(&[1.0; 6]).unwrap();
+        assert!(w.write(&[1.0]).is_err());
+        w.finish().unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+        assert_eq!(npy.shape(), &[2, 2, 3]);
+        // An unfinished stream leaves nothing behind.
+        let q = dir.path().join("q.npy");
+        let mut w = NpyStreamWriter::create(&q, &[4]).unwrap();
+        w.write(&[1.0]).unwrap();
+        assert!(w.finish().is_err());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 
     #[test]

@@ -204,8 +204,10 @@ pub fn rasterize(
     }
     let x0 = (min_x / resolution_m).floor() * resolution_m;
     let y0 = (max_y / resolution_m).ceil() * resolution_m;
-    let w = ((max_x - x0) / resolution_m).floor() + 1.0;
-    let h = ((y0 - min_y) / resolution_m).floor() + 1.0;
+    // Rounding in x0 or y0 can put the grid corner a hair past the extreme
+    // point for huge coordinates; at least one cell either way.
+    let w = ((max_x - x0) / resolution_m).floor().max(0.0) + 1.0;
+    let h = ((y0 - min_y) / resolution_m).floor().max(0.0) + 1.0;
     if w * h > max_cells as f64 || !(w * h).is_finite() {
         parse_bail!(
             "a {w} x {h} grid at {resolution_m} m exceeds the limit of {max_cells} cells; use a coarser resolution"
@@ -311,6 +313,17 @@ mod tests {
         let r = rasterize(&cloud, 1.0, None, 100).unwrap();
         assert_eq!(r.raster.data(), &[6.0]);
         assert_eq!(r.color.unwrap(), vec![[150, 150, 150]]);
+    }
+
+    #[test]
+    fn huge_coordinates_still_give_one_cell() {
+        // Found by fuzz/run.sh ply: rounding put the corner past the only point.
+        let text = "ply\nformat ascii 1.0\nelement vertex 1\nproperty double x\nproperty double y\nproperty double z\nend_header\n1e17 -3e16 5\n";
+        let cloud = read_points(text.as_bytes()).unwrap();
+        for res in [0.37, 1.0, 3.3] {
+            let r = rasterize(&cloud, res, None, 100).unwrap();
+            assert_eq!(r.raster.stats().valid, 1);
+        }
     }
 
     #[test]

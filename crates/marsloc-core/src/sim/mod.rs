@@ -5,3 +5,4 @@ pub mod distort;
 pub mod occlusion;
 pub mod pairs;
 pub mod terrain;
+pub mod traverse;

@@ -111,6 +111,23 @@ pub struct PatchSize {
 }
 
 impl SimConfig {
+    /// Reads a config from TOML text: either the fields at the top level or
+    /// under a `[sim]` table (so one training TOML can hold it).
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let value: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| Error::invalid(e.to_string()))?;
+        let table = match value.get("sim") {
+            Some(toml::Value::Table(t)) => t.clone(),
+            _ => value,
+        };
+        let cfg: SimConfig = table
+            .try_into()
+            .map_err(|e: toml::de::Error| Error::invalid(e.message().to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
     /// The local map's size.
     pub fn local_size(&self) -> PatchSize {
         PatchSize {
@@ -500,6 +517,19 @@ mod tests {
         assert!(a.global.iter().all(|v| v.is_finite()));
         let batch = g.batch(9, 2, 3).unwrap();
         assert!(same(&batch[1], &a));
+    }
+
+    #[test]
+    fn toml_config_top_level_or_sim_table() {
+        let a = SimConfig::from_toml("shift_std_m = 10.0\nshift_mode = \"boolean\"").unwrap();
+        assert_eq!((a.shift_std_m, a.shift_mode), (10.0, ShiftMode::Boolean));
+        let b = SimConfig::from_toml("[sim]\nnoise_m = 0.5\n[train]\nepochs = 3").unwrap();
+        assert_eq!(b.noise_m, 0.5);
+        let e = SimConfig::from_toml("noise_mm = 1")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("noise_mm"), "{e}");
+        assert!(SimConfig::from_toml("max_nan = 2.0").is_err());
     }
 
     #[test]

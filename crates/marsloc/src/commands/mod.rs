@@ -1,6 +1,9 @@
 //! The `marsloc` verbs.
 
+pub mod dataset;
 pub mod dem;
+pub mod sim;
+pub mod traverse;
 
 /// An error and its causes on one line, without repeating a cause the
 /// message already contains.

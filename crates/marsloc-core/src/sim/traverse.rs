@@ -1,0 +1,644 @@
+//! Rover-log datasets like the thesis's Tenerife set, and a traverse
+//! simulator that writes them from any DEM.
+//!
+//! # Directory format (`marsloc-rover-log/1`)
+//!
+//! ```text
+//! LOGDIR/
+//!   manifest.toml   format, global DEM file, pose-to-map offset, local map size
+//!   poses.csv       id,traverse,time,x,y,heading[,true_x,true_y]
+//!   global.tif      the orbital DEM (map frame)
+//!   local/000000.tif ...  one local map per pose row, named by id
+//! ```
+//!
+//! Poses are in the rover's frame: map coordinates are `x + offset_x_m`,
+//! `y + offset_y_m`. `time` is seconds from the start of the traverse,
+//! `heading` degrees clockwise from north. Each local map is a rover-centred
+//! GeoTIFF (NaN where nothing was seen) placed in the pose frame. Logs from
+//! a real rover need only `x, y` (its GPS or best estimate); simulated logs
+//! add `true_x, true_y`, the position before odometry drift.
+//!
+//! The simulator drives smooth random paths, and at each pose fuses what a
+//! mast stereo camera saw over the last few poses: a limited field of view
+//! and range, occlusion from the mast, range-dependent stereo noise
+//! (`sigma = noise_at_10m_m * (r / 10 m)^2`), odometry drift in the recorded
+//! poses, and now and then a triangular SLAM artefact like those of thesis
+//! figure 2.9.
+
+use crate::error::{Error, Result};
+use crate::inpaint::inpaint;
+use crate::io::{self, ReadOptions, write_atomic};
+use crate::raster::{GeoTransform, Raster};
+use crate::sim::occlusion::OcclusionPlan;
+use crate::window::window_at_world;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The `manifest.toml` of a rover-log directory.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Always `marsloc-rover-log/1`.
+    pub format: String,
+    /// The global DEM, relative to the directory.
+    pub global_dem: String,
+    /// Map x = pose x + this.
+    pub offset_x_m: f64,
+    /// Map y = pose y + this.
+    pub offset_y_m: f64,
+    /// Cell size of the local maps, metres.
+    pub local_resolution_m: f64,
+    /// Cells per side of the local maps.
+    pub local_cells: usize,
+}
+
+/// The format tag written into manifests.
+pub const FORMAT: &str = "marsloc-rover-log/1";
+
+/// One row of `poses.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pose {
+    /// Row id; the local map is `local/{id:06}.tif`.
+    pub id: u64,
+    /// Traverse number, for splitting.
+    pub traverse: u32,
+    /// Seconds since the traverse started.
+    pub time_s: f64,
+    /// Recorded position, pose frame.
+    pub x: f64,
+    /// Recorded position, pose frame.
+    pub y: f64,
+    /// Degrees clockwise from north.
+    pub heading_deg: f64,
+    /// Position before drift, when known (simulated logs).
+    pub truth: Option<(f64, f64)>,
+}
+
+/// Parameters of [`simulate`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TraverseConfig {
+    /// Number of traverses.
+    pub traverses: u32,
+    /// Poses per traverse.
+    pub poses_per_traverse: usize,
+    /// Distance between poses, metres.
+    pub pose_spacing_m: f64,
+    /// Rover speed, m/s (sets the time column).
+    pub speed_m_per_s: f64,
+    /// Heading change per pose, standard deviation, degrees.
+    pub turn_std_deg: f64,
+    /// Side of the local map, metres.
+    pub map_length_m: f64,
+    /// Local map cell size, metres.
+    pub resolution_m: f64,
+    /// Camera height, metres.
+    pub mast_height_m: f64,
+    /// Horizontal field of view, degrees.
+    pub fov_deg: f64,
+    /// Stereo range, metres.
+    pub max_range_m: f64,
+    /// Elevation noise at 10 m, metres (grows with range squared).
+    pub noise_at_10m_m: f64,
+    /// Views fused into each local map (this pose and the ones before).
+    pub frames_per_map: usize,
+    /// Odometry drift per metre travelled (standard deviation of the position error growth).
+    pub drift_per_m: f64,
+    /// Probability that a local map carries a triangular SLAM artefact.
+    pub artefact_probability: f64,
+    /// Random seed.
+    pub seed: u64,
+}
+
+impl Default for TraverseConfig {
+    fn default() -> Self {
+        Self {
+            traverses: 3,
+            poses_per_traverse: 30,
+            pose_spacing_m: 4.0,
+            speed_m_per_s: 0.05,
+            turn_std_deg: 12.0,
+            map_length_m: 80.0,
+            resolution_m: 1.0,
+            mast_height_m: 2.0,
+            fov_deg: 100.0,
+            max_range_m: 40.0,
+            noise_at_10m_m: 0.03,
+            frames_per_map: 16,
+            drift_per_m: 0.02,
+            artefact_probability: 0.1,
+            seed: 0,
+        }
+    }
+}
+
+/// A simulated rover log in memory.
+#[derive(Debug, Clone)]
+pub struct RoverLog {
+    /// The manifest.
+    pub manifest: Manifest,
+    /// One pose per local map.
+    pub poses: Vec<Pose>,
+    /// Local maps, rover-centred, in the pose frame.
+    pub local_maps: Vec<Raster>,
+    /// The global DEM.
+    pub global: Raster,
+}
+
+/// Simulates `cfg.traverses` traverses over `dem`.
+pub fn simulate(dem: &Raster, cfg: &TraverseConfig) -> Result<RoverLog> {
+    let n = (cfg.map_length_m / cfg.resolution_m).round() as usize;
+    if n < 8 || cfg.poses_per_traverse == 0 || cfg.traverses == 0 {
+        return Err(Error::invalid(
+            "traverse config: need >= 8 cells per map, >= 1 traverse and pose",
+        ));
+    }
+    if !(cfg.pose_spacing_m > 0.0
+        && cfg.speed_m_per_s > 0.0
+        && cfg.max_range_m > 0.0
+        && cfg.fov_deg > 0.0)
+    {
+        return Err(Error::invalid(
+            "traverse config: spacing, speed, range and field of view must be positive",
+        ));
+    }
+    let (x0, y0, x1, y1) = dem.extent();
+    let margin = cfg.map_length_m * 0.5 + cfg.pose_spacing_m;
+    if x1 - x0 < 2.0 * margin + cfg.pose_spacing_m || y1 - y0 < 2.0 * margin + cfg.pose_spacing_m {
+        return Err(Error::invalid(format!(
+            "the DEM ({:.0} x {:.0} m) is too small for {} m local maps",
+            x1 - x0,
+            y1 - y0,
+            cfg.map_length_m
+        )));
+    }
+    // Work at the local resolution.
+    let terrain = if (dem.resolution_m() - cfg.resolution_m).abs() < 1e-9 {
+        dem.clone()
+    } else {
+        crate::resample::resample_area(dem, cfg.resolution_m)?
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let offset = (x0.floor(), y0.floor());
+    let mut poses = Vec::new();
+    let mut maps = Vec::new();
+    let mut id = 0u64;
+    for t in 0..cfg.traverses {
+        let path = drive(
+            &terrain,
+            cfg,
+            &mut rng,
+            (x0 + margin, y0 + margin, x1 - margin, y1 - margin),
+        )?;
+        let mut drift = (0.0f64, 0.0f64);
+        let step_noise =
+            Normal::new(0.0, cfg.drift_per_m * cfg.pose_spacing_m.sqrt()).expect("finite std");
+        for (k, &(x, y, heading)) in path.iter().enumerate() {
+            if k > 0 {
+                drift.0 += step_noise.sample(&mut rng);
+                drift.1 += step_noise.sample(&mut rng);
+            }
+            let views = &path[k.saturating_sub(cfg.frames_per_map - 1)..=k];
+            let map = local_map(&terrain, cfg, &mut rng, (x, y), views, n)?;
+            // Place the map in the pose frame, centred on the recorded pose.
+            let (px, py) = (x - offset.0 + drift.0, y - offset.1 + drift.1);
+            let half = 0.5 * n as f64 * cfg.resolution_m;
+            let placed = Raster::new(
+                n,
+                n,
+                map,
+                GeoTransform::new(px - half, py + half, cfg.resolution_m, cfg.resolution_m)?,
+            )?;
+            poses.push(Pose {
+                id,
+                traverse: t,
+                time_s: k as f64 * cfg.pose_spacing_m / cfg.speed_m_per_s,
+                x: px,
+                y: py,
+                heading_deg: heading.to_degrees().rem_euclid(360.0),
+                truth: Some((x - offset.0, y - offset.1)),
+            });
+            maps.push(placed);
+            id += 1;
+        }
+    }
+    Ok(RoverLog {
+        manifest: Manifest {
+            format: FORMAT.into(),
+            global_dem: "global.tif".into(),
+            offset_x_m: offset.0,
+            offset_y_m: offset.1,
+            local_resolution_m: cfg.resolution_m,
+            local_cells: n,
+        },
+        poses,
+        local_maps: maps,
+        global: dem.clone(),
+    })
+}
+
+/// A smooth random path: (x, y, heading in radians clockwise from north).
+fn drive(
+    terrain: &Raster,
+    cfg: &TraverseConfig,
+    rng: &mut ChaCha8Rng,
+    b: (f64, f64, f64, f64),
+) -> Result<Vec<(f64, f64, f64)>> {
+    let turn = Normal::new(0.0, cfg.turn_std_deg.to_radians().max(1e-9)).expect("finite std");
+    for _ in 0..100 {
+        let (mut x, mut y) = (rng.random_range(b.0..=b.2), rng.random_range(b.1..=b.3));
+        if terrain
+            .try_get(
+                terrain.world_to_pixel(x, y).0 as isize,
+                terrain.world_to_pixel(x, y).1 as isize,
+            )
+            .is_none_or(f32::is_nan)
+        {
+            continue;
+        }
+        let mut heading = rng.random_range(0.0..std::f64::consts::TAU);
+        let mut path = vec![(x, y, heading)];
+        while path.len() < cfg.poses_per_traverse {
+            heading += turn.sample(rng);
+            let (mut nx, mut ny) = (
+                x + cfg.pose_spacing_m * heading.sin(),
+                y + cfg.pose_spacing_m * heading.cos(),
+            );
+            // Turn back towards the centre at the edges.
+            if nx < b.0 || nx > b.2 || ny < b.1 || ny > b.3 {
+                heading =
+                    ((0.5 * (b.0 + b.2) - x).atan2(0.5 * (b.1 + b.3) - y)) + turn.sample(rng) * 0.5;
+                nx = x + cfg.pose_spacing_m * heading.sin();
+                ny = y + cfg.pose_spacing_m * heading.cos();
+            }
+            x = nx.clamp(b.0, b.2);
+            y = ny.clamp(b.1, b.3);
+            path.push((x, y, heading));
+        }
+        return Ok(path);
+    }
+    Err(Error::invalid(
+        "found no valid start position for a traverse in 100 tries",
+    ))
+}
+
+/// The fused local map at `centre` from the camera views at `views`.
+fn local_map(
+    terrain: &Raster,
+    cfg: &TraverseConfig,
+    rng: &mut ChaCha8Rng,
+    centre: (f64, f64),
+    views: &[(f64, f64, f64)],
+    n: usize,
+) -> Result<Vec<f32>> {
+    let truth = window_at_world(terrain, centre.0, centre.1, n, n)?;
+    let truth = if truth.nan_fraction() > 0.0 && truth.nan_fraction() < 1.0 {
+        inpaint(&truth)?
+    } else {
+        truth
+    };
+    let res = cfg.resolution_m;
+    let mut sum = vec![0.0f64; n * n];
+    let mut count = vec![0u32; n * n];
+    let unit = Normal::new(0.0, 1.0).expect("unit normal");
+    let mut horizon = Vec::new();
+    for &(vx, vy, heading) in views {
+        // Camera position in the map's index coordinates.
+        let (c, r) = truth.world_to_pixel(vx, vy);
+        let obs = (c - 0.5, r - 0.5);
+        if obs.0 < 0.0 || obs.1 < 0.0 || obs.0 > (n - 1) as f64 || obs.1 > (n - 1) as f64 {
+            continue;
+        }
+        let plan = OcclusionPlan::new(n, n, obs)?;
+        let mut seen = truth.data().to_vec();
+        let Ok(zs) = plan.sensor_elevation(&seen, cfg.mast_height_m) else {
+            continue;
+        };
+        plan.apply(&mut seen, res, zs, Some(cfg.max_range_m), &mut horizon);
+        let half_fov = cfg.fov_deg.to_radians() / 2.0;
+        for j in 0..n {
+            for i in 0..n {
+                let k = j * n + i;
+                if seen[k].is_nan() {
+                    continue;
+                }
+                let (dx, dy) = ((i as f64 - obs.0) * res, (obs.1 - j as f64) * res);
+                let range = dx.hypot(dy);
+                if range > 0.5 * res {
+                    let bearing = dx.atan2(dy);
+                    let off = (bearing - heading + std::f64::consts::PI)
+                        .rem_euclid(std::f64::consts::TAU)
+                        - std::f64::consts::PI;
+                    if off.abs() > half_fov {
+                        continue;
+                    }
+                }
+                let sigma = cfg.noise_at_10m_m * (range / 10.0).powi(2);
+                sum[k] += f64::from(seen[k]) + sigma * unit.sample(rng);
+                count[k] += 1;
+            }
+        }
+    }
+    let mut map: Vec<f32> = sum
+        .iter()
+        .zip(&count)
+        .map(|(&s, &c)| {
+            if c == 0 {
+                f32::NAN
+            } else {
+                (s / f64::from(c)) as f32
+            }
+        })
+        .collect();
+    if rng.random_bool(cfg.artefact_probability.clamp(0.0, 1.0)) {
+        add_triangle_artefact(&mut map, n, rng);
+    }
+    Ok(map)
+}
+
+/// A SLAM artefact: a triangle of observed cells lifted or dropped by up to a metre.
+fn add_triangle_artefact(map: &mut [f32], n: usize, rng: &mut ChaCha8Rng) {
+    let p: Vec<(f64, f64)> = (0..3)
+        .map(|_| {
+            (
+                rng.random_range(0.0..n as f64),
+                rng.random_range(0.0..n as f64),
+            )
+        })
+        .collect();
+    let lift = rng.random_range(-1.0..1.0) as f32;
+    let sign = |a: (f64, f64), b: (f64, f64), c: (f64, f64)| {
+        (a.0 - c.0) * (b.1 - c.1) - (b.0 - c.0) * (a.1 - c.1)
+    };
+    for j in 0..n {
+        for i in 0..n {
+            let q = (i as f64 + 0.5, j as f64 + 0.5);
+            let (d1, d2, d3) = (
+                sign(q, p[0], p[1]),
+                sign(q, p[1], p[2]),
+                sign(q, p[2], p[0]),
+            );
+            let inside =
+                !((d1 < 0.0 || d2 < 0.0 || d3 < 0.0) && (d1 > 0.0 || d2 > 0.0 || d3 > 0.0));
+            if inside && !map[j * n + i].is_nan() {
+                map[j * n + i] += lift;
+            }
+        }
+    }
+}
+
+impl RoverLog {
+    /// Writes the log as a `marsloc-rover-log/1` directory (created if needed).
+    pub fn write(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir.join("local")).map_err(|e| Error::io(dir, e))?;
+        io::write_raster(&self.global, dir.join(&self.manifest.global_dem))?;
+        for (p, m) in self.poses.iter().zip(&self.local_maps) {
+            io::write_raster(m, dir.join("local").join(format!("{:06}.tif", p.id)))?;
+        }
+        let mut csv = String::from("id,traverse,time,x,y,heading,true_x,true_y\n");
+        for p in &self.poses {
+            let (tx, ty) = p.truth.map_or((String::new(), String::new()), |(a, b)| {
+                (format!("{a:.3}"), format!("{b:.3}"))
+            });
+            csv.push_str(&format!(
+                "{},{},{:.1},{:.3},{:.3},{:.2},{tx},{ty}\n",
+                p.id, p.traverse, p.time_s, p.x, p.y, p.heading_deg
+            ));
+        }
+        write_atomic(dir.join("poses.csv"), csv.as_bytes())?;
+        let manifest =
+            toml::to_string_pretty(&self.manifest).map_err(|e| Error::invalid(e.to_string()))?;
+        write_atomic(dir.join("manifest.toml"), manifest.as_bytes())
+    }
+
+    /// Reads a rover-log directory.
+    pub fn load(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref();
+        let mpath = dir.join("manifest.toml");
+        let text = std::fs::read_to_string(&mpath).map_err(|e| Error::io(&mpath, e))?;
+        let manifest: Manifest = toml::from_str(&text)
+            .map_err(|e| Error::format(&mpath, "rover log", e.message().to_string()))?;
+        if manifest.format != FORMAT {
+            return Err(Error::format(
+                &mpath,
+                "rover log",
+                format!("format {:?} is not {FORMAT}", manifest.format),
+            ));
+        }
+        let global = io::read_dem(dir.join(&manifest.global_dem), &ReadOptions::default())?.raster;
+        let ppath = dir.join("poses.csv");
+        let poses = parse_poses(&ppath)?;
+        for p in &poses {
+            let (x, y) = (p.x + manifest.offset_x_m, p.y + manifest.offset_y_m);
+            if !global.contains_world(x, y) {
+                let (x0, y0, x1, y1) = global.extent();
+                return Err(Error::format(
+                    &ppath,
+                    "poses.csv",
+                    format!(
+                        "pose {} at map ({x:.1}, {y:.1}) lies outside the global DEM ({x0:.1}..{x1:.1}, {y0:.1}..{y1:.1})",
+                        p.id
+                    ),
+                ));
+            }
+        }
+        let local_maps = poses
+            .iter()
+            .map(|p| io::read_dem(local_path(dir, p.id), &ReadOptions::default()).map(|d| d.raster))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            manifest,
+            poses,
+            local_maps,
+            global,
+        })
+    }
+
+    /// The map-frame position of a pose.
+    pub fn map_position(&self, pose: &Pose) -> (f64, f64) {
+        (
+            pose.x + self.manifest.offset_x_m,
+            pose.y + self.manifest.offset_y_m,
+        )
+    }
+
+    /// Indices of the poses that pass the thesis's filters: the local map at
+    /// most `max_local_nan` NaN (0.65), the global patch around the pose at
+    /// most `max_global_nan` NaN (0.05).
+    pub fn filtered(&self, max_local_nan: f64, max_global_nan: f64) -> Result<Vec<usize>> {
+        let n = self.manifest.local_cells;
+        let mut keep = Vec::new();
+        for (i, (p, m)) in self.poses.iter().zip(&self.local_maps).enumerate() {
+            if m.nan_fraction() > max_local_nan {
+                continue;
+            }
+            let (x, y) = self.map_position(p);
+            let g = window_at_world(&self.global, x, y, n, n)?;
+            if g.nan_fraction() > max_global_nan {
+                continue;
+            }
+            keep.push(i);
+        }
+        Ok(keep)
+    }
+
+    /// Splits pose indices into (training, validation) by traverse.
+    pub fn split_by_traverse(
+        &self,
+        indices: &[usize],
+        validation_traverses: &[u32],
+    ) -> (Vec<usize>, Vec<usize>) {
+        indices
+            .iter()
+            .partition(|&&i| !validation_traverses.contains(&self.poses[i].traverse))
+    }
+}
+
+fn local_path(dir: &Path, id: u64) -> PathBuf {
+    dir.join("local").join(format!("{id:06}.tif"))
+}
+
+fn parse_poses(path: &Path) -> Result<Vec<Pose>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .unwrap_or("")
+        .split(',')
+        .map(str::trim)
+        .collect();
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let need = ["id", "traverse", "time", "x", "y", "heading"];
+    let idx: Vec<usize> = need
+        .iter()
+        .map(|n| col(n).ok_or_else(|| Error::format(path, "poses.csv", format!("no column {n:?}"))))
+        .collect::<Result<_>>()?;
+    let (tx, ty) = (col("true_x"), col("true_y"));
+    let mut poses = Vec::new();
+    for (k, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        let bad =
+            |what: &str| Error::format(path, "poses.csv", format!("line {}: bad {what}", k + 2));
+        let num = |i: usize, what: &str| -> Result<f64> {
+            f.get(i)
+                .and_then(|s| s.parse::<f64>().ok())
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| bad(what))
+        };
+        let truth = match (tx.and_then(|i| f.get(i)), ty.and_then(|i| f.get(i))) {
+            (Some(a), Some(b)) if !a.is_empty() && !b.is_empty() => Some((
+                a.parse().map_err(|_| bad("true_x"))?,
+                b.parse().map_err(|_| bad("true_y"))?,
+            )),
+            _ => None,
+        };
+        poses.push(Pose {
+            id: f
+                .get(idx[0])
+                .and_then(|s| s.parse().ok())
+                .ok_or_else(|| bad("id"))?,
+            traverse: f
+                .get(idx[1])
+                .and_then(|s| s.parse().ok())
+                .ok_or_else(|| bad("traverse"))?,
+            time_s: num(idx[2], "time")?,
+            x: num(idx[3], "x")?,
+            y: num(idx[4], "y")?,
+            heading_deg: num(idx[5], "heading")?,
+            truth,
+        });
+    }
+    if poses.is_empty() {
+        return Err(Error::format(path, "poses.csv", "no poses"));
+    }
+    Ok(poses)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::terrain::{TerrainConfig, synthesize};
+
+    fn small_cfg() -> TraverseConfig {
+        TraverseConfig {
+            traverses: 2,
+            poses_per_traverse: 5,
+            frames_per_map: 3,
+            seed: 4,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn simulated_log_round_trips_and_filters() {
+        let dem = synthesize(&TerrainConfig {
+            width: 220,
+            height: 200,
+            seed: 1,
+            ..Default::default()
+        })
+        .unwrap();
+        let log = simulate(&dem, &small_cfg()).unwrap();
+        assert_eq!(log.poses.len(), 10);
+        // Maps are partial (field of view, range, occlusion) but not empty.
+        for m in &log.local_maps {
+            let f = m.nan_fraction();
+            assert!(f > 0.3 && f < 0.99, "NaN fraction {f}");
+        }
+        // Consecutive poses are one spacing apart (in truth).
+        let (a, b) = (log.poses[0].truth.unwrap(), log.poses[1].truth.unwrap());
+        assert!(((a.0 - b.0).hypot(a.1 - b.1) - 4.0).abs() < 1e-6);
+        let dir = tempfile::tempdir().unwrap();
+        log.write(dir.path()).unwrap();
+        let back = RoverLog::load(dir.path()).unwrap();
+        assert_eq!(back.poses.len(), 10);
+        assert_eq!(back.manifest, log.manifest);
+        assert!((back.poses[3].x - log.poses[3].x).abs() < 1e-3);
+        let keep = back.filtered(0.99, 0.05).unwrap();
+        assert!(!keep.is_empty());
+        let (train, val) = back.split_by_traverse(&keep, &[1]);
+        assert!(train.iter().all(|&i| back.poses[i].traverse == 0));
+        assert!(val.iter().all(|&i| back.poses[i].traverse == 1));
+        // The strict thesis filter drops maps that are more than 65 % empty.
+        let strict = back.filtered(0.0, 0.05).unwrap();
+        assert!(strict.is_empty());
+    }
+
+    #[test]
+    fn bad_logs_and_small_dems_are_errors() {
+        let t = GeoTransform::with_resolution(1.0).unwrap();
+        let small = Raster::filled(60, 60, 0.0, t).unwrap();
+        assert!(simulate(&small, &small_cfg()).is_err());
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("manifest.toml"), "format = \"other\"").unwrap();
+        assert!(RoverLog::load(dir.path()).is_err());
+        std::fs::write(
+            dir.path().join("poses.csv"),
+            "id,traverse,time,x,y\n1,0,0,1,2\n",
+        )
+        .unwrap();
+        let e = parse_poses(&dir.path().join("poses.csv"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("heading"), "{e}");
+        // A pose outside the global DEM.
+        let dem = synthesize(&TerrainConfig {
+            width: 220,
+            height: 200,
+            seed: 1,
+            ..Default::default()
+        })
+        .unwrap();
+        let log = simulate(&dem, &small_cfg()).unwrap();
+        log.write(dir.path()).unwrap();
+        let csv = std::fs::read_to_string(dir.path().join("poses.csv")).unwrap();
+        let moved = csv.replacen("\n0,0,0.0,", "\n0,0,0.0,9999", 1);
+        std::fs::write(dir.path().join("poses.csv"), moved).unwrap();
+        let e = RoverLog::load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("outside the global DEM"), "{e}");
+    }
+}
