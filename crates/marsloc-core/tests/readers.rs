@@ -163,3 +163,10 @@ fn fuzz_regression_ply_grid_rounding() {
         let _ = marsloc_core::io::ply::rasterize(&cloud, res, None, 1 << 20);
     }
 }
+
+#[test]
+fn fuzz_regression_ply_huge_element_count() {
+    // Found by fuzz/run.sh ply (a timeout): 3.3e12 elements without properties.
+    let bytes = std::fs::read(testdata("regression_ply_spin.ply")).unwrap();
+    assert!(marsloc_core::io::ply::read_points(&bytes).is_err());
+}

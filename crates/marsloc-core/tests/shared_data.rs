@@ -93,3 +93,56 @@ fn lidar_point_cloud_rasterizes_like_histogram2d() {
     assert_eq!((c.width(), c.height()), (96, 96));
     assert_eq!(c.stats().valid, 8_105);
 }
+
+#[test]
+fn occlusion_sweep_agrees_with_brute_force_on_real_patches() {
+    use marsloc_core::sim::occlusion::{OcclusionPlan, visible_brute_force};
+    use marsloc_core::window::sub_pixel_window;
+    let mut total = 0usize;
+    let mut agree = 0usize;
+    for (name, centres) in [
+        (
+            "gale_hirise_1m.tif",
+            vec![(60.0, 60.0), (170.0, 170.0), (280.0, 250.0), (100.0, 270.0)],
+        ),
+        (
+            "mtsthelens_10m.tif",
+            vec![(300.0, 500.0), (500.0, 700.0), (700.0, 900.0)],
+        ),
+        (
+            "marsyard2021_0094m.tif",
+            vec![(250.0, 250.0), (150.0, 350.0)],
+        ),
+    ] {
+        let dem = read_dem(data(name), &ReadOptions::default())
+            .unwrap()
+            .raster;
+        for (c, r) in centres {
+            let patch = sub_pixel_window(&dem, c, r, 80, 80).unwrap();
+            assert_eq!(patch.nan_fraction(), 0.0, "{name} ({c}, {r})");
+            let plan = OcclusionPlan::centered(80, 80).unwrap();
+            let zs = plan.sensor_elevation(patch.data(), 2.0).unwrap();
+            let mut z = patch.data().to_vec();
+            plan.apply(&mut z, patch.resolution_m(), zs, None, &mut Vec::new());
+            let reference = visible_brute_force(&patch, (39.5, 39.5), zs, 0.05);
+            let same = z
+                .iter()
+                .zip(&reference)
+                .filter(|(v, seen)| v.is_finite() == **seen)
+                .count();
+            let frac = same as f64 / z.len() as f64;
+            assert!(
+                frac > 0.95,
+                "{name} ({c}, {r}): sweep agrees with brute force on {frac:.4}"
+            );
+            total += z.len();
+            agree += same;
+        }
+    }
+    let overall = agree as f64 / total as f64;
+    eprintln!(
+        "occlusion sweep vs brute force on 9 real patches: {:.4} of cells agree",
+        overall
+    );
+    assert!(overall > 0.97, "{overall}");
+}

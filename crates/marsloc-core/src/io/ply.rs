@@ -13,8 +13,7 @@
 use crate::error::{ParseError, parse_bail};
 use crate::raster::{GeoTransform, Raster};
 use ply_rs_bw::parser::{Parser, Reader};
-use ply_rs_bw::ply::{DefaultElement, Property};
-use std::io::BufRead;
+use ply_rs_bw::ply::{DefaultElement, ElementDef, Encoding, Property, PropertyType, ScalarType};
 
 /// Borrowed x, y and z columns.
 type Xyz<'a> = (&'a [f64], &'a [f64], &'a [f64]);
@@ -110,13 +109,54 @@ fn scalar(p: &Property) -> Option<f64> {
     })
 }
 
-/// Reads the vertex element of a PLY stream.
-pub fn read_points<R: BufRead>(source: R) -> Result<PointCloud, ParseError> {
+fn scalar_size(t: &ScalarType) -> u64 {
+    match t {
+        ScalarType::Char | ScalarType::UChar => 1,
+        ScalarType::Short | ScalarType::UShort => 2,
+        ScalarType::Int | ScalarType::UInt | ScalarType::Float => 4,
+        ScalarType::Double => 8,
+    }
+}
+
+/// The fewest bytes one element can take in the payload (at least one, so a
+/// huge count of property-less elements cannot make the reader spin).
+fn min_element_bytes(def: &ElementDef, encoding: &Encoding) -> u64 {
+    let bytes: u64 = def
+        .properties
+        .values()
+        .map(|p| match (&p.data_type, encoding) {
+            (_, Encoding::Ascii) => 2,
+            (PropertyType::Scalar(t), _) => scalar_size(t),
+            (PropertyType::List(count, _), _) => scalar_size(count),
+        })
+        .sum();
+    bytes.max(1)
+}
+
+/// Reads the vertex element of a PLY file held in memory.
+pub fn read_points(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     let parser = Parser::<DefaultElement>::new();
-    let mut reader = Reader::new(source);
+    let mut reader = Reader::new(bytes);
     let header = parser
         .read_header(&mut reader)
         .map_err(|e| ParseError(format!("bad header: {e}")))?;
+    // Refuse counts the file cannot hold before reading anything.
+    let mut needed = 0u64;
+    for (name, def) in &header.elements {
+        needed = needed.saturating_add(
+            (def.count as u64).saturating_mul(min_element_bytes(def, &header.encoding)),
+        );
+        if needed > bytes.len() as u64 {
+            parse_bail!(
+                "header declares {} {name} elements, more than the {} bytes of the file can hold",
+                def.count,
+                bytes.len()
+            );
+        }
+        if name == "vertex" {
+            break;
+        }
+    }
     for (name, def) in &header.elements {
         let elements = parser
             .read_payload_for_element(&mut reader, def, &header)
@@ -309,7 +349,7 @@ mod tests {
             bytes.extend_from_slice(&z.to_be_bytes());
             bytes.extend_from_slice(&[c, c, c]);
         }
-        let cloud = read_points(&bytes[..]).unwrap();
+        let cloud = read_points(&bytes).unwrap();
         let r = rasterize(&cloud, 1.0, None, 100).unwrap();
         assert_eq!(r.raster.data(), &[6.0]);
         assert_eq!(r.color.unwrap(), vec![[150, 150, 150]]);
@@ -344,5 +384,8 @@ mod tests {
             read_points(&b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n"[..])
                 .is_err()
         );
+        // Found by fuzz/run.sh ply: a huge count of property-less elements made the reader spin.
+        let spin = b"ply\nformat binary_little_endian 1.0\nelement junk 3333333333333\nelement vertex 1\nproperty float x\nend_header\n";
+        assert!(read_points(spin).unwrap_err().0.contains("more than"));
     }
 }
