@@ -79,10 +79,41 @@ pub fn sub_pixel_window(
     }
     let x0 = center_col - (width as f64 - 1.0) * 0.5;
     let y0 = center_row - (height as f64 - 1.0) * 0.5;
-    let mut data = Vec::with_capacity(width * height);
-    for j in 0..height {
-        for i in 0..width {
-            data.push(sample_bilinear(raster, x0 + i as f64, y0 + j as f64));
+    // Every sample shares the same fractional offset, so the four weights are
+    // computed once; cells whose four neighbours are inside and valid take
+    // the fast path, the rest the general NaN-aware sampler.
+    let (bx, by) = (x0.floor(), y0.floor());
+    let (fx, fy) = ((x0 - bx) as f32, (y0 - by) as f32);
+    let wts = [
+        (1.0 - fx) * (1.0 - fy),
+        fx * (1.0 - fy),
+        (1.0 - fx) * fy,
+        fx * fy,
+    ];
+    let (sw, sh) = (raster.width() as i64, raster.height() as i64);
+    let (bx, by) = (bx as i64, by as i64);
+    let src = raster.data();
+    let mut data = vec![0.0f32; width * height];
+    for (j, out) in data.chunks_exact_mut(width).enumerate() {
+        let sy = by + j as i64;
+        let rows_inside = sy >= 0 && sy + 1 < sh;
+        for (i, v) in out.iter_mut().enumerate() {
+            let sx = bx + i as i64;
+            if rows_inside && sx >= 0 && sx + 1 < sw {
+                let k = (sy * sw + sx) as usize;
+                let (a, b, c, d) = (
+                    src[k],
+                    src[k + 1],
+                    src[k + sw as usize],
+                    src[k + sw as usize + 1],
+                );
+                let fast = a * wts[0] + b * wts[1] + c * wts[2] + d * wts[3];
+                if !fast.is_nan() {
+                    *v = fast;
+                    continue;
+                }
+            }
+            *v = sample_bilinear(raster, x0 + i as f64, y0 + j as f64);
         }
     }
     // Output cell (0, 0) is centred at index x0, so its corner is at continuous x0.

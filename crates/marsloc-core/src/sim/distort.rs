@@ -3,7 +3,7 @@
 //! A rover's map is never the orbital map. The thesis adds imgaug simplex
 //! noise scaled to 0.2 m (smooth, so it adds no unnatural pixel-to-pixel
 //! gradients) and a small random perspective transform. Noise comes from the
-//! `noise` crate's simplex generator, evaluated on a lattice at a quarter of
+//! `noise` crate's simplex generator, evaluated on a lattice at a third of
 //! the feature size and interpolated bilinearly (the noise is smooth at that
 //! scale, and this keeps a patch well under a millisecond); each patch reads
 //! a different, randomly offset region of one generator, so no per-patch
@@ -30,8 +30,8 @@ pub fn add_simplex_noise(
     if amplitude_m == 0.0 || feature_m <= 0.0 {
         return;
     }
-    // Lattice spacing in cells: a quarter feature, at least one cell.
-    let spacing = (feature_m / resolution_m / 4.0).max(1.0);
+    // Lattice spacing in cells: a third of a feature, at least one cell.
+    let spacing = (feature_m / resolution_m / 3.0).max(1.0);
     let lw = (w as f64 / spacing).ceil() as usize + 2;
     let lh = (h as f64 / spacing).ceil() as usize + 2;
     lattice.clear();
@@ -43,19 +43,28 @@ pub fn add_simplex_noise(
         }
     }
     let inv = 1.0 / spacing;
-    for r in 0..h {
+    // Column lattice indices and weights are the same for every row.
+    let cols: Vec<(usize, f32)> = (0..w)
+        .map(|c| {
+            let fx = c as f64 * inv;
+            (fx as usize, (fx - fx.floor()) as f32)
+        })
+        .collect();
+    for (r, out) in z.chunks_exact_mut(w).enumerate().take(h) {
         let fy = r as f64 * inv;
         let y0 = fy as usize;
         let ty = (fy - y0 as f64) as f32;
         let row0 = &lattice[y0 * lw..(y0 + 1) * lw];
         let row1 = &lattice[(y0 + 1) * lw..(y0 + 2) * lw];
-        for c in 0..w {
-            let fx = c as f64 * inv;
-            let x0 = fx as usize;
-            let tx = (fx - x0 as f64) as f32;
-            let top = row0[x0] + (row0[x0 + 1] - row0[x0]) * tx;
-            let bottom = row1[x0] + (row1[x0 + 1] - row1[x0]) * tx;
-            z[r * w + c] += top + (bottom - top) * ty;
+        // Blend the two lattice rows once, then interpolate along the row.
+        let blended: Vec<f32> = row0
+            .iter()
+            .zip(row1)
+            .map(|(a, b)| a + (b - a) * ty)
+            .collect();
+        for (v, &(x0, tx)) in out.iter_mut().zip(&cols) {
+            let (a, b) = (blended[x0], blended[x0 + 1]);
+            *v += a + (b - a) * tx;
         }
     }
 }
@@ -125,18 +134,26 @@ pub fn random_perspective(
 /// map outside `src` take the nearest edge value, as a warp of a larger map
 /// would have data there.
 pub fn warp(src: &[f32], dst: &mut [f32], w: usize, h: usize, hmg: &Homography) {
-    let at = |x: usize, y: usize| src[y * w + x];
+    let hm = hmg.map(|v| v as f32);
+    let (maxx, maxy) = ((w - 1) as f32, (h - 1) as f32);
     for r in 0..h {
+        let y = r as f32;
+        // Numerators and denominator are linear along a row.
+        let (mut nx, mut ny, mut den) = (hm[1] * y + hm[2], hm[4] * y + hm[5], hm[7] * y + hm[8]);
         for c in 0..w {
-            let (x, y) = (c as f64, r as f64);
-            let den = hmg[6] * x + hmg[7] * y + hmg[8];
-            let sx = ((hmg[0] * x + hmg[1] * y + hmg[2]) / den).clamp(0.0, (w - 1) as f64);
-            let sy = ((hmg[3] * x + hmg[4] * y + hmg[5]) / den).clamp(0.0, (h - 1) as f64);
+            let inv = 1.0 / den;
+            let sx = (nx * inv).clamp(0.0, maxx);
+            let sy = (ny * inv).clamp(0.0, maxy);
+            nx += hm[0];
+            ny += hm[3];
+            den += hm[6];
             let (x0, y0) = (sx as usize, sy as usize);
             let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-            let (tx, ty) = ((sx - x0 as f64) as f32, (sy - y0 as f64) as f32);
-            let top = at(x0, y0) + (at(x1, y0) - at(x0, y0)) * tx;
-            let bottom = at(x0, y1) + (at(x1, y1) - at(x0, y1)) * tx;
+            let (tx, ty) = (sx - x0 as f32, sy - y0 as f32);
+            let (a, b) = (src[y0 * w + x0], src[y0 * w + x1]);
+            let (cc, d) = (src[y1 * w + x0], src[y1 * w + x1]);
+            let top = a + (b - a) * tx;
+            let bottom = cc + (d - cc) * tx;
             dst[r * w + c] = top + (bottom - top) * ty;
         }
     }

@@ -17,15 +17,14 @@ use crate::raster::Raster;
 use crate::window::sample_bilinear;
 
 /// One cell of the sweep: its index, the two inner cells its horizon is
-/// interpolated from, and its distance to the sensor in cells.
+/// interpolated from, and the inverse of its distance to the sensor in cells.
 #[derive(Debug, Clone, Copy)]
 struct Step {
     cell: u32,
     q0: u32,
     q1: u32,
     w1: f32,
-    dist: f32,
-    direct: bool,
+    inv_dist: f32,
 }
 
 /// The sweep order for one raster size and sensor position, reusable across
@@ -35,7 +34,12 @@ pub struct OcclusionPlan {
     width: usize,
     height: usize,
     observer: (f64, f64),
+    /// Cells next to the sensor, seen directly: (index, inverse distance).
+    direct: Vec<(u32, f32)>,
+    /// The other cells in sweep order.
     steps: Vec<Step>,
+    /// Distance of each cell to the sensor, in cells (for the range limit).
+    dist: Vec<f32>,
 }
 
 impl OcclusionPlan {
@@ -57,59 +61,56 @@ impl OcclusionPlan {
             .collect();
         cells.sort_by(|a, b| a.0.total_cmp(&b.0));
         let idx = |i: usize, j: usize| (j * width + i) as u32;
-        let steps = cells
-            .into_iter()
-            .map(|(m, i, j)| {
-                let (dx, dy) = (i as f64 - ox, j as f64 - oy);
-                let dist = (dx * dx + dy * dy).sqrt() as f32;
-                let cell = idx(i, j);
-                if m <= 1.0 + 1e-9 {
-                    return Step {
-                        cell,
-                        q0: cell,
-                        q1: cell,
-                        w1: 0.0,
-                        dist,
-                        direct: true,
-                    };
-                }
-                // Step one cell back along the dominant axis; interpolate along the other.
-                let (q0, q1, w1) = if dx.abs() >= dy.abs() {
-                    let qi = (i as f64 - dx.signum()) as usize;
-                    let qy = j as f64 - dy / dx.abs();
-                    let y0 = qy.floor().clamp(0.0, (height - 1) as f64);
-                    let y1 = (y0 + 1.0).min((height - 1) as f64);
-                    (
-                        idx(qi, y0 as usize),
-                        idx(qi, y1 as usize),
-                        (qy - y0).clamp(0.0, 1.0) as f32,
-                    )
-                } else {
-                    let qj = (j as f64 - dy.signum()) as usize;
-                    let qx = i as f64 - dx / dy.abs();
-                    let x0 = qx.floor().clamp(0.0, (width - 1) as f64);
-                    let x1 = (x0 + 1.0).min((width - 1) as f64);
-                    (
-                        idx(x0 as usize, qj),
-                        idx(x1 as usize, qj),
-                        (qx - x0).clamp(0.0, 1.0) as f32,
-                    )
-                };
-                Step {
-                    cell,
-                    q0,
-                    q1,
-                    w1,
-                    dist,
-                    direct: false,
-                }
-            })
-            .collect();
+        let mut direct = Vec::new();
+        let mut steps = Vec::with_capacity(cells.len());
+        let mut dist = vec![0.0f32; width * height];
+        for (m, i, j) in cells {
+            let (dx, dy) = (i as f64 - ox, j as f64 - oy);
+            let d = (dx * dx + dy * dy).sqrt();
+            let cell = idx(i, j);
+            dist[cell as usize] = d as f32;
+            let inv_dist = if d > 0.0 { (1.0 / d) as f32 } else { 0.0 };
+            if m <= 1.0 + 1e-9 {
+                direct.push((cell, inv_dist));
+                continue;
+            }
+            // Step one cell back along the dominant axis; interpolate along the other.
+            let (q0, q1, w1) = if dx.abs() >= dy.abs() {
+                let qi = (i as f64 - dx.signum()) as usize;
+                let qy = j as f64 - dy / dx.abs();
+                let y0 = qy.floor().clamp(0.0, (height - 1) as f64);
+                let y1 = (y0 + 1.0).min((height - 1) as f64);
+                (
+                    idx(qi, y0 as usize),
+                    idx(qi, y1 as usize),
+                    (qy - y0).clamp(0.0, 1.0) as f32,
+                )
+            } else {
+                let qj = (j as f64 - dy.signum()) as usize;
+                let qx = i as f64 - dx / dy.abs();
+                let x0 = qx.floor().clamp(0.0, (width - 1) as f64);
+                let x1 = (x0 + 1.0).min((width - 1) as f64);
+                (
+                    idx(x0 as usize, qj),
+                    idx(x1 as usize, qj),
+                    (qx - x0).clamp(0.0, 1.0) as f32,
+                )
+            };
+            steps.push(Step {
+                cell,
+                q0,
+                q1,
+                w1,
+                inv_dist,
+            });
+        }
         Ok(Self {
             width,
             height,
             observer,
+            direct,
             steps,
+            dist,
         })
     }
 
@@ -145,51 +146,76 @@ impl OcclusionPlan {
         );
         horizon.clear();
         horizon.resize(z.len(), f32::NEG_INFINITY);
-        let inv_res = 1.0 / resolution_m as f32;
-        let max_dist = max_range_m.map_or(f32::INFINITY, |r| (r / resolution_m) as f32);
+        let k = 1.0 / resolution_m as f32;
+        for &(c, inv_dist) in &self.direct {
+            let v = z[c as usize];
+            horizon[c as usize] = if v.is_nan() || inv_dist == 0.0 {
+                f32::NEG_INFINITY
+            } else {
+                (v - z_sensor) * k * inv_dist
+            };
+        }
         for s in &self.steps {
             let c = s.cell as usize;
             let v = z[c];
-            let tan = if s.dist > 0.0 {
-                (v - z_sensor) * inv_res / s.dist
-            } else {
-                f32::NEG_INFINITY
-            };
-            if s.direct {
-                horizon[c] = if v.is_nan() { f32::NEG_INFINITY } else { tan };
-            } else {
-                let h0 = horizon[s.q0 as usize];
-                let h1 = horizon[s.q1 as usize];
-                let hq = h0 + (h1 - h0) * s.w1;
-                let hq = if hq.is_nan() { h0.max(h1) } else { hq };
-                if v.is_nan() {
-                    horizon[c] = hq;
-                } else {
-                    horizon[c] = tan.max(hq);
-                    if tan < hq {
-                        z[c] = f32::NAN;
-                    }
-                }
+            let (h0, h1) = (horizon[s.q0 as usize], horizon[s.q1 as usize]);
+            let mut hq = h0 + (h1 - h0) * s.w1;
+            if hq.is_nan() {
+                hq = h0.max(h1); // both sides at -inf
             }
-            if s.dist > max_dist {
+            let tan = (v - z_sensor) * k * s.inv_dist;
+            if v.is_nan() {
+                horizon[c] = hq;
+            } else if tan < hq {
+                horizon[c] = hq;
                 z[c] = f32::NAN;
+            } else {
+                horizon[c] = tan;
+            }
+        }
+        if let Some(r) = max_range_m {
+            let max_dist = (r / resolution_m) as f32;
+            for (v, &d) in z.iter_mut().zip(&self.dist) {
+                if d > max_dist {
+                    *v = f32::NAN;
+                }
             }
         }
     }
 
     /// The sensor's elevation above `z`: terrain under the sensor plus the mast.
     pub fn sensor_elevation(&self, z: &[f32], mast_height_m: f64) -> Result<f32> {
-        let r = Raster::new(
-            self.width,
-            self.height,
-            z.to_vec(),
-            crate::GeoTransform::with_resolution(1.0)?,
-        )?;
-        let ground = sample_bilinear(&r, self.observer.0, self.observer.1);
-        if ground.is_nan() {
+        assert_eq!(
+            z.len(),
+            self.width * self.height,
+            "raster size differs from the plan"
+        );
+        // NaN-aware bilinear interpolation at the observer (as `sample_bilinear`).
+        let (ox, oy) = self.observer;
+        let (x0, y0) = (ox.floor(), oy.floor());
+        let (fx, fy) = (ox - x0, oy - y0);
+        let mut sum = 0.0f64;
+        let mut wsum = 0.0f64;
+        for (dx, dy, wt) in [
+            (0, 0, (1.0 - fx) * (1.0 - fy)),
+            (1, 0, fx * (1.0 - fy)),
+            (0, 1, (1.0 - fx) * fy),
+            (1, 1, fx * fy),
+        ] {
+            let (c, r) = (x0 as i64 + dx, y0 as i64 + dy);
+            if wt <= 0.0 || c < 0 || r < 0 || c >= self.width as i64 || r >= self.height as i64 {
+                continue;
+            }
+            let v = z[r as usize * self.width + c as usize];
+            if !v.is_nan() {
+                sum += f64::from(v) * wt;
+                wsum += wt;
+            }
+        }
+        if wsum < 0.5 {
             return Err(Error::invalid("no terrain under the sensor"));
         }
-        Ok(ground + mast_height_m as f32)
+        Ok((sum / wsum + mast_height_m) as f32)
     }
 }
 
