@@ -4,5 +4,6 @@
 pub mod distort;
 pub mod occlusion;
 pub mod pairs;
+pub mod stream;
 pub mod terrain;
 pub mod traverse;

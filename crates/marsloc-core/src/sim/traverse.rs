@@ -486,6 +486,50 @@ impl RoverLog {
         Ok(keep)
     }
 
+    /// A training pair from pose `index`: its recorded local map (mean
+    /// removed) and the global patch at the recorded position shifted by
+    /// (`dx`, `dy`) metres (inpainted, mean removed), at the local map's size.
+    pub fn pair(&self, index: usize, dx: f64, dy: f64) -> Result<crate::sim::pairs::Pair> {
+        let pose = self
+            .poses
+            .get(index)
+            .ok_or_else(|| Error::invalid(format!("pose index {index} out of range")))?;
+        let n = self.manifest.local_cells;
+        let (x, y) = self.map_position(pose);
+        let grid = if (self.global.resolution_m() - self.manifest.local_resolution_m).abs() < 1e-9 {
+            None
+        } else {
+            Some(crate::resample::resample_area(
+                &self.global,
+                self.manifest.local_resolution_m,
+            )?)
+        };
+        let global = window_at_world(grid.as_ref().unwrap_or(&self.global), x + dx, y + dy, n, n)?;
+        if global.stats().valid == 0 {
+            return Err(Error::invalid(format!(
+                "pose {}: the global patch holds no data",
+                pose.id
+            )));
+        }
+        let mut global = if global.nan_fraction() > 0.0 {
+            inpaint(&global)?
+        } else {
+            global
+        };
+        global.subtract_mean();
+        let mut local = self.local_maps[index].clone();
+        local.subtract_mean();
+        Ok(crate::sim::pairs::Pair {
+            local: local.into_data(),
+            global: global.into_data(),
+            x,
+            y,
+            dx,
+            dy,
+            distance_m: dx.hypot(dy),
+        })
+    }
+
     /// Splits pose indices into (training, validation) by traverse.
     pub fn split_by_traverse(
         &self,
@@ -600,6 +644,12 @@ mod tests {
         assert!((back.poses[3].x - log.poses[3].x).abs() < 1e-3);
         let keep = back.filtered(0.99, 0.05).unwrap();
         assert!(!keep.is_empty());
+        let p = back.pair(keep[0], 3.0, -4.0).unwrap();
+        assert_eq!(
+            (p.local.len(), p.global.len(), p.distance_m),
+            (6400, 6400, 5.0)
+        );
+        assert!(p.global.iter().all(|v| v.is_finite()));
         let (train, val) = back.split_by_traverse(&keep, &[1]);
         assert!(train.iter().all(|&i| back.poses[i].traverse == 0));
         assert!(val.iter().all(|&i| back.poses[i].traverse == 1));
