@@ -94,6 +94,25 @@ pub fn sub_pixel_window(
     let (bx, by) = (bx as i64, by as i64);
     let src = raster.data();
     let mut data = vec![0.0f32; width * height];
+    if bx >= 0 && by >= 0 && bx + width as i64 + 1 <= sw && by + height as i64 + 1 <= sh {
+        // The whole window and its interpolation neighbours are inside: plain
+        // row arithmetic the compiler vectorises, then NaN cells redone.
+        let sw = sw as usize;
+        for (j, out) in data.chunks_exact_mut(width).enumerate() {
+            let k = (by as usize + j) * sw + bx as usize;
+            let (r0, r1) = (&src[k..k + width + 1], &src[k + sw..k + sw + width + 1]);
+            for i in 0..width {
+                out[i] = r0[i] * wts[0] + r0[i + 1] * wts[1] + r1[i] * wts[2] + r1[i + 1] * wts[3];
+            }
+        }
+        for (k, v) in data.iter_mut().enumerate() {
+            if v.is_nan() {
+                *v = sample_bilinear(raster, x0 + (k % width) as f64, y0 + (k / width) as f64);
+            }
+        }
+        let transform = raster.transform().sub_grid(x0, y0, 1.0, 1.0)?;
+        return Ok(Raster::new(width, height, data, transform)?.with_crs(raster.crs().cloned()));
+    }
     for (j, out) in data.chunks_exact_mut(width).enumerate() {
         let sy = by + j as i64;
         let rows_inside = sy >= 0 && sy + 1 < sh;

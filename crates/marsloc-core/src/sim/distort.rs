@@ -3,68 +3,86 @@
 //! A rover's map is never the orbital map. The thesis adds imgaug simplex
 //! noise scaled to 0.2 m (smooth, so it adds no unnatural pixel-to-pixel
 //! gradients) and a small random perspective transform. Noise comes from the
-//! `noise` crate's simplex generator, evaluated on a lattice at a third of
-//! the feature size and interpolated bilinearly (the noise is smooth at that
-//! scale, and this keeps a patch well under a millisecond); each patch reads
-//! a different, randomly offset region of one generator, so no per-patch
-//! permutation table is built.
+//! `noise` crate's simplex generator, evaluated once into a [`NoiseTexture`]
+//! on a lattice at a third of the feature size; each patch reads a randomly
+//! offset region of it, interpolated bilinearly (the noise is smooth at that
+//! scale), so making a patch's noise costs a few microseconds.
 
 use noise::{NoiseFn, Simplex};
 use rand_distr::{Distribution, StandardNormal};
 
-/// Adds simplex noise in `[0, amplitude_m]` with features of about
-/// `feature_m` metres to a `w x h` patch of cells `resolution_m` wide.
-/// `offset` picks the region of the noise field (random per patch).
-#[allow(clippy::too_many_arguments)]
-pub fn add_simplex_noise(
-    z: &mut [f32],
-    w: usize,
-    h: usize,
-    resolution_m: f64,
-    amplitude_m: f64,
-    feature_m: f64,
-    offset: (f64, f64),
-    noise: &Simplex,
-    lattice: &mut Vec<f32>,
-) {
-    if amplitude_m == 0.0 || feature_m <= 0.0 {
-        return;
-    }
-    // Lattice spacing in cells: a third of a feature, at least one cell.
-    let spacing = (feature_m / resolution_m / 3.0).max(1.0);
-    let lw = (w as f64 / spacing).ceil() as usize + 2;
-    let lh = (h as f64 / spacing).ceil() as usize + 2;
-    lattice.clear();
-    let step = spacing * resolution_m / feature_m;
-    for j in 0..lh {
-        for i in 0..lw {
-            let v = noise.get([offset.0 + i as f64 * step, offset.1 + j as f64 * step]);
-            lattice.push(((v + 1.0) * 0.5 * amplitude_m) as f32);
+/// A precomputed tile of smooth simplex noise in [0, 1], sampled on a
+/// lattice at a third of the feature size. Patches read it at random lattice
+/// offsets and interpolate bilinearly, so a patch costs no noise evaluation
+/// at all; a 1024 x 1024 lattice holds about a million distinct patches'
+/// worth of noise.
+#[derive(Debug, Clone)]
+pub struct NoiseTexture {
+    size: usize,
+    spacing_cells: f64,
+    data: Vec<f32>,
+}
+
+impl NoiseTexture {
+    /// Lattice points per side.
+    pub const SIZE: usize = 1024;
+
+    /// Noise with features of `feature_m` metres for cells `resolution_m` wide.
+    pub fn new(feature_m: f64, resolution_m: f64, seed: u32) -> Self {
+        let spacing_cells = (feature_m / resolution_m / 3.0).max(1.0);
+        let step = spacing_cells * resolution_m / feature_m.max(1e-12);
+        let noise = Simplex::new(seed);
+        let size = Self::SIZE;
+        let mut data = Vec::with_capacity(size * size);
+        for j in 0..size {
+            for i in 0..size {
+                let v = noise.get([i as f64 * step, j as f64 * step]);
+                data.push(((v + 1.0) * 0.5) as f32);
+            }
+        }
+        Self {
+            size,
+            spacing_cells,
+            data,
         }
     }
-    let inv = 1.0 / spacing;
-    // Column lattice indices and weights are the same for every row.
-    let cols: Vec<(usize, f32)> = (0..w)
-        .map(|c| {
-            let fx = c as f64 * inv;
-            (fx as usize, (fx - fx.floor()) as f32)
-        })
-        .collect();
-    for (r, out) in z.chunks_exact_mut(w).enumerate().take(h) {
-        let fy = r as f64 * inv;
-        let y0 = fy as usize;
-        let ty = (fy - y0 as f64) as f32;
-        let row0 = &lattice[y0 * lw..(y0 + 1) * lw];
-        let row1 = &lattice[(y0 + 1) * lw..(y0 + 2) * lw];
-        // Blend the two lattice rows once, then interpolate along the row.
-        let blended: Vec<f32> = row0
-            .iter()
-            .zip(row1)
-            .map(|(a, b)| a + (b - a) * ty)
+
+    /// Adds noise scaled to `[0, amplitude_m]` to a `w x h` patch, read from
+    /// the tile at lattice offset `offset` (wrapped into the tile).
+    pub fn add_to(
+        &self,
+        z: &mut [f32],
+        w: usize,
+        h: usize,
+        amplitude_m: f64,
+        offset: (usize, usize),
+    ) {
+        if amplitude_m == 0.0 {
+            return;
+        }
+        let inv = 1.0 / self.spacing_cells;
+        let lw = (w as f64 * inv).ceil() as usize + 2;
+        let lh = (h as f64 * inv).ceil() as usize + 2;
+        let ox = offset.0 % (self.size - lw);
+        let oy = offset.1 % (self.size - lh);
+        let amp = amplitude_m as f32;
+        let cols: Vec<(usize, f32)> = (0..w)
+            .map(|c| {
+                let fx = c as f64 * inv;
+                (ox + fx as usize, (fx - fx.floor()) as f32)
+            })
             .collect();
-        for (v, &(x0, tx)) in out.iter_mut().zip(&cols) {
-            let (a, b) = (blended[x0], blended[x0 + 1]);
-            *v += a + (b - a) * tx;
+        for (r, out) in z.chunks_exact_mut(w).enumerate().take(h) {
+            let fy = r as f64 * inv;
+            let y0 = oy + fy as usize;
+            let ty = (fy - fy.floor()) as f32;
+            let row0 = &self.data[y0 * self.size..(y0 + 1) * self.size];
+            let row1 = &self.data[(y0 + 1) * self.size..(y0 + 2) * self.size];
+            for (v, &(x0, tx)) in out.iter_mut().zip(&cols) {
+                let top = row0[x0] + (row0[x0 + 1] - row0[x0]) * tx;
+                let bottom = row1[x0] + (row1[x0 + 1] - row1[x0]) * tx;
+                *v += (top + (bottom - top) * ty) * amp;
+            }
         }
     }
 }
@@ -135,7 +153,12 @@ pub fn random_perspective(
 /// would have data there.
 pub fn warp(src: &[f32], dst: &mut [f32], w: usize, h: usize, hmg: &Homography) {
     let hm = hmg.map(|v| v as f32);
-    let (maxx, maxy) = ((w - 1) as f32, (h - 1) as f32);
+    // Clamping just inside the last cell keeps x0 + 1 and y0 + 1 in range.
+    let (maxx, maxy) = ((w - 1) as f32 - 1e-3, (h - 1) as f32 - 1e-3);
+    if w < 2 || h < 2 {
+        dst.copy_from_slice(src);
+        return;
+    }
     for r in 0..h {
         let y = r as f32;
         // Numerators and denominator are linear along a row.
@@ -148,10 +171,10 @@ pub fn warp(src: &[f32], dst: &mut [f32], w: usize, h: usize, hmg: &Homography) 
             ny += hm[3];
             den += hm[6];
             let (x0, y0) = (sx as usize, sy as usize);
-            let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
             let (tx, ty) = (sx - x0 as f32, sy - y0 as f32);
-            let (a, b) = (src[y0 * w + x0], src[y0 * w + x1]);
-            let (cc, d) = (src[y1 * w + x0], src[y1 * w + x1]);
+            let k = y0 * w + x0;
+            let (a, b) = (src[k], src[k + 1]);
+            let (cc, d) = (src[k + w], src[k + w + 1]);
             let top = a + (b - a) * tx;
             let bottom = cc + (d - cc) * tx;
             dst[r * w + c] = top + (bottom - top) * ty;
@@ -166,19 +189,9 @@ mod tests {
 
     #[test]
     fn noise_is_bounded_and_smooth() {
+        let tex = NoiseTexture::new(8.0, 1.0, 0);
         let mut z = vec![0.0f32; 80 * 80];
-        let n = Simplex::new(0);
-        add_simplex_noise(
-            &mut z,
-            80,
-            80,
-            1.0,
-            0.2,
-            8.0,
-            (13.0, 7.0),
-            &n,
-            &mut Vec::new(),
-        );
+        tex.add_to(&mut z, 80, 80, 0.2, (13, 7));
         assert!(z.iter().all(|&v| (0.0..=0.2 + 1e-6).contains(&v)));
         let spread =
             z.iter().cloned().fold(f32::MIN, f32::max) - z.iter().cloned().fold(f32::MAX, f32::min);
@@ -189,6 +202,10 @@ mod tests {
             .flat_map(|row| row.windows(2).map(|p| (p[1] - p[0]).abs()))
             .fold(0.0f32, f32::max);
         assert!(worst < 0.06, "noise not smooth: {worst}");
+        // Another offset gives other noise.
+        let mut other = vec![0.0f32; 80 * 80];
+        tex.add_to(&mut other, 80, 80, 0.2, (500, 300));
+        assert_ne!(z, other);
     }
 
     #[test]
@@ -212,7 +229,21 @@ mod tests {
         let mut dst = vec![0.0; w * w];
         let id = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
         warp(&src, &mut dst, w, w, &id);
-        assert_eq!(src, dst);
+        // Exact but for the last row and column, clamped 1e-3 cells inside.
+        let worst = src
+            .iter()
+            .zip(&dst)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-3, "{worst}");
+        assert_eq!(
+            src[..w * (w - 1)]
+                .iter()
+                .zip(&dst)
+                .filter(|(a, b)| a != b)
+                .count(),
+            w - 1
+        );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let h = random_perspective(&mut rng, w, w, 0.01).unwrap();
         warp(&src, &mut dst, w, w, &h);

@@ -13,10 +13,9 @@ use crate::gradient::slope;
 use crate::inpaint::inpaint;
 use crate::raster::Raster;
 use crate::resample::resample_area;
-use crate::sim::distort::{add_simplex_noise, random_perspective, warp};
+use crate::sim::distort::{NoiseTexture, random_perspective, warp};
 use crate::sim::occlusion::OcclusionPlan;
 use crate::window::window_at_world;
-use noise::Simplex;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -175,6 +174,9 @@ impl SimConfig {
                 "shift_std_m, noise_m, mast_height_m and perspective_scale must not be negative",
             );
         }
+        if !(self.noise_feature_m.is_finite() && self.noise_feature_m > 0.0) {
+            return bad("noise_feature_m must be positive");
+        }
         if self.max_tries == 0 {
             return bad("max_tries must be at least 1");
         }
@@ -215,7 +217,7 @@ pub struct PairGenerator {
     local_dem: Raster,
     global_dem: Raster,
     plan: OcclusionPlan,
-    noise: Simplex,
+    noise: NoiseTexture,
     /// Centres are drawn from this world box (min_x, min_y, max_x, max_y).
     bounds: (f64, f64, f64, f64),
 }
@@ -254,21 +256,23 @@ impl PairGenerator {
                 resample_area(dem, res)
             }
         };
-        let local_dem = at(l.resolution_m)?;
+        // The CRS is not needed for patches; dropping it spares a clone per window.
+        let local_dem = at(l.resolution_m)?.with_crs(None);
         let global_dem = if (g.resolution_m - l.resolution_m).abs() < 1e-12 {
             local_dem.clone()
         } else {
-            at(g.resolution_m)?
+            at(g.resolution_m)?.with_crs(None)
         };
         let half = 0.5 * l.cells as f64 * l.resolution_m;
         let bounds = (x0 + half, y0 + half, x1 - half, y1 - half);
         let plan = OcclusionPlan::centered(l.cells, l.cells)?;
+        let noise = NoiseTexture::new(config.noise_feature_m, l.resolution_m, 0x6d61_7273);
         Ok(Self {
             config,
             local_dem,
             global_dem,
             plan,
-            noise: Simplex::new(0x6d61_7273),
+            noise,
             bounds,
         })
     }
@@ -441,18 +445,9 @@ impl PairGenerator {
             );
         }
         let mut noisy = truth.to_vec();
-        let offset = (rng.random_range(0.0..1e4), rng.random_range(0.0..1e4));
-        add_simplex_noise(
-            &mut noisy,
-            n,
-            n,
-            l.resolution_m,
-            self.config.noise_m,
-            self.config.noise_feature_m,
-            offset,
-            &self.noise,
-            &mut Vec::new(),
-        );
+        let offset = (rng.random_range(0..1 << 20), rng.random_range(0..1 << 20));
+        self.noise
+            .add_to(&mut noisy, n, n, self.config.noise_m, offset);
         let mut out = match random_perspective(rng, n, n, self.config.perspective_scale) {
             Some(h) => {
                 let mut w = vec![0.0; n * n];
