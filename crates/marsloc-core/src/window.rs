@@ -94,7 +94,7 @@ pub fn sub_pixel_window(
     let (bx, by) = (bx as i64, by as i64);
     let src = raster.data();
     let mut data = vec![0.0f32; width * height];
-    if bx >= 0 && by >= 0 && bx + width as i64 + 1 <= sw && by + height as i64 + 1 <= sh {
+    if bx >= 0 && by >= 0 && bx + (width as i64) < sw && by + (height as i64) < sh {
         // The whole window and its interpolation neighbours are inside: plain
         // row arithmetic the compiler vectorises, then NaN cells redone.
         let sw = sw as usize;
