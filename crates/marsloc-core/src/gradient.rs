@@ -54,10 +54,25 @@ pub fn sobel(raster: &Raster) -> Result<Gradients> {
             let up = &data[reflect101(r as isize - 1, h) * w..][..w];
             let mid = &data[r * w..][..w];
             let down = &data[reflect101(r as isize + 1, h) * w..][..w];
-            for c in 0..w {
+            let cell = |c: usize, l: usize, rt: usize| {
+                (
+                    (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]),
+                    (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]),
+                )
+            };
+            // Interior columns in straight-line slices the compiler vectorises.
+            if w >= 3 {
+                for c in 1..w - 1 {
+                    let (x, y) = cell(c, c - 1, c + 1);
+                    gxr[c] = x;
+                    gyr[c] = y;
+                }
+            }
+            for c in [0, w - 1] {
                 let (l, rt) = cols[c];
-                gxr[c] = (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]);
-                gyr[c] = (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]);
+                let (x, y) = cell(c, l, rt);
+                gxr[c] = x;
+                gyr[c] = y;
             }
         });
     Ok(Gradients {

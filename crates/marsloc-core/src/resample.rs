@@ -52,16 +52,42 @@ pub fn resample_area(raster: &Raster, resolution_m: f64) -> Result<Raster> {
     let data = if sx >= 1.0 && sy >= 1.0 {
         downsample(raster, sx, sy, out_w, out_h)
     } else {
-        let mut data = vec![0.0f32; out_w * out_h];
-        data.par_chunks_mut(out_w).enumerate().for_each(|(j, row)| {
-            let y = (j as f64 + 0.5) * sy - 0.5;
-            for (i, v) in row.iter_mut().enumerate() {
-                *v = sample_bilinear(raster, (i as f64 + 0.5) * sx - 0.5, y);
-            }
-        });
-        data
+        upsample(raster, sx, sy, out_w, out_h)
     };
     Ok(Raster::new(out_w, out_h, data, transform)?.with_crs(raster.crs().cloned()))
+}
+
+/// Bilinear upsampling; the column taps are shared by every row, and cells
+/// whose four neighbours are valid skip the NaN-aware sampler.
+fn upsample(raster: &Raster, sx: f64, sy: f64, out_w: usize, out_h: usize) -> Vec<f32> {
+    let (w, h) = (raster.width(), raster.height());
+    let src = raster.data();
+    let taps = |i: usize, scale: f64, n: usize| -> Option<(usize, f32)> {
+        let x = (i as f64 + 0.5) * scale - 0.5;
+        let x0 = x.floor();
+        (x0 >= 0.0 && (x0 as usize) + 1 < n).then_some((x0 as usize, (x - x0) as f32))
+    };
+    let cols: Vec<Option<(usize, f32)>> = (0..out_w).map(|i| taps(i, sx, w)).collect();
+    let mut data = vec![0.0f32; out_w * out_h];
+    data.par_chunks_mut(out_w).enumerate().for_each(|(j, row)| {
+        let y = (j as f64 + 0.5) * sy - 0.5;
+        let ry = taps(j, sy, h);
+        for (i, v) in row.iter_mut().enumerate() {
+            if let (Some((y0, ty)), Some((x0, tx))) = (ry, cols[i]) {
+                let k = y0 * w + x0;
+                let (a, b, c, d) = (src[k], src[k + 1], src[k + w], src[k + w + 1]);
+                let top = a + (b - a) * tx;
+                let bottom = c + (d - c) * tx;
+                let fast = top + (bottom - top) * ty;
+                if !fast.is_nan() {
+                    *v = fast;
+                    continue;
+                }
+            }
+            *v = sample_bilinear(raster, (i as f64 + 0.5) * sx - 0.5, y);
+        }
+    });
+    data
 }
 
 fn downsample(raster: &Raster, sx: f64, sy: f64, out_w: usize, out_h: usize) -> Vec<f32> {

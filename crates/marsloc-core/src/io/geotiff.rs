@@ -81,37 +81,24 @@ pub fn decode(bytes: &[u8], max_cells: usize) -> Result<(Raster, GeoTiffMeta), P
     let transform = read_transform(&mut dec, geokeys.as_ref())?;
 
     let image = dec.read_image().map_err(tiff_err)?;
-    let (values, sample_type): (Vec<f64>, &'static str) = match image {
-        DecodingResult::U8(v) => (v.into_iter().map(f64::from).collect(), "uint8"),
-        DecodingResult::I8(v) => (v.into_iter().map(f64::from).collect(), "int8"),
-        DecodingResult::U16(v) => (v.into_iter().map(f64::from).collect(), "uint16"),
-        DecodingResult::I16(v) => (v.into_iter().map(f64::from).collect(), "int16"),
-        DecodingResult::U32(v) => (v.into_iter().map(f64::from).collect(), "uint32"),
-        DecodingResult::I32(v) => (v.into_iter().map(f64::from).collect(), "int32"),
-        DecodingResult::F32(v) => (v.into_iter().map(f64::from).collect(), "float32"),
-        DecodingResult::F64(v) => (v, "float64"),
-        other => parse_bail!("unsupported sample type {}", result_name(&other)),
-    };
     let cells = w * h;
     let stride = if planar == 2 { 1 } else { spp.max(1) };
-    if values.len() < cells * stride {
-        parse_bail!(
-            "decoded {} samples, expected {} for {w} x {h} x {stride}",
-            values.len(),
-            cells * stride
-        );
-    }
     let is_nodata = |v: f64| match nodata {
         Some(nd) if nd.is_nan() => v.is_nan(),
         Some(nd) => v == nd || (v as f32) == (nd as f32),
         None => false,
     };
-    let data: Vec<f32> = values
-        .iter()
-        .step_by(stride)
-        .take(cells)
-        .map(|&v| if is_nodata(v) { f32::NAN } else { v as f32 })
-        .collect();
+    let (data, sample_type): (Vec<f32>, &'static str) = match &image {
+        DecodingResult::U8(v) => (first_band(v, cells, stride, &is_nodata)?, "uint8"),
+        DecodingResult::I8(v) => (first_band(v, cells, stride, &is_nodata)?, "int8"),
+        DecodingResult::U16(v) => (first_band(v, cells, stride, &is_nodata)?, "uint16"),
+        DecodingResult::I16(v) => (first_band(v, cells, stride, &is_nodata)?, "int16"),
+        DecodingResult::U32(v) => (first_band(v, cells, stride, &is_nodata)?, "uint32"),
+        DecodingResult::I32(v) => (first_band(v, cells, stride, &is_nodata)?, "int32"),
+        DecodingResult::F32(v) => (first_band(v, cells, stride, &is_nodata)?, "float32"),
+        DecodingResult::F64(v) => (first_band(v, cells, stride, &is_nodata)?, "float64"),
+        other => parse_bail!("unsupported sample type {}", result_name(other)),
+    };
     let georeferenced = transform.is_some();
     let transform = match transform {
         Some(t) => t,
@@ -132,6 +119,31 @@ pub fn decode(bytes: &[u8], max_cells: usize) -> Result<(Raster, GeoTiffMeta), P
             sample_type,
         },
     ))
+}
+
+/// The first band of interleaved `samples` as f32, no-data as NaN.
+fn first_band<T: Copy + Into<f64>>(
+    samples: &[T],
+    cells: usize,
+    stride: usize,
+    is_nodata: &impl Fn(f64) -> bool,
+) -> Result<Vec<f32>, ParseError> {
+    if samples.len() < cells * stride {
+        parse_bail!(
+            "decoded {} samples, expected {}",
+            samples.len(),
+            cells * stride
+        );
+    }
+    Ok(samples
+        .iter()
+        .step_by(stride)
+        .take(cells)
+        .map(|&v| {
+            let v: f64 = v.into();
+            if is_nodata(v) { f32::NAN } else { v as f32 }
+        })
+        .collect())
 }
 
 fn result_name(r: &DecodingResult) -> &'static str {

@@ -13,7 +13,7 @@
 use crate::error::{ParseError, parse_bail};
 use crate::raster::{GeoTransform, Raster};
 use ply_rs_bw::parser::{Parser, Reader};
-use ply_rs_bw::ply::{DefaultElement, ElementDef, Encoding, Property, PropertyType, ScalarType};
+use ply_rs_bw::ply::{ElementDef, Encoding, Property, PropertyType, ScalarType};
 
 /// Borrowed x, y and z columns.
 type Xyz<'a> = (&'a [f64], &'a [f64], &'a [f64]);
@@ -133,9 +133,29 @@ fn min_element_bytes(def: &ElementDef, encoding: &Encoding) -> u64 {
     bytes.max(1)
 }
 
+/// One element's scalar properties in header order (lists become NaN). The
+/// parser sets properties in header order, so pushing keeps the columns
+/// aligned without a per-element map.
+struct Row(Vec<f64>);
+
+impl ply_rs_bw::ply::PropertyAccess for Row {
+    fn new() -> Self {
+        Row(Vec::with_capacity(8))
+    }
+
+    fn set_property(
+        &mut self,
+        _name: &str,
+        property: Property,
+    ) -> ply_rs_bw::ply::PropertyAccessResult {
+        self.0.push(scalar(&property).unwrap_or(f64::NAN));
+        ply_rs_bw::ply::PropertyAccessResult::Set
+    }
+}
+
 /// Reads the vertex element of a PLY file held in memory.
 pub fn read_points(bytes: &[u8]) -> Result<PointCloud, ParseError> {
-    let parser = Parser::<DefaultElement>::new();
+    let parser = Parser::<Row>::new();
     let mut reader = Reader::new(bytes);
     let header = parser
         .read_header(&mut reader)
@@ -164,16 +184,24 @@ pub fn read_points(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         if name != "vertex" {
             continue;
         }
-        let names: Vec<String> = def
+        let all: Vec<(&String, bool)> = def
             .properties
             .iter()
-            .filter(|(_, p)| matches!(p.data_type, ply_rs_bw::ply::PropertyType::Scalar(_)))
-            .map(|(n, _)| n.clone())
+            .map(|(n, p)| (n, matches!(p.data_type, PropertyType::Scalar(_))))
+            .collect();
+        let names: Vec<String> = all
+            .iter()
+            .filter(|(_, s)| *s)
+            .map(|(n, _)| (*n).clone())
             .collect();
         let mut columns = vec![Vec::with_capacity(elements.len()); names.len()];
         for e in &elements {
-            for (col, n) in columns.iter_mut().zip(&names) {
-                col.push(e.get(n).and_then(scalar).unwrap_or(f64::NAN));
+            let mut k = 0;
+            for (i, (_, is_scalar)) in all.iter().enumerate() {
+                if *is_scalar {
+                    columns[k].push(e.0.get(i).copied().unwrap_or(f64::NAN));
+                    k += 1;
+                }
             }
         }
         let cloud = PointCloud {
