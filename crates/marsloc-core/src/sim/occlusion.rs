@@ -130,7 +130,7 @@ impl OcclusionPlan {
 
     /// Marks occluded (and out-of-range) cells of `z` as NaN in place.
     /// `horizon` is scratch space, resized as needed; `z_sensor` is the
-    /// absolute sensor elevation.
+    /// absolute sensor elevation. Panics when `z` is not of the plan's size.
     pub fn apply(
         &self,
         z: &mut [f32],
@@ -183,7 +183,9 @@ impl OcclusionPlan {
         }
     }
 
-    /// The sensor's elevation above `z`: terrain under the sensor plus the mast.
+    /// The sensor's elevation above `z`: terrain under the sensor plus the
+    /// mast. Fails when there is no terrain under the sensor; panics when `z`
+    /// is not of the plan's size.
     pub fn sensor_elevation(&self, z: &[f32], mast_height_m: f64) -> Result<f32> {
         assert_eq!(
             z.len(),

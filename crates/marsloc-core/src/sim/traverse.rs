@@ -250,11 +250,9 @@ fn drive(
     let turn = Normal::new(0.0, cfg.turn_std_deg.to_radians().max(1e-9)).expect("finite std");
     for _ in 0..100 {
         let (mut x, mut y) = (rng.random_range(b.0..=b.2), rng.random_range(b.1..=b.3));
+        let (c, r) = terrain.world_to_pixel(x, y);
         if terrain
-            .try_get(
-                terrain.world_to_pixel(x, y).0 as isize,
-                terrain.world_to_pixel(x, y).1 as isize,
-            )
+            .try_get(c as isize, r as isize)
             .is_none_or(f32::is_nan)
         {
             continue;

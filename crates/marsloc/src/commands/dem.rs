@@ -185,7 +185,11 @@ impl Info {
         );
         println!("crs           {}", self.crs.as_deref().unwrap_or("none"));
         if let Some(nd) = self.nodata {
-            println!("nodata        {nd}");
+            if nd.abs() >= 1e7 {
+                println!("nodata        {nd:e}");
+            } else {
+                println!("nodata        {nd}");
+            }
         }
         if let Some(p) = self.points_used {
             println!("points        {p}");
