@@ -421,6 +421,56 @@ mod tests {
         assert_eq!(back.crs().unwrap().text, "Zo??ne? ");
     }
 
+    /// A float32 TIFF georeferenced by a ModelTransformation matrix only.
+    fn with_transformation(m: [f64; 16]) -> Vec<u8> {
+        let mut buf = Cursor::new(Vec::new());
+        {
+            let mut enc = TiffEncoder::new(&mut buf).unwrap();
+            let mut img = enc.new_image::<Gray32Float>(3, 2).unwrap();
+            img.encoder()
+                .write_tag(Tag::ModelTransformationTag, &m[..])
+                .unwrap();
+            img.write_data(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]).unwrap();
+        }
+        buf.into_inner()
+    }
+
+    #[test]
+    fn model_transformation_places_north_up_rasters_and_refuses_rotation() {
+        let m = [
+            2.0, 0.0, 0.0, 500.0, 0.0, -2.0, 0.0, 900.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let (r, meta) = decode(&with_transformation(m), 100).unwrap();
+        assert!(meta.georeferenced);
+        let t = r.transform();
+        assert_eq!(
+            (
+                t.origin_x(),
+                t.origin_y(),
+                t.pixel_width(),
+                t.pixel_height()
+            ),
+            (500.0, 900.0, 2.0, 2.0)
+        );
+        assert_eq!(r.get(2, 1), 6.0);
+        let mut rotated = m;
+        rotated[1] = 0.3;
+        assert!(
+            decode(&with_transformation(rotated), 100)
+                .unwrap_err()
+                .0
+                .contains("rotated")
+        );
+        let mut south_up = m;
+        south_up[5] = 2.0;
+        assert!(
+            decode(&with_transformation(south_up), 100)
+                .unwrap_err()
+                .0
+                .contains("north-up")
+        );
+    }
+
     #[test]
     fn garbage_is_an_error_not_a_panic() {
         assert!(decode(b"II*\0garbage", 1 << 20).is_err());

@@ -105,6 +105,25 @@ mod tests {
     }
 
     #[test]
+    fn float64_arrays_are_read_as_f32() {
+        use npyz::WriterBuilder;
+        let mut bytes = Vec::new();
+        {
+            let mut w = npyz::WriteOptions::<f64>::new()
+                .default_dtype()
+                .shape(&[1, 3])
+                .writer(&mut bytes)
+                .begin_nd()
+                .unwrap();
+            w.extend([0.5f64, f64::NAN, -7.25]).unwrap();
+            w.finish().unwrap();
+        }
+        let (w, h, v, ty) = decode_2d(&bytes, 100).unwrap();
+        assert_eq!((w, h, ty), (3, 1, "float64"));
+        assert!(v[0] == 0.5 && v[1].is_nan() && v[2] == -7.25);
+    }
+
+    #[test]
     fn wrong_rank_and_truncation_are_errors() {
         let bytes = encode_f32(&[6], &[0.0; 6]).unwrap();
         assert!(decode_2d(&bytes, 100).unwrap_err().0.contains("2-D"));

@@ -548,6 +548,22 @@ mod tests {
     }
 
     #[test]
+    fn ieee_real_is_big_endian_float() {
+        let text = label("SAMPLE_TYPE = IEEE_REAL\r\nSAMPLE_BITS = 32", "17");
+        let vals = [1.25f32, -2.5, 3.0, 4.0, 5.0, 6.0, 7.0, 1e6];
+        let data: Vec<u8> = vals.iter().flat_map(|v| v.to_be_bytes()).collect();
+        let (r, _) = decode_attached(&file(&text, &data, 16 * 64), 1 << 20).unwrap();
+        assert_eq!(r.data(), &vals);
+        let text = label("SAMPLE_TYPE = PC_REAL\r\nSAMPLE_BITS = 64", "17");
+        let data: Vec<u8> = vals
+            .iter()
+            .flat_map(|&v| f64::from(v).to_le_bytes())
+            .collect();
+        let (r, _) = decode_attached(&file(&text, &data, 16 * 64), 1 << 20).unwrap();
+        assert_eq!(r.data(), &vals);
+    }
+
+    #[test]
     fn georeferencing_follows_gdal() {
         let text = label(
             "SAMPLE_TYPE = PC_REAL\r\nSAMPLE_BITS = 32\r\nEND_OBJECT = IMAGE\r\nOBJECT = IMAGE_MAP_PROJECTION\r\n\
