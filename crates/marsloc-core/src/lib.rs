@@ -21,6 +21,7 @@ pub mod error;
 pub mod gradient;
 pub mod inpaint;
 pub mod io;
+pub mod matching;
 pub mod raster;
 pub mod render;
 pub mod resample;

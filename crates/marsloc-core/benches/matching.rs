@@ -1,0 +1,59 @@
+//! GA SLAM's NCC over a full 100 x 100 candidate grid with an 80 x 80
+//! gradient template on one thread: the FFT path against the direct sum.
+//! Prints a Markdown table. The terrain is generated (seeded synthesis).
+//! `bench/ncc.sh` runs it beside OpenCV's `matchTemplate` on the same arrays.
+
+use marsloc_core::gradient::sobel_magnitude;
+use marsloc_core::matching::ncc::{Grid, ccorr_normed, ccorr_normed_direct};
+use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use marsloc_core::window::sub_pixel_window;
+use std::hint::black_box;
+use std::time::Instant;
+
+fn main() {
+    let dem = synthesize(&TerrainConfig {
+        width: 400,
+        height: 400,
+        seed: 1,
+        ..Default::default()
+    })
+    .unwrap();
+    // 179 x 179 region: 100 x 100 placements of an 80 x 80 template.
+    let region = sobel_magnitude(&sub_pixel_window(&dem, 200.0, 200.0, 179, 179).unwrap()).unwrap();
+    let local = sobel_magnitude(&sub_pixel_window(&dem, 205.0, 195.0, 80, 80).unwrap()).unwrap();
+    let image = Grid {
+        data: region.data(),
+        width: 179,
+        height: 179,
+    };
+    let templ = Grid {
+        data: local.data(),
+        width: 80,
+        height: 80,
+    };
+    let time = |f: &dyn Fn() -> Vec<f32>, reps: usize| {
+        black_box(f());
+        let start = Instant::now();
+        for _ in 0..reps {
+            black_box(f());
+        }
+        start.elapsed().as_secs_f64() * 1e3 / reps as f64
+    };
+    let fft_ms = time(&|| ccorr_normed(&image, &templ).unwrap(), 200);
+    let direct_ms = time(&|| ccorr_normed_direct(&image, &templ).unwrap(), 5);
+    println!(
+        "| NCC (TM_CCORR_NORMED), 100 x 100 grid, 80 x 80 template, 1 thread | ms per full grid |"
+    );
+    println!("|---|---|");
+    println!("| marsloc FFT | {fft_ms:.2} |");
+    println!("| marsloc direct sum (f64) | {direct_ms:.1} |");
+    // Inputs and scores for bench/ncc_opencv.py, which times OpenCV on the same arrays.
+    if let Some(dir) = std::env::var_os("MARSLOC_NCC_DUMP") {
+        let dir = std::path::PathBuf::from(dir);
+        let scores = ccorr_normed(&image, &templ).unwrap();
+        marsloc_core::io::write_npy_f32(dir.join("ncc_image.npy"), &[179, 179], image.data)
+            .unwrap();
+        marsloc_core::io::write_npy_f32(dir.join("ncc_templ.npy"), &[80, 80], templ.data).unwrap();
+        marsloc_core::io::write_npy_f32(dir.join("ncc_scores.npy"), &[100, 100], &scores).unwrap();
+    }
+}

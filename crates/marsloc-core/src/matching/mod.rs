@@ -1,0 +1,144 @@
+//! Classical matchers of a local map against the orbital map.
+//!
+//! A score map holds, for every candidate position of the local map's centre
+//! on a grid around a prior position, how well the local map matches the
+//! orbital map there (higher is better). [`ncc_score_map`] is GA SLAM's
+//! matcher: Sobel gradient magnitudes of both maps, NaN as 0, normalized
+//! cross-correlation.
+
+pub mod ncc;
+
+use crate::error::{Error, Result};
+use crate::gradient::sobel_magnitude;
+use crate::raster::Raster;
+use crate::window::window_at_world;
+use ncc::{Grid, ccorr_normed};
+
+/// Scores over a square grid of candidate centres around a prior position.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScoreMap {
+    /// Candidates per side.
+    pub size: usize,
+    /// Distance between candidates, metres.
+    pub step_m: f64,
+    /// World position of the candidate at the grid centre (the prior).
+    pub prior: (f64, f64),
+    /// Scores, row-major from the north-west candidate.
+    pub scores: Vec<f32>,
+}
+
+impl ScoreMap {
+    /// World position of candidate (`i`, `j`).
+    pub fn position(&self, i: usize, j: usize) -> (f64, f64) {
+        let half = (self.size as f64 - 1.0) / 2.0;
+        (
+            self.prior.0 + (i as f64 - half) * self.step_m,
+            self.prior.1 - (j as f64 - half) * self.step_m,
+        )
+    }
+
+    /// The best candidate: (i, j, score).
+    pub fn best(&self) -> (usize, usize, f32) {
+        let (k, s) = self
+            .scores
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .map(|(k, s)| (k, *s))
+            .unwrap_or((0, f32::NAN));
+        (k % self.size, k / self.size, s)
+    }
+}
+
+fn gradient_zero_nan(r: &Raster) -> Result<Vec<f32>> {
+    Ok(sobel_magnitude(r)?
+        .into_data()
+        .into_iter()
+        .map(|v| if v.is_nan() { 0.0 } else { v })
+        .collect())
+}
+
+/// GA SLAM's score map: the local map (at the global map's resolution)
+/// correlated against the global map at every cell of a `window_m` square
+/// around `prior`, one candidate per global cell.
+pub fn ncc_score_map(
+    local: &Raster,
+    global: &Raster,
+    prior: (f64, f64),
+    window_m: f64,
+) -> Result<ScoreMap> {
+    let res = global.resolution_m();
+    if (local.resolution_m() - res).abs() > 1e-6 * res {
+        return Err(Error::invalid(format!(
+            "local map at {} m and global map at {res} m: resample the local map first",
+            local.resolution_m()
+        )));
+    }
+    if local.stats().valid == 0 {
+        return Err(Error::invalid("the local map holds no valid cell"));
+    }
+    if !global.contains_world(prior.0, prior.1) {
+        return Err(Error::invalid(format!(
+            "prior ({}, {}) lies outside the global map",
+            prior.0, prior.1
+        )));
+    }
+    let size = ((window_m / res).round() as usize).max(1);
+    let (lw, lh) = (local.width(), local.height());
+    // The global region holding every placement: window plus the local map.
+    let (rw, rh) = (size + lw - 1, size + lh - 1);
+    let region = window_at_world(global, prior.0, prior.1, rw, rh)?;
+    let image = gradient_zero_nan(&region)?;
+    let templ = gradient_zero_nan(local)?;
+    let scores = ccorr_normed(
+        &Grid {
+            data: &image,
+            width: rw,
+            height: rh,
+        },
+        &Grid {
+            data: &templ,
+            width: lw,
+            height: lh,
+        },
+    )?;
+    Ok(ScoreMap {
+        size,
+        step_m: res,
+        prior,
+        scores,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::terrain::{TerrainConfig, synthesize};
+
+    #[test]
+    fn ncc_finds_an_exact_crop_at_its_offset() {
+        let dem = synthesize(&TerrainConfig {
+            width: 300,
+            height: 300,
+            seed: 11,
+            ..Default::default()
+        })
+        .unwrap();
+        // The local map: an exact 60 x 60 crop centred 7 m east and 4 m south of the prior.
+        let prior = (150.0, 150.0);
+        let truth = (157.0, 146.0);
+        let local = window_at_world(&dem, truth.0, truth.1, 60, 60).unwrap();
+        let map = ncc_score_map(&local, &dem, prior, 41.0).unwrap();
+        let (i, j, s) = map.best();
+        assert_eq!(map.position(i, j), truth);
+        // Not exactly 1: the crop's own border gradients (reflect-101) differ from the region's.
+        assert!(s > 0.98, "{s}");
+        let second = map
+            .scores
+            .iter()
+            .filter(|&&v| v < s)
+            .fold(0.0f32, |a, &b| a.max(b));
+        assert!(second < s, "the peak is unique");
+        assert!(ncc_score_map(&local, &dem, (1e6, 0.0), 41.0).is_err());
+    }
+}

@@ -1,0 +1,282 @@
+//! Normalized cross-correlation, OpenCV's `TM_CCORR_NORMED`, by FFT.
+//!
+//! `R(x, y) = sum T(x', y') I(x + x', y + y') / sqrt(sum T^2 * sum I(x + x', y + y')^2)`
+//! over every placement of the template `T` fully inside the image `I`.
+//! The numerator of all placements is one circular cross-correlation
+//! (forward FFTs of the image and the zero-padded template, a product with
+//! the conjugate, an inverse FFT: with the template padded to the image size,
+//! valid placements never wrap); the window energies come from an integral
+//! image of `I^2`. This is the matcher of GA SLAM (Geromichalos et al. 2020),
+//! which correlates Sobel gradient magnitudes.
+
+use crate::error::{Error, Result};
+use rustfft::FftPlanner;
+use rustfft::num_complex::Complex;
+
+/// Row-major 2-D data: `width x height` values.
+#[derive(Debug, Clone, Copy)]
+pub struct Grid<'a> {
+    /// Values, row-major.
+    pub data: &'a [f32],
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+}
+
+fn check(image: &Grid, templ: &Grid) -> Result<(usize, usize)> {
+    if image.data.len() != image.width * image.height
+        || templ.data.len() != templ.width * templ.height
+    {
+        return Err(Error::invalid("grid size does not match its data"));
+    }
+    if templ.width == 0
+        || templ.height == 0
+        || templ.width > image.width
+        || templ.height > image.height
+    {
+        return Err(Error::invalid(format!(
+            "template {} x {} does not fit in image {} x {}",
+            templ.width, templ.height, image.width, image.height
+        )));
+    }
+    Ok((
+        image.width - templ.width + 1,
+        image.height - templ.height + 1,
+    ))
+}
+
+/// The smallest size >= `n` whose only prime factors are 2, 3 and 5.
+fn smooth_size(n: usize) -> usize {
+    (n..)
+        .find(|&m| {
+            let mut k = m;
+            for p in [2, 3, 5] {
+                while k % p == 0 {
+                    k /= p;
+                }
+            }
+            k == 1
+        })
+        .expect("smooth numbers are unbounded")
+}
+
+/// Window sums of `v^2` for every placement, from an integral image.
+fn window_energy(image: &Grid, tw: usize, th: usize, ow: usize, oh: usize) -> Vec<f64> {
+    let (w, h) = (image.width, image.height);
+    let mut sat = vec![0.0f64; (w + 1) * (h + 1)];
+    for r in 0..h {
+        let mut row = 0.0f64;
+        for c in 0..w {
+            let v = f64::from(image.data[r * w + c]);
+            row += v * v;
+            sat[(r + 1) * (w + 1) + c + 1] = sat[r * (w + 1) + c + 1] + row;
+        }
+    }
+    let mut out = vec![0.0f64; ow * oh];
+    for y in 0..oh {
+        for x in 0..ow {
+            let a = sat[y * (w + 1) + x];
+            let b = sat[y * (w + 1) + x + tw];
+            let c = sat[(y + th) * (w + 1) + x];
+            let d = sat[(y + th) * (w + 1) + x + tw];
+            out[y * ow + x] = (d - b - c + a).max(0.0);
+        }
+    }
+    out
+}
+
+fn normalise(num: f64, energy: f64, templ_energy: f64) -> f32 {
+    let den = (energy * templ_energy).sqrt();
+    // OpenCV gives 0 where a window has no energy; so do we.
+    if den > f64::EPSILON * 1e3 {
+        (num / den) as f32
+    } else {
+        0.0
+    }
+}
+
+/// `TM_CCORR_NORMED` of `templ` over `image` by FFT: a
+/// `(iw - tw + 1) x (ih - th + 1)` score map, row-major.
+pub fn ccorr_normed(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
+    let (ow, oh) = check(image, templ)?;
+    // Zero-pad to sizes with small prime factors (fast FFTs); padding adds
+    // only zeros beyond the image, so valid placements are unchanged.
+    let (w, h) = (smooth_size(image.width), smooth_size(image.height));
+    let mut planner = FftPlanner::<f32>::new();
+    let fwd_r = planner.plan_fft_forward(w);
+    let fwd_c = planner.plan_fft_forward(h);
+    let inv_r = planner.plan_fft_inverse(w);
+    let inv_c = planner.plan_fft_inverse(h);
+    // 2-D FFT: rows in place, then columns through one reused buffer.
+    let fft2 =
+        |buf: &mut [Complex<f32>], row: &dyn rustfft::Fft<f32>, col: &dyn rustfft::Fft<f32>| {
+            for r in buf.chunks_exact_mut(w) {
+                row.process(r);
+            }
+            let mut column = vec![Complex::new(0.0f32, 0.0); h];
+            for c in 0..w {
+                for (r, v) in column.iter_mut().enumerate() {
+                    *v = buf[r * w + c];
+                }
+                col.process(&mut column);
+                for (r, v) in column.iter().enumerate() {
+                    buf[r * w + c] = *v;
+                }
+            }
+        };
+    let mut fi = vec![Complex::new(0.0f32, 0.0); w * h];
+    for r in 0..image.height {
+        for c in 0..image.width {
+            fi[r * w + c] = Complex::new(image.data[r * image.width + c], 0.0);
+        }
+    }
+    let mut ft = vec![Complex::new(0.0f32, 0.0); w * h];
+    for r in 0..templ.height {
+        for c in 0..templ.width {
+            ft[r * w + c] = Complex::new(templ.data[r * templ.width + c], 0.0);
+        }
+    }
+    fft2(&mut fi, fwd_r.as_ref(), fwd_c.as_ref());
+    fft2(&mut ft, fwd_r.as_ref(), fwd_c.as_ref());
+    for (a, b) in fi.iter_mut().zip(&ft) {
+        *a *= b.conj();
+    }
+    fft2(&mut fi, inv_r.as_ref(), inv_c.as_ref());
+    let scale = 1.0 / (w * h) as f64;
+    let templ_energy: f64 = templ
+        .data
+        .iter()
+        .map(|&v| f64::from(v) * f64::from(v))
+        .sum();
+    let energy = window_energy(image, templ.width, templ.height, ow, oh);
+    let mut out = vec![0.0f32; ow * oh];
+    for y in 0..oh {
+        for x in 0..ow {
+            let num = f64::from(fi[y * w + x].re) * scale;
+            out[y * ow + x] = normalise(num, energy[y * ow + x], templ_energy);
+        }
+    }
+    Ok(out)
+}
+
+/// `TM_CCORR_NORMED` summed directly: the reference for [`ccorr_normed`].
+pub fn ccorr_normed_direct(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
+    let (ow, oh) = check(image, templ)?;
+    let templ_energy: f64 = templ
+        .data
+        .iter()
+        .map(|&v| f64::from(v) * f64::from(v))
+        .sum();
+    let energy = window_energy(image, templ.width, templ.height, ow, oh);
+    let mut out = vec![0.0f32; ow * oh];
+    for y in 0..oh {
+        for x in 0..ow {
+            let mut num = 0.0f64;
+            for r in 0..templ.height {
+                let irow = &image.data[(y + r) * image.width + x..][..templ.width];
+                let trow = &templ.data[r * templ.width..][..templ.width];
+                num += irow
+                    .iter()
+                    .zip(trow)
+                    .map(|(a, b)| f64::from(*a) * f64::from(*b))
+                    .sum::<f64>();
+            }
+            out[y * ow + x] = normalise(num, energy[y * ow + x], templ_energy);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pseudo_random(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 1000) as f32 / 100.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fft_equals_direct_sum() {
+        let img = pseudo_random(37 * 29, 1);
+        let tpl = pseudo_random(11 * 8, 2);
+        let (i, t) = (
+            Grid {
+                data: &img,
+                width: 37,
+                height: 29,
+            },
+            Grid {
+                data: &tpl,
+                width: 11,
+                height: 8,
+            },
+        );
+        let a = ccorr_normed(&i, &t).unwrap();
+        let b = ccorr_normed_direct(&i, &t).unwrap();
+        assert_eq!(a.len(), 27 * 22);
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{worst}");
+    }
+
+    #[test]
+    fn smooth_sizes() {
+        assert_eq!(smooth_size(179), 180);
+        assert_eq!(smooth_size(181), 192);
+        assert_eq!(smooth_size(1), 1);
+    }
+
+    #[test]
+    fn the_true_placement_scores_one() {
+        let img = pseudo_random(40 * 40, 7);
+        let (tx, ty) = (13usize, 21usize);
+        let tpl: Vec<f32> = (0..10)
+            .flat_map(|r| (0..12).map(move |c| (r, c)))
+            .map(|(r, c)| img[(ty + r) * 40 + tx + c])
+            .collect();
+        let i = Grid {
+            data: &img,
+            width: 40,
+            height: 40,
+        };
+        let t = Grid {
+            data: &tpl,
+            width: 12,
+            height: 10,
+        };
+        let s = ccorr_normed(&i, &t).unwrap();
+        let ow = 40 - 12 + 1;
+        let best = s
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap();
+        assert_eq!((best.0 % ow, best.0 / ow), (tx, ty));
+        assert!((best.1 - 1.0).abs() < 1e-4);
+        // Zero windows score 0, as in OpenCV; a template larger than the image is an error.
+        let zeros = vec![0.0f32; 400];
+        let z = ccorr_normed(
+            &Grid {
+                data: &zeros,
+                width: 20,
+                height: 20,
+            },
+            &t,
+        )
+        .unwrap();
+        assert!(z.iter().all(|&v| v == 0.0));
+        assert!(ccorr_normed(&t, &i).is_err());
+    }
+}
