@@ -1,34 +1,10 @@
 //! `marsloc dem` run as a user runs it: the real binary on the real files.
 
-use assert_cmd::Command;
+mod common;
+
+use common::{data, info_json, marsloc};
 use predicates::prelude::*;
-use std::path::{Path, PathBuf};
-
-fn data(name: &str) -> PathBuf {
-    let root = std::env::var_os("MARSLOC_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
-    root.join(name)
-}
-
-fn marsloc() -> Command {
-    Command::cargo_bin("marsloc").unwrap()
-}
-
-fn info_json(path: &Path, extra: &[&str]) -> serde_json::Value {
-    let out = marsloc()
-        .args(["dem", "info", "--json"])
-        .arg(path)
-        .args(extra)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
+use std::path::Path;
 
 fn files_in(dir: &Path) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(dir)

@@ -1,31 +1,13 @@
 //! `marsloc sim` and `marsloc dataset` run as a user runs them.
 
+mod common;
+
 use assert_cmd::Command;
-use std::path::{Path, PathBuf};
-
-fn data(name: &str) -> PathBuf {
-    let root = std::env::var_os("MARSLOC_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
-    root.join(name)
-}
-
-fn marsloc() -> Command {
-    Command::cargo_bin("marsloc").unwrap()
-}
+use common::{data, info_json, marsloc};
+use std::path::Path;
 
 fn info(path: &Path) -> serde_json::Value {
-    let out = marsloc()
-        .args(["dem", "info", "--json"])
-        .arg(path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    info_json(path, &[])
 }
 
 fn stderr_of(cmd: &mut Command) -> String {

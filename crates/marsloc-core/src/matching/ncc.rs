@@ -144,6 +144,19 @@ pub fn ccorr_normed(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
     }
     fft2(&mut fi, inv_r.as_ref(), inv_c.as_ref());
     let scale = 1.0 / (w * h) as f64;
+    Ok(normalised_scores(image, templ, ow, oh, |x, y| {
+        f64::from(fi[y * w + x].re) * scale
+    }))
+}
+
+/// Divides each placement's correlation `numerator(x, y)` by the energies.
+fn normalised_scores(
+    image: &Grid,
+    templ: &Grid,
+    ow: usize,
+    oh: usize,
+    numerator: impl Fn(usize, usize) -> f64,
+) -> Vec<f32> {
     let templ_energy: f64 = templ
         .data
         .iter()
@@ -153,39 +166,27 @@ pub fn ccorr_normed(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
     let mut out = vec![0.0f32; ow * oh];
     for y in 0..oh {
         for x in 0..ow {
-            let num = f64::from(fi[y * w + x].re) * scale;
-            out[y * ow + x] = normalise(num, energy[y * ow + x], templ_energy);
+            out[y * ow + x] = normalise(numerator(x, y), energy[y * ow + x], templ_energy);
         }
     }
-    Ok(out)
+    out
 }
 
 /// `TM_CCORR_NORMED` summed directly: the reference for [`ccorr_normed`].
 pub fn ccorr_normed_direct(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
     let (ow, oh) = check(image, templ)?;
-    let templ_energy: f64 = templ
-        .data
-        .iter()
-        .map(|&v| f64::from(v) * f64::from(v))
-        .sum();
-    let energy = window_energy(image, templ.width, templ.height, ow, oh);
-    let mut out = vec![0.0f32; ow * oh];
-    for y in 0..oh {
-        for x in 0..ow {
-            let mut num = 0.0f64;
-            for r in 0..templ.height {
+    Ok(normalised_scores(image, templ, ow, oh, |x, y| {
+        (0..templ.height)
+            .map(|r| {
                 let irow = &image.data[(y + r) * image.width + x..][..templ.width];
                 let trow = &templ.data[r * templ.width..][..templ.width];
-                num += irow
-                    .iter()
+                irow.iter()
                     .zip(trow)
                     .map(|(a, b)| f64::from(*a) * f64::from(*b))
-                    .sum::<f64>();
-            }
-            out[y * ow + x] = normalise(num, energy[y * ow + x], templ_energy);
-        }
-    }
-    Ok(out)
+                    .sum::<f64>()
+            })
+            .sum()
+    }))
 }
 
 #[cfg(test)]

@@ -1,0 +1,34 @@
+//! Helpers shared by the CLI tests.
+#![allow(dead_code)]
+
+use assert_cmd::Command;
+use std::path::{Path, PathBuf};
+
+/// A file of `../shared/data` (or of `$MARSLOC_SHARED_DATA`).
+pub fn data(name: &str) -> PathBuf {
+    let root = std::env::var_os("MARSLOC_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    root.join(name)
+}
+
+/// The `marsloc` binary under test.
+pub fn marsloc() -> Command {
+    Command::cargo_bin("marsloc").unwrap()
+}
+
+/// `marsloc dem info --json PATH EXTRA...`, parsed.
+pub fn info_json(path: &Path, extra: &[&str]) -> serde_json::Value {
+    let out = marsloc()
+        .args(["dem", "info", "--json"])
+        .arg(path)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
