@@ -46,7 +46,9 @@ pub enum DatasetCommand {
         /// Random seed: the same seed and config give the same pairs.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// TOML with simulation settings.
+        /// TOML with simulation settings (SimConfig fields such as map_length_m, resolution_m,
+        /// global_resolution_m, max_nan, noise_m, perspective_scale, mast_height_m, shift_std_m,
+        /// shift_mode; top level or under [sim]; the README lists them with their defaults).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Output directory (created).
