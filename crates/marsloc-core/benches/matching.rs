@@ -4,7 +4,7 @@
 //! `bench/ncc.sh` runs it beside OpenCV's `matchTemplate` on the same arrays.
 
 use marsloc_core::gradient::sobel_magnitude;
-use marsloc_core::matching::ncc::{Grid, ccorr_normed, ccorr_normed_direct};
+use marsloc_core::matching::ncc::{CcorrPlan, Grid, ccorr_normed, ccorr_normed_direct};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_core::window::sub_pixel_window;
 use std::hint::black_box;
@@ -40,12 +40,15 @@ fn main() {
         start.elapsed().as_secs_f64() * 1e3 / reps as f64
     };
     let fft_ms = time(&|| ccorr_normed(&image, &templ).unwrap(), 200);
+    let plan = CcorrPlan::new(179, 179);
+    let planned_ms = time(&|| plan.ccorr_normed(&image, &templ).unwrap(), 500);
     let direct_ms = time(&|| ccorr_normed_direct(&image, &templ).unwrap(), 5);
     println!(
         "| NCC (TM_CCORR_NORMED), 100 x 100 grid, 80 x 80 template, 1 thread | ms per full grid |"
     );
     println!("|---|---|");
-    println!("| marsloc FFT | {fft_ms:.2} |");
+    println!("| marsloc FFT, plan reused (a rover's repeated fixes) | {planned_ms:.2} |");
+    println!("| marsloc FFT, planned per call | {fft_ms:.2} |");
     println!("| marsloc direct sum (f64) | {direct_ms:.1} |");
     // Inputs and scores for bench/ncc_opencv.py, which times OpenCV on the same arrays.
     if let Some(dir) = std::env::var_os("MARSLOC_NCC_DUMP") {

@@ -5,13 +5,16 @@
 //! The numerator of all placements is one circular cross-correlation
 //! (forward FFTs of the image and the zero-padded template, a product with
 //! the conjugate, an inverse FFT: with the template padded to the image size,
-//! valid placements never wrap); the window energies come from an integral
-//! image of `I^2`. This is the matcher of GA SLAM (Geromichalos et al. 2020),
+//! valid placements never wrap), using real-input FFTs along rows (`realfft`)
+//! and complex ones along columns (`rustfft`); the window energies come from
+//! an integral image of `I^2`. This is the matcher of GA SLAM (Geromichalos et al. 2020),
 //! which correlates Sobel gradient magnitudes.
 
 use crate::error::{Error, Result};
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
+use std::sync::Arc;
 
 /// Row-major 2-D data: `width x height` values.
 #[derive(Debug, Clone, Copy)]
@@ -96,57 +99,123 @@ fn normalise(num: f64, energy: f64, templ_energy: f64) -> f32 {
     }
 }
 
+/// FFT plans and buffers for correlating templates over images of one size:
+/// build once per search-window size, reuse for every fix.
+pub struct CcorrPlan {
+    /// Image size the plan was built for.
+    image: (usize, usize),
+    /// Padded FFT size.
+    w: usize,
+    h: usize,
+    row_fwd: Arc<dyn RealToComplex<f32>>,
+    row_inv: Arc<dyn ComplexToReal<f32>>,
+    col_fwd: Arc<dyn rustfft::Fft<f32>>,
+    col_inv: Arc<dyn rustfft::Fft<f32>>,
+}
+
+impl std::fmt::Debug for CcorrPlan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CcorrPlan")
+            .field("image", &self.image)
+            .field("fft", &(self.w, self.h))
+            .finish()
+    }
+}
+
+impl CcorrPlan {
+    /// Plans for `width x height` images.
+    pub fn new(width: usize, height: usize) -> Self {
+        // Zero-pad to sizes with small prime factors (fast FFTs); padding adds
+        // only zeros beyond the image, so valid placements are unchanged.
+        let (w, h) = (smooth_size(width).max(2), smooth_size(height));
+        let mut real = RealFftPlanner::<f32>::new();
+        let mut complex = FftPlanner::<f32>::new();
+        Self {
+            image: (width, height),
+            w,
+            h,
+            row_fwd: real.plan_fft_forward(w),
+            row_inv: real.plan_fft_inverse(w),
+            col_fwd: complex.plan_fft_forward(h),
+            col_inv: complex.plan_fft_inverse(h),
+        }
+    }
+
+    /// The 2-D spectrum (rows real-to-complex, then columns) of `src`
+    /// zero-padded to the plan size: `h x (w / 2 + 1)`.
+    fn spectrum(&self, src: &Grid) -> Vec<Complex<f32>> {
+        let cw = self.w / 2 + 1;
+        let mut spec = vec![Complex::new(0.0f32, 0.0); self.h * cw];
+        let mut row = vec![0.0f32; self.w];
+        for r in 0..src.height {
+            row[..src.width].copy_from_slice(&src.data[r * src.width..(r + 1) * src.width]);
+            row[src.width..].iter_mut().for_each(|v| *v = 0.0);
+            // Lengths match the plan, so the transform cannot fail.
+            let _ = self
+                .row_fwd
+                .process(&mut row, &mut spec[r * cw..(r + 1) * cw]);
+        }
+        self.columns(&mut spec, cw, self.col_fwd.as_ref());
+        spec
+    }
+
+    fn columns(&self, spec: &mut [Complex<f32>], cw: usize, fft: &dyn rustfft::Fft<f32>) {
+        let mut column = vec![Complex::new(0.0f32, 0.0); self.h];
+        for c in 0..cw {
+            for (r, v) in column.iter_mut().enumerate() {
+                *v = spec[r * cw + c];
+            }
+            fft.process(&mut column);
+            for (r, v) in column.iter().enumerate() {
+                spec[r * cw + c] = *v;
+            }
+        }
+    }
+
+    /// `TM_CCORR_NORMED` of `templ` over `image` (which must be of the
+    /// plan's size): a `(iw - tw + 1) x (ih - th + 1)` score map, row-major.
+    pub fn ccorr_normed(&self, image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
+        let (ow, oh) = check(image, templ)?;
+        if (image.width, image.height) != self.image {
+            return Err(Error::invalid(format!(
+                "plan for {} x {} images, got {} x {}",
+                self.image.0, self.image.1, image.width, image.height
+            )));
+        }
+        let cw = self.w / 2 + 1;
+        let mut fi = self.spectrum(image);
+        let ft = self.spectrum(templ);
+        for (a, b) in fi.iter_mut().zip(&ft) {
+            *a *= b.conj();
+        }
+        self.columns(&mut fi, cw, self.col_inv.as_ref());
+        let mut corr = vec![0.0f32; self.w * oh];
+        for r in 0..oh {
+            let spec = &mut fi[r * cw..(r + 1) * cw];
+            // A real row's spectrum is real at DC (and at Nyquist for even
+            // lengths); drop the rounding noise there.
+            spec[0].im = 0.0;
+            if self.w.is_multiple_of(2) {
+                spec[cw - 1].im = 0.0;
+            }
+            let _ = self
+                .row_inv
+                .process(spec, &mut corr[r * self.w..(r + 1) * self.w]);
+        }
+        let scale = 1.0 / (self.w * self.h) as f64;
+        let w = self.w;
+        Ok(normalised_scores(image, templ, ow, oh, |x, y| {
+            f64::from(corr[y * w + x]) * scale
+        }))
+    }
+}
+
 /// `TM_CCORR_NORMED` of `templ` over `image` by FFT: a
-/// `(iw - tw + 1) x (ih - th + 1)` score map, row-major.
+/// `(iw - tw + 1) x (ih - th + 1)` score map, row-major. Plans the FFTs on
+/// each call; reuse a [`CcorrPlan`] when correlating many times.
 pub fn ccorr_normed(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
-    let (ow, oh) = check(image, templ)?;
-    // Zero-pad to sizes with small prime factors (fast FFTs); padding adds
-    // only zeros beyond the image, so valid placements are unchanged.
-    let (w, h) = (smooth_size(image.width), smooth_size(image.height));
-    let mut planner = FftPlanner::<f32>::new();
-    let fwd_r = planner.plan_fft_forward(w);
-    let fwd_c = planner.plan_fft_forward(h);
-    let inv_r = planner.plan_fft_inverse(w);
-    let inv_c = planner.plan_fft_inverse(h);
-    // 2-D FFT: rows in place, then columns through one reused buffer.
-    let fft2 =
-        |buf: &mut [Complex<f32>], row: &dyn rustfft::Fft<f32>, col: &dyn rustfft::Fft<f32>| {
-            for r in buf.chunks_exact_mut(w) {
-                row.process(r);
-            }
-            let mut column = vec![Complex::new(0.0f32, 0.0); h];
-            for c in 0..w {
-                for (r, v) in column.iter_mut().enumerate() {
-                    *v = buf[r * w + c];
-                }
-                col.process(&mut column);
-                for (r, v) in column.iter().enumerate() {
-                    buf[r * w + c] = *v;
-                }
-            }
-        };
-    let mut fi = vec![Complex::new(0.0f32, 0.0); w * h];
-    for r in 0..image.height {
-        for c in 0..image.width {
-            fi[r * w + c] = Complex::new(image.data[r * image.width + c], 0.0);
-        }
-    }
-    let mut ft = vec![Complex::new(0.0f32, 0.0); w * h];
-    for r in 0..templ.height {
-        for c in 0..templ.width {
-            ft[r * w + c] = Complex::new(templ.data[r * templ.width + c], 0.0);
-        }
-    }
-    fft2(&mut fi, fwd_r.as_ref(), fwd_c.as_ref());
-    fft2(&mut ft, fwd_r.as_ref(), fwd_c.as_ref());
-    for (a, b) in fi.iter_mut().zip(&ft) {
-        *a *= b.conj();
-    }
-    fft2(&mut fi, inv_r.as_ref(), inv_c.as_ref());
-    let scale = 1.0 / (w * h) as f64;
-    Ok(normalised_scores(image, templ, ow, oh, |x, y| {
-        f64::from(fi[y * w + x].re) * scale
-    }))
+    check(image, templ)?;
+    CcorrPlan::new(image.width, image.height).ccorr_normed(image, templ)
 }
 
 /// Divides each placement's correlation `numerator(x, y)` by the energies.
@@ -230,6 +299,35 @@ mod tests {
             .map(|(x, y)| (x - y).abs())
             .fold(0.0f32, f32::max);
         assert!(worst < 1e-4, "{worst}");
+        // Odd FFT lengths (27 x 25 is already smooth), and a reused plan.
+        let img = pseudo_random(27 * 25, 3);
+        let i = Grid {
+            data: &img,
+            width: 27,
+            height: 25,
+        };
+        let plan = CcorrPlan::new(27, 25);
+        for _ in 0..2 {
+            let a = plan.ccorr_normed(&i, &t).unwrap();
+            let b = ccorr_normed_direct(&i, &t).unwrap();
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "odd sizes: {worst}");
+        }
+        assert!(
+            plan.ccorr_normed(
+                &Grid {
+                    data: &img[..26 * 25],
+                    width: 26,
+                    height: 25
+                },
+                &t
+            )
+            .is_err()
+        );
     }
 
     #[test]
