@@ -4,6 +4,7 @@
 //! `bench/ncc.sh` runs it beside OpenCV's `matchTemplate` on the same arrays.
 
 use marsloc_core::gradient::sobel_magnitude;
+use marsloc_core::matching::census::{census_scores, census_transform};
 use marsloc_core::matching::ncc::{CcorrPlan, Grid, ccorr_normed, ccorr_normed_direct};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_core::window::sub_pixel_window;
@@ -11,6 +12,10 @@ use std::hint::black_box;
 use std::time::Instant;
 
 fn main() {
+    // One thread, as the comparison with OpenCV is on one thread.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build_global();
     let dem = synthesize(&TerrainConfig {
         width: 400,
         height: 400,
@@ -43,6 +48,9 @@ fn main() {
     let plan = CcorrPlan::new(179, 179);
     let planned_ms = time(&|| plan.ccorr_normed(&image, &templ).unwrap(), 500);
     let direct_ms = time(&|| ccorr_normed_direct(&image, &templ).unwrap(), 5);
+    let ci = census_transform(&image);
+    let ct = census_transform(&templ);
+    let census_ms = time(&|| census_scores(&ci, 179, 179, &ct, 80, 80).unwrap(), 5);
     println!(
         "| NCC (TM_CCORR_NORMED), 100 x 100 grid, 80 x 80 template, 1 thread | ms per full grid |"
     );
@@ -50,6 +58,7 @@ fn main() {
     println!("| marsloc FFT, plan reused (a rover's repeated fixes) | {planned_ms:.2} |");
     println!("| marsloc FFT, planned per call | {fft_ms:.2} |");
     println!("| marsloc direct sum (f64) | {direct_ms:.1} |");
+    println!("| marsloc census (5 x 5 codes, Hamming), codes precomputed | {census_ms:.1} |");
     // Inputs and scores for bench/ncc_opencv.py, which times OpenCV on the same arrays.
     if let Some(dir) = std::env::var_os("MARSLOC_NCC_DUMP") {
         let dir = std::path::PathBuf::from(dir);

@@ -4,8 +4,10 @@
 //! on a grid around a prior position, how well the local map matches the
 //! orbital map there (higher is better). [`ncc_score_map`] is GA SLAM's
 //! matcher: Sobel gradient magnitudes of both maps, NaN as 0, normalized
-//! cross-correlation.
+//! cross-correlation. [`census_score_map`] compares census codes of the same
+//! gradient images, which only keep the order of neighbouring values.
 
+pub mod census;
 pub mod ncc;
 
 use crate::error::{Error, Result};
@@ -67,6 +69,38 @@ pub fn ncc_score_map(
     prior: (f64, f64),
     window_m: f64,
 ) -> Result<ScoreMap> {
+    let (size, region) = search_region(local, global, prior, window_m)?;
+    let (lw, lh) = (local.width(), local.height());
+    let image = gradient_zero_nan(&region)?;
+    let templ = gradient_zero_nan(local)?;
+    let scores = ccorr_normed(
+        &Grid {
+            data: &image,
+            width: region.width(),
+            height: region.height(),
+        },
+        &Grid {
+            data: &templ,
+            width: lw,
+            height: lh,
+        },
+    )?;
+    Ok(ScoreMap {
+        size,
+        step_m: global.resolution_m(),
+        prior,
+        scores,
+    })
+}
+
+/// Checks a search and cuts the global region holding every placement (the
+/// window plus the local map); returns the candidates per side and the region.
+fn search_region(
+    local: &Raster,
+    global: &Raster,
+    prior: (f64, f64),
+    window_m: f64,
+) -> Result<(usize, Raster)> {
     let res = global.resolution_m();
     if (local.resolution_m() - res).abs() > 1e-6 * res {
         return Err(Error::invalid(format!(
@@ -83,28 +117,43 @@ pub fn ncc_score_map(
             prior.0, prior.1
         )));
     }
+    if !(window_m.is_finite() && window_m > 0.0) {
+        return Err(Error::invalid(format!(
+            "search window must be positive, got {window_m} m"
+        )));
+    }
     let size = ((window_m / res).round() as usize).max(1);
+    let (rw, rh) = (size + local.width() - 1, size + local.height() - 1);
+    Ok((size, window_at_world(global, prior.0, prior.1, rw, rh)?))
+}
+
+/// Census-transform score map over the same candidates as [`ncc_score_map`]:
+/// census codes of both gradient-magnitude images (NaN kept as no data),
+/// scored by the fraction of agreeing bits.
+pub fn census_score_map(
+    local: &Raster,
+    global: &Raster,
+    prior: (f64, f64),
+    window_m: f64,
+) -> Result<ScoreMap> {
+    let (size, region) = search_region(local, global, prior, window_m)?;
     let (lw, lh) = (local.width(), local.height());
-    // The global region holding every placement: window plus the local map.
-    let (rw, rh) = (size + lw - 1, size + lh - 1);
-    let region = window_at_world(global, prior.0, prior.1, rw, rh)?;
-    let image = gradient_zero_nan(&region)?;
-    let templ = gradient_zero_nan(local)?;
-    let scores = ccorr_normed(
-        &Grid {
-            data: &image,
-            width: rw,
-            height: rh,
-        },
-        &Grid {
-            data: &templ,
-            width: lw,
-            height: lh,
-        },
-    )?;
+    let image = sobel_magnitude(&region)?;
+    let templ = sobel_magnitude(local)?;
+    let ci = census::census_transform(&Grid {
+        data: image.data(),
+        width: region.width(),
+        height: region.height(),
+    });
+    let ct = census::census_transform(&Grid {
+        data: templ.data(),
+        width: lw,
+        height: lh,
+    });
+    let scores = census::census_scores(&ci, region.width(), region.height(), &ct, lw, lh)?;
     Ok(ScoreMap {
         size,
-        step_m: res,
+        step_m: global.resolution_m(),
         prior,
         scores,
     })
@@ -140,5 +189,10 @@ mod tests {
             .fold(0.0f32, |a, &b| a.max(b));
         assert!(second < s, "the peak is unique");
         assert!(ncc_score_map(&local, &dem, (1e6, 0.0), 41.0).is_err());
+        // Census finds it too, with every comparable bit agreeing.
+        let census = census_score_map(&local, &dem, prior, 41.0).unwrap();
+        let (ci, cj, cs) = census.best();
+        assert_eq!(census.position(ci, cj), truth);
+        assert!(cs > 0.95, "{cs}");
     }
 }

@@ -1,0 +1,171 @@
+//! Census-transform matching: the family of method that localizes
+//! Perseverance onboard today, here on gradient images as a stronger
+//! classical baseline than NCC.
+//!
+//! The census transform replaces each cell by 24 bits, one per neighbour of
+//! its 5 x 5 window: set where the neighbour exceeds the centre. It keeps only
+//! the order of values, so it is blind to gain and offset differences between
+//! the rover's map and the orbital map. Two census images are compared by the
+//! Hamming distance of their codes; a placement's score is the mean fraction
+//! of agreeing bits over the cells valid in both (a window holding no data
+//! gives no code).
+
+use crate::error::{Error, Result};
+use crate::matching::ncc::Grid;
+use rayon::prelude::*;
+
+/// Code of a cell whose window holds no data.
+pub const INVALID: u32 = u32::MAX;
+
+/// The 5 x 5 census transform of a grid (NaN = no data); border cells and
+/// cells with NaN in their window get [`INVALID`].
+pub fn census_transform(g: &Grid) -> Vec<u32> {
+    let (w, h) = (g.width, g.height);
+    let mut out = vec![INVALID; w * h];
+    if w < 5 || h < 5 {
+        return out;
+    }
+    out.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+        if r < 2 || r + 2 >= h {
+            return;
+        }
+        for (c, slot) in row.iter_mut().enumerate().take(w - 2).skip(2) {
+            let centre = g.data[r * w + c];
+            if centre.is_nan() {
+                continue;
+            }
+            let mut code = 0u32;
+            let mut valid = true;
+            for dr in 0..5 {
+                for dc in 0..5 {
+                    if dr == 2 && dc == 2 {
+                        continue;
+                    }
+                    let v = g.data[(r + dr - 2) * w + c + dc - 2];
+                    valid &= !v.is_nan();
+                    code = (code << 1) | u32::from(v > centre);
+                }
+            }
+            if valid {
+                *slot = code;
+            }
+        }
+    });
+    out
+}
+
+/// Census similarity of `templ` over every placement inside `image`, both
+/// already census-transformed: a `(iw - tw + 1) x (ih - th + 1)` map in [0, 1].
+pub fn census_scores(
+    image: &[u32],
+    iw: usize,
+    ih: usize,
+    templ: &[u32],
+    tw: usize,
+    th: usize,
+) -> Result<Vec<f32>> {
+    if image.len() != iw * ih || templ.len() != tw * th || tw == 0 || th == 0 || tw > iw || th > ih
+    {
+        return Err(Error::invalid(format!(
+            "template {tw} x {th} does not fit in image {iw} x {ih}"
+        )));
+    }
+    let (ow, oh) = (iw - tw + 1, ih - th + 1);
+    // Only the template's valid cells matter: list them once.
+    let cells: Vec<(usize, u32)> = (0..tw * th)
+        .filter(|&k| templ[k] != INVALID)
+        .map(|k| ((k / tw) * iw + k % tw, templ[k]))
+        .collect();
+    let mut out = vec![0.0f32; ow * oh];
+    out.par_chunks_mut(ow).enumerate().for_each(|(y, row)| {
+        for (x, v) in row.iter_mut().enumerate() {
+            let base = y * iw + x;
+            let (mut agree, mut n) = (0u32, 0u32);
+            for &(off, code) in &cells {
+                let other = image[base + off];
+                if other != INVALID {
+                    agree += 24 - (code ^ other).count_ones();
+                    n += 1;
+                }
+            }
+            *v = if n == 0 {
+                0.0
+            } else {
+                agree as f32 / (24 * n) as f32
+            };
+        }
+    });
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transform_orders_neighbours_and_marks_nan_windows() {
+        let (w, h) = (9, 9);
+        let mut data: Vec<f32> = (0..w * h).map(|k| k as f32).collect();
+        let codes = census_transform(&Grid {
+            data: &data,
+            width: w,
+            height: h,
+        });
+        // Row-major ramp: neighbours before the centre are smaller, after it larger.
+        assert_eq!(codes[4 * w + 4], (1 << 12) - 1);
+        assert_eq!(codes[0], INVALID);
+        // Gain and offset do not change the code.
+        let scaled: Vec<f32> = data.iter().map(|v| 3.0 * v - 7.0).collect();
+        assert_eq!(
+            census_transform(&Grid {
+                data: &scaled,
+                width: w,
+                height: h
+            }),
+            codes
+        );
+        // A NaN invalidates exactly the windows that hold it.
+        data[2 * w + 2] = f32::NAN;
+        let holed = census_transform(&Grid {
+            data: &data,
+            width: w,
+            height: h,
+        });
+        assert_eq!(holed[4 * w + 4], INVALID);
+        assert_eq!(holed[5 * w + 5], codes[5 * w + 5]);
+    }
+
+    #[test]
+    fn scores_peak_at_the_true_placement() {
+        let (w, h) = (40, 36);
+        let mut seed = 0x9e37_79b9u32;
+        let data: Vec<f32> = (0..w * h)
+            .map(|_| {
+                seed ^= seed << 13;
+                seed ^= seed >> 17;
+                seed ^= seed << 5;
+                (seed % 1000) as f32
+            })
+            .collect();
+        let img = census_transform(&Grid {
+            data: &data,
+            width: w,
+            height: h,
+        });
+        let (tx, ty, tw, th) = (9, 12, 15, 13);
+        let tpl: Vec<u32> = (0..th)
+            .flat_map(|r| (0..tw).map(move |c| (r, c)))
+            .map(|(r, c)| img[(ty + r) * w + tx + c])
+            .collect();
+        let s = census_scores(&img, w, h, &tpl, tw, th).unwrap();
+        let ow = w - tw + 1;
+        let (k, best) = s
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap();
+        assert_eq!((k % ow, k / ow), (tx, ty));
+        assert_eq!(*best, 1.0);
+        assert!(census_scores(&img, w, h, &tpl, 50, th).is_err());
+    }
+}
