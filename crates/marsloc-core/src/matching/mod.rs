@@ -39,6 +39,29 @@ impl ScoreMap {
         )
     }
 
+    /// How much the best peak stands out: its score minus the best score
+    /// farther than `radius_m` from it (the whole best score when nothing is
+    /// that far). Near 0 means another place matches as well.
+    pub fn distinctiveness(&self, radius_m: f64) -> f32 {
+        let (bi, bj, best) = self.best();
+        let r = radius_m / self.step_m;
+        let other = (0..self.scores.len())
+            .filter(|k| {
+                let (di, dj) = (
+                    (k % self.size) as f64 - bi as f64,
+                    (k / self.size) as f64 - bj as f64,
+                );
+                di.hypot(dj) > r
+            })
+            .map(|k| self.scores[k])
+            .fold(f32::NEG_INFINITY, f32::max);
+        if other.is_finite() {
+            best - other
+        } else {
+            best
+        }
+    }
+
     /// The best candidate: (i, j, score).
     pub fn best(&self) -> (usize, usize, f32) {
         let (k, s) = self
@@ -159,6 +182,80 @@ pub fn census_score_map(
     })
 }
 
+/// Yaw hypotheses tried by [`score_map_with_yaw`]: every `step_deg` within
+/// plus or minus `range_deg`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct YawSearch {
+    /// Largest rotation tried either way, degrees.
+    pub range_deg: f64,
+    /// Rotation step, degrees.
+    pub step_deg: f64,
+}
+
+impl YawSearch {
+    /// The rotations tried, degrees, from `-range_deg` to `+range_deg`.
+    pub fn angles(&self) -> Result<Vec<f64>> {
+        if !(self.range_deg >= 0.0
+            && self.step_deg > 0.0
+            && self.range_deg / self.step_deg <= 3600.0)
+        {
+            return Err(Error::invalid(format!(
+                "yaw search needs range >= 0 and a positive step (got {} and {})",
+                self.range_deg, self.step_deg
+            )));
+        }
+        let n = (self.range_deg / self.step_deg).floor() as i64;
+        Ok((-n..=n).map(|k| k as f64 * self.step_deg).collect())
+    }
+}
+
+/// `raster` rotated by `yaw_deg` (counter-clockwise seen from above) about
+/// its centre, bilinear, NaN where the rotation reaches outside.
+pub fn rotated(raster: &Raster, yaw_deg: f64) -> Result<Raster> {
+    if yaw_deg == 0.0 {
+        return Ok(raster.clone());
+    }
+    let (w, h) = (raster.width(), raster.height());
+    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    let (s, c) = yaw_deg.to_radians().sin_cos();
+    let data = (0..h)
+        .flat_map(|j| (0..w).map(move |i| (i, j)))
+        .map(|(i, j)| {
+            // Output (i, j) reads the input at the inverse rotation; rows grow southward.
+            let (dx, dy) = (i as f64 - cx, cy - j as f64);
+            let (sx, sy) = (c * dx + s * dy, -s * dx + c * dy);
+            crate::window::sample_bilinear(raster, cx + sx, cy - sy)
+        })
+        .collect();
+    raster.with_data(data)
+}
+
+/// A score map with a yaw search: `score` run on the local map rotated by
+/// each angle of `yaw`, keeping per candidate the best score; also returns
+/// the angle that gave it.
+pub fn score_map_with_yaw(
+    local: &Raster,
+    yaw: &YawSearch,
+    mut score: impl FnMut(&Raster) -> Result<ScoreMap>,
+) -> Result<(ScoreMap, Vec<f64>)> {
+    let mut best: Option<(ScoreMap, Vec<f64>)> = None;
+    for angle in yaw.angles()? {
+        let map = score(&rotated(local, angle)?)?;
+        match best.as_mut() {
+            None => best = Some((map.clone(), vec![angle; map.scores.len()])),
+            Some((b, angles)) => {
+                for ((bs, ba), &s) in b.scores.iter_mut().zip(angles.iter_mut()).zip(&map.scores) {
+                    if s > *bs {
+                        *bs = s;
+                        *ba = angle;
+                    }
+                }
+            }
+        }
+    }
+    best.ok_or_else(|| Error::invalid("no yaw to try"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -194,5 +291,46 @@ mod tests {
         let (ci, cj, cs) = census.best();
         assert_eq!(census.position(ci, cj), truth);
         assert!(cs > 0.95, "{cs}");
+        assert!(map.distinctiveness(5.0) > 0.05);
+    }
+
+    #[test]
+    fn yaw_search_recovers_a_rotated_local_map() {
+        let dem = synthesize(&TerrainConfig {
+            width: 300,
+            height: 300,
+            seed: 12,
+            ..Default::default()
+        })
+        .unwrap();
+        let truth = (148.0, 153.0);
+        let crop = window_at_world(&dem, truth.0, truth.1, 60, 60).unwrap();
+        // The rover's map is turned 10 degrees; the search must turn it back.
+        let local = rotated(&crop, 10.0).unwrap();
+        let prior = (150.0, 150.0);
+        let plain = ncc_score_map(&local, &dem, prior, 31.0).unwrap();
+        let yaw = YawSearch {
+            range_deg: 20.0,
+            step_deg: 5.0,
+        };
+        let (map, angles) =
+            score_map_with_yaw(&local, &yaw, |l| ncc_score_map(l, &dem, prior, 31.0)).unwrap();
+        let (i, j, s) = map.best();
+        assert_eq!(map.position(i, j), truth);
+        assert_eq!(angles[j * map.size + i], -10.0);
+        assert!(
+            s > plain.best().2 + 0.05,
+            "yaw search {s} vs none {}",
+            plain.best().2
+        );
+        assert!(
+            YawSearch {
+                range_deg: 5.0,
+                step_deg: 0.0
+            }
+            .angles()
+            .is_err()
+        );
+        assert_eq!(yaw.angles().unwrap().len(), 9);
     }
 }
