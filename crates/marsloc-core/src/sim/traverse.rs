@@ -605,6 +605,16 @@ mod tests {
     use super::*;
     use crate::sim::terrain::{TerrainConfig, synthesize};
 
+    fn test_dem() -> Raster {
+        let cfg = TerrainConfig {
+            width: 220,
+            height: 200,
+            seed: 1,
+            ..Default::default()
+        };
+        synthesize(&cfg).unwrap()
+    }
+
     fn small_cfg() -> TraverseConfig {
         TraverseConfig {
             traverses: 2,
@@ -617,13 +627,7 @@ mod tests {
 
     #[test]
     fn simulated_log_round_trips_and_filters() {
-        let dem = synthesize(&TerrainConfig {
-            width: 220,
-            height: 200,
-            seed: 1,
-            ..Default::default()
-        })
-        .unwrap();
+        let dem = test_dem();
         let log = simulate(&dem, &small_cfg()).unwrap();
         assert_eq!(log.poses.len(), 10);
         // Maps are partial (field of view, range, occlusion) but not empty.
@@ -674,13 +678,7 @@ mod tests {
             .to_string();
         assert!(e.contains("heading"), "{e}");
         // A pose outside the global DEM.
-        let dem = synthesize(&TerrainConfig {
-            width: 220,
-            height: 200,
-            seed: 1,
-            ..Default::default()
-        })
-        .unwrap();
+        let dem = test_dem();
         let log = simulate(&dem, &small_cfg()).unwrap();
         log.write(dir.path()).unwrap();
         let csv = std::fs::read_to_string(dir.path().join("poses.csv")).unwrap();

@@ -18,3 +18,18 @@ pub fn one_line(e: &anyhow::Error) -> String {
     }
     out.replace('\n', " ")
 }
+
+/// A config read from a TOML file, or its defaults when no file is given;
+/// errors name the file.
+pub fn read_toml_or_default<T: serde::de::DeserializeOwned + Default>(
+    path: Option<&std::path::Path>,
+) -> anyhow::Result<T> {
+    use anyhow::Context;
+    match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("{}", p.display()))
+        }
+        None => Ok(T::default()),
+    }
+}

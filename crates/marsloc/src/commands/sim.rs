@@ -69,15 +69,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             output,
             preview,
         } => {
-            let mut cfg = match &config {
-                Some(p) => {
-                    let text =
-                        std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
-                    toml::from_str::<TerrainConfig>(&text)
-                        .with_context(|| format!("{}", p.display()))?
-                }
-                None => TerrainConfig::default(),
-            };
+            let mut cfg: TerrainConfig = super::read_toml_or_default(config.as_deref())?;
             cfg.width = size;
             cfg.height = height.unwrap_or(size);
             cfg.resolution_m = resolution;

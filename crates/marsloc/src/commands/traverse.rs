@@ -32,13 +32,7 @@ pub struct TraverseArgs {
 
 /// Runs `sim traverse`.
 pub fn run(a: TraverseArgs) -> Result<()> {
-    let mut cfg = match &a.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
-            toml::from_str::<TraverseConfig>(&text).with_context(|| format!("{}", p.display()))?
-        }
-        None => TraverseConfig::default(),
-    };
+    let mut cfg: TraverseConfig = super::read_toml_or_default(a.config.as_deref())?;
     if let Some(t) = a.traverses {
         cfg.traverses = t;
     }
