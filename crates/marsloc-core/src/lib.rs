@@ -14,7 +14,8 @@
 //! - [`gradient`]: Sobel gradients, gradient magnitude and slope,
 //! - [`inpaint`]: smooth filling of no-data holes,
 //! - [`io`]: GeoTIFF, PDS3, PLY and NPY readers and writers,
-//! - [`render`]: shaded-relief PNG pictures.
+//! - [`render`]: shaded-relief PNG pictures,
+//! - [`plot`]: charts (scatter, lines, box plots, CDFs) as PNG.
 #![deny(missing_docs)]
 
 pub mod error;
@@ -22,6 +23,7 @@ pub mod gradient;
 pub mod inpaint;
 pub mod io;
 pub mod matching;
+pub mod plot;
 pub mod raster;
 pub mod render;
 pub mod resample;

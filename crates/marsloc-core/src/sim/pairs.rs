@@ -203,6 +203,56 @@ pub struct Pair {
     pub distance_m: f64,
 }
 
+/// Anything that makes numbered, reproducible pairs: one DEM's
+/// [`PairGenerator`] or a [`PairMix`] of several. The trainer's
+/// [`PairStream`](crate::sim::stream::PairStream) takes any of them.
+pub trait PairSource: Send + Sync {
+    /// Pair `index` of `seed`; the same arguments always give the same pair.
+    fn pair(&self, seed: u64, index: u64) -> Result<Pair>;
+
+    /// Pairs `start..start + count` of `seed`, made in parallel.
+    fn batch(&self, seed: u64, start: u64, count: usize) -> Result<Vec<Pair>> {
+        (0..count as u64)
+            .into_par_iter()
+            .map(|i| self.pair(seed, start + i))
+            .collect()
+    }
+}
+
+impl PairSource for PairGenerator {
+    fn pair(&self, seed: u64, index: u64) -> Result<Pair> {
+        PairGenerator::pair(self, seed, index)
+    }
+}
+
+/// Pairs drawn from several DEMs: pair `i` comes from generator `i mod n`,
+/// so every DEM contributes equally to every batch.
+pub struct PairMix {
+    generators: Vec<PairGenerator>,
+}
+
+impl PairMix {
+    /// A mix of at least one generator.
+    pub fn new(generators: Vec<PairGenerator>) -> Result<Self> {
+        if generators.is_empty() {
+            return Err(Error::invalid("a pair mix needs at least one DEM"));
+        }
+        Ok(Self { generators })
+    }
+
+    /// The generators, in order.
+    pub fn generators(&self) -> &[PairGenerator] {
+        &self.generators
+    }
+}
+
+impl PairSource for PairMix {
+    fn pair(&self, seed: u64, index: u64) -> Result<Pair> {
+        let n = self.generators.len() as u64;
+        self.generators[(index % n) as usize].pair(seed, index / n)
+    }
+}
+
 /// Why a sampling attempt was rejected, counted for the error message.
 #[derive(Debug, Default, Clone, Copy)]
 struct Rejections {

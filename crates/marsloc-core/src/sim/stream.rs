@@ -7,7 +7,7 @@
 //! stream is deterministic. Dropping the stream stops the thread.
 
 use crate::error::{Error, Result};
-use crate::sim::pairs::{Pair, PairGenerator};
+use crate::sim::pairs::{Pair, PairSource};
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
@@ -22,7 +22,7 @@ impl PairStream {
     /// Starts making batches of `batch_size` pairs of `seed` from batch
     /// `first_batch` on, keeping up to `ahead` batches queued.
     pub fn new(
-        generator: Arc<PairGenerator>,
+        generator: Arc<dyn PairSource>,
         seed: u64,
         batch_size: usize,
         first_batch: u64,
@@ -82,7 +82,7 @@ impl Iterator for PairStream {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::pairs::SimConfig;
+    use crate::sim::pairs::{PairGenerator, SimConfig};
     use crate::sim::terrain::{TerrainConfig, synthesize};
 
     #[test]

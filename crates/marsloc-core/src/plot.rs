@@ -1,0 +1,346 @@
+//! Charts as PNG: scatter plots (predicted against true distance), line
+//! charts (loss curves), box plots (validation loss per hyperparameter
+//! value) and empirical CDFs (localization error per method).
+//!
+//! They share one look (white background, the embedded font, a legend where
+//! there is more than one series) and are drawn with `plotters` into a
+//! buffer that is written atomically, so a chart is never half a file.
+
+use crate::error::{Error, Result};
+use crate::render::{FONT_FAMILY, RgbImage, ensure_font};
+use plotters::prelude::*;
+use std::path::Path;
+
+/// Colours of successive series (Tableau 10).
+pub const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+/// Titles and size shared by every chart.
+#[derive(Debug, Clone)]
+pub struct ChartStyle {
+    /// Title above the plot.
+    pub title: String,
+    /// Label of the horizontal axis.
+    pub x_label: String,
+    /// Label of the vertical axis.
+    pub y_label: String,
+    /// Picture size in pixels.
+    pub size_px: (u32, u32),
+}
+
+impl ChartStyle {
+    /// A 900 x 650 chart with these titles.
+    pub fn new(
+        title: impl Into<String>,
+        x_label: impl Into<String>,
+        y_label: impl Into<String>,
+    ) -> Self {
+        Self {
+            title: title.into(),
+            x_label: x_label.into(),
+            y_label: y_label.into(),
+            size_px: (900, 650),
+        }
+    }
+}
+
+/// One named series of points.
+#[derive(Debug, Clone)]
+pub struct Series {
+    /// Legend entry.
+    pub name: String,
+    /// The points.
+    pub points: Vec<(f64, f64)>,
+}
+
+fn err(e: impl std::fmt::Display) -> Error {
+    Error::invalid(format!("drawing a chart failed: {e}"))
+}
+
+fn range_of(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values.filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    if hi - lo < 1e-12 {
+        return (lo - 0.5, hi + 0.5);
+    }
+    let pad = 0.04 * (hi - lo);
+    (lo - pad, hi + pad)
+}
+
+fn draw(
+    style: &ChartStyle,
+    f: impl FnOnce(DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<()>,
+) -> Result<RgbImage> {
+    ensure_font();
+    let (w, h) = style.size_px;
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        f(root.clone())?;
+        root.present().map_err(err)?;
+    }
+    Ok(RgbImage {
+        width: w as usize,
+        height: h as usize,
+        pixels: buf,
+    })
+}
+
+/// Points as dots, with the line y = x when `diagonal` (thesis figure 4.2a).
+pub fn scatter(style: &ChartStyle, series: &[Series], diagonal: bool) -> Result<RgbImage> {
+    let all = || series.iter().flat_map(|s| s.points.iter());
+    let (mut x0, mut x1) = range_of(all().map(|p| p.0));
+    let (mut y0, mut y1) = range_of(all().map(|p| p.1));
+    if diagonal {
+        let (lo, hi) = (x0.min(y0), x1.max(y1));
+        (x0, x1, y0, y1) = (lo, hi, lo, hi);
+    }
+    draw(style, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(&style.title, (FONT_FAMILY, 22))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(64)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc(&style.x_label)
+            .y_desc(&style.y_label)
+            .label_style((FONT_FAMILY, 14))
+            .draw()
+            .map_err(err)?;
+        if diagonal {
+            chart
+                .draw_series(LineSeries::new(
+                    [(x0, x0), (x1, x1)],
+                    BLACK.mix(0.6).stroke_width(1),
+                ))
+                .map_err(err)?;
+        }
+        for (i, s) in series.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            chart
+                .draw_series(
+                    s.points
+                        .iter()
+                        .map(|&p| Circle::new(p, 2, c.mix(0.5).filled())),
+                )
+                .map_err(err)?
+                .label(&s.name)
+                .legend(move |(x, y)| Circle::new((x + 8, y), 4, c.filled()));
+        }
+        if series.len() > 1 {
+            chart
+                .configure_series_labels()
+                .label_font((FONT_FAMILY, 14))
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(err)?;
+        }
+        Ok(())
+    })
+}
+
+/// Series as lines (loss curves, thesis figure 4.2b; CDFs).
+pub fn lines(style: &ChartStyle, series: &[Series]) -> Result<RgbImage> {
+    let all = || series.iter().flat_map(|s| s.points.iter());
+    let (x0, x1) = range_of(all().map(|p| p.0));
+    let (y0, y1) = range_of(all().map(|p| p.1));
+    draw(style, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(&style.title, (FONT_FAMILY, 22))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(72)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc(&style.x_label)
+            .y_desc(&style.y_label)
+            .label_style((FONT_FAMILY, 14))
+            .draw()
+            .map_err(err)?;
+        for (i, s) in series.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            chart
+                .draw_series(LineSeries::new(s.points.iter().copied(), c.stroke_width(2)))
+                .map_err(err)?
+                .label(&s.name)
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], c.stroke_width(2)));
+            if s.points.len() < 60 {
+                chart
+                    .draw_series(s.points.iter().map(|&p| Circle::new(p, 3, c.filled())))
+                    .map_err(err)?;
+            }
+        }
+        chart
+            .configure_series_labels()
+            .label_font((FONT_FAMILY, 14))
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+        Ok(())
+    })
+}
+
+/// Quartiles and whiskers of one group: (min, q1, median, q3, max).
+pub fn five_numbers(values: &[f64]) -> Option<(f64, f64, f64, f64, f64)> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| {
+        let t = p * (v.len() - 1) as f64;
+        let (i, f) = (t.floor() as usize, t.fract());
+        v[i] + f * (v[(i + 1).min(v.len() - 1)] - v[i])
+    };
+    Some((v[0], q(0.25), q(0.5), q(0.75), v[v.len() - 1]))
+}
+
+/// One box per group (thesis figure 4.5): box from the first to the third
+/// quartile, a line at the median, whiskers to the extremes, every value as
+/// a dot.
+pub fn boxplot(style: &ChartStyle, groups: &[(String, Vec<f64>)]) -> Result<RgbImage> {
+    let (y0, y1) = range_of(groups.iter().flat_map(|g| g.1.iter().copied()));
+    let n = groups.len().max(1);
+    draw(style, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(&style.title, (FONT_FAMILY, 22))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(72)
+            .build_cartesian_2d(-0.5..(n as f64 - 0.5), y0..y1)
+            .map_err(err)?;
+        let names: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
+        chart
+            .configure_mesh()
+            .x_desc(&style.x_label)
+            .y_desc(&style.y_label)
+            .x_labels(n)
+            .x_label_formatter(&|x| {
+                let i = x.round();
+                if (x - i).abs() < 1e-6 && i >= 0.0 {
+                    names.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .disable_x_mesh()
+            .label_style((FONT_FAMILY, 14))
+            .draw()
+            .map_err(err)?;
+        for (i, (_, values)) in groups.iter().enumerate() {
+            let Some((lo, q1, med, q3, hi)) = five_numbers(values) else {
+                continue;
+            };
+            let c = PALETTE[i % PALETTE.len()];
+            let x = i as f64;
+            let hw = 0.25;
+            chart
+                .draw_series([Rectangle::new(
+                    [(x - hw, q1), (x + hw, q3)],
+                    c.mix(0.35).filled(),
+                )])
+                .map_err(err)?;
+            chart
+                .draw_series([Rectangle::new(
+                    [(x - hw, q1), (x + hw, q3)],
+                    c.stroke_width(2),
+                )])
+                .map_err(err)?;
+            for seg in [
+                vec![(x - hw, med), (x + hw, med)],
+                vec![(x, q3), (x, hi)],
+                vec![(x, q1), (x, lo)],
+                vec![(x - hw / 2.0, hi), (x + hw / 2.0, hi)],
+                vec![(x - hw / 2.0, lo), (x + hw / 2.0, lo)],
+            ] {
+                chart
+                    .draw_series(LineSeries::new(seg, BLACK.stroke_width(2)))
+                    .map_err(err)?;
+            }
+            chart
+                .draw_series(
+                    values
+                        .iter()
+                        .map(|&v| Circle::new((x, v), 3, BLACK.mix(0.6).filled())),
+                )
+                .map_err(err)?;
+        }
+        Ok(())
+    })
+}
+
+/// The empirical CDF of each series' values as (value, fraction) steps.
+pub fn cdf_points(values: &[f64]) -> Vec<(f64, f64)> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    let n = v.len() as f64;
+    let mut out = Vec::with_capacity(2 * v.len() + 1);
+    let mut prev = 0.0;
+    for (i, &x) in v.iter().enumerate() {
+        out.push((x, prev));
+        prev = (i + 1) as f64 / n;
+        out.push((x, prev));
+    }
+    out
+}
+
+/// Writes a chart as PNG (atomically).
+pub fn save(image: &RgbImage, path: impl AsRef<Path>) -> Result<()> {
+    image.save_png(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quartiles_and_cdf() {
+        let (lo, q1, med, q3, hi) = five_numbers(&[4.0, 1.0, 3.0, 2.0, 5.0, f64::NAN]).unwrap();
+        assert_eq!((lo, q1, med, q3, hi), (1.0, 2.0, 3.0, 4.0, 5.0));
+        assert!(five_numbers(&[]).is_none());
+        let c = cdf_points(&[2.0, 1.0]);
+        assert_eq!(c, vec![(1.0, 0.0), (1.0, 0.5), (2.0, 0.5), (2.0, 1.0)]);
+    }
+
+    #[test]
+    fn charts_draw_into_pictures() {
+        let s = Series {
+            name: "a".into(),
+            points: (0..50).map(|i| (i as f64, (i as f64).sqrt())).collect(),
+        };
+        let style = ChartStyle::new("t", "x", "y");
+        for img in [
+            scatter(&style, std::slice::from_ref(&s), true).unwrap(),
+            lines(&style, &[s.clone(), s.clone()]).unwrap(),
+            boxplot(
+                &style,
+                &[("p".into(), vec![1.0, 2.0, 3.0]), ("q".into(), vec![2.0])],
+            )
+            .unwrap(),
+        ] {
+            assert_eq!((img.width, img.height), (900, 650));
+            // Something other than background was drawn.
+            assert!(img.pixels.iter().any(|&p| p < 128));
+        }
+    }
+}

@@ -1,0 +1,27 @@
+//! # marsloc-nn
+//!
+//! The learned matcher of marsloc: the Siamese network of the thesis
+//! ("Improving Global Localization Algorithms for Mars Rovers with Neural
+//! Networks", chapter 3) on burn 0.22, its losses, training on pairs made on
+//! the fly, and models on disk (safetensors + `model.toml`).
+//!
+//! burn 0.22 picks the backend at run time through its [`burn::tensor::Device`]
+//! (tensors carry their device, modules have no backend parameter): the
+//! `flex` feature (default) gives the pure-Rust CPU backend, `cuda` and
+//! `wgpu` add GPUs. The
+//! flight-software user who only localizes with NCC or census depends on
+//! `marsloc-core` alone; this crate is the one that pulls in burn.
+#![deny(missing_docs)]
+
+pub mod config;
+pub mod error;
+pub mod input;
+pub mod loss;
+pub mod mobilenet;
+pub mod params;
+pub mod siamese;
+pub mod store;
+
+pub use config::ModelConfig;
+pub use error::{Error, Result};
+pub use siamese::SiameseNet;

@@ -1,0 +1,280 @@
+//! MobileNetV2 as Keras builds it with `include_top=False` (Sandler et al.
+//! 2018; `keras.applications.MobileNetV2`).
+//!
+//! The layer list, the channel rounding (`_make_divisible`), the "same"
+//! padding of the stride-2 layers, bias-free convolutions and the batch-norm
+//! constants all follow Keras, so parameter counts equal Keras's and a
+//! Keras-trained backbone maps onto these tensors one to one. ReLU6 is
+//! written `relu(x) - relu(x - 6)`, which trains about 20 % faster on
+//! burn-flex than burn's clamp (`../shared/notes/burn-on-cpu.md`) and is the
+//! same function.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+
+/// Keras's `_make_divisible(v, 8)`: round to the nearest multiple of 8, never
+/// more than 10 % below `v`.
+pub fn make_divisible(v: f64) -> usize {
+    let divisor = 8.0;
+    let mut new_v = ((v + divisor / 2.0) / divisor).floor() * divisor;
+    new_v = new_v.max(divisor);
+    if new_v < 0.9 * v {
+        new_v += divisor;
+    }
+    new_v as usize
+}
+
+/// One inverted residual block of the table in Sandler et al.: output
+/// filters before the width multiplier, stride, expansion factor.
+#[derive(Debug, Clone, Copy)]
+pub struct BlockSpec {
+    /// Output filters at alpha 1.
+    pub filters: usize,
+    /// Stride of the depthwise convolution.
+    pub stride: usize,
+    /// Expansion factor of the first pointwise convolution.
+    pub expansion: usize,
+}
+
+const fn b(filters: usize, stride: usize, expansion: usize) -> BlockSpec {
+    BlockSpec {
+        filters,
+        stride,
+        expansion,
+    }
+}
+
+/// The 17 blocks of Keras's MobileNetV2, `block_id` 0 to 16.
+pub const BLOCKS: [BlockSpec; 17] = [
+    b(16, 1, 1),
+    b(24, 2, 6),
+    b(24, 1, 6),
+    b(32, 2, 6),
+    b(32, 1, 6),
+    b(32, 1, 6),
+    b(64, 2, 6),
+    b(64, 1, 6),
+    b(64, 1, 6),
+    b(64, 1, 6),
+    b(96, 1, 6),
+    b(96, 1, 6),
+    b(96, 1, 6),
+    b(160, 2, 6),
+    b(160, 1, 6),
+    b(160, 1, 6),
+    b(320, 1, 6),
+];
+
+/// Channels of the stem convolution (`Conv1`).
+pub fn first_channels(alpha: f64) -> usize {
+    make_divisible(32.0 * alpha)
+}
+
+/// Channels of the last 1 x 1 convolution (`Conv_1`): 1280, more when alpha > 1.
+pub fn last_channels(alpha: f64) -> usize {
+    if alpha > 1.0 {
+        make_divisible(1280.0 * alpha)
+    } else {
+        1280
+    }
+}
+
+/// Channels each block outputs at width `alpha`.
+pub fn block_channels(alpha: f64, spec: &BlockSpec) -> usize {
+    make_divisible((spec.filters as f64 * alpha).floor())
+}
+
+/// ReLU6 as `relu(x) - relu(x - 6)`.
+pub fn relu6<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    relu(x.clone()) - relu(x.sub_scalar(6.0))
+}
+
+/// Batch-norm constants in Keras's convention.
+#[derive(Debug, Clone, Copy)]
+pub struct BnSettings {
+    /// Keras momentum (0.999 keeps 99.9 % of the running statistic each step).
+    pub momentum: f64,
+    /// Added to the variance.
+    pub epsilon: f64,
+}
+
+impl BnSettings {
+    fn init(&self, channels: usize, device: &Device) -> BatchNorm {
+        // burn's momentum is the weight of the new batch: Keras's 1 - momentum.
+        BatchNormConfig::new(channels)
+            .with_momentum(1.0 - self.momentum)
+            .with_epsilon(self.epsilon)
+            .init(device)
+    }
+}
+
+/// Keras's default kernel initialiser (`glorot_uniform`).
+pub fn glorot() -> Initializer {
+    Initializer::XavierUniform { gain: 1.0 }
+}
+
+fn conv(
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    groups: usize,
+    device: &Device,
+) -> Conv2d {
+    Conv2dConfig::new([cin, cout], [k, k])
+        .with_stride([stride, stride])
+        .with_groups(groups)
+        .with_padding(PaddingConfig2d::Same)
+        .with_bias(false)
+        .with_initializer(glorot())
+        .init(device)
+}
+
+/// A convolution followed by batch norm and optionally ReLU6.
+#[derive(Module, Debug)]
+pub struct ConvBn {
+    /// The convolution (no bias, as in Keras).
+    pub conv: Conv2d,
+    /// Its batch norm.
+    pub bn: BatchNorm,
+    #[module(skip)]
+    relu6: bool,
+}
+
+impl ConvBn {
+    fn new(
+        [cin, cout]: [usize; 2],
+        k: usize,
+        stride: usize,
+        groups: usize,
+        relu6: bool,
+        bn: &BnSettings,
+        device: &Device,
+    ) -> Self {
+        Self {
+            conv: conv(cin, cout, k, stride, groups, device),
+            bn: bn.init(cout, device),
+            relu6,
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = self.bn.forward(self.conv.forward(x));
+        if self.relu6 { relu6(y) } else { y }
+    }
+}
+
+/// An inverted residual block: expand (1 x 1), depthwise 3 x 3, project (1 x 1).
+#[derive(Module, Debug)]
+pub struct InvertedResidual {
+    /// The expanding pointwise convolution (absent in block 0).
+    pub expand: Option<ConvBn>,
+    /// The depthwise convolution.
+    pub depthwise: ConvBn,
+    /// The projecting pointwise convolution (linear).
+    pub project: ConvBn,
+    #[module(skip)]
+    residual: bool,
+}
+
+impl InvertedResidual {
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut y = x.clone();
+        if let Some(e) = &self.expand {
+            y = e.forward(y);
+        }
+        y = self.project.forward(self.depthwise.forward(y));
+        if self.residual { y + x } else { y }
+    }
+}
+
+/// The backbone: stem, 17 inverted residual blocks, last 1 x 1 convolution.
+/// Input `[batch, 3, h, w]`, output `[batch, last_channels, h/32, w/32]`.
+#[derive(Module, Debug)]
+pub struct MobileNetV2 {
+    /// `Conv1` + `bn_Conv1` + ReLU6, stride 2.
+    pub stem: ConvBn,
+    /// `block_0` to `block_16`.
+    pub blocks: Vec<InvertedResidual>,
+    /// `Conv_1` + `Conv_1_bn` + ReLU6.
+    pub head: ConvBn,
+}
+
+impl MobileNetV2 {
+    /// A randomly initialised backbone of width `alpha`.
+    pub fn new(alpha: f64, bn: &BnSettings, device: &Device) -> Self {
+        let mut cin = first_channels(alpha);
+        let stem = ConvBn::new([3, cin], 3, 2, 1, true, bn, device);
+        let mut blocks = Vec::with_capacity(BLOCKS.len());
+        for (id, spec) in BLOCKS.iter().enumerate() {
+            let cout = block_channels(alpha, spec);
+            let hidden = cin * spec.expansion;
+            let expand = (id > 0).then(|| ConvBn::new([cin, hidden], 1, 1, 1, true, bn, device));
+            let depthwise = ConvBn::new([hidden, hidden], 3, spec.stride, hidden, true, bn, device);
+            let project = ConvBn::new([hidden, cout], 1, 1, 1, false, bn, device);
+            blocks.push(InvertedResidual {
+                expand,
+                depthwise,
+                project,
+                residual: cin == cout && spec.stride == 1,
+            });
+            cin = cout;
+        }
+        let head = ConvBn::new([cin, last_channels(alpha)], 1, 1, 1, true, bn, device);
+        Self { stem, blocks, head }
+    }
+
+    /// The feature map of a batch of 3-channel inputs.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut y = self.stem.forward(x);
+        for block in &self.blocks {
+            y = block.forward(y);
+        }
+        self.head.forward(y)
+    }
+}
+
+/// Parameters of the backbone as Keras counts them (batch-norm moving mean
+/// and variance included), from the architecture alone.
+pub fn keras_param_count(alpha: f64) -> usize {
+    let bn = |c: usize| 4 * c;
+    let mut cin = first_channels(alpha);
+    let mut n = 3 * 3 * 3 * cin + bn(cin);
+    for (id, spec) in BLOCKS.iter().enumerate() {
+        let cout = block_channels(alpha, spec);
+        let hidden = cin * spec.expansion;
+        if id > 0 {
+            n += cin * hidden + bn(hidden);
+        }
+        n += 9 * hidden + bn(hidden);
+        n += hidden * cout + bn(cout);
+        cin = cout;
+    }
+    let last = last_channels(alpha);
+    n + cin * last + bn(last)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channel_rounding_matches_keras() {
+        assert_eq!(make_divisible(32.0 * 0.35), 16);
+        assert_eq!(make_divisible((16.0f64 * 0.35).floor()), 8);
+        assert_eq!(make_divisible((24.0f64 * 0.35).floor()), 8);
+        assert_eq!(make_divisible((320.0f64 * 0.35).floor()), 112);
+        assert_eq!(last_channels(1.4), 1792);
+        assert_eq!(last_channels(0.5), 1280);
+    }
+
+    #[test]
+    fn parameter_counts_equal_keras() {
+        // keras.applications.MobileNetV2(include_top=False, weights=None).count_params()
+        assert_eq!(keras_param_count(1.0), 2_257_984);
+        assert_eq!(keras_param_count(0.35), 410_208);
+    }
+}

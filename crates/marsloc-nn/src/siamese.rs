@@ -1,0 +1,180 @@
+//! The Siamese network of thesis figure 3.1: two branches (input layer,
+//! MobileNetV2, pooling, optional dense layers) and a comparison that turns
+//! the two embeddings into a predicted distance in metres.
+//!
+//! With shared weights the global patch runs through the local branch, and
+//! the `global` branch is absent. The global branch never sees the local
+//! map, which is what lets the localizer cache global embeddings per
+//! orbital map.
+
+use crate::config::{Activation, Comparison, ModelConfig, Pooling};
+use crate::input::InputLayer;
+use crate::mobilenet::{BnSettings, MobileNetV2, glorot, last_channels};
+use burn::module::Module;
+use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+
+fn dense(cin: usize, cout: usize, device: &Device) -> Linear {
+    LinearConfig::new(cin, cout)
+        .with_initializer(glorot())
+        .init(device)
+}
+
+/// One branch: raw map `[batch, 1, h, w]` to embedding `[batch, n]`.
+#[derive(Module, Debug)]
+pub struct Branch {
+    /// Input processing.
+    pub input: InputLayer,
+    /// The MobileNetV2 feature extractor.
+    pub backbone: MobileNetV2,
+    /// Optional first dense layer.
+    pub dense1: Option<Linear>,
+    /// Dropout between the dense layers (active only in training).
+    pub dropout: Dropout,
+    /// Optional second dense layer.
+    pub dense2: Option<Linear>,
+    #[module(skip)]
+    pooling: Pooling,
+    #[module(skip)]
+    activation: Activation,
+}
+
+impl Branch {
+    /// A fresh branch for inputs of `cells` x `cells`.
+    pub fn new(config: &ModelConfig, cells: usize, device: &Device) -> Self {
+        let bn = BnSettings {
+            momentum: config.bn_momentum,
+            epsilon: config.bn_epsilon,
+        };
+        let features = match config.pooling {
+            Pooling::Avg | Pooling::Max => last_channels(config.alpha),
+            Pooling::None => last_channels(config.alpha) * ModelConfig::feature_cells(cells).pow(2),
+        };
+        let dense1 = (config.dense1 > 0).then(|| dense(features, config.dense1, device));
+        let after1 = if config.dense1 > 0 {
+            config.dense1
+        } else {
+            features
+        };
+        let dense2 = (config.dense2 > 0).then(|| dense(after1, config.dense2, device));
+        Self {
+            input: InputLayer::new(config.input, device),
+            backbone: MobileNetV2::new(config.alpha, &bn, device),
+            dense1,
+            dropout: DropoutConfig::new(config.dropout).init(),
+            dense2,
+            pooling: config.pooling,
+            activation: config.activation,
+        }
+    }
+
+    fn act(&self, x: Tensor<2>) -> Tensor<2> {
+        match self.activation {
+            Activation::Relu => relu(x),
+            Activation::None => x,
+        }
+    }
+
+    /// The embedding of a batch of raw maps.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let f = self.backbone.forward(self.input.forward(x));
+        let [b, c, h, w] = f.dims();
+        let mut e: Tensor<2> = match self.pooling {
+            Pooling::Avg => f.reshape([b, c, h * w]).mean_dim(2).reshape([b, c]),
+            Pooling::Max => f.reshape([b, c, h * w]).max_dim(2).reshape([b, c]),
+            Pooling::None => f.reshape([b, c * h * w]),
+        };
+        if let Some(d) = &self.dense1 {
+            e = self.act(d.forward(e));
+        }
+        e = self.dropout.forward(e);
+        if let Some(d) = &self.dense2 {
+            e = self.act(d.forward(e));
+        }
+        e
+    }
+}
+
+/// The learned comparison head: `[e_local, e_global]` -> dense -> 1.
+#[derive(Module, Debug)]
+pub struct LearnedHead {
+    /// Optional hidden layer (`learn_size`, ReLU).
+    pub hidden: Option<Linear>,
+    /// The output layer, one unit.
+    pub out: Linear,
+}
+
+/// The whole Siamese network.
+#[derive(Module, Debug)]
+pub struct SiameseNet {
+    /// The local map's branch (also the global one when weights are shared).
+    pub local: Branch,
+    /// The global patch's branch; `None` with shared weights.
+    pub global: Option<Branch>,
+    /// The learned comparison head; `None` for the Euclidean distance.
+    pub head: Option<LearnedHead>,
+}
+
+impl SiameseNet {
+    /// A freshly initialised network. Call [`ModelConfig::validate`] first.
+    pub fn new(config: &ModelConfig, device: &Device) -> Self {
+        let local = Branch::new(config, config.local_cells, device);
+        let global = (!config.shared).then(|| Branch::new(config, config.global_cells, device));
+        let head = (config.comparison == Comparison::Learned).then(|| {
+            let n = 2 * config.embedding_len(config.local_cells);
+            let hidden = (config.learn_size > 0).then(|| dense(n, config.learn_size, device));
+            let cin = if config.learn_size > 0 {
+                config.learn_size
+            } else {
+                n
+            };
+            LearnedHead {
+                hidden,
+                out: dense(cin, 1, device),
+            }
+        });
+        Self {
+            local,
+            global,
+            head,
+        }
+    }
+
+    /// Embeddings of local maps `[batch, 1, h, w]`.
+    pub fn embed_local(&self, local: Tensor<4>) -> Tensor<2> {
+        self.local.forward(local)
+    }
+
+    /// Embeddings of global patches `[batch, 1, h, w]`.
+    pub fn embed_global(&self, global: Tensor<4>) -> Tensor<2> {
+        self.global.as_ref().unwrap_or(&self.local).forward(global)
+    }
+
+    /// Predicted distance, metres, from two batches of embeddings.
+    pub fn compare(&self, el: Tensor<2>, eg: Tensor<2>) -> Tensor<1> {
+        match &self.head {
+            None => {
+                let d2 = (el - eg).powi_scalar(2).sum_dim(1).clamp_min(1e-7);
+                let [b, _] = d2.dims();
+                d2.sqrt().reshape([b])
+            }
+            Some(head) => {
+                let mut x = Tensor::cat(vec![el, eg], 1);
+                if let Some(h) = &head.hidden {
+                    x = relu(h.forward(x));
+                }
+                let y = head.out.forward(x);
+                let [b, _] = y.dims();
+                y.reshape([b])
+            }
+        }
+    }
+
+    /// Predicted distance, metres, between each local map and global patch.
+    pub fn forward(&self, local: Tensor<4>, global: Tensor<4>) -> Tensor<1> {
+        let el = self.embed_local(local);
+        let eg = self.embed_global(global);
+        self.compare(el, eg)
+    }
+}

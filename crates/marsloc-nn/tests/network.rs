@@ -1,0 +1,403 @@
+//! The network's promises: Keras's parameter counts, NaN kept out of the
+//! backbone, elevation-offset blindness of `symconv`, correct gradients of
+//! the partial convolutions, a loss that falls, and models on disk that
+//! refuse weights of another config.
+
+use burn::module::{Module, Param};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_nn::SiameseNet;
+use marsloc_nn::config::{Comparison, InputMode, ModelConfig, Pooling};
+use marsloc_nn::input::InputLayer;
+use marsloc_nn::loss::{Loss, LossKind};
+use marsloc_nn::mobilenet::keras_param_count;
+use marsloc_nn::params::{branch_param_count, thesis_table_4_1};
+use marsloc_nn::store;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn device() -> Device {
+    Device::flex()
+}
+
+fn tensor4(values: Vec<f32>, shape: [usize; 4], device: &Device) -> Tensor<4> {
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+fn values(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+/// A bumpy map with a few NaN holes, values on a 1/64 grid (exact in f32).
+fn map(rng: &mut ChaCha8Rng, n: usize, holes: bool) -> Vec<f32> {
+    (0..n * n)
+        .map(|i| {
+            if holes && i % 17 == 3 {
+                f32::NAN
+            } else {
+                (rng.random_range(-3200i32..3200) as f32) / 64.0
+            }
+        })
+        .collect()
+}
+
+fn small(input: InputMode) -> ModelConfig {
+    ModelConfig {
+        input,
+        alpha: 0.35,
+        local_cells: 32,
+        global_cells: 32,
+        ..ModelConfig::default()
+    }
+}
+
+#[test]
+fn parameter_counts_equal_keras_and_thesis_table_4_1() {
+    let d = device();
+    for alpha in [0.35, 1.0] {
+        let cfg = ModelConfig {
+            alpha,
+            shared: true,
+            input: InputMode::Raw,
+            ..ModelConfig::default()
+        };
+        let net = SiameseNet::new(&cfg, &d);
+        // A shared, raw-input, undensed network is exactly one backbone.
+        assert_eq!(
+            store::value_count(&net),
+            keras_param_count(alpha),
+            "alpha {alpha}"
+        );
+    }
+    assert_eq!(keras_param_count(1.0), 2_257_984);
+    assert_eq!(keras_param_count(0.35), 410_208);
+    // Thesis Table 4.1, millions of parameters, to two decimals.
+    let thesis = [
+        (1.4, [6.16, 5.26, 4.54, 4.45, 4.36]),
+        (1.0, [3.54, 2.90, 2.39, 2.32, 2.26]),
+        (0.75, [2.66, 2.02, 1.51, 1.45, 1.38]),
+        (0.5, [1.99, 1.35, 0.83, 0.77, 0.71]),
+        (0.35, [1.69, 1.05, 0.54, 0.47, 0.41]),
+    ];
+    let table = thesis_table_4_1();
+    for (alpha, row) in thesis {
+        for (j, size) in [1000, 500, 100, 50, 0].into_iter().enumerate() {
+            let m = table
+                .iter()
+                .find(|c| c.alpha == alpha && c.layer_size == size)
+                .unwrap()
+                .params;
+            assert_eq!(
+                format!("{:.2}", m as f64 / 1e6),
+                format!("{:.2}", row[j]),
+                "alpha {alpha} size {size}"
+            );
+        }
+    }
+    // The architecture count agrees with an instantiated symconv branch with a dense layer.
+    let cfg = ModelConfig {
+        alpha: 0.5,
+        dense1: 100,
+        shared: true,
+        ..ModelConfig::default()
+    };
+    assert_eq!(
+        store::value_count(&SiameseNet::new(&cfg, &d)),
+        branch_param_count(&cfg, 80)
+    );
+}
+
+#[test]
+fn nan_never_reaches_the_backbone() {
+    let d = device();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut m = map(&mut rng, 16, true);
+    m[0] = f32::NAN;
+    m[255] = f32::NAN;
+    for mode in [
+        InputMode::Raw,
+        InputMode::Rawmask,
+        InputMode::Conv,
+        InputMode::Pconv,
+        InputMode::Sobel,
+        InputMode::Symconv,
+    ] {
+        let layer = InputLayer::new(mode, &d);
+        let out = values(layer.forward(tensor4(m.clone(), [1, 1, 16, 16], &d)));
+        assert_eq!(out.len(), 3 * 256);
+        assert!(
+            out.iter().all(|v| v.is_finite()),
+            "{mode:?} let a NaN through"
+        );
+        if matches!(
+            mode,
+            InputMode::Pconv | InputMode::Sobel | InputMode::Symconv
+        ) {
+            // The window around a hole is zeroed in every channel, and so is the border.
+            for c in 0..3 {
+                assert_eq!(out[c * 256 + 3 + 1], 0.0, "{mode:?}"); // next to the hole at 3
+                assert_eq!(out[c * 256 + 16 * 5 + 15], 0.0, "{mode:?}"); // right border
+            }
+            assert!(out.iter().any(|&v| v != 0.0));
+        }
+    }
+    // A whole network on an all-NaN local map: finite prediction and gradients.
+    let ad = d.autodiff();
+    let net = SiameseNet::new(&small(InputMode::Symconv), &ad);
+    let local = tensor4(vec![f32::NAN; 2 * 32 * 32], [2, 1, 32, 32], &ad);
+    let global = tensor4(map(&mut rng, 32, false).repeat(2), [2, 1, 32, 32], &ad);
+    let pred = net.forward(local, global);
+    let loss =
+        Loss::Wmse { scale_m: 15.0 }.forward(pred.clone(), Tensor::from_data([3.0f32, 9.0], &ad));
+    let grads = loss.backward();
+    let p: Vec<f32> = pred.into_data().try_to_vec::<f32>().unwrap();
+    assert!(p.iter().all(|v| v.is_finite()), "{p:?}");
+    let g = net
+        .local
+        .input
+        .sym
+        .as_ref()
+        .unwrap()
+        .val()
+        .grad(&grads)
+        .unwrap();
+    assert!(
+        g.into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+            .iter()
+            .all(|v| v.is_finite())
+    );
+}
+
+#[test]
+fn symconv_is_blind_to_an_elevation_offset() {
+    let d = device();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let m = map(&mut rng, 32, true);
+    let shifted: Vec<f32> = m.iter().map(|v| v + 1024.0).collect();
+    let layer = InputLayer::new(InputMode::Symconv, &d);
+    let a = values(layer.forward(tensor4(m.clone(), [1, 1, 32, 32], &d)));
+    let b = values(layer.forward(tensor4(shifted.clone(), [1, 1, 32, 32], &d)));
+    assert_eq!(a, b, "the input layer saw the offset");
+    // And so the whole network's prediction, bit for bit.
+    let net = SiameseNet::new(&small(InputMode::Symconv), &d);
+    let g = map(&mut rng, 32, false);
+    let p = |l: Vec<f32>| {
+        net.forward(
+            tensor4(l, [1, 1, 32, 32], &d),
+            tensor4(g.clone(), [1, 1, 32, 32], &d),
+        )
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap()
+    };
+    assert_eq!(p(m.clone()), p(shifted));
+    // A plain convolution does see it (so the test could fail).
+    let conv = InputLayer::new(InputMode::Conv, &d);
+    let a = values(conv.forward(tensor4(m.clone(), [1, 1, 32, 32], &d)));
+    let b = values(conv.forward(tensor4(
+        m.iter().map(|v| v + 1024.0).collect(),
+        [1, 1, 32, 32],
+        &d,
+    )));
+    assert_ne!(a, b);
+}
+
+/// Sum of the layer's output weighted by fixed random numbers.
+fn weighted_sum(layer: &InputLayer, x: Tensor<4>, r: &[f32]) -> Tensor<1> {
+    let out = layer.forward(x);
+    let dims = out.dims();
+    let w = tensor4(r.to_vec(), dims, &out.device());
+    (out * w).sum()
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    t.into_data().try_to_vec::<f32>().unwrap()[0] as f64
+}
+
+#[test]
+fn partial_convolution_gradients_match_finite_differences() {
+    let d = device();
+    let ad = d.clone().autodiff();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let n = 12;
+    let x = map(&mut rng, n, true);
+    let r: Vec<f32> = (0..3 * n * n)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    for mode in [InputMode::Pconv, InputMode::Symconv] {
+        let layer = InputLayer::new(mode, &ad);
+        let xt = tensor4(x.clone(), [1, 1, n, n], &ad).require_grad();
+        let loss = weighted_sum(&layer, xt.clone(), &r);
+        let grads = loss.backward();
+        let (weights, analytic): (Vec<f32>, Vec<f32>) = match mode {
+            InputMode::Pconv => {
+                let w = layer.conv.as_ref().unwrap().weight.val();
+                (
+                    w.to_data().try_to_vec::<f32>().unwrap(),
+                    w.grad(&grads)
+                        .unwrap()
+                        .into_data()
+                        .try_to_vec::<f32>()
+                        .unwrap(),
+                )
+            }
+            _ => {
+                let w = layer.sym.as_ref().unwrap().val();
+                (
+                    w.to_data().try_to_vec::<f32>().unwrap(),
+                    w.grad(&grads)
+                        .unwrap()
+                        .into_data()
+                        .try_to_vec::<f32>()
+                        .unwrap(),
+                )
+            }
+        };
+        let plain = layer.valid();
+        let eps = 1e-2f32;
+        let scale = analytic.iter().fold(1e-3f32, |m, v| m.max(v.abs())) as f64;
+        for i in 0..weights.len() {
+            let eval = |delta: f32| {
+                let mut w = weights.clone();
+                w[i] += delta;
+                let mut l = plain.clone();
+                match mode {
+                    InputMode::Pconv => {
+                        let c = l.conv.as_mut().unwrap();
+                        c.weight = Param::from_tensor(tensor4(w, [3, 1, 3, 3], &d));
+                    }
+                    _ => {
+                        l.sym = Some(Param::from_tensor(Tensor::from_data(
+                            TensorData::new(w, [3, 4]),
+                            &d,
+                        )));
+                    }
+                }
+                scalar(weighted_sum(&l, tensor4(x.clone(), [1, 1, n, n], &d), &r))
+            };
+            let fd = (eval(eps) - eval(-eps)) / (2.0 * eps as f64);
+            let err = (fd - analytic[i] as f64).abs() / scale;
+            assert!(
+                err < 1e-3,
+                "{mode:?} weight {i}: fd {fd} analytic {}",
+                analytic[i]
+            );
+        }
+        // Gradient with respect to the input, on valid cells.
+        let gx: Vec<f32> = xt
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let gscale = gx.iter().fold(1e-3f32, |m, v| m.max(v.abs())) as f64;
+        for i in (0..n * n).filter(|&i| x[i].is_finite()).step_by(7) {
+            let eval = |delta: f32| {
+                let mut v = x.clone();
+                v[i] += delta;
+                scalar(weighted_sum(&plain, tensor4(v, [1, 1, n, n], &d), &r))
+            };
+            let fd = (eval(eps) - eval(-eps)) / (2.0 * eps as f64);
+            let err = (fd - gx[i] as f64).abs() / gscale;
+            assert!(err < 1e-3, "{mode:?} input {i}: fd {fd} analytic {}", gx[i]);
+        }
+    }
+}
+
+#[test]
+fn a_tiny_model_learns_a_fixed_batch() {
+    let ad = device().autodiff();
+    ad.seed(7);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let b = 8;
+    let local: Vec<f32> = (0..b).flat_map(|_| map(&mut rng, 32, true)).collect();
+    let global: Vec<f32> = (0..b).flat_map(|_| map(&mut rng, 32, false)).collect();
+    let truth: Vec<f32> = (0..b).map(|i| 2.0 + 3.0 * i as f32).collect();
+    let cfg = ModelConfig {
+        dropout: 0.0,
+        ..small(InputMode::Symconv)
+    };
+    let mut net = SiameseNet::new(&cfg, &ad);
+    let mut optim = AdamConfig::new().init();
+    let loss_fn = Loss::new(LossKind::Mse, 15.0, 5.0);
+    let mut losses = Vec::new();
+    for _ in 0..40 {
+        let pred = net.forward(
+            tensor4(local.clone(), [b, 1, 32, 32], &ad),
+            tensor4(global.clone(), [b, 1, 32, 32], &ad),
+        );
+        let loss = loss_fn.forward(
+            pred,
+            Tensor::from_data(TensorData::new(truth.clone(), [b]), &ad),
+        );
+        losses.push(scalar(loss.clone()));
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(3e-3, net, grads);
+    }
+    let first = losses[0];
+    let last = losses[losses.len() - 3..].iter().sum::<f64>() / 3.0;
+    assert!(
+        last < 0.3 * first,
+        "loss went {first} -> {last}: {losses:?}"
+    );
+}
+
+#[test]
+fn models_round_trip_and_refuse_a_foreign_config() {
+    let d = device();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = ModelConfig {
+        comparison: Comparison::Learned,
+        learn_size: 16,
+        pooling: Pooling::Max,
+        dense1: 32,
+        ..small(InputMode::Pconv)
+    };
+    let net = SiameseNet::new(&cfg, &d);
+    let file = store::ModelFile {
+        format: store::MODEL_FORMAT.into(),
+        model: cfg.clone(),
+        scale_m: 15.0,
+        training: Default::default(),
+    };
+    store::save(dir.path(), &net, &file).unwrap();
+    let (back, file_back) = store::load(dir.path(), &d).unwrap();
+    assert_eq!(file_back, file);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let l = map(&mut rng, 32, true);
+    let g = map(&mut rng, 32, false);
+    let run = |n: &SiameseNet| {
+        n.forward(
+            tensor4(l.clone(), [1, 1, 32, 32], &d),
+            tensor4(g.clone(), [1, 1, 32, 32], &d),
+        )
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap()
+    };
+    assert_eq!(run(&net), run(&back));
+    // The same weights under a config with another width are refused, naming the tensor.
+    let mut wrong = file.clone();
+    wrong.model.alpha = 0.5;
+    std::fs::write(
+        dir.path().join("model.toml"),
+        toml::to_string(&wrong).unwrap(),
+    )
+    .unwrap();
+    let e = store::load(dir.path(), &d).unwrap_err().to_string();
+    assert!(
+        e.contains("model.safetensors") && e.contains("do not match"),
+        "{e}"
+    );
+    // Garbage weights are refused too.
+    std::fs::write(
+        dir.path().join("model.toml"),
+        toml::to_string(&file).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("model.safetensors"), b"not safetensors").unwrap();
+    let e = store::load(dir.path(), &d).unwrap_err().to_string();
+    assert!(e.contains("not a safetensors file"), "{e}");
+}
