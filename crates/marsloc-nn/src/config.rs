@@ -83,7 +83,8 @@ pub struct ModelConfig {
     pub dense2: usize,
     /// Activation of the dense layers (thesis: `relu`).
     pub activation: Activation,
-    /// Dropout rate between the dense layers, 0 to <1 (thesis: 0.5).
+    /// Dropout rate after the first dense layer, 0 to <1 (thesis: 0.5);
+    /// without a first dense layer there is no dropout.
     pub dropout: f64,
     /// One set of weights for both branches (thesis: false, separate).
     pub shared: bool,

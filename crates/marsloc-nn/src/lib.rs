@@ -14,6 +14,7 @@
 #![deny(missing_docs)]
 
 pub mod config;
+pub mod device;
 pub mod error;
 pub mod input;
 pub mod loss;
@@ -21,6 +22,7 @@ pub mod mobilenet;
 pub mod params;
 pub mod siamese;
 pub mod store;
+pub mod train;
 
 pub use config::ModelConfig;
 pub use error::{Error, Result};

@@ -30,7 +30,7 @@ pub struct Branch {
     pub backbone: MobileNetV2,
     /// Optional first dense layer.
     pub dense1: Option<Linear>,
-    /// Dropout between the dense layers (active only in training).
+    /// Dropout after the first dense layer (active only in training).
     pub dropout: Dropout,
     /// Optional second dense layer.
     pub dense2: Option<Linear>,
@@ -86,9 +86,11 @@ impl Branch {
             Pooling::None => f.reshape([b, c * h * w]),
         };
         if let Some(d) = &self.dense1 {
-            e = self.act(d.forward(e));
+            // Dropout sits between the dense layers (thesis 3.2.3), so only
+            // after a first dense layer: on the raw embedding it would
+            // inflate training distances by 1/sqrt(1 - rate).
+            e = self.dropout.forward(self.act(d.forward(e)));
         }
-        e = self.dropout.forward(e);
         if let Some(d) = &self.dense2 {
             e = self.act(d.forward(e));
         }

@@ -28,6 +28,10 @@ enum Command {
     /// Preview and export training pairs.
     #[command(subcommand)]
     Dataset(commands::dataset::DatasetCommand),
+    /// Train the Siamese network (thesis chapter 3) into a run directory.
+    Train(commands::train::TrainArgs),
+    /// Predict the distance between a local map and a global patch with a trained model.
+    Predict(commands::train::PredictArgs),
 }
 
 fn main() {
@@ -36,6 +40,8 @@ fn main() {
         Command::Dem(cmd) => commands::dem::run(cmd),
         Command::Sim(cmd) => commands::sim::run(cmd),
         Command::Dataset(cmd) => commands::dataset::run(cmd),
+        Command::Train(args) => commands::train::run_train(args),
+        Command::Predict(args) => commands::train::run_predict(args),
     };
     if let Err(e) = result {
         eprintln!("error: {}", commands::one_line(&e));

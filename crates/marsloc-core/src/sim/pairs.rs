@@ -145,7 +145,8 @@ impl SimConfig {
         }
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Checks every field; the error names the field at fault.
+    pub fn validate(&self) -> Result<()> {
         let bad = |s: &str| Err(Error::invalid(format!("sim config: {s}")));
         let pos = |v: f64| v.is_finite() && v > 0.0;
         if !pos(self.map_length_m) || !pos(self.resolution_m) {

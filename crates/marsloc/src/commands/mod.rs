@@ -3,6 +3,7 @@
 pub mod dataset;
 pub mod dem;
 pub mod sim;
+pub mod train;
 pub mod traverse;
 
 /// An error and its causes on one line, without repeating a cause the

@@ -1,0 +1,856 @@
+//! Training (thesis sections 3.3 and 4.1): pairs made on the fly from one or
+//! more training DEMs, validation on a different DEM, early stopping, a
+//! checkpoint every epoch, resume after an interrupt, metrics and plots.
+//!
+//! A run directory holds:
+//!
+//! - `train.toml`: the resolved config (what `--resume` continues);
+//! - `metrics.csv`: one row per finished epoch;
+//! - `loss.png` (thesis figure 4.2b) and `scatter.png` (figure 4.2a, the
+//!   latest epoch; every epoch's is kept in `plots/`);
+//! - `checkpoint.json` and `checkpoints/`: the latest consistent state
+//!   (weights and optimizer state in burnpack, which keeps parameter
+//!   identities so Adam's moments survive a resume);
+//! - `best/` and, at the end, `model/`: model directories (see [`crate::store`]).
+//!
+//! Design decisions:
+//! - Data is deterministic: batch `b` of a run is pairs `b * batch_size ..`
+//!   of the seed, so a resumed run sees exactly the batches it would have
+//!   seen. Only dropout masks differ after a resume.
+//! - A checkpoint is a new directory, and `checkpoint.json` (written last,
+//!   atomically) points at it, so a `kill -9` at any moment leaves the
+//!   previous checkpoint intact. Ctrl-C stops after the current step and
+//!   checkpoints mid-epoch, so nothing is lost; `kill -9` loses at most the
+//!   epoch in progress, which a resume redoes on the same data.
+//! - A non-finite loss or weight stops training with an error naming the
+//!   epoch and step; the last good checkpoint is not overwritten.
+
+use crate::config::ModelConfig;
+use crate::error::{Error, Result};
+use crate::loss::{Loss, LossKind};
+use crate::siamese::SiameseNet;
+use crate::store::{self, ModelFile, Provenance};
+use burn::module::Module;
+use burn::optim::momentum::MomentumConfig;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, SgdConfig};
+use burn::store::{BurnpackStore, ModuleSnapshot, SafetensorsStore};
+use burn::tensor::{Device, Tensor, TensorData};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use marsloc_core::Raster;
+use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
+use marsloc_core::plot::{self, ChartStyle, Series};
+use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource, SimConfig};
+use marsloc_core::sim::stream::PairStream;
+use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use serde::{Deserialize, Serialize};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// The optimizer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimizerKind {
+    /// Stochastic gradient descent, with optional momentum (Keras's form).
+    Sgd,
+    /// Adam (Keras's epsilon, 1e-7).
+    Adam,
+}
+
+/// The `[train]` table: optimisation, schedule and stopping.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainSettings {
+    /// `sgd` or `adam` (thesis: SGD, section 4.2.1).
+    pub optimizer: OptimizerKind,
+    /// Learning rate (thesis: "low"; no value given).
+    pub learning_rate: f64,
+    /// SGD momentum, 0 for none.
+    pub momentum: f64,
+    /// Pairs per step.
+    pub batch_size: usize,
+    /// Most epochs to train.
+    pub epochs: usize,
+    /// Steps per epoch.
+    pub steps_per_epoch: usize,
+    /// Validation pairs, made once from the validation DEM.
+    pub validation_pairs: usize,
+    /// Loss: `mae`, `mse`, `wmse`, `pcl`, `msle` (thesis: `wmse`).
+    pub loss: LossKind,
+    /// WMSE scale, metres (thesis: the shift std; default: `sim.shift_std_m`).
+    pub loss_scale_m: Option<f64>,
+    /// PCL margin, metres.
+    pub pcl_margin_m: f64,
+    /// Epochs without improvement before stopping; 0 disables early stopping.
+    pub patience: usize,
+    /// Smallest validation-loss decrease that counts as improvement.
+    pub min_delta: f64,
+    /// End with the weights of the best validation epoch.
+    pub restore_best: bool,
+    /// `flex` (CPU), `cuda` or `wgpu`.
+    pub device: String,
+    /// Batches made ahead of the trainer.
+    pub prefetch: usize,
+}
+
+impl Default for TrainSettings {
+    fn default() -> Self {
+        Self {
+            optimizer: OptimizerKind::Sgd,
+            learning_rate: 1e-3,
+            momentum: 0.0,
+            batch_size: 32,
+            epochs: 100,
+            steps_per_epoch: 100,
+            validation_pairs: 320,
+            loss: LossKind::Wmse,
+            loss_scale_m: None,
+            pcl_margin_m: 5.0,
+            patience: 10,
+            min_delta: 0.0,
+            restore_best: true,
+            device: "flex".into(),
+            prefetch: 4,
+        }
+    }
+}
+
+/// The `[data]` table: where pairs come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Training DEMs: file paths, or `synth:SEED` for synthesized Mars-like terrain.
+    pub train: Vec<String>,
+    /// The validation DEM (thesis: a different DTM than training).
+    pub validation: String,
+    /// Side of synthesized training terrain, cells.
+    pub synth_cells: usize,
+    /// Cell size of synthesized training terrain, metres.
+    pub synth_resolution_m: f64,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            train: vec!["synth:1".into(), "synth:2".into()],
+            validation: "synth:1000".into(),
+            synth_cells: 1024,
+            synth_resolution_m: 1.0,
+        }
+    }
+}
+
+/// A whole training config: the TOML of `marsloc train --config`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Seed of weights and data.
+    pub seed: u64,
+    /// The network.
+    pub model: ModelConfig,
+    /// How pairs are made.
+    pub sim: SimConfig,
+    /// Optimisation and stopping.
+    pub train: TrainSettings,
+    /// Training and validation DEMs.
+    pub data: DataConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            model: ModelConfig::default(),
+            sim: SimConfig::default(),
+            train: TrainSettings::default(),
+            data: DataConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses and validates a training TOML; relative DEM paths are taken
+    /// relative to `base` (the config file's directory).
+    pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Self> {
+        let mut cfg: TrainConfig =
+            toml::from_str(text).map_err(|e| Error::Config(e.message().to_string()))?;
+        if let Some(base) = base {
+            let fix = |p: &mut String| {
+                if !p.starts_with("synth:") && Path::new(p.as_str()).is_relative() {
+                    *p = base.join(&*p).to_string_lossy().into_owned();
+                }
+            };
+            cfg.data.train.iter_mut().for_each(fix);
+            fix(&mut cfg.data.validation);
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every field against the others.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::Config(m.to_string()));
+        self.model.validate()?;
+        self.sim.validate()?;
+        let (l, g) = (self.sim.local_size(), self.sim.global_size());
+        if l.cells != self.model.local_cells || g.cells != self.model.global_cells {
+            return Err(Error::Config(format!(
+                "the sim makes {} x {} local and {} x {} global patches but model.local_cells = {} \
+                 and model.global_cells = {}",
+                l.cells, l.cells, g.cells, g.cells, self.model.local_cells, self.model.global_cells
+            )));
+        }
+        let t = &self.train;
+        if t.batch_size == 0 || t.epochs == 0 || t.steps_per_epoch == 0 {
+            return bad("train.batch_size, epochs and steps_per_epoch must be at least 1");
+        }
+        if t.validation_pairs == 0 {
+            return bad("train.validation_pairs must be at least 1");
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return bad("train.learning_rate must be positive");
+        }
+        if !(0.0..1.0).contains(&t.momentum) {
+            return bad("train.momentum must be in [0, 1)");
+        }
+        if self.data.train.is_empty() {
+            return bad("data.train must name at least one DEM");
+        }
+        if self.data.train.contains(&self.data.validation) {
+            return bad("data.validation must not be one of the training DEMs");
+        }
+        if self.data.synth_cells < 2 * l.cells.max(g.cells) {
+            return bad("data.synth_cells must be at least twice the patch size");
+        }
+        Ok(())
+    }
+
+    /// The loss with its constants.
+    pub fn loss(&self) -> Loss {
+        Loss::new(
+            self.train.loss,
+            self.train.loss_scale_m.unwrap_or(self.sim.shift_std_m),
+            self.train.pcl_margin_m,
+        )
+    }
+}
+
+/// Reads a DEM by name: a file, or `synth:SEED` synthesized at the
+/// configured size.
+pub fn load_dem(name: &str, data: &DataConfig) -> Result<Raster> {
+    if let Some(seed) = name.strip_prefix("synth:") {
+        let seed: u64 = seed
+            .parse()
+            .map_err(|_| Error::Config(format!("\"{name}\": synth: needs an integer seed")))?;
+        return Ok(synthesize(&TerrainConfig {
+            width: data.synth_cells,
+            height: data.synth_cells,
+            resolution_m: data.synth_resolution_m,
+            seed,
+            ..TerrainConfig::default()
+        })?);
+    }
+    Ok(read_dem(Path::new(name), &ReadOptions::default())?.raster)
+}
+
+/// One finished epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    /// 1-based epoch.
+    pub epoch: usize,
+    /// Mean training loss over the epoch's steps.
+    pub train_loss: f64,
+    /// Validation loss.
+    pub val_loss: f64,
+    /// Validation mean absolute error, metres.
+    pub val_mae_m: f64,
+    /// Pearson correlation of predicted and true validation distances.
+    pub val_corr: f64,
+    /// Training throughput, pairs per second (data waits included).
+    pub pairs_per_s: f64,
+    /// Wall time of the epoch, seconds.
+    pub seconds: f64,
+}
+
+/// What `checkpoint.json` holds: everything but the tensors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainerState {
+    /// Epochs finished.
+    epoch: usize,
+    /// Steps finished in the epoch in progress (nonzero only after Ctrl-C).
+    step: usize,
+    /// Sum of the training loss over those steps.
+    loss_sum: f64,
+    /// Elapsed training seconds of the epoch in progress.
+    epoch_seconds: f64,
+    /// Best validation loss so far.
+    best_val: f64,
+    /// Epoch of the best validation loss.
+    best_epoch: usize,
+    /// Epochs since the best.
+    wait: usize,
+    /// The checkpoint directory, relative to the run.
+    dir: String,
+    /// Finished epochs.
+    history: Vec<EpochMetrics>,
+    /// True when training ended (early stop or last epoch).
+    finished: bool,
+}
+
+/// Options of one training call.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOptions {
+    /// Continue the run in the output directory.
+    pub resume: bool,
+    /// No progress bar.
+    pub quiet: bool,
+    /// Set to stop after the current step with a checkpoint (Ctrl-C).
+    pub interrupt: Option<Arc<AtomicBool>>,
+    /// The command line, kept in `model.toml`.
+    pub command: String,
+}
+
+/// How a training call ended.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    /// Every finished epoch.
+    pub history: Vec<EpochMetrics>,
+    /// Epoch of the best validation loss.
+    pub best_epoch: usize,
+    /// The best validation loss.
+    pub best_val: f64,
+    /// The final model directory (absent when interrupted).
+    pub model_dir: Option<PathBuf>,
+    /// True when stopped by an interrupt (resume to continue).
+    pub interrupted: bool,
+    /// True when early stopping ended the run.
+    pub early_stopped: bool,
+}
+
+fn make_optimizer(t: &TrainSettings) -> ModuleOptimizer {
+    match t.optimizer {
+        OptimizerKind::Adam => AdamConfig::new().with_epsilon(1e-7).init(),
+        OptimizerKind::Sgd => {
+            let momentum = (t.momentum > 0.0).then(|| {
+                MomentumConfig::new()
+                    .with_momentum(t.momentum)
+                    .with_dampening(0.0)
+            });
+            SgdConfig::new().with_momentum(momentum).init()
+        }
+    }
+}
+
+/// Stacks pairs into `[b, 1, n, n]` local and global tensors and true distances.
+pub fn batch_tensors(
+    pairs: &[Pair],
+    model: &ModelConfig,
+    device: &Device,
+) -> (Tensor<4>, Tensor<4>, Tensor<1>) {
+    let b = pairs.len();
+    let (l, g) = (model.local_cells, model.global_cells);
+    let local: Vec<f32> = pairs.iter().flat_map(|p| p.local.iter().copied()).collect();
+    let global: Vec<f32> = pairs
+        .iter()
+        .flat_map(|p| p.global.iter().copied())
+        .collect();
+    let truth: Vec<f32> = pairs.iter().map(|p| p.distance_m as f32).collect();
+    (
+        Tensor::from_data(TensorData::new(local, [b, 1, l, l]), device),
+        Tensor::from_data(TensorData::new(global, [b, 1, g, g]), device),
+        Tensor::from_data(TensorData::new(truth, [b]), device),
+    )
+}
+
+/// Predicted distances of pairs, in batches, on a plain (inference) device.
+pub fn predict_pairs(
+    net: &SiameseNet,
+    pairs: &[Pair],
+    model: &ModelConfig,
+    batch: usize,
+    device: &Device,
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(pairs.len());
+    for chunk in pairs.chunks(batch.max(1)) {
+        let (l, g, _) = batch_tensors(chunk, model, device);
+        let p = net
+            .forward(l, g)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default();
+        out.extend(p);
+    }
+    out
+}
+
+/// Pearson correlation of two equally long series.
+pub fn correlation(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().min(b.len()) as f64;
+    if n < 2.0 {
+        return f64::NAN;
+    }
+    let ma = a.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let mb = b.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.iter().zip(b) {
+        let (dx, dy) = (x as f64 - ma, y as f64 - mb);
+        sab += dx * dy;
+        saa += dx * dx;
+        sbb += dy * dy;
+    }
+    sab / (saa * sbb).sqrt()
+}
+
+fn all_finite(net: &SiameseNet) -> bool {
+    net.collect(None, None, false).into_iter().all(|t| {
+        t.to_bytes()
+            .map(|b| {
+                b.chunks_exact(4)
+                    .all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
+            })
+            .unwrap_or(false)
+    })
+}
+
+fn write_metrics(out: &Path, history: &[EpochMetrics]) -> Result<()> {
+    let mut s = String::from("epoch,train_loss,val_loss,val_mae_m,val_corr,pairs_per_s,seconds\n");
+    for m in history {
+        s += &format!(
+            "{},{:.6},{:.6},{:.4},{:.4},{:.1},{:.1}\n",
+            m.epoch, m.train_loss, m.val_loss, m.val_mae_m, m.val_corr, m.pairs_per_s, m.seconds
+        );
+    }
+    Ok(write_atomic(out.join("metrics.csv"), s.as_bytes())?)
+}
+
+fn write_loss_plot(out: &Path, history: &[EpochMetrics], loss_name: &str) -> Result<()> {
+    let series = vec![
+        Series {
+            name: "training".into(),
+            points: history
+                .iter()
+                .map(|m| (m.epoch as f64, m.train_loss))
+                .collect(),
+        },
+        Series {
+            name: "validation".into(),
+            points: history
+                .iter()
+                .map(|m| (m.epoch as f64, m.val_loss))
+                .collect(),
+        },
+    ];
+    let style = ChartStyle::new(
+        format!("{loss_name} loss"),
+        "epoch",
+        loss_name.to_uppercase(),
+    );
+    Ok(plot::save(
+        &plot::lines(&style, &series)?,
+        out.join("loss.png"),
+    )?)
+}
+
+fn write_scatter(out: &Path, epoch: usize, truth: &[f32], pred: &[f32], corr: f64) -> Result<()> {
+    let s = Series {
+        name: "validation pairs".into(),
+        points: truth
+            .iter()
+            .zip(pred)
+            .map(|(&t, &p)| (t as f64, p as f64))
+            .collect(),
+    };
+    let style = ChartStyle::new(
+        format!("validation, epoch {epoch} (r = {corr:.3})"),
+        "true distance (m)",
+        "predicted distance (m)",
+    );
+    let img = plot::scatter(&style, &[s], true)?;
+    std::fs::create_dir_all(out.join("plots")).map_err(|e| Error::io(out.join("plots"), e))?;
+    plot::save(
+        &img,
+        out.join("plots")
+            .join(format!("scatter_epoch_{epoch:03}.png")),
+    )?;
+    Ok(plot::save(&img, out.join("scatter.png"))?)
+}
+
+fn save_checkpoint(
+    out: &Path,
+    net: &SiameseNet,
+    optim: &ModuleOptimizer,
+    state: &mut TrainerState,
+) -> Result<()> {
+    let name = format!("epoch-{:04}-step-{:05}", state.epoch, state.step);
+    let dir = out.join("checkpoints").join(&name);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    }
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    let mut store = BurnpackStore::from_file(dir.join("model.bpk")).overwrite(true);
+    net.save_into(&mut store).map_err(|e| {
+        Error::Training(format!(
+            "cannot write the checkpoint in {}: {e}",
+            dir.display()
+        ))
+    })?;
+    optim.save(dir.join("optim.bpk")).map_err(|e| {
+        Error::Training(format!(
+            "cannot write the optimizer state in {}: {e}",
+            dir.display()
+        ))
+    })?;
+    let previous = std::mem::replace(&mut state.dir, format!("checkpoints/{name}"));
+    let json = serde_json::to_vec_pretty(state).expect("trainer state serialises");
+    write_atomic(out.join("checkpoint.json"), &json)?;
+    if !previous.is_empty() && previous != state.dir {
+        let _ = std::fs::remove_dir_all(out.join(previous));
+    }
+    Ok(())
+}
+
+fn load_checkpoint(
+    out: &Path,
+    net: &mut SiameseNet,
+    optim: ModuleOptimizer,
+) -> Result<(TrainerState, ModuleOptimizer)> {
+    let path = out.join("checkpoint.json");
+    let text = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let state: TrainerState = serde_json::from_slice(&text)
+        .map_err(|e| Error::model(&path, format!("not a marsloc checkpoint: {e}")))?;
+    let dir = out.join(&state.dir);
+    let mut store = BurnpackStore::from_file(dir.join("model.bpk"));
+    net.load_from(&mut store).map_err(|e| {
+        Error::model(
+            dir.join("model.bpk"),
+            format!("cannot load the checkpoint: {e}"),
+        )
+    })?;
+    let optim = optim.load(dir.join("optim.bpk")).map_err(|e| {
+        Error::model(
+            dir.join("optim.bpk"),
+            format!("cannot load the optimizer state: {e}"),
+        )
+    })?;
+    Ok((state, optim))
+}
+
+fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val: f64) -> ModelFile {
+    ModelFile {
+        format: store::MODEL_FORMAT.into(),
+        model: cfg.model.clone(),
+        scale_m: cfg.sim.shift_std_m,
+        training: Provenance {
+            train_dems: cfg.data.train.clone(),
+            validation_dem: cfg.data.validation.clone(),
+            epochs: state.history.len(),
+            pairs_seen: (state.epoch * cfg.train.steps_per_epoch * cfg.train.batch_size) as u64,
+            validation_loss: val,
+            loss: format!("{:?}", cfg.train.loss).to_lowercase(),
+            command: opts.command.clone(),
+        },
+    }
+}
+
+/// Trains a network as `config` says into the run directory `out`.
+///
+/// With `opts.resume`, the config is read from `out/train.toml` and the run
+/// continues from `out/checkpoint.json`; `config` is then ignored.
+pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<TrainOutcome> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let cfg_path = out.join("train.toml");
+    let cfg = if opts.resume {
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
+        TrainConfig::from_toml(&text, None).map_err(|e| Error::model(&cfg_path, e.to_string()))?
+    } else {
+        if out.join("checkpoint.json").exists() {
+            return Err(Error::Training(format!(
+                "{} already holds a run; pass --resume to continue it or choose another --out",
+                out.display()
+            )));
+        }
+        config.validate()?;
+        let text = toml::to_string_pretty(config).map_err(|e| Error::Config(e.to_string()))?;
+        write_atomic(&cfg_path, text.as_bytes())?;
+        config.clone()
+    };
+    let t = &cfg.train;
+    let device = crate::device::select(&t.device)?;
+    let ad = device.clone().autodiff();
+    ad.seed(cfg.seed);
+
+    // Data: a mix of the training DEMs, and a fixed validation set.
+    let mut generators = Vec::new();
+    for name in &cfg.data.train {
+        let dem = load_dem(name, &cfg.data)?;
+        generators.push(
+            PairGenerator::new(&dem, cfg.sim.clone())
+                .map_err(|e| Error::Config(format!("{name}: {e}")))?,
+        );
+    }
+    let source: Arc<dyn PairSource> = Arc::new(PairMix::new(generators)?);
+    let val_dem = load_dem(&cfg.data.validation, &cfg.data)?;
+    let val_gen = PairGenerator::new(&val_dem, cfg.sim.clone())
+        .map_err(|e| Error::Config(format!("{}: {e}", cfg.data.validation)))?;
+    let val_pairs = val_gen.batch(cfg.seed ^ 0x7661_6c69_6461_7465, 0, t.validation_pairs)?;
+    let val_truth: Vec<f32> = val_pairs.iter().map(|p| p.distance_m as f32).collect();
+
+    let mut net = SiameseNet::new(&cfg.model, &ad);
+    if cfg.model.weights != "scratch" && !opts.resume {
+        load_backbone(&mut net, Path::new(&cfg.model.weights))?;
+    }
+    let mut optim = make_optimizer(t);
+    let mut state = TrainerState {
+        epoch: 0,
+        step: 0,
+        loss_sum: 0.0,
+        epoch_seconds: 0.0,
+        best_val: f64::MAX, // JSON has no infinity
+        best_epoch: 0,
+        wait: 0,
+        dir: String::new(),
+        history: Vec::new(),
+        finished: false,
+    };
+    if opts.resume {
+        (state, optim) = load_checkpoint(out, &mut net, optim)?;
+        if state.finished {
+            return Err(Error::Training(format!(
+                "the run in {} has already finished ({} epochs); its model is in {}",
+                out.display(),
+                state.history.len(),
+                out.join("model").display()
+            )));
+        }
+    }
+    let loss_fn = cfg.loss();
+    let loss_name = format!("{:?}", t.loss).to_lowercase();
+    let first_batch = (state.epoch * t.steps_per_epoch + state.step) as u64;
+    let mut stream = PairStream::new(source, cfg.seed, t.batch_size, first_batch, t.prefetch)?;
+
+    let bar = if opts.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::with_draw_target(
+            Some(t.steps_per_epoch as u64),
+            ProgressDrawTarget::stderr(),
+        );
+        b.set_style(
+            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        b
+    };
+    let log_lines = !std::io::stderr().is_terminal() && !opts.quiet;
+    let interrupted = || {
+        opts.interrupt
+            .as_ref()
+            .is_some_and(|f| f.load(Ordering::SeqCst))
+    };
+    let mut early_stopped = false;
+
+    while state.epoch < t.epochs {
+        let epoch = state.epoch + 1;
+        bar.set_prefix(format!("epoch {epoch}/{}", t.epochs));
+        bar.set_position(state.step as u64);
+        let started = Instant::now();
+        let prior_seconds = state.epoch_seconds;
+        let steps_before = state.step;
+        while state.step < t.steps_per_epoch {
+            if interrupted() {
+                state.epoch_seconds = prior_seconds + started.elapsed().as_secs_f64();
+                save_checkpoint(out, &net, &optim, &mut state)?;
+                bar.abandon_with_message("interrupted; checkpoint saved");
+                return Ok(TrainOutcome {
+                    history: state.history.clone(),
+                    best_epoch: state.best_epoch,
+                    best_val: state.best_val,
+                    model_dir: None,
+                    interrupted: true,
+                    early_stopped: false,
+                });
+            }
+            let pairs = stream.next_batch()?;
+            let (l, g, truth) = batch_tensors(&pairs, &cfg.model, &ad);
+            let pred = net.forward(l, g);
+            let loss = loss_fn.forward(pred, truth);
+            let value = loss
+                .clone()
+                .into_data()
+                .try_to_vec::<f32>()
+                .map(|v| v[0] as f64)
+                .unwrap_or(f64::NAN);
+            if !value.is_finite() {
+                bar.abandon();
+                return Err(Error::Training(format!(
+                    "the loss became {value} at epoch {epoch}, step {}; the last good checkpoint is kept \
+                     in {} (lower train.learning_rate, then --resume)",
+                    state.step + 1,
+                    if state.dir.is_empty() {
+                        "nowhere yet".to_string()
+                    } else {
+                        out.join(&state.dir).display().to_string()
+                    }
+                )));
+            }
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            net = optim.step(t.learning_rate, net, grads);
+            state.step += 1;
+            state.loss_sum += value;
+            let secs = started.elapsed().as_secs_f64();
+            let rate = ((state.step - steps_before) * t.batch_size) as f64 / secs.max(1e-9);
+            bar.set_position(state.step as u64);
+            bar.set_message(format!(
+                "loss {:.4} {rate:.0} pairs/s",
+                state.loss_sum / state.step as f64
+            ));
+        }
+        let seconds = prior_seconds + started.elapsed().as_secs_f64();
+        let train_loss = state.loss_sum / t.steps_per_epoch as f64;
+
+        // Validation in inference mode (running batch-norm statistics, no dropout).
+        let plain = net.valid();
+        let pred = predict_pairs(&plain, &val_pairs, &cfg.model, t.batch_size, &device);
+        let val_loss = loss_fn.value(&pred, &val_truth);
+        if !val_loss.is_finite() || !all_finite(&net) {
+            bar.abandon();
+            return Err(Error::Training(format!(
+                "the weights became non-finite in epoch {epoch}; the last good checkpoint is kept in {}",
+                if state.dir.is_empty() {
+                    "nowhere yet".to_string()
+                } else {
+                    out.join(&state.dir).display().to_string()
+                }
+            )));
+        }
+        let val_mae_m = pred
+            .iter()
+            .zip(&val_truth)
+            .map(|(p, t)| (p - t).abs() as f64)
+            .sum::<f64>()
+            / pred.len() as f64;
+        let val_corr = correlation(&pred, &val_truth);
+        let m = EpochMetrics {
+            epoch,
+            train_loss,
+            val_loss,
+            val_mae_m,
+            val_corr,
+            pairs_per_s: ((t.steps_per_epoch - steps_before) * t.batch_size) as f64
+                / started.elapsed().as_secs_f64().max(1e-9),
+            seconds,
+        };
+        let line = format!(
+            "epoch {epoch}: train {loss_name} {train_loss:.4}, validation {val_loss:.4}, MAE {val_mae_m:.2} m, r {val_corr:.3}, {:.0} pairs/s",
+            m.pairs_per_s
+        );
+        if log_lines {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
+        state.history.push(m);
+        state.epoch = epoch;
+        state.step = 0;
+        state.loss_sum = 0.0;
+        state.epoch_seconds = 0.0;
+        if val_loss < state.best_val - t.min_delta {
+            state.best_val = val_loss;
+            state.best_epoch = epoch;
+            state.wait = 0;
+            store::save(
+                &out.join("best"),
+                &plain,
+                &model_file(&cfg, &state, opts, val_loss),
+            )?;
+        } else {
+            state.wait += 1;
+        }
+        write_metrics(out, &state.history)?;
+        write_loss_plot(out, &state.history, &loss_name)?;
+        write_scatter(out, epoch, &val_truth, &pred, val_corr)?;
+        if t.patience > 0 && state.wait >= t.patience {
+            early_stopped = true;
+            state.finished = true;
+        }
+        if state.epoch >= t.epochs {
+            state.finished = true;
+        }
+        save_checkpoint(out, &net, &optim, &mut state)?;
+        if early_stopped {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+
+    // The final model: the best epoch's weights, or the last ones.
+    let model_dir = out.join("model");
+    if t.restore_best && out.join("best").join(store::WEIGHTS_FILE).exists() {
+        let (best, _) = store::load(&out.join("best"), &device)?;
+        store::save(
+            &model_dir,
+            &best,
+            &model_file(&cfg, &state, opts, state.best_val),
+        )?;
+    } else {
+        let last = state.history.last().map(|m| m.val_loss).unwrap_or(f64::NAN);
+        store::save(
+            &model_dir,
+            &net.valid(),
+            &model_file(&cfg, &state, opts, last),
+        )?;
+    }
+    Ok(TrainOutcome {
+        history: state.history.clone(),
+        best_epoch: state.best_epoch,
+        best_val: state.best_val,
+        model_dir: Some(model_dir),
+        interrupted: false,
+        early_stopped,
+    })
+}
+
+/// Copies the local-branch backbone of a marsloc model into both branches
+/// (the thesis's "weights from a file" option).
+pub fn load_backbone(net: &mut SiameseNet, path: &Path) -> Result<()> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::model(path, format!("not a safetensors file: {e}")))?;
+    let ours = store::tensor_shapes(net);
+    let mut renamed: Vec<(String, safetensors::tensor::TensorView)> = Vec::new();
+    for (name, view) in st.tensors() {
+        let Some(rest) = name.strip_prefix("local.backbone.") else {
+            continue;
+        };
+        for branch in ["local", "global"] {
+            let target = format!("{branch}.backbone.{rest}");
+            match ours.get(&target) {
+                Some(shape) if shape.as_slice() == view.shape() => {
+                    renamed.push((target, view.clone()))
+                }
+                Some(shape) => {
+                    return Err(Error::model(
+                        path,
+                        format!(
+                            "backbone tensor {name} is {:?}, this model needs {shape:?} (another alpha?)",
+                            view.shape()
+                        ),
+                    ));
+                }
+                None => {}
+            }
+        }
+    }
+    if renamed.is_empty() {
+        return Err(Error::model(path, "holds no local.backbone.* tensors"));
+    }
+    let bytes = safetensors::serialize(renamed, None)
+        .map_err(|e| Error::model(path, format!("cannot re-pack the backbone: {e}")))?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).allow_partial(true);
+    net.load_from(&mut store)
+        .map_err(|e| Error::model(path, format!("cannot apply the backbone: {e}")))?;
+    Ok(())
+}

@@ -1,0 +1,315 @@
+//! `marsloc train` and `marsloc predict` on real files: a tiny model trained
+//! end to end, interrupted (Ctrl-C and kill -9) and resumed, then asked for
+//! a distance; bad configs and models refused with clear errors.
+
+mod common;
+
+use common::{data, marsloc};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A tiny run: alpha 0.35, 32 x 32 maps, synthesized training terrain, the
+/// real gale DTM for validation.
+fn tiny_config(dir: &Path, epochs: usize, steps: usize) -> std::path::PathBuf {
+    let text = format!(
+        r#"seed = 5
+[model]
+alpha = 0.35
+local_cells = 32
+global_cells = 32
+bn_momentum = 0.9
+[sim]
+map_length_m = 32.0
+shift_std_m = 6.0
+[train]
+optimizer = "adam"
+batch_size = 4
+epochs = {epochs}
+steps_per_epoch = {steps}
+validation_pairs = 12
+patience = 0
+[data]
+train = ["synth:1", "synth:2"]
+validation = "{}"
+synth_cells = 128
+"#,
+        data("gale_hirise_1m.tif").display()
+    );
+    let p = dir.join("tiny.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn metrics_rows(run: &Path) -> Vec<String> {
+    std::fs::read_to_string(run.join("metrics.csv"))
+        .unwrap_or_default()
+        .lines()
+        .skip(1)
+        .map(String::from)
+        .collect()
+}
+
+#[test]
+fn train_writes_a_run_and_predict_uses_its_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 2, 3);
+    let run = dir.path().join("run");
+    let out = marsloc()
+        .args(["train", "--quiet", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("trained 2 epochs"));
+    let rows = metrics_rows(&run);
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    for f in [
+        "loss.png",
+        "scatter.png",
+        "plots/scatter_epoch_002.png",
+        "train.toml",
+        "model/model.safetensors",
+        "model/model.toml",
+        "best/model.toml",
+    ] {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    let toml = std::fs::read_to_string(run.join("model/model.toml")).unwrap();
+    assert!(
+        toml.contains("format = \"marsloc-model/1\"") && toml.contains("gale_hirise_1m.tif"),
+        "{toml}"
+    );
+
+    // A second train into the same directory is refused.
+    marsloc()
+        .args(["train", "--quiet", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("--resume"));
+
+    // predict: a 40 x 40 terrain crop against itself and against another one.
+    let a = dir.path().join("a.tif");
+    let b = dir.path().join("b.tif");
+    for (seed, p) in [("1", &a), ("9", &b)] {
+        marsloc()
+            .args(["sim", "terrain", "--size", "40", "--seed", seed, "-o"])
+            .arg(p)
+            .assert()
+            .success();
+    }
+    let out = marsloc()
+        .args(["predict", "--json", "--model"])
+        .arg(run.join("model"))
+        .arg("--local")
+        .arg(&a)
+        .arg("--global")
+        .arg(&b)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let d = v["distance_m"].as_f64().unwrap();
+    assert!(d.is_finite() && d >= 0.0, "{v}");
+    assert!((0.0..=1.0).contains(&v["score"].as_f64().unwrap()));
+
+    // A local map smaller than the model's input is a clear error.
+    let small = dir.path().join("small.tif");
+    marsloc()
+        .args(["sim", "terrain", "--size", "20", "-o"])
+        .arg(&small)
+        .assert()
+        .success();
+    marsloc()
+        .args(["predict", "--model"])
+        .arg(run.join("model"))
+        .arg("--local")
+        .arg(&small)
+        .arg("--global")
+        .arg(&b)
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains(
+            "small.tif: the map is 20 x 20 cells; the model takes 32 x 32",
+        ));
+
+    // A model whose config disagrees with its weights is refused.
+    let bad = dir.path().join("bad");
+    std::fs::create_dir(&bad).unwrap();
+    std::fs::copy(
+        run.join("model/model.safetensors"),
+        bad.join("model.safetensors"),
+    )
+    .unwrap();
+    std::fs::write(
+        bad.join("model.toml"),
+        toml.replace("alpha = 0.35", "alpha = 0.5"),
+    )
+    .unwrap();
+    marsloc()
+        .args(["predict", "--model"])
+        .arg(&bad)
+        .arg("--local")
+        .arg(&a)
+        .arg("--global")
+        .arg(&b)
+        .assert()
+        .failure()
+        .stderr(
+            predicates::str::contains("model.safetensors")
+                .and(predicates::str::contains("do not match")),
+        );
+}
+
+use predicates::prelude::PredicateBooleanExt;
+
+fn spawn_train(cfg: &Path, run: &Path) -> std::process::Child {
+    Command::new(assert_cmd::cargo::cargo_bin("marsloc"))
+        .args(["train", "--quiet", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(run)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+fn wait_for(what: impl Fn() -> bool, limit: Duration) {
+    let t = Instant::now();
+    while !what() {
+        assert!(t.elapsed() < limit, "timed out");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn resume(run: &Path) -> std::process::Output {
+    marsloc()
+        .args(["train", "--quiet", "--resume", "--out"])
+        .arg(run)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_killed_run_resumes_without_losing_finished_epochs() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 3, 4);
+    let run = dir.path().join("run");
+    let mut child = spawn_train(&cfg, &run);
+    // kill -9 as soon as the first epoch's checkpoint is on disk.
+    wait_for(
+        || run.join("checkpoint.json").exists(),
+        Duration::from_secs(300),
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = metrics_rows(&run);
+    assert!(!before.is_empty());
+    let out = resume(&run);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let after = metrics_rows(&run);
+    assert_eq!(after.len(), 3, "{after:?}");
+    // The epochs finished before the kill are kept as they were.
+    assert_eq!(after[..before.len().min(3)], before[..before.len().min(3)]);
+    assert!(run.join("model/model.safetensors").is_file());
+    // A finished run cannot be resumed again.
+    let out = resume(&run);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already finished"));
+}
+
+#[cfg(unix)]
+#[test]
+fn ctrl_c_checkpoints_mid_epoch_and_resume_finishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 2, 200);
+    let run = dir.path().join("run");
+    let mut child = spawn_train(&cfg, &run);
+    wait_for(|| run.join("train.toml").exists(), Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(1500));
+    let pid = child.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-INT", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130));
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint.json")).unwrap()).unwrap();
+    assert_eq!(state["epoch"], 0, "{state}");
+    let step = state["step"].as_u64().unwrap();
+    assert!(step > 0 && step < 200, "{state}");
+    let out = resume(&run);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(metrics_rows(&run).len(), 2);
+}
+
+#[test]
+fn bad_configs_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("bad.toml");
+    std::fs::write(&cfg, "[model]\nalpah = 1.0\n").unwrap();
+    marsloc()
+        .args(["train", "--config"])
+        .arg(&cfg)
+        .args(["--out"])
+        .arg(dir.path().join("r"))
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("bad.toml").and(predicates::str::contains("alpah")));
+    std::fs::write(&cfg, "[sim]\nmap_length_m = 64.0\n").unwrap();
+    marsloc()
+        .args(["train", "--config"])
+        .arg(&cfg)
+        .args(["--out"])
+        .arg(dir.path().join("r"))
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("model.local_cells = 80"));
+    std::fs::write(&cfg, "[data]\ntrain = [\"/nonexistent/dem.tif\"]\n").unwrap();
+    marsloc()
+        .args(["train", "--config"])
+        .arg(&cfg)
+        .args(["--out"])
+        .arg(dir.path().join("r2"))
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("/nonexistent/dem.tif"));
+    marsloc()
+        .args(["train", "--resume", "--out"])
+        .arg(dir.path().join("nothing"))
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("train.toml"));
+    // --help lists every option with its default.
+    marsloc()
+        .args(["train", "--help"])
+        .assert()
+        .success()
+        .stdout(
+            predicates::str::contains("input = \"symconv\"")
+                .and(predicates::str::contains("loss = \"wmse\"")),
+        );
+}
