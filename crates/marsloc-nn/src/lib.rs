@@ -20,9 +20,11 @@ pub mod input;
 pub mod loss;
 pub mod mobilenet;
 pub mod params;
+pub mod resources;
 pub mod siamese;
 pub mod store;
 pub mod train;
+pub mod tune;
 
 pub use config::ModelConfig;
 pub use error::{Error, Result};

@@ -401,3 +401,42 @@ fn models_round_trip_and_refuse_a_foreign_config() {
     let e = store::load(dir.path(), &d).unwrap_err().to_string();
     assert!(e.contains("not a safetensors file"), "{e}");
 }
+
+#[test]
+fn a_backbone_from_a_file_seeds_both_branches() {
+    let d = device();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small(InputMode::Symconv);
+    let donor = SiameseNet::new(&cfg, &d);
+    let file = store::ModelFile {
+        format: store::MODEL_FORMAT.into(),
+        model: cfg.clone(),
+        scale_m: 15.0,
+        training: Default::default(),
+    };
+    store::save(dir.path(), &donor, &file).unwrap();
+    let mut net = SiameseNet::new(&cfg, &d);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let x = tensor4(map(&mut rng, 32, false), [1, 1, 32, 32], &d);
+    let three = Tensor::cat(vec![x.clone(), x.clone(), x], 1);
+    let features = |b: &marsloc_nn::mobilenet::MobileNetV2| values(b.forward(three.clone()));
+    assert_ne!(
+        features(&net.local.backbone),
+        features(&donor.local.backbone)
+    );
+    marsloc_nn::train::load_backbone(&mut net, &dir.path().join("model.safetensors")).unwrap();
+    assert_eq!(
+        features(&net.local.backbone),
+        features(&donor.local.backbone)
+    );
+    assert_eq!(
+        features(&net.global.as_ref().unwrap().backbone),
+        features(&donor.local.backbone)
+    );
+    // Another width is refused with the tensor named.
+    let mut wide = SiameseNet::new(&ModelConfig { alpha: 0.5, ..cfg }, &d);
+    let e = marsloc_nn::train::load_backbone(&mut wide, &dir.path().join("model.safetensors"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("another alpha"), "{e}");
+}

@@ -32,6 +32,10 @@ enum Command {
     Train(commands::train::TrainArgs),
     /// Predict the distance between a local map and a global patch with a trained model.
     Predict(commands::train::PredictArgs),
+    /// Hyperparameter search over list-valued fields of a training config (thesis 4.2).
+    Tune(commands::tune::TuneArgs),
+    /// Parameters, model size and latency by width and layer size (thesis Tables 4.1-4.3).
+    Resources(commands::tune::ResourcesArgs),
 }
 
 fn main() {
@@ -42,6 +46,8 @@ fn main() {
         Command::Dataset(cmd) => commands::dataset::run(cmd),
         Command::Train(args) => commands::train::run_train(args),
         Command::Predict(args) => commands::train::run_predict(args),
+        Command::Tune(args) => commands::tune::run_tune(args),
+        Command::Resources(args) => commands::tune::run_resources(args),
     };
     if let Err(e) = result {
         eprintln!("error: {}", commands::one_line(&e));

@@ -5,6 +5,7 @@ pub mod dem;
 pub mod sim;
 pub mod train;
 pub mod traverse;
+pub mod tune;
 
 /// An error and its causes on one line, without repeating a cause the
 /// message already contains.

@@ -1,0 +1,66 @@
+//! Training throughput of the Siamese network on burn-flex: pairs per
+//! second of full training steps (forward, WMSE, backward, Adam), for the
+//! thesis's chosen model at alpha 0.35 and 1.0, 80 x 80, batch 32.
+//!
+//! `cargo bench -p marsloc-nn --bench train_throughput [-- STEPS]` prints a
+//! Markdown table; `bench/train.sh` runs it beside Keras on TensorFlow.
+//! Inputs are real pairs from the simulation (synthesized terrain), made
+//! before timing so the table is the network's cost alone.
+
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::Device;
+use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
+use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use marsloc_nn::SiameseNet;
+use marsloc_nn::config::ModelConfig;
+use marsloc_nn::loss::Loss;
+use marsloc_nn::train::batch_tensors;
+use std::time::Instant;
+
+fn main() {
+    let steps: usize = std::env::args()
+        .skip(1)
+        .find_map(|a| a.parse().ok())
+        .unwrap_or(8);
+    let batch = 32;
+    let dem = synthesize(&TerrainConfig {
+        width: 512,
+        height: 512,
+        seed: 1,
+        ..TerrainConfig::default()
+    })
+    .expect("terrain");
+    let generator = PairGenerator::new(&dem, SimConfig::default()).expect("generator");
+    let pairs = generator.batch(1, 0, batch).expect("pairs");
+    let threads = rayon::current_num_threads();
+    println!("| model | threads | batch | pairs/s | ms/step |");
+    println!("|---|---|---|---|---|");
+    for alpha in [0.35, 1.0] {
+        let cfg = ModelConfig {
+            alpha,
+            ..ModelConfig::default()
+        };
+        let ad = Device::flex().autodiff();
+        let mut net = SiameseNet::new(&cfg, &ad);
+        let mut optim = AdamConfig::new().with_epsilon(1e-7).init();
+        let loss = Loss::Wmse { scale_m: 15.0 };
+        let mut step = |net: SiameseNet| {
+            let (l, g, t) = batch_tensors(&pairs, &cfg, &ad);
+            let value = loss.forward(net.forward(l, g), t);
+            let grads = GradientsParams::from_grads(value.backward(), &net);
+            optim.step(1e-3, net, grads)
+        };
+        net = step(net); // warm-up: allocations, kernel selection
+        let t0 = Instant::now();
+        for _ in 0..steps {
+            net = step(net);
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        println!(
+            "| marsloc burn-flex, alpha {alpha} | {threads} | {batch} | {:.1} | {:.0} |",
+            (steps * batch) as f64 / secs,
+            1e3 * secs / steps as f64
+        );
+        drop(net);
+    }
+}

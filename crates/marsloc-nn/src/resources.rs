@@ -1,0 +1,222 @@
+//! Resource analysis (thesis section 4.4): parameters (Table 4.1), model
+//! file size (Table 4.2, also with f16 and int8 weights) and latency of one
+//! prediction (Table 4.3) for each width multiplier and dense-layer size.
+//!
+//! Sizes are of real files: the f32 safetensors the trainer writes, and the
+//! same tensors stored as f16 or as int8 with one f32 scale per tensor
+//! (symmetric, per-tensor), serialized with the `safetensors` crate.
+//! Latency is the median wall time of one prediction (both branches and the
+//! comparison, batch 1) on the fastest inference path the project has, on
+//! however many threads the caller's rayon pool has (the CLI uses 1).
+
+use crate::config::ModelConfig;
+use crate::error::{Error, Result};
+use crate::params::branch_param_count;
+use crate::siamese::SiameseNet;
+use crate::store;
+use burn::store::ModuleSnapshot;
+use burn::tensor::{Device, Tensor, TensorData};
+use std::time::Instant;
+
+/// One row of the resource tables.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResourceRow {
+    /// Width multiplier.
+    pub alpha: f64,
+    /// Dense layer size (0: none).
+    pub layer_size: usize,
+    /// Parameters of one branch.
+    pub params: usize,
+    /// Weights file size, MB (f32).
+    pub size_mb_f32: f64,
+    /// Weights file size, MB (f16).
+    pub size_mb_f16: f64,
+    /// Weights file size, MB (int8 + per-tensor scale).
+    pub size_mb_int8: f64,
+    /// Median latency of one prediction, ms.
+    pub latency_ms: f64,
+}
+
+/// The weights of a network re-encoded as f16 or int8, serialized.
+pub fn encoded_size(net: &SiameseNet, encoding: &str) -> Result<usize> {
+    let tensors = net.collect(None, None, false);
+    let mut owned: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for t in tensors {
+        let name = t.name.clone();
+        let shape = t.shape.to_vec();
+        let bytes = t
+            .to_bytes()
+            .map_err(|e| Error::Training(format!("cannot read tensor {name}: {e}")))?;
+        let values: Vec<f32> = bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        match encoding {
+            "f16" => {
+                let out: Vec<u8> = values
+                    .iter()
+                    .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
+                    .collect();
+                owned.push((name, safetensors::Dtype::F16, shape, out));
+            }
+            "int8" => {
+                let max = values.iter().fold(0f32, |m, v| m.max(v.abs()));
+                let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
+                let q: Vec<u8> = values
+                    .iter()
+                    .map(|&v| ((v / scale).round().clamp(-127.0, 127.0) as i8) as u8)
+                    .collect();
+                owned.push((
+                    format!("{name}.scale"),
+                    safetensors::Dtype::F32,
+                    vec![1],
+                    scale.to_le_bytes().to_vec(),
+                ));
+                owned.push((name, safetensors::Dtype::I8, shape, q));
+            }
+            _ => return Err(Error::Config(format!("unknown encoding {encoding}"))),
+        }
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView)> = owned
+        .iter()
+        .map(|(n, d, s, b)| {
+            safetensors::tensor::TensorView::new(*d, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| Error::Training(format!("cannot encode {n}: {e}")))
+        })
+        .collect::<Result<_>>()?;
+    let bytes = safetensors::serialize(views, None)
+        .map_err(|e| Error::Training(format!("cannot serialise: {e}")))?;
+    Ok(bytes.len())
+}
+
+/// Median latency, ms, of one prediction of `net` on inputs of its config.
+pub fn latency_ms(net: &SiameseNet, cfg: &ModelConfig, repeats: usize, device: &Device) -> f64 {
+    let (l, g) = (cfg.local_cells, cfg.global_cells);
+    let local: Vec<f32> = (0..l * l)
+        .map(|i| ((i * 7919) % 97) as f32 * 0.05)
+        .collect();
+    let global: Vec<f32> = (0..g * g)
+        .map(|i| ((i * 104_729) % 89) as f32 * 0.05)
+        .collect();
+    let run = || {
+        let lt = Tensor::<4>::from_data(TensorData::new(local.clone(), [1, 1, l, l]), device);
+        let gt = Tensor::<4>::from_data(TensorData::new(global.clone(), [1, 1, g, g]), device);
+        let _ = net.forward(lt, gt).into_data();
+    };
+    for _ in 0..3 {
+        run();
+    }
+    let mut times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            run();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+/// Measures every (alpha, layer size) pair: one branch's parameters and
+/// file sizes, and a shared-weight network's prediction latency.
+pub fn measure(
+    alphas: &[f64],
+    layer_sizes: &[usize],
+    cells: usize,
+    repeats: usize,
+    device: &Device,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Vec<ResourceRow>> {
+    let mut rows = Vec::new();
+    let total = alphas.len() * layer_sizes.len();
+    for &alpha in alphas {
+        for &layer_size in layer_sizes {
+            let cfg = ModelConfig {
+                alpha,
+                dense1: layer_size,
+                shared: true,
+                local_cells: cells,
+                global_cells: cells,
+                ..ModelConfig::default()
+            };
+            cfg.validate()?;
+            let net = SiameseNet::new(&cfg, device);
+            let mb = |b: usize| b as f64 / 1e6;
+            rows.push(ResourceRow {
+                alpha,
+                layer_size,
+                params: branch_param_count(&cfg, cells),
+                size_mb_f32: mb(store::weights_bytes(&net)?.len()),
+                size_mb_f16: mb(encoded_size(&net, "f16")?),
+                size_mb_int8: mb(encoded_size(&net, "int8")?),
+                latency_ms: latency_ms(&net, &cfg, repeats, device),
+            });
+            progress(rows.len(), total);
+        }
+    }
+    Ok(rows)
+}
+
+/// The three tables as Markdown (rows: alpha, columns: layer size).
+pub fn markdown(rows: &[ResourceRow], alphas: &[f64], layer_sizes: &[usize]) -> String {
+    let table = |title: &str, f: &dyn Fn(&ResourceRow) -> String| {
+        let mut s = format!("### {title}\n\n| alpha \\ layer size | ");
+        s += &layer_sizes
+            .iter()
+            .map(|l| l.to_string())
+            .collect::<Vec<_>>()
+            .join(" | ");
+        s += " |\n|---|";
+        s += &"---|".repeat(layer_sizes.len());
+        s += "\n";
+        for &a in alphas {
+            s += &format!("| {a} |");
+            for &l in layer_sizes {
+                let cell = rows
+                    .iter()
+                    .find(|r| r.alpha == a && r.layer_size == l)
+                    .map(f)
+                    .unwrap_or_default();
+                s += &format!(" {cell} |");
+            }
+            s += "\n";
+        }
+        s + "\n"
+    };
+    let mut s = table("Table 4.1: parameters of one branch, millions", &|r| {
+        format!("{:.2}", r.params as f64 / 1e6)
+    });
+    s += &table("Table 4.2: weights file size, MB (f32)", &|r| {
+        format!("{:.2}", r.size_mb_f32)
+    });
+    s += &table("Table 4.2b: weights file size, MB (f16)", &|r| {
+        format!("{:.2}", r.size_mb_f16)
+    });
+    s += &table("Table 4.2c: weights file size, MB (int8)", &|r| {
+        format!("{:.2}", r.size_mb_int8)
+    });
+    s += &table("Table 4.3: latency of one prediction, ms (median)", &|r| {
+        format!("{:.2}", r.latency_ms)
+    });
+    s
+}
+
+/// The rows as CSV.
+pub fn csv(rows: &[ResourceRow]) -> String {
+    let mut s =
+        String::from("alpha,layer_size,params,size_mb_f32,size_mb_f16,size_mb_int8,latency_ms\n");
+    for r in rows {
+        s += &format!(
+            "{},{},{},{:.3},{:.3},{:.3},{:.3}\n",
+            r.alpha,
+            r.layer_size,
+            r.params,
+            r.size_mb_f32,
+            r.size_mb_f16,
+            r.size_mb_int8,
+            r.latency_ms
+        );
+    }
+    s
+}
