@@ -15,6 +15,7 @@
 //! - [`inpaint`]: smooth filling of no-data holes,
 //! - [`io`]: GeoTIFF, PDS3, PLY and NPY readers and writers,
 //! - [`render`]: shaded-relief PNG pictures,
+//! - [`localize`]: the Matcher trait, search strategies, fixes and heatmaps,
 //! - [`plot`]: charts (scatter, lines, box plots, CDFs) as PNG.
 #![deny(missing_docs)]
 
@@ -22,6 +23,7 @@ pub mod error;
 pub mod gradient;
 pub mod inpaint;
 pub mod io;
+pub mod localize;
 pub mod matching;
 pub mod plot;
 pub mod raster;

@@ -18,6 +18,7 @@ pub mod device;
 pub mod error;
 pub mod input;
 pub mod loss;
+pub mod matcher;
 pub mod mobilenet;
 pub mod params;
 pub mod resources;

@@ -19,6 +19,12 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The main job on embedded defaults: synthesize terrain, simulate a rover, localize it, report.
+    Demo(commands::localize::DemoArgs),
+    /// Find the rover on the orbital map from its local map and a prior position.
+    Localize(commands::localize::LocalizeArgs),
+    /// Localize many simulated local maps per method; errors, plots and a report.
+    Evaluate(commands::localize::EvaluateArgs),
     /// Inspect, convert and picture DEMs and point clouds.
     #[command(subcommand)]
     Dem(commands::dem::DemCommand),
@@ -41,6 +47,9 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo(args) => commands::localize::run_demo(args),
+        Command::Localize(args) => commands::localize::run_localize(args),
+        Command::Evaluate(args) => commands::localize::run_evaluate(args),
         Command::Dem(cmd) => commands::dem::run(cmd),
         Command::Sim(cmd) => commands::sim::run(cmd),
         Command::Dataset(cmd) => commands::dataset::run(cmd),

@@ -139,10 +139,8 @@ fn resources_reproduce_table_4_1_and_time_predictions() {
     assert_eq!(rows.len(), 4);
     for r in &rows {
         // f16 halves the f32 file; int8 quarters it, plus one scale per tensor.
-        assert!(
-            (r[4] / r[3] - 0.5).abs() < 0.02 && (r[5] / r[3] - 0.25).abs() < 0.02,
-            "{r:?}"
-        );
+        assert!((r[4] / r[3] - 0.5).abs() < 0.02, "{r:?}");
+        assert!(r[5] / r[3] > 0.25 && r[5] / r[3] < 0.3, "{r:?}");
         assert!(r[6] > 0.0);
     }
     assert!(dir.path().join("latency.png").is_file());

@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod dem;
+pub mod localize;
 pub mod sim;
 pub mod train;
 pub mod traverse;

@@ -1,0 +1,199 @@
+//! `marsloc localize`, `evaluate` and `demo` on real and synthesized
+//! terrain: fixes land on the true position, bad input is refused clearly,
+//! and flat terrain is rejected rather than fixed with confidence.
+
+mod common;
+
+use common::{data, marsloc};
+use marsloc_core::io::{ReadOptions, read_dem, write_raster};
+use marsloc_core::window::window_at_world;
+use predicates::prelude::PredicateBooleanExt;
+use predicates::str::contains;
+use std::path::Path;
+
+/// Cuts an 80 x 80 local map of `global` centred at (x, y) into `out`.
+fn cut_local(global: &Path, x: f64, y: f64, out: &Path, flatten: bool, all_nan: bool) {
+    let g = read_dem(global, &ReadOptions::default()).unwrap().raster;
+    let mut l = window_at_world(&g, x, y, 80, 80).unwrap();
+    if flatten || all_nan {
+        let v = if all_nan { f32::NAN } else { 1.0 };
+        l = l.with_data(vec![v; 80 * 80]).unwrap();
+    }
+    write_raster(&l, out).unwrap();
+}
+
+fn fix_json(args: &[&str]) -> serde_json::Value {
+    let out = marsloc().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn localize_finds_a_crop_of_the_real_dtm_and_refuses_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = data("gale_hirise_1m.tif");
+    let gs = g.to_str().unwrap();
+    // A crop centred 12 m east and 9 m south of the prior.
+    let (x0, y0) = (8142406.0 + 170.0, -276455.0 - 170.0);
+    let truth = (x0 + 12.0, y0 - 9.0);
+    let local = dir.path().join("local.tif");
+    cut_local(&g, truth.0, truth.1, &local, false, false);
+    let ls = local.to_str().unwrap();
+    let prior = format!("{x0},{y0}");
+    let t = format!("{},{}", truth.0, truth.1);
+    let heat = dir.path().join("heat.png");
+    for method in ["ncc", "census"] {
+        for search in ["full", "coarse", "particles"] {
+            let v = fix_json(&[
+                "localize",
+                "--global",
+                gs,
+                "--local",
+                ls,
+                "--prior",
+                &prior,
+                "--method",
+                method,
+                "--search",
+                search,
+                "--truth",
+                &t,
+                "--json",
+                "--heatmap",
+                heat.to_str().unwrap(),
+            ]);
+            let e = v["error_m"].as_f64().unwrap();
+            assert!(e < 1.5, "{method}/{search}: {v}");
+            assert_eq!(v["accepted"], true, "{method}/{search}: {v}");
+            if search != "full" {
+                assert!(v["evaluations"].as_u64().unwrap() < 10_000, "{v}");
+            }
+        }
+    }
+    assert!(heat.is_file());
+    // Yaw search on the unrotated map still finds it.
+    let v = fix_json(&[
+        "localize",
+        "--global",
+        gs,
+        "--local",
+        ls,
+        "--prior",
+        &prior,
+        "--yaw-range",
+        "4",
+        "--yaw-step",
+        "2",
+        "--truth",
+        &t,
+        "--json",
+    ]);
+    assert!(v["error_m"].as_f64().unwrap() < 1.5, "{v}");
+
+    // Bad input: a window smaller than the local map, a prior outside the DEM, an all-NaN map.
+    marsloc()
+        .args([
+            "localize", "--global", gs, "--local", ls, "--prior", &prior, "--window", "50",
+        ])
+        .assert()
+        .failure()
+        .stderr(contains("larger than the 50 m search window"));
+    marsloc()
+        .args(["localize", "--global", gs, "--local", ls, "--prior", "0,0"])
+        .assert()
+        .failure()
+        .stderr(contains("lies outside the orbital map"));
+    let nan = dir.path().join("nan.tif");
+    cut_local(&g, truth.0, truth.1, &nan, false, true);
+    marsloc()
+        .args([
+            "localize",
+            "--global",
+            gs,
+            "--local",
+            nan.to_str().unwrap(),
+            "--prior",
+            &prior,
+        ])
+        .assert()
+        .failure()
+        .stderr(contains("nan.tif").and(contains("no valid cell")));
+    marsloc()
+        .args([
+            "localize", "--global", gs, "--local", ls, "--prior", &prior, "--method", "nn",
+        ])
+        .assert()
+        .failure()
+        .stderr(contains("--model"));
+    // Flat terrain: rejected, never a confident fix.
+    let flat = dir.path().join("flat.tif");
+    cut_local(&g, truth.0, truth.1, &flat, true, false);
+    for method in ["ncc", "census"] {
+        let v = fix_json(&[
+            "localize",
+            "--global",
+            gs,
+            "--local",
+            flat.to_str().unwrap(),
+            "--prior",
+            &prior,
+            "--method",
+            method,
+            "--json",
+        ]);
+        assert_eq!(v["accepted"], false, "{v}");
+        assert!(
+            v["reason"].as_str().unwrap().contains("too little relief"),
+            "{v}"
+        );
+    }
+}
+
+#[test]
+fn evaluate_reports_every_method_and_demo_runs_without_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("report");
+    marsloc()
+        .args(["evaluate", "--dem"])
+        .arg(data("gale_hirise_1m.tif"))
+        .args(["--count", "6", "--methods", "ncc,census", "-o"])
+        .arg(&out)
+        .assert()
+        .success()
+        .stdout(contains("| ncc |").and(contains("| census |")));
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(v["fixes"].as_array().unwrap().len(), 12);
+    assert_eq!(v["summary"].as_array().unwrap().len(), 2);
+    for f in [
+        "report.md",
+        "errors_cdf.png",
+        "errors_box.png",
+        "heatmap_ncc_1.png",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    // census localizes real HiRISE local maps to within 2 m most of the time.
+    let census = &v["summary"][1];
+    assert!(census["within_2m"].as_f64().unwrap() >= 0.5, "{census}");
+
+    let demo = dir.path().join("demo");
+    marsloc()
+        .args(["demo", "--count", "4", "-o"])
+        .arg(&demo)
+        .assert()
+        .success()
+        .stdout(contains("ncc: found").and(contains("error")));
+    for f in [
+        "terrain.png",
+        "heatmap_ncc.png",
+        "heatmap_census.png",
+        "report.md",
+    ] {
+        assert!(demo.join(f).is_file(), "{f}");
+    }
+}
