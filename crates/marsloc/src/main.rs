@@ -23,6 +23,8 @@ enum Command {
     Demo(commands::localize::DemoArgs),
     /// Find the rover on the orbital map from its local map and a prior position.
     Localize(commands::localize::LocalizeArgs),
+    /// Precompute the global branch's embedding of every candidate of an orbital map.
+    Embed(commands::localize::EmbedArgs),
     /// Localize many simulated local maps per method; errors, plots and a report.
     Evaluate(commands::localize::EvaluateArgs),
     /// Inspect, convert and picture DEMs and point clouds.
@@ -50,6 +52,7 @@ fn main() {
         Command::Demo(args) => commands::localize::run_demo(args),
         Command::Localize(args) => commands::localize::run_localize(args),
         Command::Evaluate(args) => commands::localize::run_evaluate(args),
+        Command::Embed(args) => commands::localize::run_embed(args),
         Command::Dem(cmd) => commands::dem::run(cmd),
         Command::Sim(cmd) => commands::sim::run(cmd),
         Command::Dataset(cmd) => commands::dataset::run(cmd),

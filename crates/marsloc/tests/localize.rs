@@ -197,3 +197,88 @@ fn evaluate_reports_every_method_and_demo_runs_without_files() {
         assert!(demo.join(f).is_file(), "{f}");
     }
 }
+
+#[test]
+fn the_embedding_cache_gives_the_same_fix_as_the_network() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[model]\nalpha = 0.35\nlocal_cells = 32\nglobal_cells = 32\n[sim]\nmap_length_m = 32.0\nshift_std_m = 6.0\n\
+             [train]\nbatch_size = 4\nepochs = 1\nsteps_per_epoch = 2\nvalidation_pairs = 4\n\
+             [data]\ntrain = [\"synth:1\"]\nvalidation = \"{}\"\nsynth_cells = 128\n",
+            data("gale_hirise_1m.tif").display()
+        ),
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    marsloc()
+        .args(["train", "--quiet", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .assert()
+        .success();
+    let g = dir.path().join("g.tif");
+    marsloc()
+        .args(["sim", "terrain", "--size", "72", "--seed", "4", "-o"])
+        .arg(&g)
+        .assert()
+        .success();
+    let local = dir.path().join("l.tif");
+    cut_local_n(&g, 38.0, 33.0, &local, 32);
+    let emb = dir.path().join("g.emb");
+    let model = run.join("model");
+    marsloc()
+        .args(["embed", "--dem"])
+        .arg(&g)
+        .arg("--model")
+        .arg(&model)
+        .arg("-o")
+        .arg(&emb)
+        .assert()
+        .success()
+        .stdout(contains("72 x 72 candidates"));
+    let base = [
+        "localize",
+        "--global",
+        g.to_str().unwrap(),
+        "--local",
+        local.to_str().unwrap(),
+        "--prior",
+        "36,36",
+        "--window",
+        "40",
+        "--method",
+        "nn",
+        "--model",
+        model.to_str().unwrap(),
+        "--min-score",
+        "0",
+        "--json",
+    ];
+    let plain = fix_json(&base);
+    let mut with: Vec<&str> = base.to_vec();
+    with.extend(["--embeddings", emb.to_str().unwrap()]);
+    let cached = fix_json(&with);
+    assert_eq!(plain["x"], cached["x"], "{plain} {cached}");
+    assert_eq!(plain["y"], cached["y"]);
+    let (a, b) = (
+        plain["score"].as_f64().unwrap(),
+        cached["score"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() < 1e-4, "{a} {b}");
+    // A damaged cache is refused, naming the file.
+    std::fs::write(&emb, b"MLEMB1\n\x05\x00\x00\x00{oops").unwrap();
+    marsloc()
+        .args(&with)
+        .assert()
+        .failure()
+        .stderr(contains("g.emb").and(contains("embedding file")));
+}
+
+fn cut_local_n(global: &Path, x: f64, y: f64, out: &Path, n: usize) {
+    let g = read_dem(global, &ReadOptions::default()).unwrap().raster;
+    write_raster(&window_at_world(&g, x, y, n, n).unwrap(), out).unwrap();
+}

@@ -22,6 +22,15 @@ use std::path::{Path, PathBuf};
 
 /// Which matcher.
 fn matcher(method: &str, model: Option<&Path>) -> Result<Box<dyn Matcher>> {
+    matcher_with(method, model, None)
+}
+
+/// Which matcher, with an optional global-embedding cache for `nn`.
+fn matcher_with(
+    method: &str,
+    model: Option<&Path>,
+    embeddings: Option<&Path>,
+) -> Result<Box<dyn Matcher>> {
     Ok(match method {
         "ncc" => Box::new(NccMatcher),
         "census" => Box::new(CensusMatcher),
@@ -32,7 +41,11 @@ fn matcher(method: &str, model: Option<&Path>) -> Result<Box<dyn Matcher>> {
             let device = marsloc_nn::device::select("flex")?;
             let dir = marsloc_nn::store::model_dir(m);
             let (net, file) = marsloc_nn::store::load(&dir, &device)?;
-            Box::new(NetMatcher::new(net, file.model, file.scale_m, device))
+            let mut m = NetMatcher::new(net, file.model, file.scale_m, device);
+            if let Some(e) = embeddings {
+                m = m.with_cache(marsloc_nn::embed::EmbeddingMap::load(e)?, e)?;
+            }
+            Box::new(m)
         }
         other => bail!("unknown method \"{other}\"; use nn, ncc or census"),
     })
@@ -80,6 +93,9 @@ pub struct LocalizeArgs {
     /// Model directory for --method nn.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Global embeddings made by `marsloc embed` with the same model (nn only).
+    #[arg(long)]
+    pub embeddings: Option<PathBuf>,
     /// Search: full (every cell), coarse (coarse-to-fine) or particles (particle filter).
     #[arg(long, default_value = "full")]
     pub search: String,
@@ -212,7 +228,11 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         .map(parse_xy)
         .transpose()
         .context("--truth")?;
-    let m = matcher(&args.method, args.model.as_deref())?;
+    let m = matcher_with(
+        &args.method,
+        args.model.as_deref(),
+        args.embeddings.as_deref(),
+    )?;
     let acceptance = Acceptance {
         min_score: args.min_score,
         ..Acceptance::default()
@@ -266,6 +286,66 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
     Ok(())
 }
 
+/// Arguments of `marsloc embed`.
+#[derive(Debug, Args)]
+pub struct EmbedArgs {
+    /// The orbital DEM.
+    #[arg(long)]
+    pub dem: PathBuf,
+    /// Model directory.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Candidates every this many cells.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Output file (.emb).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+/// `marsloc embed`.
+pub fn run_embed(args: EmbedArgs) -> Result<()> {
+    let dem = read(&args.dem)?;
+    let device = marsloc_nn::device::select("flex")?;
+    let (net, file) = marsloc_nn::store::load(&marsloc_nn::store::model_dir(&args.model), &device)?;
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template("embedding rows [{bar:30}] {pos}/{len} ETA {eta}")
+            .expect("template"),
+    );
+    let started = std::time::Instant::now();
+    let name = args
+        .dem
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let map = marsloc_nn::embed::EmbeddingMap::compute(
+        &net,
+        &file.model,
+        &dem,
+        &name,
+        args.stride,
+        &device,
+        |d, t| {
+            bar.set_length(t as u64);
+            bar.set_position(d as u64);
+        },
+    )?;
+    bar.finish_and_clear();
+    map.save(&args.output)?;
+    let h = &map.header;
+    println!(
+        "wrote {} ({} x {} candidates every {} m, {} values each, {:.1} s)",
+        args.output.display(),
+        h.cols,
+        h.rows,
+        h.stride_m,
+        h.dim,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
 /// Arguments of `marsloc evaluate`.
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
@@ -275,6 +355,9 @@ pub struct EvaluateArgs {
     /// Model directory for the nn method.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Global embeddings made by `marsloc embed` on this DEM with --model (nn only).
+    #[arg(long)]
+    pub embeddings: Option<PathBuf>,
     /// Simulated local maps.
     #[arg(long, default_value_t = 100)]
     pub count: usize,
@@ -422,6 +505,7 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         &sim,
         &args.methods,
         args.model.as_deref(),
+        args.embeddings.as_deref(),
         args.count,
         &args.search,
         window,
@@ -443,6 +527,7 @@ pub fn evaluate(
     sim: &SimConfig,
     methods: &[String],
     model: Option<&Path>,
+    embeddings: Option<&Path>,
     count: usize,
     search: &str,
     window: f64,
@@ -455,7 +540,7 @@ pub fn evaluate(
     }
     let matchers: Vec<Box<dyn Matcher>> = methods
         .iter()
-        .map(|m| matcher(m, model))
+        .map(|m| matcher_with(m, model, embeddings))
         .collect::<Result<_>>()?;
     let cases = simulate_cases(dem, sim, count, window, seed)?;
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
@@ -683,6 +768,7 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
         &sim,
         &methods,
         args.model.as_deref(),
+        None,
         args.count,
         "full",
         100.0,
