@@ -99,6 +99,47 @@ fn draw(
     })
 }
 
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// The titled, labelled axes every x-y chart shares.
+fn frame<'a, 'b>(
+    root: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    style: &ChartStyle,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+) -> Result<Chart<'a, 'b>> {
+    let mut chart = ChartBuilder::on(root)
+        .caption(&style.title, (FONT_FAMILY, 22))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(72)
+        .build_cartesian_2d(x, y)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(&style.x_label)
+        .y_desc(&style.y_label)
+        .label_style((FONT_FAMILY, 14))
+        .draw()
+        .map_err(err)?;
+    Ok(chart)
+}
+
+/// The legend box of a chart's labelled series.
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT_FAMILY, 14))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)
+}
+
 /// Points as dots, with the line y = x when `diagonal` (thesis figure 4.2a).
 pub fn scatter(style: &ChartStyle, series: &[Series], diagonal: bool) -> Result<RgbImage> {
     let all = || series.iter().flat_map(|s| s.points.iter());
@@ -109,20 +150,7 @@ pub fn scatter(style: &ChartStyle, series: &[Series], diagonal: bool) -> Result<
         (x0, x1, y0, y1) = (lo, hi, lo, hi);
     }
     draw(style, |root| {
-        let mut chart = ChartBuilder::on(&root)
-            .caption(&style.title, (FONT_FAMILY, 22))
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(64)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc(&style.x_label)
-            .y_desc(&style.y_label)
-            .label_style((FONT_FAMILY, 14))
-            .draw()
-            .map_err(err)?;
+        let mut chart = frame(&root, style, x0..x1, y0..y1)?;
         if diagonal {
             chart
                 .draw_series(LineSeries::new(
@@ -144,13 +172,7 @@ pub fn scatter(style: &ChartStyle, series: &[Series], diagonal: bool) -> Result<
                 .legend(move |(x, y)| Circle::new((x + 8, y), 4, c.filled()));
         }
         if series.len() > 1 {
-            chart
-                .configure_series_labels()
-                .label_font((FONT_FAMILY, 14))
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .draw()
-                .map_err(err)?;
+            legend(&mut chart)?;
         }
         Ok(())
     })
@@ -162,20 +184,7 @@ pub fn lines(style: &ChartStyle, series: &[Series]) -> Result<RgbImage> {
     let (x0, x1) = range_of(all().map(|p| p.0));
     let (y0, y1) = range_of(all().map(|p| p.1));
     draw(style, |root| {
-        let mut chart = ChartBuilder::on(&root)
-            .caption(&style.title, (FONT_FAMILY, 22))
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(72)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc(&style.x_label)
-            .y_desc(&style.y_label)
-            .label_style((FONT_FAMILY, 14))
-            .draw()
-            .map_err(err)?;
+        let mut chart = frame(&root, style, x0..x1, y0..y1)?;
         for (i, s) in series.iter().enumerate() {
             let c = PALETTE[i % PALETTE.len()];
             chart
@@ -189,13 +198,7 @@ pub fn lines(style: &ChartStyle, series: &[Series]) -> Result<RgbImage> {
                     .map_err(err)?;
             }
         }
-        chart
-            .configure_series_labels()
-            .label_font((FONT_FAMILY, 14))
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        legend(&mut chart)?;
         Ok(())
     })
 }
