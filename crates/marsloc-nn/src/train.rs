@@ -371,7 +371,7 @@ pub fn predict_pairs(
     model: &ModelConfig,
     batch: usize,
     device: &Device,
-) -> Vec<f32> {
+) -> Result<Vec<f32>> {
     let mut out = Vec::with_capacity(pairs.len());
     for chunk in pairs.chunks(batch.max(1)) {
         let (l, g, _) = batch_tensors(chunk, model, device);
@@ -379,10 +379,10 @@ pub fn predict_pairs(
             .forward(l, g)
             .into_data()
             .try_to_vec::<f32>()
-            .unwrap_or_default();
+            .map_err(|e| Error::Training(format!("cannot read the predictions: {e:?}")))?;
         out.extend(p);
     }
-    out
+    Ok(out)
 }
 
 /// Pearson correlation of two equally long series.
@@ -713,7 +713,7 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
 
         // Validation in inference mode (running batch-norm statistics, no dropout).
         let plain = net.valid();
-        let pred = predict_pairs(&plain, &val_pairs, &cfg.model, t.batch_size, &device);
+        let pred = predict_pairs(&plain, &val_pairs, &cfg.model, t.batch_size, &device)?;
         let val_loss = loss_fn.value(&pred, &val_truth);
         if !val_loss.is_finite() || !all_finite(&net) {
             bar.abandon();
