@@ -16,15 +16,19 @@
 //! - [`io`]: GeoTIFF, PDS3, PLY and NPY readers and writers,
 //! - [`render`]: shaded-relief PNG pictures,
 //! - [`localize`]: the Matcher trait, search strategies, fixes and heatmaps,
-//! - [`plot`]: charts (scatter, lines, box plots, CDFs) as PNG.
+//! - [`plot`]: charts (scatter, lines, box plots, CDFs) as PNG,
+//! - [`netconfig`]: the Siamese network's architecture (the `[model]` table),
+//! - [`engine`]: the onboard inference engine for trained networks.
 #![deny(missing_docs)]
 
+pub mod engine;
 pub mod error;
 pub mod gradient;
 pub mod inpaint;
 pub mod io;
 pub mod localize;
 pub mod matching;
+pub mod netconfig;
 pub mod plot;
 pub mod raster;
 pub mod render;

@@ -23,13 +23,7 @@ use burn::tensor::module::{conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions, PadMode};
 use burn::tensor::{Device, Tensor, TensorData};
 
-/// The thesis's Sobel kernels (equation 3.1) as skew-centrosymmetric
-/// coefficients `a, b, c, d` (its table after equation 3.2): x, y, diagonal.
-pub const SOBEL_ABCD: [[f32; 4]; 3] = [
-    [1.0, 0.0, -1.0, 2.0],
-    [1.0, 2.0, 1.0, 0.0],
-    [2.0, 1.0, 0.0, 1.0],
-];
+pub use marsloc_core::netconfig::SOBEL_ABCD;
 
 /// The input layer of one branch.
 #[derive(Module, Debug)]

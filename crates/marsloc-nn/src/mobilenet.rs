@@ -7,85 +7,19 @@
 //! Keras-trained backbone maps onto these tensors one to one. ReLU6 is
 //! written `relu(x) - relu(x - 6)`, which trains about 20 % faster on
 //! burn-flex than burn's clamp (`../shared/notes/burn-on-cpu.md`) and is the
-//! same function.
+//! same function. The layer table and channel rounding live in
+//! [`marsloc_core::netconfig`] (the onboard engine builds the same layers)
+//! and are re-exported here.
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
-
-/// Keras's `_make_divisible(v, 8)`: round to the nearest multiple of 8, never
-/// more than 10 % below `v`.
-pub fn make_divisible(v: f64) -> usize {
-    let divisor = 8.0;
-    let mut new_v = ((v + divisor / 2.0) / divisor).floor() * divisor;
-    new_v = new_v.max(divisor);
-    if new_v < 0.9 * v {
-        new_v += divisor;
-    }
-    new_v as usize
-}
-
-/// One inverted residual block of the table in Sandler et al.: output
-/// filters before the width multiplier, stride, expansion factor.
-#[derive(Debug, Clone, Copy)]
-pub struct BlockSpec {
-    /// Output filters at alpha 1.
-    pub filters: usize,
-    /// Stride of the depthwise convolution.
-    pub stride: usize,
-    /// Expansion factor of the first pointwise convolution.
-    pub expansion: usize,
-}
-
-const fn b(filters: usize, stride: usize, expansion: usize) -> BlockSpec {
-    BlockSpec {
-        filters,
-        stride,
-        expansion,
-    }
-}
-
-/// The 17 blocks of Keras's MobileNetV2, `block_id` 0 to 16.
-pub const BLOCKS: [BlockSpec; 17] = [
-    b(16, 1, 1),
-    b(24, 2, 6),
-    b(24, 1, 6),
-    b(32, 2, 6),
-    b(32, 1, 6),
-    b(32, 1, 6),
-    b(64, 2, 6),
-    b(64, 1, 6),
-    b(64, 1, 6),
-    b(64, 1, 6),
-    b(96, 1, 6),
-    b(96, 1, 6),
-    b(96, 1, 6),
-    b(160, 2, 6),
-    b(160, 1, 6),
-    b(160, 1, 6),
-    b(320, 1, 6),
-];
-
-/// Channels of the stem convolution (`Conv1`).
-pub fn first_channels(alpha: f64) -> usize {
-    make_divisible(32.0 * alpha)
-}
-
-/// Channels of the last 1 x 1 convolution (`Conv_1`): 1280, more when alpha > 1.
-pub fn last_channels(alpha: f64) -> usize {
-    if alpha > 1.0 {
-        make_divisible(1280.0 * alpha)
-    } else {
-        1280
-    }
-}
-
-/// Channels each block outputs at width `alpha`.
-pub fn block_channels(alpha: f64, spec: &BlockSpec) -> usize {
-    make_divisible((spec.filters as f64 * alpha).floor())
-}
+pub use marsloc_core::netconfig::{
+    BLOCKS, BlockSpec, block_channels, first_channels, keras_param_count, last_channels,
+    make_divisible, residual_blocks,
+};
 
 /// ReLU6 as `relu(x) - relu(x - 6)`.
 pub fn relu6<const D: usize>(x: Tensor<D>) -> Tensor<D> {
@@ -234,47 +168,5 @@ impl MobileNetV2 {
             y = block.forward(y);
         }
         self.head.forward(y)
-    }
-}
-
-/// Parameters of the backbone as Keras counts them (batch-norm moving mean
-/// and variance included), from the architecture alone.
-pub fn keras_param_count(alpha: f64) -> usize {
-    let bn = |c: usize| 4 * c;
-    let mut cin = first_channels(alpha);
-    let mut n = 3 * 3 * 3 * cin + bn(cin);
-    for (id, spec) in BLOCKS.iter().enumerate() {
-        let cout = block_channels(alpha, spec);
-        let hidden = cin * spec.expansion;
-        if id > 0 {
-            n += cin * hidden + bn(hidden);
-        }
-        n += 9 * hidden + bn(hidden);
-        n += hidden * cout + bn(cout);
-        cin = cout;
-    }
-    let last = last_channels(alpha);
-    n + cin * last + bn(last)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn channel_rounding_matches_keras() {
-        assert_eq!(make_divisible(32.0 * 0.35), 16);
-        assert_eq!(make_divisible((16.0f64 * 0.35).floor()), 8);
-        assert_eq!(make_divisible((24.0f64 * 0.35).floor()), 8);
-        assert_eq!(make_divisible((320.0f64 * 0.35).floor()), 112);
-        assert_eq!(last_channels(1.4), 1792);
-        assert_eq!(last_channels(0.5), 1280);
-    }
-
-    #[test]
-    fn parameter_counts_equal_keras() {
-        // keras.applications.MobileNetV2(include_top=False, weights=None).count_params()
-        assert_eq!(keras_param_count(1.0), 2_257_984);
-        assert_eq!(keras_param_count(0.35), 410_208);
     }
 }

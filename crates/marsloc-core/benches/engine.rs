@@ -1,0 +1,77 @@
+//! Latency and throughput of the onboard engine on one Siamese branch
+//! (symconv input, MobileNetV2, avg pooling; 80 x 80), 1 thread.
+//!
+//! `cargo bench -p marsloc-core --bench engine [-- REPEATS]` prints a
+//! Markdown table and writes the simulated local maps it timed to
+//! `target/engine-bench-input.f32`, which `bench/engine.sh` hands to
+//! TensorFlow Lite so that both run on the same input.
+
+use marsloc_core::engine::{Engine, Side};
+use marsloc_core::netconfig::ModelConfig;
+use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
+use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use std::time::Instant;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    let repeats: usize = std::env::args()
+        .skip(1)
+        .find_map(|a| a.parse().ok())
+        .unwrap_or(200);
+    let dem = synthesize(&TerrainConfig {
+        width: 512,
+        height: 512,
+        seed: 5,
+        ..TerrainConfig::default()
+    })
+    .expect("terrain");
+    let generator = PairGenerator::new(&dem, SimConfig::default()).expect("generator");
+    let pairs = generator.batch(3, 0, 16).expect("pairs");
+    let one: Vec<f32> = pairs.iter().flat_map(|p| p.local.iter().copied()).collect();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../target/engine-bench-input.f32");
+    let bytes: Vec<u8> = one.iter().flat_map(|v| v.to_le_bytes()).collect();
+    std::fs::write(&path, bytes).expect("bench input");
+    let hw = 80 * 80;
+    println!("| path | alpha | batch | median ms | embeddings/s |");
+    println!("|---|---|---|---|---|");
+    for alpha in [0.35, 1.0] {
+        let cfg = ModelConfig {
+            alpha,
+            ..ModelConfig::default()
+        };
+        for batch in [1usize, 256] {
+            // ENGINE_BENCH_ONLY=ALPHA:BATCH times one row (for profiling).
+            if let Ok(only) = std::env::var("ENGINE_BENCH_ONLY")
+                && only != format!("{alpha}:{batch}")
+            {
+                continue;
+            }
+            let mut engine = Engine::random(cfg.clone(), 1).expect("engine");
+            let maps: Vec<f32> = one.iter().copied().cycle().take(batch * hw).collect();
+            let mut out = vec![0.0; batch * engine.embedding_len(Side::Local)];
+            engine.embed(Side::Local, &maps, &mut out).expect("embed");
+            let n = if batch == 1 {
+                repeats
+            } else {
+                (repeats / 40).max(3)
+            };
+            let times: Vec<f64> = (0..n)
+                .map(|_| {
+                    let t0 = Instant::now();
+                    engine.embed(Side::Local, &maps, &mut out).expect("embed");
+                    t0.elapsed().as_secs_f64()
+                })
+                .collect();
+            let ms = median(times) * 1e3;
+            println!(
+                "| marsloc engine, 1 thread | {alpha} | {batch} | {ms:.3} | {:.0} |",
+                batch as f64 / ms * 1e3
+            );
+        }
+    }
+}

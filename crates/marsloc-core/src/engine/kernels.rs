@@ -1,0 +1,467 @@
+//! The engine's compute kernels, on channels-last (HWC) activations.
+//!
+//! Pointwise convolutions and dense layers are one GEMM each on the `gemm`
+//! crate (the rows of a batch chunk's feature maps are the GEMM's rows). The
+//! 3 x 3 kernels (the stem, depthwise convolutions, input processing) are
+//! written here: no well-kept crate does a NaN-aware or depthwise 3 x 3 on
+//! channels-last data, and with channels innermost the compiler vectorises
+//! their inner loops over channels.
+//!
+//! The hot kernels exist twice: compiled for the baseline target, and for
+//! AVX2 + FMA (chosen at run time when the CPU has them, with fused
+//! multiply-adds), because a portable x86-64 build otherwise only gets
+//! SSE2. Channel counts of MobileNetV2 are multiples of 8, so the kernels
+//! keep 8 accumulators in registers per step.
+
+/// ReLU6 in place.
+pub fn relu6(x: &mut [f32]) {
+    for v in x {
+        *v = v.clamp(0.0, 6.0);
+    }
+}
+
+/// ReLU in place.
+pub fn relu(x: &mut [f32]) {
+    for v in x {
+        *v = v.max(0.0);
+    }
+}
+
+/// `c[m x n] (+)= a[m x k] * b[k x n]`, all row-major and contiguous; with
+/// `accumulate` the product is added to what `c` holds.
+pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32], accumulate: bool) {
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: `a`, `b` and `c` are distinct slices (`c` is borrowed mutably,
+    // so it cannot alias the shared `a` and `b`), each at least as long as
+    // the row-major extent the strides address: element (i, j) of an
+    // `r x s` matrix with row stride `s` and column stride 1 is at
+    // `i * s + j < r * s`, checked by the assertion above. gemm reads `a`
+    // and `b`, and writes only inside `c`'s first `m * n` elements.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// "Same" padding of TensorFlow and burn: output `ceil(n / stride)`, and the
+/// padding before (the smaller half of the total).
+pub fn same_padding(n: usize, k: usize, stride: usize) -> (usize, usize) {
+    let out = n.div_ceil(stride);
+    let total = ((out - 1) * stride + k).saturating_sub(n);
+    (out, total / 2)
+}
+
+/// Geometry of one 3 x 3 convolution on an `h x w` map.
+#[derive(Debug, Clone, Copy)]
+pub struct Geometry {
+    /// Input rows.
+    pub h: usize,
+    /// Input columns.
+    pub w: usize,
+    /// Output rows.
+    pub oh: usize,
+    /// Output columns.
+    pub ow: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Padding above.
+    pub top: usize,
+    /// Padding on the left.
+    pub left: usize,
+}
+
+impl Geometry {
+    /// "Same" padding at `stride`.
+    pub fn same(h: usize, w: usize, stride: usize) -> Self {
+        let (oh, top) = same_padding(h, 3, stride);
+        let (ow, left) = same_padding(w, 3, stride);
+        Self {
+            h,
+            w,
+            oh,
+            ow,
+            stride,
+            top,
+            left,
+        }
+    }
+
+    /// The input row or column of output `o`, tap `t`, or `None` outside.
+    #[inline]
+    fn src(o: usize, t: usize, stride: usize, pad: usize, n: usize) -> Option<usize> {
+        let i = (o * stride + t).checked_sub(pad)?;
+        (i < n).then_some(i)
+    }
+}
+
+/// `a + x * w`, fused when `FMA` (the caller is compiled with FMA).
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, x: f32, w: f32) -> f32 {
+    if FMA { x.mul_add(w, a) } else { a + x * w }
+}
+
+/// Whether this CPU runs the AVX2 + FMA variants.
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+}
+
+/// Depthwise 3 x 3 convolution with folded bias, then ReLU6: `x` is
+/// `h x w x c`, `out` is `oh x ow x c`, `wt` is `[9][c]` (tap-major).
+pub fn depthwise_relu6(
+    g: &Geometry,
+    c: usize,
+    x: &[f32],
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    assert!(x.len() >= g.h * g.w * c && out.len() >= g.oh * g.ow * c);
+    assert!(wt.len() >= 9 * c && bias.len() >= c);
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked just above), which
+        // is all `target_feature` requires; the body is safe code.
+        unsafe { depthwise_avx2(g, c, x, wt, bias, out) };
+        return;
+    }
+    depthwise_body::<false>(g, c, x, wt, bias, out);
+}
+
+/// Eight lanes from an array of eight.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn load8(v: &[f32; 8]) -> std::arch::x86_64::__m256 {
+    // SAFETY: `v` is a valid, readable array of exactly 8 f32 (the type
+    // says so); the unaligned load has no alignment requirement.
+    unsafe { std::arch::x86_64::_mm256_loadu_ps(v.as_ptr()) }
+}
+
+/// Stores eight lanes into an array of eight.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn store8(v: &mut [f32; 8], x: std::arch::x86_64::__m256) {
+    // SAFETY: `v` is a valid, writable array of exactly 8 f32, borrowed
+    // mutably so nothing else aliases it; the store is unaligned.
+    unsafe { std::arch::x86_64::_mm256_storeu_ps(v.as_mut_ptr(), x) }
+}
+
+/// The eight values of `s` at `at`.
+#[inline(always)]
+fn eight(s: &[f32], at: usize) -> &[f32; 8] {
+    s[at..at + 8].try_into().expect("8 values")
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn depthwise_avx2(g: &Geometry, c: usize, x: &[f32], wt: &[f32], bias: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
+    let blocks = c / 8;
+    // Offsets of the nine taps from the window's top-left pixel.
+    let offs: [usize; 9] = std::array::from_fn(|t| ((t / 3) * g.w + t % 3) * c);
+    // Output rows and columns whose whole window lies inside the input.
+    let inside = |o: usize, pad: usize, n: usize| o * g.stride >= pad && o * g.stride - pad + 2 < n;
+    // Weight-stationary: one 8-channel block's nine weights and bias stay in
+    // registers while the block sweeps every output pixel.
+    for blk in 0..blocks {
+        let base = blk * 8;
+        let w9: [__m256; 9] = std::array::from_fn(|t| load8(eight(wt, t * c + base)));
+        let b = load8(eight(bias, base));
+        for oy in 0..g.oh {
+            let row_in = inside(oy, g.top, g.h);
+            for ox in 0..g.ow {
+                let mut acc = b;
+                if row_in && inside(ox, g.left, g.w) {
+                    let tl = ((oy * g.stride - g.top) * g.w + ox * g.stride - g.left) * c + base;
+                    for t in 0..9 {
+                        acc = _mm256_fmadd_ps(load8(eight(x, tl + offs[t])), w9[t], acc);
+                    }
+                } else {
+                    for ky in 0..3 {
+                        let Some(iy) = Geometry::src(oy, ky, g.stride, g.top, g.h) else {
+                            continue;
+                        };
+                        for kx in 0..3 {
+                            let Some(ix) = Geometry::src(ox, kx, g.stride, g.left, g.w) else {
+                                continue;
+                            };
+                            let xv = load8(eight(x, (iy * g.w + ix) * c + base));
+                            acc = _mm256_fmadd_ps(xv, w9[ky * 3 + kx], acc);
+                        }
+                    }
+                }
+                let acc = _mm256_min_ps(_mm256_max_ps(acc, zero), six);
+                let o = (oy * g.ow + ox) * c + base;
+                store8((&mut out[o..o + 8]).try_into().expect("8 values"), acc);
+            }
+        }
+    }
+    if blocks * 8 < c {
+        // Channels beyond the last full block (none in MobileNetV2).
+        depthwise_tail(g, c, blocks * 8, x, wt, bias, out);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn depthwise_tail(
+    g: &Geometry,
+    c: usize,
+    from: usize,
+    x: &[f32],
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    for oy in 0..g.oh {
+        for ox in 0..g.ow {
+            for ch in from..c {
+                let mut acc = bias[ch];
+                for ky in 0..3 {
+                    let Some(iy) = Geometry::src(oy, ky, g.stride, g.top, g.h) else {
+                        continue;
+                    };
+                    for kx in 0..3 {
+                        let Some(ix) = Geometry::src(ox, kx, g.stride, g.left, g.w) else {
+                            continue;
+                        };
+                        acc = x[(iy * g.w + ix) * c + ch].mul_add(wt[(ky * 3 + kx) * c + ch], acc);
+                    }
+                }
+                out[(oy * g.ow + ox) * c + ch] = acc.clamp(0.0, 6.0);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn depthwise_body<const FMA: bool>(
+    g: &Geometry,
+    c: usize,
+    x: &[f32],
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    const L: usize = 8;
+    let blocks = c / L;
+    for oy in 0..g.oh {
+        let rows: [Option<usize>; 3] =
+            [0, 1, 2].map(|k| Geometry::src(oy, k, g.stride, g.top, g.h));
+        for ox in 0..g.ow {
+            let cols: [Option<usize>; 3] =
+                [0, 1, 2].map(|k| Geometry::src(ox, k, g.stride, g.left, g.w));
+            // The valid taps and where their pixels start.
+            let mut taps = [(0usize, 0usize); 9];
+            let mut n = 0;
+            for (ky, iy) in rows.iter().enumerate() {
+                let Some(iy) = iy else { continue };
+                for (kx, ix) in cols.iter().enumerate() {
+                    let Some(ix) = ix else { continue };
+                    taps[n] = ((iy * g.w + ix) * c, (ky * 3 + kx) * c);
+                    n += 1;
+                }
+            }
+            let taps = &taps[..n];
+            let o = &mut out[(oy * g.ow + ox) * c..][..c];
+            for blk in 0..blocks {
+                let base = blk * L;
+                let mut acc: [f32; L] = bias[base..base + L].try_into().expect("8 lanes");
+                for &(xo, wo) in taps {
+                    let xv = &x[xo + base..][..L];
+                    let wv = &wt[wo + base..][..L];
+                    for i in 0..L {
+                        acc[i] = madd::<FMA>(acc[i], xv[i], wv[i]);
+                    }
+                }
+                for i in 0..L {
+                    o[base + i] = acc[i].clamp(0.0, 6.0);
+                }
+            }
+            for ch in blocks * L..c {
+                let mut acc = bias[ch];
+                for &(xo, wo) in taps {
+                    acc = madd::<FMA>(acc, x[xo + ch], wt[wo + ch]);
+                }
+                o[ch] = acc.clamp(0.0, 6.0);
+            }
+        }
+    }
+}
+
+/// im2col of the stem: `x` is `h x w x cin`, `cols` gets one row of
+/// `9 * cin` values (`[ky][kx][ci]`, 0 outside the map) per output pixel.
+pub fn im2col3x3(g: &Geometry, cin: usize, x: &[f32], cols: &mut [f32]) {
+    let k = 9 * cin;
+    for oy in 0..g.oh {
+        for ox in 0..g.ow {
+            let row = &mut cols[(oy * g.ow + ox) * k..][..k];
+            for ky in 0..3 {
+                let iy = Geometry::src(oy, ky, g.stride, g.top, g.h);
+                for kx in 0..3 {
+                    let dst = &mut row[(ky * 3 + kx) * cin..][..cin];
+                    match (iy, Geometry::src(ox, kx, g.stride, g.left, g.w)) {
+                        (Some(iy), Some(ix)) => {
+                            dst.copy_from_slice(&x[(iy * g.w + ix) * cin..][..cin])
+                        }
+                        _ => dst.fill(0.0),
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds a per-column bias to every row of `x` (`cols` wide), then applies
+/// ReLU6 when `act`.
+pub fn bias_act(x: &mut [f32], bias: &[f32], act: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked just above); the
+        // body is safe code.
+        unsafe { bias_act_avx2(x, bias, act) };
+        return;
+    }
+    bias_act_body(x, bias, act);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn bias_act_avx2(x: &mut [f32], bias: &[f32], act: bool) {
+    use std::arch::x86_64::*;
+    let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
+    let c = bias.len();
+    let blocks = c / 8;
+    for row in x.chunks_exact_mut(c) {
+        for blk in 0..blocks {
+            let at = blk * 8;
+            let v: &mut [f32; 8] = (&mut row[at..at + 8]).try_into().expect("8 values");
+            let mut y = _mm256_add_ps(load8(v), load8(eight(bias, at)));
+            if act {
+                y = _mm256_min_ps(_mm256_max_ps(y, zero), six);
+            }
+            store8(v, y);
+        }
+        for (v, &b) in row[blocks * 8..].iter_mut().zip(&bias[blocks * 8..]) {
+            *v = if act {
+                (*v + b).clamp(0.0, 6.0)
+            } else {
+                *v + b
+            };
+        }
+    }
+}
+
+#[inline(always)]
+fn bias_act_body(x: &mut [f32], bias: &[f32], act: bool) {
+    for row in x.chunks_exact_mut(bias.len()) {
+        if act {
+            for (v, &b) in row.iter_mut().zip(bias) {
+                *v = (*v + b).clamp(0.0, 6.0);
+            }
+        } else {
+            for (v, &b) in row.iter_mut().zip(bias) {
+                *v += b;
+            }
+        }
+    }
+}
+
+/// Global average (`max = false`) or max pooling of `hw x c` into `c`.
+pub fn pool(hw: usize, c: usize, x: &[f32], max: bool, out: &mut [f32]) {
+    out[..c].copy_from_slice(&x[..c]);
+    for p in 1..hw {
+        let row = &x[p * c..][..c];
+        for (o, &v) in out[..c].iter_mut().zip(row) {
+            *o = if max { o.max(v) } else { *o + v };
+        }
+    }
+    if !max {
+        let inv = 1.0 / hw as f32;
+        out[..c].iter_mut().for_each(|o| *o *= inv);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn same_padding_matches_tensorflow() {
+        assert_eq!(same_padding(80, 3, 2), (40, 0));
+        assert_eq!(same_padding(5, 3, 2), (3, 1));
+        assert_eq!(same_padding(7, 3, 1), (7, 1));
+    }
+
+    #[test]
+    fn matmul_is_a_matrix_product() {
+        let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]; // 2 x 3
+        let b = [1.0, 0.0, 0.0, 1.0, 1.0, 1.0]; // 3 x 2
+        let mut c = [10.0; 4];
+        matmul(2, 2, 3, &a, &b, &mut c, false);
+        assert_eq!(c, [4.0, 5.0, 10.0, 11.0]);
+        matmul(2, 2, 3, &a, &b, &mut c, true);
+        assert_eq!(c, [8.0, 10.0, 20.0, 22.0]);
+    }
+
+    #[test]
+    fn depthwise_equals_a_direct_sum() {
+        // 5 x 5, 2 channels, stride 2: output 3 x 3, padding 1 before.
+        let g = Geometry::same(5, 5, 2);
+        assert_eq!((g.oh, g.top), (3, 1));
+        let x: Vec<f32> = (0..50).map(|i| (i as f32 * 0.37).sin()).collect();
+        let wt: Vec<f32> = (0..18).map(|i| (i as f32 * 0.11).cos() * 0.3).collect();
+        let bias = [0.1, -0.2];
+        let mut out = vec![0.0; 18];
+        depthwise_relu6(&g, 2, &x, &wt, &bias, &mut out);
+        for oy in 0..3 {
+            for ox in 0..3 {
+                for c in 0..2 {
+                    let mut s = bias[c];
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            let (iy, ix) = (oy * 2 + ky, ox * 2 + kx);
+                            if (1..6).contains(&iy) && (1..6).contains(&ix) {
+                                s += x[((iy - 1) * 5 + ix - 1) * 2 + c] * wt[(ky * 3 + kx) * 2 + c];
+                            }
+                        }
+                    }
+                    let want = s.clamp(0.0, 6.0);
+                    assert!((out[(oy * 3 + ox) * 2 + c] - want).abs() < 1e-6);
+                }
+            }
+        }
+    }
+}

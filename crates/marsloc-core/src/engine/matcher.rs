@@ -1,0 +1,144 @@
+//! The network as a [`Matcher`]: the score of a candidate is
+//! `1 - tanh(d / scale)` for the predicted distance `d` between the local
+//! map and the orbital patch centred there.
+//!
+//! The local branch runs once per fix; the orbital patches of the
+//! candidates run through the global branch in batches, and only the
+//! comparison is per candidate. (The thesis ran the whole network per
+//! candidate.) It runs on the onboard [`Engine`], so a flight-software
+//! build localizes with the network without burn.
+
+use super::embed::{EmbeddingMap, global_patch};
+use super::{Engine, Side};
+use crate::Raster;
+use crate::localize::Matcher;
+use crate::matching::ScoreMap;
+use crate::{Error, Result};
+use std::sync::Mutex;
+
+/// A trained network ready to score candidates.
+pub struct NetMatcher {
+    engine: Mutex<Engine>,
+    cache: Option<EmbeddingMap>,
+    /// Orbital patches per engine call.
+    pub batch: usize,
+}
+
+impl NetMatcher {
+    /// Wraps a loaded engine; its `scale_m` is the score scale.
+    pub fn new(engine: Engine) -> Self {
+        Self {
+            engine: Mutex::new(engine),
+            cache: None,
+            batch: 256,
+        }
+    }
+
+    /// Uses precomputed global embeddings (`marsloc embed`) for candidates
+    /// on their grid; refuses a cache made by a model of another config.
+    pub fn with_cache(mut self, cache: EmbeddingMap, path: &std::path::Path) -> Result<Self> {
+        if cache.header.model != *self.lock().config() {
+            return Err(Error::format(
+                path,
+                "embedding file",
+                "the embeddings were made by a model with another config",
+            ));
+        }
+        self.cache = Some(cache);
+        Ok(self)
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Engine> {
+        // A panic while holding the lock leaves the arenas in an unknown
+        // state, but every call overwrites them before reading.
+        self.engine.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn prepared_local(&self, local: &Raster, n: usize) -> Result<Vec<f32>> {
+        if local.width() != n || local.height() != n {
+            return Err(Error::invalid(format!(
+                "the local map is {} x {} cells; the network takes {n} x {n}",
+                local.width(),
+                local.height()
+            )));
+        }
+        let mut l = local.clone();
+        l.subtract_mean();
+        Ok(l.data().to_vec())
+    }
+}
+
+impl Matcher for NetMatcher {
+    fn name(&self) -> &str {
+        "nn"
+    }
+
+    fn score_map(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        prior: (f64, f64),
+        window_m: f64,
+    ) -> Result<ScoreMap> {
+        let step = global.resolution_m();
+        let size = ((window_m / step).round() as usize).max(1);
+        // Candidates on cell centres, like the correlation matchers' (and the cache's).
+        let (c, r) = global.world_to_pixel(prior.0, prior.1);
+        let off = if size.is_multiple_of(2) { 0.0 } else { 0.5 };
+        let snapped = global.pixel_to_world((c - off).round() + off, (r - off).round() + off);
+        let mut map = ScoreMap {
+            size,
+            step_m: step,
+            prior: snapped,
+            scores: Vec::new(),
+        };
+        let pts: Vec<(f64, f64)> = (0..size * size)
+            .map(|k| map.position(k % size, k / size))
+            .collect();
+        map.scores = self.score_points(local, global, &pts)?;
+        Ok(map)
+    }
+
+    fn score_points(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        points: &[(f64, f64)],
+    ) -> Result<Vec<f32>> {
+        let mut engine = self.lock();
+        let (l, g) = (engine.cells(Side::Local), engine.cells(Side::Global));
+        let mut el = vec![0.0; engine.embedding_len(Side::Local)];
+        engine.embed(Side::Local, &self.prepared_local(local, l)?, &mut el)?;
+        let dim = engine.embedding_len(Side::Global);
+        // Global embeddings: from the cache where the candidate is on its grid, else computed.
+        let mut emb = vec![0f32; points.len() * dim];
+        let mut missing = Vec::new();
+        for (k, &(x, y)) in points.iter().enumerate() {
+            match self.cache.as_ref().and_then(|c| c.at(x, y)) {
+                Some(e) if e.len() == dim => emb[k * dim..(k + 1) * dim].copy_from_slice(e),
+                _ => missing.push(k),
+            }
+        }
+        let mut data = Vec::with_capacity(self.batch.max(1) * g * g);
+        let mut out = vec![0.0; self.batch.max(1) * dim];
+        for chunk in missing.chunks(self.batch.max(1)) {
+            data.clear();
+            for &k in chunk {
+                data.extend(global_patch(global, points[k], g)?);
+            }
+            let out = &mut out[..chunk.len() * dim];
+            engine.embed(Side::Global, &data, out)?;
+            for (i, &k) in chunk.iter().enumerate() {
+                emb[k * dim..(k + 1) * dim].copy_from_slice(&out[i * dim..(i + 1) * dim]);
+            }
+        }
+        let scale = engine.scale_m();
+        Ok(emb
+            .chunks_exact(dim)
+            .map(|eg| {
+                let d = f64::from(engine.compare(&el, eg));
+                1.0 - (d / scale).tanh() as f32
+            })
+            .collect())
+    }
+}

@@ -1,0 +1,950 @@
+//! The onboard inference engine: a trained marsloc network (the
+//! `model.safetensors` and `model.toml` that `marsloc train` writes) run on
+//! the CPU without burn, for flight software.
+//!
+//! What makes it fast, and why it is written here rather than taken from a
+//! crate: no Rust inference runtime folds batch norm into MobileNetV2's
+//! convolutions and keeps the whole network on one preallocated arena.
+//! - Batch norm is folded into each convolution's weights and a bias at
+//!   load; ReLU6, the bias and the residual addition are fused into the pass
+//!   that writes each layer's output.
+//! - Activations are channels-last (HWC), so a pointwise convolution over a
+//!   chunk of images is a single GEMM (`gemm` crate) and the depthwise 3 x 3
+//!   kernels vectorise over channels ([`kernels`]).
+//! - Every buffer is allocated once, when the engine is built: an inference
+//!   allocates nothing. Batches go through in chunks (default 16 images) so
+//!   the late, small feature maps still make GEMMs of useful height.
+//! - Single-threaded by default; [`Engine::with_threads`] splits a batch
+//!   over threads, each with its own arena.
+//!
+//! Every input processing mode, pooling, dense layers, shared or separate
+//! branches and both comparisons are supported, and the outputs equal
+//! burn's forward pass (the network crate's tests compare them option by
+//! option). Weights are f32.
+
+pub mod embed;
+pub mod kernels;
+pub mod matcher;
+
+use crate::error::{Error, Result};
+use crate::netconfig::{
+    Activation, BLOCKS, Comparison, InputMode, ModelConfig, Pooling, block_channels,
+    first_channels, last_channels,
+};
+use kernels::{Geometry, bias_act, depthwise_relu6, im2col3x3, matmul, pool, relu};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// Which branch of the Siamese network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// The branch of the rover's local map.
+    Local,
+    /// The branch of the orbital (global) patch.
+    Global,
+}
+
+/// Named f32 tensors: shape and row-major values.
+pub type Tensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
+/// A pointwise convolution with batch norm folded in: `w` is `[cin][cout]`.
+#[derive(Debug, Clone)]
+struct Pointwise {
+    cin: usize,
+    cout: usize,
+    w: Vec<f32>,
+    b: Vec<f32>,
+    relu6: bool,
+}
+
+/// A depthwise 3 x 3 convolution with batch norm folded in: `w` is `[9][c]`.
+#[derive(Debug, Clone)]
+struct Depthwise {
+    c: usize,
+    stride: usize,
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    expand: Option<Pointwise>,
+    depthwise: Depthwise,
+    project: Pointwise,
+    residual: bool,
+}
+
+/// A dense layer: `w` is `[in][out]`.
+#[derive(Debug, Clone)]
+struct Dense {
+    n_in: usize,
+    n_out: usize,
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+/// The input layer's weights.
+#[derive(Debug, Clone)]
+enum Input {
+    Raw,
+    Rawmask,
+    /// `w` is `[3][9]` (output channel, tap), `b` is `[3]`.
+    Conv {
+        w: Vec<f32>,
+        b: Vec<f32>,
+        partial: bool,
+    },
+    /// Skew-centrosymmetric coefficients `[3][4]` (a, b, c, d).
+    Sym(Vec<f32>),
+}
+
+/// One branch's folded weights.
+#[derive(Debug, Clone)]
+struct BranchWeights {
+    input: Input,
+    stem_c: usize,
+    /// `[ky][kx][3][stem_c]`.
+    stem_w: Vec<f32>,
+    stem_b: Vec<f32>,
+    blocks: Vec<Block>,
+    head: Pointwise,
+    pooling: Pooling,
+    dense1: Option<Dense>,
+    dense2: Option<Dense>,
+    activation: Activation,
+}
+
+/// The preallocated buffers of one branch for chunks of `chunk` images.
+#[derive(Debug, Clone)]
+struct Arena {
+    input: Vec<f32>,
+    x: Vec<f32>,
+    t1: Vec<f32>,
+    t2: Vec<f32>,
+    feat: Vec<f32>,
+    d1: Vec<f32>,
+    d2: Vec<f32>,
+}
+
+/// A branch: shared weights and this input size's plan.
+#[derive(Debug, Clone)]
+struct Branch {
+    weights: Arc<BranchWeights>,
+    cells: usize,
+    stem: Geometry,
+    /// Per block: the depthwise geometry.
+    geoms: Vec<Geometry>,
+    /// Cells of the last feature map.
+    fcells: usize,
+    /// Length of the pooled (or flattened) feature vector.
+    feat_len: usize,
+    /// Length of the embedding.
+    emb_len: usize,
+}
+
+/// A loaded network, ready to embed and compare.
+#[derive(Debug)]
+pub struct Engine {
+    config: ModelConfig,
+    scale_m: f64,
+    local: Branch,
+    global: Branch,
+    head: Option<(Option<Dense>, Dense)>,
+    chunk: usize,
+    /// One (local, global) arena pair per thread.
+    arenas: Vec<(Arena, Arena)>,
+}
+
+/// The model directory's files, for error messages.
+fn files(dir: &Path) -> (PathBuf, PathBuf) {
+    let dir = if dir.is_file() {
+        dir.parent().unwrap_or(Path::new(".")).to_path_buf()
+    } else {
+        dir.to_path_buf()
+    };
+    (dir.join("model.toml"), dir.join("model.safetensors"))
+}
+
+/// Reads every tensor of a safetensors file as f32.
+pub fn read_safetensors(path: &Path) -> Result<Tensors> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_safetensors(&bytes).map_err(|reason| Error::Format {
+        path: path.to_path_buf(),
+        format: "safetensors",
+        reason,
+    })
+}
+
+/// Parses safetensors bytes (f32, f16 or bf16 tensors, returned as f32).
+pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
+    let mut out = HashMap::new();
+    for (name, view) in st.tensors() {
+        let data = view.data();
+        let values: Vec<f32> = match view.dtype() {
+            safetensors::Dtype::F32 => data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            safetensors::Dtype::F16 => data
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            safetensors::Dtype::BF16 => data
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            other => {
+                return Err(format!(
+                    "tensor {name} is {other:?}; f32, f16 or bf16 expected"
+                ));
+            }
+        };
+        out.insert(name, (view.shape().to_vec(), values));
+    }
+    Ok(out)
+}
+
+/// Takes tensors by name, checking shapes; or, for benchmarks, makes them
+/// up (He-uniform weights, unit batch norm), so that activations stay of
+/// order 1 and no denormal floats skew a timing.
+enum Take<'a> {
+    Tensors(&'a mut Tensors),
+    Random(Box<ChaCha8Rng>),
+}
+
+impl Take<'_> {
+    fn get(&mut self, name: &str, shape: &[usize]) -> std::result::Result<Vec<f32>, String> {
+        let tensors = match self {
+            Take::Tensors(t) => t,
+            Take::Random(rng) => return Ok(random_tensor(name, shape, rng)),
+        };
+        let (s, v) = tensors
+            .remove(name)
+            .ok_or_else(|| format!("tensor {name} is missing"))?;
+        if s != shape {
+            return Err(format!(
+                "tensor {name} is {s:?}, the model.toml needs {shape:?}"
+            ));
+        }
+        Ok(v)
+    }
+
+    /// Batch norm folded: per-channel scale and bias.
+    fn bn(
+        &mut self,
+        prefix: &str,
+        c: usize,
+        eps: f64,
+    ) -> std::result::Result<(Vec<f32>, Vec<f32>), String> {
+        let gamma = self.get(&format!("{prefix}.bn.gamma"), &[c])?;
+        let beta = self.get(&format!("{prefix}.bn.beta"), &[c])?;
+        let mean = self.get(&format!("{prefix}.bn.running_mean"), &[c])?;
+        let var = self.get(&format!("{prefix}.bn.running_var"), &[c])?;
+        let mut scale = vec![0.0; c];
+        let mut bias = vec![0.0; c];
+        for i in 0..c {
+            let s = gamma[i] as f64 / (var[i] as f64 + eps).sqrt();
+            scale[i] = s as f32;
+            bias[i] = (beta[i] as f64 - mean[i] as f64 * s) as f32;
+        }
+        Ok((scale, bias))
+    }
+
+    fn pointwise(
+        &mut self,
+        prefix: &str,
+        cin: usize,
+        cout: usize,
+        act: bool,
+        eps: f64,
+    ) -> std::result::Result<Pointwise, String> {
+        let w = self.get(&format!("{prefix}.conv.weight"), &[cout, cin, 1, 1])?;
+        let (scale, b) = self.bn(prefix, cout, eps)?;
+        // burn [cout][cin] to [cin][cout], scaled per output channel.
+        let mut t = vec![0.0; cin * cout];
+        for o in 0..cout {
+            for i in 0..cin {
+                t[i * cout + o] = w[o * cin + i] * scale[o];
+            }
+        }
+        Ok(Pointwise {
+            cin,
+            cout,
+            w: t,
+            b,
+            relu6: act,
+        })
+    }
+
+    fn depthwise(
+        &mut self,
+        prefix: &str,
+        c: usize,
+        stride: usize,
+        eps: f64,
+    ) -> std::result::Result<Depthwise, String> {
+        let w = self.get(&format!("{prefix}.conv.weight"), &[c, 1, 3, 3])?;
+        let (scale, b) = self.bn(prefix, c, eps)?;
+        let mut t = vec![0.0; 9 * c];
+        for ch in 0..c {
+            for tap in 0..9 {
+                t[tap * c + ch] = w[ch * 9 + tap] * scale[ch];
+            }
+        }
+        Ok(Depthwise { c, stride, w: t, b })
+    }
+
+    fn dense(
+        &mut self,
+        prefix: &str,
+        n_in: usize,
+        n_out: usize,
+    ) -> std::result::Result<Dense, String> {
+        Ok(Dense {
+            n_in,
+            n_out,
+            w: self.get(&format!("{prefix}.weight"), &[n_in, n_out])?,
+            b: self.get(&format!("{prefix}.bias"), &[n_out])?,
+        })
+    }
+}
+
+fn random_tensor(name: &str, shape: &[usize], rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let n: usize = shape.iter().product();
+    let fill = |v: f32| vec![v; n];
+    if name.ends_with("bn.gamma") || name.ends_with("running_var") {
+        return fill(1.0);
+    }
+    if name.ends_with("running_mean") || name.ends_with("bias") {
+        return fill(0.0);
+    }
+    if name.ends_with("bn.beta") {
+        return (0..n).map(|_| rng.random_range(0.0..0.1)).collect();
+    }
+    let fan_in = match shape {
+        [_, i, h, w] => i * h * w,
+        [i, _] if name.ends_with("weight") => *i,
+        [_, k] => *k,
+        _ => n,
+    };
+    let a = (6.0 / fan_in.max(1) as f32).sqrt();
+    (0..n).map(|_| rng.random_range(-a..a)).collect()
+}
+
+fn branch_weights(
+    t: &mut Take,
+    side: &str,
+    cfg: &ModelConfig,
+    cells: usize,
+) -> std::result::Result<BranchWeights, String> {
+    let eps = cfg.bn_epsilon;
+    let input = match cfg.input {
+        InputMode::Raw => Input::Raw,
+        InputMode::Rawmask => Input::Rawmask,
+        InputMode::Conv | InputMode::Pconv => Input::Conv {
+            w: t.get(&format!("{side}.input.conv.weight"), &[3, 1, 3, 3])?,
+            b: t.get(&format!("{side}.input.conv.bias"), &[3])?,
+            partial: cfg.input == InputMode::Pconv,
+        },
+        InputMode::Sobel => Input::Sym(
+            crate::netconfig::SOBEL_ABCD
+                .iter()
+                .flatten()
+                .copied()
+                .collect(),
+        ),
+        InputMode::Symconv => Input::Sym(t.get(&format!("{side}.input.sym"), &[3, 4])?),
+    };
+    let bb = format!("{side}.backbone");
+    let stem_c = first_channels(cfg.alpha);
+    let w = t.get(&format!("{bb}.stem.conv.weight"), &[stem_c, 3, 3, 3])?;
+    let (scale, stem_b) = t.bn(&format!("{bb}.stem"), stem_c, eps)?;
+    let mut stem_w = vec![0.0; 27 * stem_c];
+    for o in 0..stem_c {
+        for ci in 0..3 {
+            for tap in 0..9 {
+                stem_w[(tap * 3 + ci) * stem_c + o] = w[(o * 3 + ci) * 9 + tap] * scale[o];
+            }
+        }
+    }
+    let mut cin = stem_c;
+    let mut blocks = Vec::with_capacity(BLOCKS.len());
+    for (id, spec) in BLOCKS.iter().enumerate() {
+        let cout = block_channels(cfg.alpha, spec);
+        let hidden = cin * spec.expansion;
+        let p = format!("{bb}.blocks.{id}");
+        let expand = if id > 0 {
+            Some(t.pointwise(&format!("{p}.expand"), cin, hidden, true, eps)?)
+        } else {
+            None
+        };
+        blocks.push(Block {
+            expand,
+            depthwise: t.depthwise(&format!("{p}.depthwise"), hidden, spec.stride, eps)?,
+            project: t.pointwise(&format!("{p}.project"), hidden, cout, false, eps)?,
+            residual: cin == cout && spec.stride == 1,
+        });
+        cin = cout;
+    }
+    let last = last_channels(cfg.alpha);
+    let head = t.pointwise(&format!("{bb}.head"), cin, last, true, eps)?;
+    let feat = match cfg.pooling {
+        Pooling::Avg | Pooling::Max => last,
+        Pooling::None => last * ModelConfig::feature_cells(cells).pow(2),
+    };
+    let dense1 = (cfg.dense1 > 0)
+        .then(|| t.dense(&format!("{side}.dense1"), feat, cfg.dense1))
+        .transpose()?;
+    let after1 = if cfg.dense1 > 0 { cfg.dense1 } else { feat };
+    let dense2 = (cfg.dense2 > 0)
+        .then(|| t.dense(&format!("{side}.dense2"), after1, cfg.dense2))
+        .transpose()?;
+    Ok(BranchWeights {
+        input,
+        stem_c,
+        stem_w,
+        stem_b,
+        blocks,
+        head,
+        pooling: cfg.pooling,
+        dense1,
+        dense2,
+        activation: cfg.activation,
+    })
+}
+
+impl Branch {
+    fn new(weights: Arc<BranchWeights>, cells: usize) -> Self {
+        let stem = Geometry::same(cells, cells, 2);
+        let mut n = stem.oh;
+        let geoms: Vec<Geometry> = weights
+            .blocks
+            .iter()
+            .map(|b| {
+                let g = Geometry::same(n, n, b.depthwise.stride);
+                n = g.oh;
+                g
+            })
+            .collect();
+        let last = weights.head.cout;
+        let feat_len = match weights.pooling {
+            Pooling::Avg | Pooling::Max => last,
+            Pooling::None => last * n * n,
+        };
+        let emb_len = weights
+            .dense2
+            .as_ref()
+            .or(weights.dense1.as_ref())
+            .map_or(feat_len, |d| d.n_out);
+        Self {
+            weights,
+            cells,
+            stem,
+            geoms,
+            fcells: n,
+            feat_len,
+            emb_len,
+        }
+    }
+
+    /// The arena this branch needs for `chunk` images.
+    fn arena(&self, chunk: usize) -> Arena {
+        let w = &self.weights;
+        let mut big = self.stem.oh * self.stem.ow * w.stem_c.max(27);
+        let mut n = self.stem.oh;
+        for (b, g) in w.blocks.iter().zip(&self.geoms) {
+            let hidden = b.depthwise.c;
+            big = big
+                .max(n * n * hidden)
+                .max(g.oh * g.ow * hidden.max(b.project.cout));
+            n = g.oh;
+        }
+        big = big.max(n * n * w.head.cout);
+        let d1 = w.dense1.as_ref().map_or(0, |d| d.n_out);
+        let d2 = w.dense2.as_ref().map_or(0, |d| d.n_out);
+        Arena {
+            input: vec![0.0; chunk * self.cells * self.cells * 3],
+            x: vec![0.0; chunk * big],
+            t1: vec![0.0; chunk * big],
+            t2: vec![0.0; chunk * big],
+            feat: vec![0.0; chunk * self.feat_len],
+            d1: vec![0.0; chunk * d1],
+            d2: vec![0.0; chunk * d2],
+        }
+    }
+
+    /// Embeds `n` maps (`n * cells * cells` values, NaN where unseen) into
+    /// `out` (`n * emb_len`).
+    fn run(&self, a: &mut Arena, n: usize, maps: &[f32], out: &mut [f32]) {
+        let w = &*self.weights;
+        let hw = self.cells * self.cells;
+        for i in 0..n {
+            input_layer(
+                &w.input,
+                self.cells,
+                &maps[i * hw..][..hw],
+                &mut a.input[i * hw * 3..][..hw * 3],
+            );
+        }
+        // Stem: im2col into t1, then one GEMM with the bias and ReLU6 fused after.
+        let s = &self.stem;
+        let shw = s.oh * s.ow;
+        for i in 0..n {
+            im2col3x3(
+                s,
+                3,
+                &a.input[i * hw * 3..][..hw * 3],
+                &mut a.t1[i * shw * 27..][..shw * 27],
+            );
+        }
+        let stem = &mut a.x[..n * shw * w.stem_c];
+        matmul(n * shw, w.stem_c, 27, &a.t1, &w.stem_w, stem, false);
+        bias_act(stem, &w.stem_b, true);
+        let mut side = s.oh;
+        for (b, g) in w.blocks.iter().zip(&self.geoms) {
+            let (inp, hid, ohw) = (side * side, b.depthwise.c, g.oh * g.ow);
+            // Expand into t1 (or use x directly in block 0).
+            let src: &[f32] = match &b.expand {
+                Some(e) => {
+                    pointwise(e, n * inp, &a.x, &mut a.t1);
+                    &a.t1
+                }
+                None => &a.x,
+            };
+            for i in 0..n {
+                depthwise_relu6(
+                    g,
+                    hid,
+                    &src[i * inp * hid..][..inp * hid],
+                    &b.depthwise.w,
+                    &b.depthwise.b,
+                    &mut a.t2[i * ohw * hid..][..ohw * hid],
+                );
+            }
+            if b.residual {
+                // x += project(t2) + bias, in place.
+                let rows = n * ohw;
+                let x = &mut a.x[..rows * b.project.cout];
+                matmul(rows, b.project.cout, hid, &a.t2, &b.project.w, x, true);
+                bias_act(x, &b.project.b, false);
+            } else {
+                pointwise(&b.project, n * ohw, &a.t2, &mut a.t1);
+                std::mem::swap(&mut a.x, &mut a.t1);
+            }
+            side = g.oh;
+        }
+        let fhw = self.fcells * self.fcells;
+        pointwise(&w.head, n * fhw, &a.x, &mut a.t1);
+        let c = w.head.cout;
+        for i in 0..n {
+            let f = &a.t1[i * fhw * c..][..fhw * c];
+            let o = &mut a.feat[i * self.feat_len..][..self.feat_len];
+            match w.pooling {
+                Pooling::Avg => pool(fhw, c, f, false, o),
+                Pooling::Max => pool(fhw, c, f, true, o),
+                // burn flattens [c, h, w]: channel-major.
+                Pooling::None => {
+                    for p in 0..fhw {
+                        for ch in 0..c {
+                            o[ch * fhw + p] = f[p * c + ch];
+                        }
+                    }
+                }
+            }
+        }
+        let mut cur: &[f32] = &a.feat;
+        if let Some(d) = &w.dense1 {
+            dense(d, n, cur, &mut a.d1, w.activation);
+            cur = &a.d1;
+        }
+        if let Some(d) = &w.dense2 {
+            dense(d, n, cur, &mut a.d2, w.activation);
+            cur = &a.d2;
+        }
+        out[..n * self.emb_len].copy_from_slice(&cur[..n * self.emb_len]);
+    }
+}
+
+/// A pointwise convolution over `rows` pixels: `out = x W + b`, then ReLU6.
+fn pointwise(p: &Pointwise, rows: usize, x: &[f32], out: &mut [f32]) {
+    let o = &mut out[..rows * p.cout];
+    matmul(rows, p.cout, p.cin, x, &p.w, o, false);
+    bias_act(o, &p.b, p.relu6);
+}
+
+fn dense(d: &Dense, n: usize, x: &[f32], out: &mut [f32], act: Activation) {
+    let o = &mut out[..n * d.n_out];
+    for row in o.chunks_exact_mut(d.n_out) {
+        row.copy_from_slice(&d.b);
+    }
+    matmul(n, d.n_out, d.n_in, x, &d.w, o, true);
+    if act == Activation::Relu {
+        relu(o);
+    }
+}
+
+/// The skew-centrosymmetric partial convolution of one map: the four
+/// neighbour differences of the raw values carry a NaN exactly when one of
+/// the eight neighbours is NaN, so with the centre checked too the window
+/// test costs nothing extra. The border (a window reaching outside) is 0.
+fn symconv(coef: &[f32], cells: usize, map: &[f32], out: &mut [f32]) {
+    out[..cells * cells * 3].fill(0.0);
+    if cells < 3 {
+        return;
+    }
+    for y in 1..cells - 1 {
+        let (up, mid, down) = (
+            &map[(y - 1) * cells..][..cells],
+            &map[y * cells..][..cells],
+            &map[(y + 1) * cells..][..cells],
+        );
+        for x in 1..cells - 1 {
+            let d = [
+                up[x - 1] - down[x + 1],
+                up[x] - down[x],
+                up[x + 1] - down[x - 1],
+                mid[x - 1] - mid[x + 1],
+            ];
+            if mid[x].is_nan() || d.iter().any(|v| v.is_nan()) {
+                continue;
+            }
+            let o = &mut out[(y * cells + x) * 3..][..3];
+            for (c, oc) in o.iter_mut().enumerate() {
+                let k = &coef[c * 4..c * 4 + 4];
+                *oc = k[0] * d[0] + k[1] * d[1] + k[2] * d[2] + k[3] * d[3];
+            }
+        }
+    }
+}
+
+/// Input processing of one `cells x cells` map into `cells x cells x 3`.
+fn input_layer(input: &Input, cells: usize, map: &[f32], out: &mut [f32]) {
+    if let Input::Sym(coef) = input {
+        symconv(coef, cells, map, out);
+        return;
+    }
+    let at = |y: isize, x: isize| -> f32 {
+        if y < 0 || x < 0 || y >= cells as isize || x >= cells as isize {
+            return 0.0;
+        }
+        let v = map[y as usize * cells + x as usize];
+        if v.is_nan() { 0.0 } else { v }
+    };
+    // 1 where the 3 x 3 window is inside the map and holds no NaN.
+    let valid = |y: usize, x: usize| -> bool {
+        if y == 0 || x == 0 || y + 1 >= cells || x + 1 >= cells {
+            return false;
+        }
+        (y - 1..=y + 1).all(|r| (x - 1..=x + 1).all(|c| !map[r * cells + c].is_nan()))
+    };
+    for y in 0..cells {
+        for x in 0..cells {
+            let o = &mut out[(y * cells + x) * 3..][..3];
+            let v = map[y * cells + x];
+            let v0 = if v.is_nan() { 0.0 } else { v };
+            let (yi, xi) = (y as isize, x as isize);
+            match input {
+                Input::Raw => o.fill(v0),
+                Input::Rawmask => {
+                    o[0] = v0;
+                    o[1] = v0;
+                    o[2] = if v.is_nan() { 1.0 } else { 0.0 };
+                }
+                Input::Conv { w, b, partial } => {
+                    if *partial && !valid(y, x) {
+                        o.fill(0.0);
+                        continue;
+                    }
+                    for (c, oc) in o.iter_mut().enumerate() {
+                        let mut s = b[c];
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                s += w[c * 9 + ky * 3 + kx]
+                                    * at(yi + ky as isize - 1, xi + kx as isize - 1);
+                            }
+                        }
+                        *oc = s;
+                    }
+                }
+                Input::Sym(coef) => {
+                    if !valid(y, x) {
+                        o.fill(0.0);
+                        continue;
+                    }
+                    let d = [
+                        at(yi - 1, xi - 1) - at(yi + 1, xi + 1),
+                        at(yi - 1, xi) - at(yi + 1, xi),
+                        at(yi - 1, xi + 1) - at(yi + 1, xi - 1),
+                        at(yi, xi - 1) - at(yi, xi + 1),
+                    ];
+                    for (c, oc) in o.iter_mut().enumerate() {
+                        *oc = (0..4).map(|j| coef[c * 4 + j] * d[j]).sum();
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Engine {
+    /// Loads a model directory (or its `model.safetensors`): `model.toml`
+    /// gives the architecture, the weights must match it exactly.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let (toml_path, st_path) = files(dir);
+        let text = std::fs::read_to_string(&toml_path).map_err(|e| Error::io(&toml_path, e))?;
+        let bad = |reason: String| Error::Format {
+            path: toml_path.clone(),
+            format: "model.toml",
+            reason,
+        };
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        match table.get("format").and_then(|v| v.as_str()) {
+            Some("marsloc-model/1") => {}
+            other => {
+                return Err(bad(format!(
+                    "format is {other:?}, expected \"marsloc-model/1\""
+                )));
+            }
+        }
+        let config = ModelConfig::from_toml(&text).map_err(|e| bad(e.to_string()))?;
+        let scale_m = table
+            .get("scale_m")
+            .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)))
+            .ok_or_else(|| bad("scale_m is missing".into()))?;
+        let tensors = read_safetensors(&st_path)?;
+        Self::from_tensors(config, scale_m, tensors).map_err(|e| match e {
+            Error::Invalid(reason) => Error::Format {
+                path: st_path.clone(),
+                format: "safetensors",
+                reason,
+            },
+            e => e,
+        })
+    }
+
+    /// Builds an engine from a config and its tensors (names as in
+    /// `model.safetensors`); every tensor must be used.
+    pub fn from_tensors(config: ModelConfig, scale_m: f64, mut tensors: Tensors) -> Result<Self> {
+        Self::build(config, scale_m, Take::Tensors(&mut tensors))?.check_used(&tensors)
+    }
+
+    /// An engine of `config`'s architecture with random weights, for
+    /// benchmarks and resource tables (latency does not depend on the
+    /// values).
+    pub fn random(config: ModelConfig, seed: u64) -> Result<Self> {
+        Self::build(
+            config,
+            1.0,
+            Take::Random(Box::new(ChaCha8Rng::seed_from_u64(seed))),
+        )
+    }
+
+    fn check_used(self, left: &Tensors) -> Result<Self> {
+        match left.keys().min() {
+            Some(extra) => Err(Error::Invalid(format!(
+                "tensor {extra} is not part of the model model.toml describes"
+            ))),
+            None => Ok(self),
+        }
+    }
+
+    fn build(config: ModelConfig, scale_m: f64, mut take: Take) -> Result<Self> {
+        config.validate()?;
+        let local_w = Arc::new(
+            branch_weights(&mut take, "local", &config, config.local_cells)
+                .map_err(Error::Invalid)?,
+        );
+        let global_w = if config.shared {
+            local_w.clone()
+        } else {
+            Arc::new(
+                branch_weights(&mut take, "global", &config, config.global_cells)
+                    .map_err(Error::Invalid)?,
+            )
+        };
+        let local = Branch::new(local_w, config.local_cells);
+        let global = Branch::new(global_w, config.global_cells);
+        let head = if config.comparison == Comparison::Learned {
+            let n = local.emb_len + global.emb_len;
+            let hidden = (config.learn_size > 0)
+                .then(|| take.dense("head.hidden", n, config.learn_size))
+                .transpose()
+                .map_err(Error::Invalid)?;
+            let cin = if config.learn_size > 0 {
+                config.learn_size
+            } else {
+                n
+            };
+            Some((
+                hidden,
+                take.dense("head.out", cin, 1).map_err(Error::Invalid)?,
+            ))
+        } else {
+            if local.emb_len != global.emb_len {
+                return Err(Error::Invalid(format!(
+                    "the Euclidean comparison needs embeddings of one length, not {} and {}",
+                    local.emb_len, global.emb_len
+                )));
+            }
+            None
+        };
+        let mut engine = Self {
+            config,
+            scale_m,
+            local,
+            global,
+            head,
+            chunk: 16,
+            arenas: Vec::new(),
+        };
+        engine.arenas = vec![engine.arena_pair()];
+        Ok(engine)
+    }
+
+    fn arena_pair(&self) -> (Arena, Arena) {
+        (self.local.arena(self.chunk), self.global.arena(self.chunk))
+    }
+
+    /// Splits batches over `threads` threads (each with its own arena,
+    /// allocated now); 1 (the default) runs on the caller's thread.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.arenas = (0..threads.max(1)).map(|_| self.arena_pair()).collect();
+        self
+    }
+
+    /// Images per internal chunk (default 16); reallocates the arenas.
+    pub fn with_chunk(mut self, chunk: usize) -> Self {
+        self.chunk = chunk.max(1);
+        let threads = self.arenas.len();
+        self.arenas = (0..threads).map(|_| self.arena_pair()).collect();
+        self
+    }
+
+    /// The architecture.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The score scale, metres (the shift standard deviation of training).
+    pub fn scale_m(&self) -> f64 {
+        self.scale_m
+    }
+
+    /// Side of the maps a branch takes, in cells.
+    pub fn cells(&self, side: Side) -> usize {
+        self.branch(side).cells
+    }
+
+    /// Length of a branch's embedding.
+    pub fn embedding_len(&self, side: Side) -> usize {
+        self.branch(side).emb_len
+    }
+
+    fn branch(&self, side: Side) -> &Branch {
+        match side {
+            Side::Local => &self.local,
+            Side::Global => &self.global,
+        }
+    }
+
+    /// Embeds a batch of maps (row-major `cells x cells` each, NaN where
+    /// unseen) into `out` (`embedding_len` values per map).
+    pub fn embed(&mut self, side: Side, maps: &[f32], out: &mut [f32]) -> Result<()> {
+        let branch = match side {
+            Side::Local => &self.local,
+            Side::Global => &self.global,
+        };
+        let hw = branch.cells * branch.cells;
+        if !maps.len().is_multiple_of(hw) {
+            return Err(Error::Invalid(format!(
+                "{} values are not a whole number of {} x {} maps",
+                maps.len(),
+                branch.cells,
+                branch.cells
+            )));
+        }
+        let n = maps.len() / hw;
+        if out.len() != n * branch.emb_len {
+            return Err(Error::Invalid(format!(
+                "the output holds {} values, {n} embeddings need {}",
+                out.len(),
+                n * branch.emb_len
+            )));
+        }
+        let (chunk, len) = (self.chunk, branch.emb_len);
+        let threads = self.arenas.len();
+        let per = n.div_ceil(threads).max(1);
+        let work = |arenas: &mut (Arena, Arena), maps: &[f32], out: &mut [f32]| {
+            let a = match side {
+                Side::Local => &mut arenas.0,
+                Side::Global => &mut arenas.1,
+            };
+            for (m, o) in maps.chunks(chunk * hw).zip(out.chunks_mut(chunk * len)) {
+                branch.run(a, m.len() / hw, m, o);
+            }
+        };
+        if threads == 1 || n <= chunk {
+            work(&mut self.arenas[0], maps, out);
+        } else {
+            self.arenas
+                .par_iter_mut()
+                .zip(maps.par_chunks(per * hw).zip(out.par_chunks_mut(per * len)))
+                .for_each(|(a, (m, o))| work(a, m, o));
+        }
+        Ok(())
+    }
+
+    /// The predicted distance, metres, between a local and a global embedding.
+    pub fn compare(&self, local: &[f32], global: &[f32]) -> f32 {
+        match &self.head {
+            None => local
+                .iter()
+                .zip(global)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f32>()
+                .max(1e-7)
+                .sqrt(),
+            Some((hidden, out)) => {
+                // The concatenation [local, global] is never built: row i of
+                // a weight matrix multiplies local[i] or global[i - n].
+                let x = |i: usize| {
+                    if i < local.len() {
+                        local[i]
+                    } else {
+                        global[i - local.len()]
+                    }
+                };
+                match hidden {
+                    Some(h) => {
+                        let mut y = out.b[0];
+                        for j in 0..h.n_out {
+                            let hj: f32 = h.b[j]
+                                + (0..h.n_in)
+                                    .map(|i| x(i) * h.w[i * h.n_out + j])
+                                    .sum::<f32>();
+                            y += hj.max(0.0) * out.w[j];
+                        }
+                        y
+                    }
+                    None => out.b[0] + (0..out.n_in).map(|i| x(i) * out.w[i]).sum::<f32>(),
+                }
+            }
+        }
+    }
+
+    /// The predicted distance, metres, between one local map and one global patch.
+    pub fn predict(&mut self, local: &[f32], global: &[f32]) -> Result<f32> {
+        let mut el = vec![0.0; self.local.emb_len];
+        let mut eg = vec![0.0; self.global.emb_len];
+        self.embed(Side::Local, local, &mut el)?;
+        self.embed(Side::Global, global, &mut eg)?;
+        Ok(self.compare(&el, &eg))
+    }
+}

@@ -1,0 +1,309 @@
+//! The onboard engine (`marsloc_core::engine`, no burn) against burn's
+//! forward pass, option by option, on random weights and inputs.
+//!
+//! An untrained MobileNetV2 with default batch-norm statistics maps every
+//! input to nearly the same embedding, which would make any comparison
+//! vacuous. So each network first runs one training-mode batch with Keras
+//! momentum 0 (the running statistics become that batch's statistics, so
+//! every layer carries a signal of order 1), then every batch-norm scale,
+//! shift, mean and variance is perturbed at random. The test also checks
+//! that the embeddings of different inputs really differ.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::engine::{Engine, Side};
+use marsloc_nn::SiameseNet;
+use marsloc_nn::config::{Activation, Comparison, InputMode, ModelConfig, Pooling};
+use marsloc_nn::store::{self, MODEL_FORMAT, ModelFile};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn maps(rng: &mut ChaCha8Rng, n: usize, cells: usize) -> Vec<f32> {
+    (0..n * cells * cells)
+        .map(|i| {
+            if i % 23 == 5 {
+                f32::NAN
+            } else {
+                rng.random_range(-4.0f32..4.0)
+            }
+        })
+        .collect()
+}
+
+fn tensor(v: &[f32], n: usize, cells: usize, device: &Device) -> Tensor<4> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [n, 1, cells, cells]), device)
+}
+
+fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+/// A network with well-scaled, randomised batch-norm statistics.
+fn random_net(cfg: &ModelConfig, seed: u64) -> SiameseNet {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let ad = Device::flex().autodiff();
+    ad.seed(seed);
+    let calib = ModelConfig {
+        bn_momentum: 0.0,
+        ..cfg.clone()
+    };
+    let net = SiameseNet::new(&calib, &ad);
+    let n = 6;
+    let l = maps(&mut rng, n, cfg.local_cells);
+    let g = maps(&mut rng, n, cfg.global_cells);
+    let _ = net.forward(
+        tensor(&l, n, cfg.local_cells, &ad),
+        tensor(&g, n, cfg.global_cells, &ad),
+    );
+    let plain = net.valid();
+    let bytes = store::weights_bytes(&plain).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut owned: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+    for (name, view) in st.tensors() {
+        let mut v: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        for x in v.iter_mut() {
+            if name.ends_with("bn.gamma") {
+                *x *= rng.random_range(0.6f32..1.4);
+            } else if name.ends_with("bn.beta") {
+                *x += rng.random_range(-0.3f32..0.3);
+            } else if name.ends_with("running_mean") {
+                *x += rng.random_range(-0.1f32..0.1);
+            } else if name.ends_with("running_var") {
+                *x *= rng.random_range(0.7f32..1.3);
+            } else if name.ends_with("input.sym")
+                || name.contains("dense")
+                || name.contains("head.")
+            {
+                *x += rng.random_range(-0.05f32..0.05);
+            }
+        }
+        owned.push((name.to_string(), view.shape().to_vec(), v));
+    }
+    let bytes: Vec<Vec<u8>> = owned
+        .iter()
+        .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = owned
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), b)| {
+            (
+                name.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), b)
+                    .unwrap(),
+            )
+        })
+        .collect();
+    let packed = safetensors::serialize(views, None).unwrap();
+    let mut out = SiameseNet::new(cfg, &Device::flex());
+    store::load_weights_bytes(&mut out, packed, std::path::Path::new("random")).unwrap();
+    out
+}
+
+fn max_rel(a: &[f32], b: &[f32]) -> f64 {
+    let scale = b
+        .iter()
+        .fold(0.0f64, |m, v| m.max(v.abs() as f64))
+        .max(1e-12);
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() as f64 / scale)
+        .fold(0.0, f64::max)
+}
+
+fn check(name: &str, cfg: ModelConfig, seed: u64) {
+    cfg.validate().unwrap();
+    let net = random_net(&cfg, seed);
+    let dir = tempfile::tempdir().unwrap();
+    store::save(
+        dir.path(),
+        &net,
+        &ModelFile {
+            format: MODEL_FORMAT.into(),
+            model: cfg.clone(),
+            scale_m: 15.0,
+            training: Default::default(),
+        },
+    )
+    .unwrap();
+    let mut engine = Engine::load(dir.path()).unwrap();
+    let device = Device::flex();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+    let n = 3;
+    let l = maps(&mut rng, n, cfg.local_cells);
+    let g = maps(&mut rng, n, cfg.global_cells);
+    let bl = to_vec(net.embed_local(tensor(&l, n, cfg.local_cells, &device)));
+    let bg = to_vec(net.embed_global(tensor(&g, n, cfg.global_cells, &device)));
+    let mut el = vec![0.0; n * engine.embedding_len(Side::Local)];
+    let mut eg = vec![0.0; n * engine.embedding_len(Side::Global)];
+    engine.embed(Side::Local, &l, &mut el).unwrap();
+    engine.embed(Side::Global, &g, &mut eg).unwrap();
+    assert_eq!(el.len(), bl.len(), "{name}");
+    let (rl, rg) = (max_rel(&el, &bl), max_rel(&eg, &bg));
+    assert!(
+        rl <= 1e-4 && rg <= 1e-4,
+        "{name}: local {rl:e}, global {rg:e}"
+    );
+    // The comparison means something only if embeddings differ by input.
+    let len = el.len() / n;
+    let spread = max_rel(&bl[..len], &bl[len..2 * len]);
+    assert!(
+        spread > 1e-2,
+        "{name}: embeddings barely depend on the input ({spread:e})"
+    );
+    let pred = to_vec(net.forward(
+        tensor(&l, n, cfg.local_cells, &device),
+        tensor(&g, n, cfg.global_cells, &device),
+    ));
+    let lg = engine.embedding_len(Side::Global);
+    for i in 0..n {
+        let p = engine.compare(&el[i * len..][..len], &eg[i * lg..][..lg]);
+        // Metres: relative above 1 m, and below it 0.1 mm absolute (a
+        // learned head's output is a sum of thousands of terms that largely
+        // cancel, so f32 rounding alone is of that order near 0).
+        let rel = ((p - pred[i]).abs() / pred[i].abs().max(1.0)) as f64;
+        assert!(
+            rel <= 1e-4,
+            "{name}: prediction {p} against burn's {}",
+            pred[i]
+        );
+    }
+}
+
+fn base(input: InputMode) -> ModelConfig {
+    ModelConfig {
+        input,
+        alpha: 0.35,
+        local_cells: 40,
+        global_cells: 40,
+        ..ModelConfig::default()
+    }
+}
+
+#[test]
+fn every_input_mode_equals_burn() {
+    for (i, mode) in [
+        InputMode::Raw,
+        InputMode::Rawmask,
+        InputMode::Conv,
+        InputMode::Pconv,
+        InputMode::Sobel,
+        InputMode::Symconv,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        check(&format!("{mode:?}"), base(mode), i as u64 + 1);
+    }
+}
+
+#[test]
+fn pooling_dense_sharing_and_heads_equal_burn() {
+    let s = InputMode::Symconv;
+    let cases = [
+        (
+            "max pooling",
+            ModelConfig {
+                pooling: Pooling::Max,
+                ..base(s)
+            },
+        ),
+        (
+            "no pooling",
+            ModelConfig {
+                pooling: Pooling::None,
+                ..base(s)
+            },
+        ),
+        (
+            "dense relu",
+            ModelConfig {
+                dense1: 24,
+                dense2: 12,
+                ..base(s)
+            },
+        ),
+        (
+            "dense linear, shared",
+            ModelConfig {
+                dense1: 16,
+                activation: Activation::None,
+                shared: true,
+                ..base(s)
+            },
+        ),
+        (
+            "learned head",
+            ModelConfig {
+                comparison: Comparison::Learned,
+                learn_size: 8,
+                ..base(s)
+            },
+        ),
+        (
+            "learned head without hidden layer, other global size",
+            ModelConfig {
+                comparison: Comparison::Learned,
+                global_cells: 56,
+                ..base(s)
+            },
+        ),
+        (
+            "alpha 1.0, odd size",
+            ModelConfig {
+                alpha: 1.0,
+                local_cells: 37,
+                global_cells: 37,
+                ..base(s)
+            },
+        ),
+    ];
+    for (i, (name, cfg)) in cases.into_iter().enumerate() {
+        check(name, cfg, 50 + i as u64);
+    }
+}
+
+#[test]
+fn batches_threads_and_chunks_give_the_same_embeddings() {
+    let cfg = base(InputMode::Symconv);
+    let net = random_net(&cfg, 9);
+    let dir = tempfile::tempdir().unwrap();
+    store::save(
+        dir.path(),
+        &net,
+        &ModelFile {
+            format: MODEL_FORMAT.into(),
+            model: cfg.clone(),
+            scale_m: 15.0,
+            training: Default::default(),
+        },
+    )
+    .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let n = 7;
+    let l = maps(&mut rng, n, 40);
+    let len = 1280;
+    let mut one = vec![0.0; n * len];
+    let mut e = Engine::load(dir.path()).unwrap();
+    for i in 0..n {
+        e.embed(
+            Side::Local,
+            &l[i * 1600..][..1600],
+            &mut one[i * len..][..len],
+        )
+        .unwrap();
+    }
+    let mut batched = vec![0.0; n * len];
+    let mut e = Engine::load(dir.path())
+        .unwrap()
+        .with_chunk(3)
+        .with_threads(2);
+    e.embed(Side::Local, &l, &mut batched).unwrap();
+    assert!(max_rel(&batched, &one) < 1e-5);
+    // A wrong-sized input is an error, not a panic.
+    assert!(e.embed(Side::Local, &l[..100], &mut batched).is_err());
+}
