@@ -6,8 +6,10 @@
 //! same tensors stored as f16 or as int8 with one f32 scale per tensor
 //! (symmetric, per-tensor), serialized with the `safetensors` crate.
 //! Latency is the median wall time of one prediction (both branches and the
-//! comparison, batch 1) on the fastest inference path the project has, on
-//! however many threads the caller's rayon pool has (the CLI uses 1).
+//! comparison, batch 1) on the fastest inference path the project has, the
+//! onboard engine ([`marsloc_core::engine`], single-threaded), and for
+//! comparison on burn's forward pass (as many threads as the caller's rayon
+//! pool has; the CLI uses 1).
 
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
@@ -16,6 +18,7 @@ use crate::siamese::SiameseNet;
 use crate::store;
 use burn::store::ModuleSnapshot;
 use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::engine::{Engine, Side};
 use std::time::Instant;
 
 /// One row of the resource tables.
@@ -33,8 +36,10 @@ pub struct ResourceRow {
     pub size_mb_f16: f64,
     /// Weights file size, MB (int8 + per-tensor scale).
     pub size_mb_int8: f64,
-    /// Median latency of one prediction, ms.
+    /// Median latency of one prediction on the onboard engine, ms.
     pub latency_ms: f64,
+    /// Median latency of one prediction on burn's forward pass, ms.
+    pub latency_burn_ms: f64,
 }
 
 /// The weights of a network re-encoded as f16 or int8, serialized.
@@ -90,8 +95,7 @@ pub fn encoded_size(net: &SiameseNet, encoding: &str) -> Result<usize> {
     Ok(bytes.len())
 }
 
-/// Median latency, ms, of one prediction of `net` on inputs of its config.
-pub fn latency_ms(net: &SiameseNet, cfg: &ModelConfig, repeats: usize, device: &Device) -> f64 {
+fn inputs(cfg: &ModelConfig) -> (Vec<f32>, Vec<f32>) {
     let (l, g) = (cfg.local_cells, cfg.global_cells);
     let local: Vec<f32> = (0..l * l)
         .map(|i| ((i * 7919) % 97) as f32 * 0.05)
@@ -99,11 +103,10 @@ pub fn latency_ms(net: &SiameseNet, cfg: &ModelConfig, repeats: usize, device: &
     let global: Vec<f32> = (0..g * g)
         .map(|i| ((i * 104_729) % 89) as f32 * 0.05)
         .collect();
-    let run = || {
-        let lt = Tensor::<4>::from_data(TensorData::new(local.clone(), [1, 1, l, l]), device);
-        let gt = Tensor::<4>::from_data(TensorData::new(global.clone(), [1, 1, g, g]), device);
-        let _ = net.forward(lt, gt).into_data();
-    };
+    (local, global)
+}
+
+fn median_ms(repeats: usize, mut run: impl FnMut()) -> f64 {
     for _ in 0..3 {
         run();
     }
@@ -116,6 +119,42 @@ pub fn latency_ms(net: &SiameseNet, cfg: &ModelConfig, repeats: usize, device: &
         .collect();
     times.sort_by(f64::total_cmp);
     times[times.len() / 2]
+}
+
+/// Median latency, ms, of one prediction (both branches and the
+/// comparison) on the onboard engine with random weights of `cfg`'s
+/// architecture.
+pub fn engine_latency_ms(cfg: &ModelConfig, repeats: usize) -> Result<f64> {
+    let mut engine = Engine::random(cfg.clone(), 1)?;
+    let (local, global) = inputs(cfg);
+    let mut el = vec![0.0; engine.embedding_len(Side::Local)];
+    let mut eg = vec![0.0; engine.embedding_len(Side::Global)];
+    let mut failed = None;
+    let ms = median_ms(repeats, || {
+        let r = engine
+            .embed(Side::Local, &local, &mut el)
+            .and_then(|_| engine.embed(Side::Global, &global, &mut eg));
+        if let Err(e) = r {
+            failed = Some(e);
+        }
+        std::hint::black_box(engine.compare(&el, &eg));
+    });
+    match failed {
+        Some(e) => Err(e.into()),
+        None => Ok(ms),
+    }
+}
+
+/// Median latency, ms, of one prediction of `net` on burn's forward pass.
+pub fn latency_ms(net: &SiameseNet, cfg: &ModelConfig, repeats: usize, device: &Device) -> f64 {
+    let (l, g) = (cfg.local_cells, cfg.global_cells);
+    let (local, global) = inputs(cfg);
+    let run = || {
+        let lt = Tensor::<4>::from_data(TensorData::new(local.clone(), [1, 1, l, l]), device);
+        let gt = Tensor::<4>::from_data(TensorData::new(global.clone(), [1, 1, g, g]), device);
+        let _ = net.forward(lt, gt).into_data();
+    };
+    median_ms(repeats, run)
 }
 
 /// Measures every (alpha, layer size) pair: one branch's parameters and
@@ -150,7 +189,8 @@ pub fn measure(
                 size_mb_f32: mb(store::weights_bytes(&net)?.len()),
                 size_mb_f16: mb(encoded_size(&net, "f16")?),
                 size_mb_int8: mb(encoded_size(&net, "int8")?),
-                latency_ms: latency_ms(&net, &cfg, repeats, device),
+                latency_ms: engine_latency_ms(&cfg, repeats)?,
+                latency_burn_ms: latency_ms(&net, &cfg, repeats, device),
             });
             progress(rows.len(), total);
         }
@@ -196,26 +236,32 @@ pub fn markdown(rows: &[ResourceRow], alphas: &[f64], layer_sizes: &[usize]) -> 
     s += &table("Table 4.2c: weights file size, MB (int8)", &|r| {
         format!("{:.2}", r.size_mb_int8)
     });
-    s += &table("Table 4.3: latency of one prediction, ms (median)", &|r| {
-        format!("{:.2}", r.latency_ms)
+    s += &table(
+        "Table 4.3: latency of one prediction, ms (median, onboard engine, 1 thread)",
+        &|r| format!("{:.2}", r.latency_ms),
+    );
+    s += &table("Table 4.3b: the same on burn-flex, ms (median)", &|r| {
+        format!("{:.2}", r.latency_burn_ms)
     });
     s
 }
 
 /// The rows as CSV.
 pub fn csv(rows: &[ResourceRow]) -> String {
-    let mut s =
-        String::from("alpha,layer_size,params,size_mb_f32,size_mb_f16,size_mb_int8,latency_ms\n");
+    let mut s = String::from(
+        "alpha,layer_size,params,size_mb_f32,size_mb_f16,size_mb_int8,latency_ms,latency_burn_ms\n",
+    );
     for r in rows {
         s += &format!(
-            "{},{},{},{:.3},{:.3},{:.3},{:.3}\n",
+            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3}\n",
             r.alpha,
             r.layer_size,
             r.params,
             r.size_mb_f32,
             r.size_mb_f16,
             r.size_mb_int8,
-            r.latency_ms
+            r.latency_ms,
+            r.latency_burn_ms
         );
     }
     s

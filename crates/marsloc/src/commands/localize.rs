@@ -5,6 +5,7 @@
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use marsloc_core::engine::Engine;
 use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
 use marsloc_core::localize::{
     Acceptance, CensusMatcher, Fix, Mark, Matcher, NccMatcher, Search, localize, render_heatmap,
@@ -38,10 +39,7 @@ fn matcher_with(
             let Some(m) = model else {
                 bail!("--method nn needs --model DIR (a directory written by marsloc train)");
             };
-            let device = marsloc_nn::device::select("flex")?;
-            let dir = marsloc_nn::store::model_dir(m);
-            let (net, file) = marsloc_nn::store::load(&dir, &device)?;
-            let mut m = NetMatcher::new(net, file.model, file.scale_m, device);
+            let mut m = NetMatcher::new(Engine::load(m)?);
             if let Some(e) = embeddings {
                 m = m.with_cache(marsloc_nn::embed::EmbeddingMap::load(e)?, e)?;
             }
@@ -306,8 +304,7 @@ pub struct EmbedArgs {
 /// `marsloc embed`.
 pub fn run_embed(args: EmbedArgs) -> Result<()> {
     let dem = read(&args.dem)?;
-    let device = marsloc_nn::device::select("flex")?;
-    let (net, file) = marsloc_nn::store::load(&marsloc_nn::store::model_dir(&args.model), &device)?;
+    let mut engine = Engine::load(&args.model)?;
     let bar = ProgressBar::new(1);
     bar.set_style(
         ProgressStyle::with_template("embedding rows [{bar:30}] {pos}/{len} ETA {eta}")
@@ -319,18 +316,11 @@ pub fn run_embed(args: EmbedArgs) -> Result<()> {
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let map = marsloc_nn::embed::EmbeddingMap::compute(
-        &net,
-        &file.model,
-        &dem,
-        &name,
-        args.stride,
-        &device,
-        |d, t| {
+    let map =
+        marsloc_nn::embed::EmbeddingMap::compute(&mut engine, &dem, &name, args.stride, |d, t| {
             bar.set_length(t as u64);
             bar.set_position(d as u64);
-        },
-    )?;
+        })?;
     bar.finish_and_clear();
     map.save(&args.output)?;
     let h = &map.header;
