@@ -93,6 +93,12 @@ pub struct TrainSettings {
     pub device: String,
     /// Batches made ahead of the trainer.
     pub prefetch: usize,
+    /// Start the global branch as a copy of the local one (separate
+    /// weights that then train apart); see [`mirror_global`].
+    pub mirror_init: bool,
+    /// Start every residual block as the identity; see
+    /// [`zero_residual_gammas`].
+    pub zero_residual: bool,
 }
 
 impl Default for TrainSettings {
@@ -113,6 +119,8 @@ impl Default for TrainSettings {
             restore_best: true,
             device: "flex".into(),
             prefetch: 4,
+            mirror_init: false,
+            zero_residual: false,
         }
     }
 }
@@ -598,8 +606,15 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
     let val_truth: Vec<f32> = val_pairs.iter().map(|p| p.distance_m as f32).collect();
 
     let mut net = SiameseNet::new(&cfg.model, &ad);
-    if cfg.model.weights != "scratch" && !opts.resume {
-        load_backbone(&mut net, Path::new(&cfg.model.weights))?;
+    if !opts.resume {
+        if cfg.model.weights != "scratch" {
+            load_backbone(&mut net, Path::new(&cfg.model.weights))?;
+        } else if t.zero_residual {
+            zero_residual_gammas(&mut net, cfg.model.alpha)?;
+        }
+        if t.mirror_init {
+            mirror_global(&mut net)?;
+        }
     }
     let mut optim = make_optimizer(t);
     let mut state = TrainerState {
@@ -853,4 +868,83 @@ pub fn load_backbone(net: &mut SiameseNet, path: &Path) -> Result<()> {
     net.load_from(&mut store)
         .map_err(|e| Error::model(path, format!("cannot apply the backbone: {e}")))?;
     Ok(())
+}
+
+/// Rewrites a network's tensors through its safetensors form: `edit` gets
+/// every tensor by name and returns the tensors to load back (a name it
+/// returns must exist in the network; the rest keep their values).
+fn edit_tensors(
+    net: &mut SiameseNet,
+    edit: impl Fn(&str, &[usize], Vec<f32>) -> Option<(String, Vec<f32>)>,
+) -> Result<()> {
+    let bytes = store::weights_bytes(net)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::Training(format!("cannot re-read the weights: {e}")))?;
+    let mut edited: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (name, view) in st.tensors() {
+        let values: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        if let Some((target, values)) = edit(&name, view.shape(), values) {
+            let raw = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+            edited.push((target, view.shape().to_vec(), raw));
+        }
+    }
+    if edited.is_empty() {
+        return Ok(());
+    }
+    let views = edited
+        .iter()
+        .map(|(name, shape, raw)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), raw)
+                .map(|v| (name.clone(), v))
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| Error::Training(format!("cannot re-pack the weights: {e}")))?;
+    let bytes = safetensors::serialize(views, None)
+        .map_err(|e| Error::Training(format!("cannot re-pack the weights: {e}")))?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).allow_partial(true);
+    net.load_from(&mut store)
+        .map_err(|e| Error::Training(format!("cannot load the edited weights: {e}")))?;
+    Ok(())
+}
+
+/// Zero-initialises the last batch-norm scale of every residual block
+/// (Goyal et al. 2017), so that each such block starts as the identity. A
+/// randomly initialised MobileNetV2 is so sensitive to its input that a
+/// 2 m shift already moves the embedding as far as an unrelated patch
+/// does; starting the residual blocks as identities makes the distance grow
+/// smoothly with the shift from the first step.
+pub fn zero_residual_gammas(net: &mut SiameseNet, alpha: f64) -> Result<()> {
+    let residual: Vec<String> = crate::mobilenet::residual_blocks(alpha)
+        .into_iter()
+        .flat_map(|id| {
+            ["local", "global"].map(|b| format!("{b}.backbone.blocks.{id}.project.bn.gamma"))
+        })
+        .collect();
+    edit_tensors(net, |name, _, v| {
+        residual
+            .iter()
+            .any(|r| r == name)
+            .then(|| (name.to_string(), vec![0.0; v.len()]))
+    })
+}
+
+/// Starts the global branch as an exact copy of the local one (separate
+/// weights that then train apart). Two independently initialised branches
+/// map the same terrain to unrelated embeddings, so at the start the
+/// distance carries no shift information and training has to align them
+/// first; mirrored branches give a zero-shift pair equal embeddings from
+/// step 0, and avg pooling of overlapping windows already makes the
+/// distance grow with the shift. No-op with shared weights.
+pub fn mirror_global(net: &mut SiameseNet) -> Result<()> {
+    if net.global.is_none() {
+        return Ok(());
+    }
+    edit_tensors(net, |name, _, v| {
+        name.strip_prefix("local.")
+            .map(|rest| (format!("global.{rest}"), v))
+    })
 }
