@@ -52,6 +52,12 @@ fn main() {
                 continue;
             }
             let mut engine = Engine::random(cfg.clone(), 1).expect("engine");
+            if let Some(c) = std::env::var("ENGINE_BENCH_CHUNK")
+                .ok()
+                .and_then(|c| c.parse().ok())
+            {
+                engine = engine.with_chunk(c);
+            }
             let maps: Vec<f32> = one.iter().copied().cycle().take(batch * hw).collect();
             let mut out = vec![0.0; batch * engine.embedding_len(Side::Local)];
             engine.embed(Side::Local, &maps, &mut out).expect("embed");

@@ -138,6 +138,8 @@ fn has_avx2_fma() -> bool {
 
 /// Depthwise 3 x 3 convolution with folded bias, then ReLU6: `x` is
 /// `h x w x c`, `out` is `oh x ow x c`, `wt` is `[9][c]` (tap-major).
+/// `pad` is scratch of at least `(h + 2) * (w + 2) * c` values.
+#[allow(clippy::too_many_arguments)]
 pub fn depthwise_relu6(
     g: &Geometry,
     c: usize,
@@ -145,14 +147,15 @@ pub fn depthwise_relu6(
     wt: &[f32],
     bias: &[f32],
     out: &mut [f32],
+    pad: &mut [f32],
 ) {
     assert!(x.len() >= g.h * g.w * c && out.len() >= g.oh * g.ow * c);
     assert!(wt.len() >= 9 * c && bias.len() >= c);
     #[cfg(target_arch = "x86_64")]
-    if has_avx2_fma() {
+    if has_avx2_fma() && c.is_multiple_of(8) && pad.len() >= (g.h + 2) * (g.w + 2) * c {
         // SAFETY: the CPU supports AVX2 and FMA (checked just above), which
         // is all `target_feature` requires; the body is safe code.
-        unsafe { depthwise_avx2(g, c, x, wt, bias, out) };
+        unsafe { depthwise_avx2(g, c, x, wt, bias, out, pad) };
         return;
     }
     depthwise_body::<false>(g, c, x, wt, bias, out);
@@ -184,16 +187,42 @@ fn eight(s: &[f32], at: usize) -> &[f32; 8] {
     s[at..at + 8].try_into().expect("8 values")
 }
 
+/// Copies `h x w x c` into the middle of a zero border one pixel wide.
+fn pad_one(h: usize, w: usize, c: usize, x: &[f32], pad: &mut [f32]) {
+    let pw = (w + 2) * c;
+    pad[..pw].fill(0.0);
+    pad[(h + 1) * pw..(h + 2) * pw].fill(0.0);
+    for y in 0..h {
+        let row = &mut pad[(y + 1) * pw..(y + 2) * pw];
+        row[..c].fill(0.0);
+        row[(w + 1) * c..].fill(0.0);
+        row[c..(w + 1) * c].copy_from_slice(&x[y * w * c..(y + 1) * w * c]);
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn depthwise_avx2(g: &Geometry, c: usize, x: &[f32], wt: &[f32], bias: &[f32], out: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+fn depthwise_avx2(
+    g: &Geometry,
+    c: usize,
+    x: &[f32],
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+    pad: &mut [f32],
+) {
     use std::arch::x86_64::*;
+    // With a one-pixel zero border every window lies inside: no edge cases
+    // (same padding never pads more than one pixel on a side for k = 3).
+    pad_one(g.h, g.w, c, x, pad);
+    let x: &[f32] = pad;
+    let pw = g.w + 2;
     let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
     let blocks = c / 8;
     // Offsets of the nine taps from the window's top-left pixel.
-    let offs: [usize; 9] = std::array::from_fn(|t| ((t / 3) * g.w + t % 3) * c);
-    // Output rows and columns whose whole window lies inside the input.
-    let inside = |o: usize, pad: usize, n: usize| o * g.stride >= pad && o * g.stride - pad + 2 < n;
+    let offs: [usize; 9] = std::array::from_fn(|t| ((t / 3) * pw + t % 3) * c);
+    let step = g.stride * c;
     // Weight-stationary: one 8-channel block's nine weights and bias stay in
     // registers while the block sweeps every output pixel.
     for blk in 0..blocks {
@@ -201,66 +230,37 @@ fn depthwise_avx2(g: &Geometry, c: usize, x: &[f32], wt: &[f32], bias: &[f32], o
         let w9: [__m256; 9] = std::array::from_fn(|t| load8(eight(wt, t * c + base)));
         let b = load8(eight(bias, base));
         for oy in 0..g.oh {
-            let row_in = inside(oy, g.top, g.h);
-            for ox in 0..g.ow {
-                let mut acc = b;
-                if row_in && inside(ox, g.left, g.w) {
-                    let tl = ((oy * g.stride - g.top) * g.w + ox * g.stride - g.left) * c + base;
-                    for t in 0..9 {
-                        acc = _mm256_fmadd_ps(load8(eight(x, tl + offs[t])), w9[t], acc);
-                    }
-                } else {
-                    for ky in 0..3 {
-                        let Some(iy) = Geometry::src(oy, ky, g.stride, g.top, g.h) else {
-                            continue;
-                        };
-                        for kx in 0..3 {
-                            let Some(ix) = Geometry::src(ox, kx, g.stride, g.left, g.w) else {
-                                continue;
-                            };
-                            let xv = load8(eight(x, (iy * g.w + ix) * c + base));
-                            acc = _mm256_fmadd_ps(xv, w9[ky * 3 + kx], acc);
-                        }
+            // Padded row of the window's top: oy * stride - top + 1 >= 0.
+            let row = (oy * g.stride + 1 - g.top) * pw;
+            let first = (row + 1 - g.left) * c + base;
+            let mut ox = 0;
+            // Four output pixels at a time: four independent FMA chains
+            // hide the latency that a single chain of nine would expose.
+            while ox + 4 <= g.ow {
+                let tl = first + ox * step;
+                let mut acc = [b; 4];
+                for t in 0..9 {
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        *a = _mm256_fmadd_ps(load8(eight(x, tl + p * step + offs[t])), w9[t], *a);
                     }
                 }
-                let acc = _mm256_min_ps(_mm256_max_ps(acc, zero), six);
-                let o = (oy * g.ow + ox) * c + base;
-                store8((&mut out[o..o + 8]).try_into().expect("8 values"), acc);
+                for (p, a) in acc.into_iter().enumerate() {
+                    let o = (oy * g.ow + ox + p) * c + base;
+                    let v = _mm256_min_ps(_mm256_max_ps(a, zero), six);
+                    store8((&mut out[o..o + 8]).try_into().expect("8 values"), v);
+                }
+                ox += 4;
             }
-        }
-    }
-    if blocks * 8 < c {
-        // Channels beyond the last full block (none in MobileNetV2).
-        depthwise_tail(g, c, blocks * 8, x, wt, bias, out);
-    }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn depthwise_tail(
-    g: &Geometry,
-    c: usize,
-    from: usize,
-    x: &[f32],
-    wt: &[f32],
-    bias: &[f32],
-    out: &mut [f32],
-) {
-    for oy in 0..g.oh {
-        for ox in 0..g.ow {
-            for ch in from..c {
-                let mut acc = bias[ch];
-                for ky in 0..3 {
-                    let Some(iy) = Geometry::src(oy, ky, g.stride, g.top, g.h) else {
-                        continue;
-                    };
-                    for kx in 0..3 {
-                        let Some(ix) = Geometry::src(ox, kx, g.stride, g.left, g.w) else {
-                            continue;
-                        };
-                        acc = x[(iy * g.w + ix) * c + ch].mul_add(wt[(ky * 3 + kx) * c + ch], acc);
-                    }
+            while ox < g.ow {
+                let tl = first + ox * step;
+                let mut a = b;
+                for t in 0..9 {
+                    a = _mm256_fmadd_ps(load8(eight(x, tl + offs[t])), w9[t], a);
                 }
-                out[(oy * g.ow + ox) * c + ch] = acc.clamp(0.0, 6.0);
+                let o = (oy * g.ow + ox) * c + base;
+                let v = _mm256_min_ps(_mm256_max_ps(a, zero), six);
+                store8((&mut out[o..o + 8]).try_into().expect("8 values"), v);
+                ox += 1;
             }
         }
     }
@@ -437,6 +437,22 @@ mod tests {
     }
 
     #[test]
+    fn few_row_products_equal_the_naive_sum() {
+        for (m, n, k) in [(1, 8, 3), (3, 24, 17), (9, 1280, 40), (6, 16, 1)] {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.7).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.3).cos()).collect();
+            let mut c = vec![1.0; m * n];
+            matmul(m, n, k, &a, &b, &mut c, true);
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f32 = 1.0 + (0..k).map(|p| a[i * k + p] * b[p * n + j]).sum::<f32>();
+                    assert!((c[i * n + j] - want).abs() < 1e-4, "{m}x{n}x{k} at {i},{j}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn depthwise_equals_a_direct_sum() {
         // 5 x 5, 2 channels, stride 2: output 3 x 3, padding 1 before.
         let g = Geometry::same(5, 5, 2);
@@ -445,7 +461,8 @@ mod tests {
         let wt: Vec<f32> = (0..18).map(|i| (i as f32 * 0.11).cos() * 0.3).collect();
         let bias = [0.1, -0.2];
         let mut out = vec![0.0; 18];
-        depthwise_relu6(&g, 2, &x, &wt, &bias, &mut out);
+        let mut pad = vec![0.0; 7 * 7 * 2];
+        depthwise_relu6(&g, 2, &x, &wt, &bias, &mut out, &mut pad);
         for oy in 0..3 {
             for ox in 0..3 {
                 for c in 0..2 {

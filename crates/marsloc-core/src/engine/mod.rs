@@ -12,7 +12,7 @@
 //!   chunk of images is a single GEMM (`gemm` crate) and the depthwise 3 x 3
 //!   kernels vectorise over channels ([`kernels`]).
 //! - Every buffer is allocated once, when the engine is built: an inference
-//!   allocates nothing. Batches go through in chunks (default 16 images) so
+//!   allocates nothing. Batches go through in chunks (default 8 images) so
 //!   the late, small feature maps still make GEMMs of useful height.
 //! - Single-threaded by default; [`Engine::with_threads`] splits a batch
 //!   over threads, each with its own arena.
@@ -125,6 +125,8 @@ struct Arena {
     x: Vec<f32>,
     t1: Vec<f32>,
     t2: Vec<f32>,
+    /// Zero-bordered copy of one image's depthwise input.
+    pad: Vec<f32>,
     feat: Vec<f32>,
     d1: Vec<f32>,
     d2: Vec<f32>,
@@ -456,9 +458,11 @@ impl Branch {
     fn arena(&self, chunk: usize) -> Arena {
         let w = &self.weights;
         let mut big = self.stem.oh * self.stem.ow * w.stem_c.max(27);
+        let mut pad = 0;
         let mut n = self.stem.oh;
         for (b, g) in w.blocks.iter().zip(&self.geoms) {
             let hidden = b.depthwise.c;
+            pad = pad.max((n + 2) * (n + 2) * hidden);
             big = big
                 .max(n * n * hidden)
                 .max(g.oh * g.ow * hidden.max(b.project.cout));
@@ -472,6 +476,7 @@ impl Branch {
             x: vec![0.0; chunk * big],
             t1: vec![0.0; chunk * big],
             t2: vec![0.0; chunk * big],
+            pad: vec![0.0; pad],
             feat: vec![0.0; chunk * self.feat_len],
             d1: vec![0.0; chunk * d1],
             d2: vec![0.0; chunk * d2],
@@ -524,6 +529,7 @@ impl Branch {
                     &b.depthwise.w,
                     &b.depthwise.b,
                     &mut a.t2[i * ohw * hid..][..ohw * hid],
+                    &mut a.pad,
                 );
             }
             if b.residual {
@@ -801,7 +807,7 @@ impl Engine {
             local,
             global,
             head,
-            chunk: 16,
+            chunk: 8,
             arenas: Vec::new(),
         };
         engine.arenas = vec![engine.arena_pair()];
@@ -819,7 +825,7 @@ impl Engine {
         self
     }
 
-    /// Images per internal chunk (default 16); reallocates the arenas.
+    /// Images per internal chunk (default 8); reallocates the arenas.
     pub fn with_chunk(mut self, chunk: usize) -> Self {
         self.chunk = chunk.max(1);
         let threads = self.arenas.len();
