@@ -110,12 +110,17 @@ impl Matcher for NetMatcher {
         let mut el = vec![0.0; engine.embedding_len(Side::Local)];
         engine.embed(Side::Local, &self.prepared_local(local, l)?, &mut el)?;
         let dim = engine.embedding_len(Side::Global);
-        // Global embeddings: from the cache where the candidate is on its grid, else computed.
-        let mut emb = vec![0f32; points.len() * dim];
+        let scale = engine.scale_m();
+        let score = |engine: &Engine, eg: &[f32]| {
+            1.0 - (f64::from(engine.compare(&el, eg)) / scale).tanh() as f32
+        };
+        // Candidates on the cache's grid are scored straight from it; the
+        // rest go through the global branch in batches.
+        let mut scores = vec![0f32; points.len()];
         let mut missing = Vec::new();
         for (k, &(x, y)) in points.iter().enumerate() {
             match self.cache.as_ref().and_then(|c| c.at(x, y)) {
-                Some(e) if e.len() == dim => emb[k * dim..(k + 1) * dim].copy_from_slice(e),
+                Some(e) if e.len() == dim => scores[k] = score(&engine, e),
                 _ => missing.push(k),
             }
         }
@@ -128,17 +133,10 @@ impl Matcher for NetMatcher {
             }
             let out = &mut out[..chunk.len() * dim];
             engine.embed(Side::Global, &data, out)?;
-            for (i, &k) in chunk.iter().enumerate() {
-                emb[k * dim..(k + 1) * dim].copy_from_slice(&out[i * dim..(i + 1) * dim]);
+            for (eg, &k) in out.chunks_exact(dim).zip(chunk) {
+                scores[k] = score(&engine, eg);
             }
         }
-        let scale = engine.scale_m();
-        Ok(emb
-            .chunks_exact(dim)
-            .map(|eg| {
-                let d = f64::from(engine.compare(&el, eg));
-                1.0 - (d / scale).tanh() as f32
-            })
-            .collect())
+        Ok(scores)
     }
 }

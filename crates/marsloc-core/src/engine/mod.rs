@@ -697,6 +697,26 @@ fn input_layer(input: &Input, cells: usize, map: &[f32], out: &mut [f32]) {
     }
 }
 
+/// Squared Euclidean distance, with eight running sums so that the
+/// compiler vectorises it (one sequential sum would not be reassociated).
+pub fn squared_distance(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            let d = x[i] - y[i];
+            acc[i] += d * d;
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 impl Engine {
     /// Loads a model directory (or its `model.safetensors`): `model.toml`
     /// gives the architecture, the weights must match it exactly.
@@ -910,13 +930,7 @@ impl Engine {
     /// The predicted distance, metres, between a local and a global embedding.
     pub fn compare(&self, local: &[f32], global: &[f32]) -> f32 {
         match &self.head {
-            None => local
-                .iter()
-                .zip(global)
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f32>()
-                .max(1e-7)
-                .sqrt(),
+            None => squared_distance(local, global).max(1e-7).sqrt(),
             Some((hidden, out)) => {
                 // The concatenation [local, global] is never built: row i of
                 // a weight matrix multiplies local[i] or global[i - n].
