@@ -181,6 +181,40 @@ fn evaluate_reports_every_method_and_demo_runs_without_files() {
     let census = &v["summary"][1];
     assert!(census["within_2m"].as_f64().unwrap() >= 0.5, "{census}");
 
+    // A rover log: recorded local maps around drifted poses, scored
+    // against the true positions the log keeps.
+    let log = dir.path().join("log");
+    marsloc()
+        .args(["sim", "traverse", "--dem"])
+        .arg(data("gale_hirise_1m.tif"))
+        .args(["--traverses", "1", "--poses", "8", "--seed", "2", "-o"])
+        .arg(&log)
+        .assert()
+        .success();
+    let from_log = dir.path().join("from_log");
+    marsloc()
+        .args(["evaluate", "--log"])
+        .arg(&log)
+        .args(["--methods", "census", "-o"])
+        .arg(&from_log)
+        .assert()
+        .success()
+        .stdout(contains("recorded local maps of the rover log").and(contains("| census |")));
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(from_log.join("report.json")).unwrap()).unwrap();
+    let census = &v["summary"][0];
+    assert!(census["within_5m"].as_f64().unwrap() >= 0.5, "{census}");
+    // --dem and --log together are refused.
+    marsloc()
+        .args(["evaluate", "--log"])
+        .arg(&log)
+        .arg("--dem")
+        .arg(data("gale_hirise_1m.tif"))
+        .args(["-o"])
+        .arg(&from_log)
+        .assert()
+        .failure();
+
     let demo = dir.path().join("demo");
     marsloc()
         .args(["demo", "--count", "4", "-o"])

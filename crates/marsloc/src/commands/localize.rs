@@ -340,15 +340,21 @@ pub fn run_embed(args: EmbedArgs) -> Result<()> {
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
     /// The orbital DEM to simulate rover local maps on.
+    #[arg(long, required_unless_present = "log", conflicts_with = "log")]
+    pub dem: Option<PathBuf>,
+    /// A rover-log directory (`marsloc sim traverse`, format
+    /// marsloc-rover-log/1) instead: each pose's recorded local map is
+    /// localized around its recorded (drifted) position and scored against
+    /// its true position; the log's global.tif is the orbital map.
     #[arg(long)]
-    pub dem: PathBuf,
+    pub log: Option<PathBuf>,
     /// Model directory for the nn method.
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Global embeddings made by `marsloc embed` on this DEM with --model (nn only).
     #[arg(long)]
     pub embeddings: Option<PathBuf>,
-    /// Simulated local maps.
+    /// Simulated local maps (with --log: at most this many poses).
     #[arg(long, default_value_t = 100)]
     pub count: usize,
     /// Methods, comma-separated: nn, ncc, census.
@@ -468,7 +474,35 @@ fn simulate_cases(
 
 /// `marsloc evaluate`.
 pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
-    let dem = read(&args.dem)?;
+    if let Some(dir) = &args.log {
+        let log = marsloc_core::sim::traverse::RoverLog::load(dir)?;
+        let cases = log_cases(&log, dir, args.count)?;
+        let window = args.window.unwrap_or(100.0 * log.global.resolution_m());
+        let name = format!("{} (rover log)", dir.display());
+        let described = format!(
+            "{} recorded local maps of the rover log (their own noise and occlusion), each \
+             localized around its recorded position and scored against its true position",
+            cases.len()
+        );
+        let report = evaluate(
+            &log.global,
+            &name,
+            cases,
+            &described,
+            &args.methods,
+            args.model.as_deref(),
+            args.embeddings.as_deref(),
+            &args.search,
+            window,
+            args.seed,
+            &args.output,
+            true,
+        )?;
+        print!("{report}");
+        return Ok(());
+    }
+    let dem_path = args.dem.as_deref().context("--dem or --log is needed")?;
+    let dem = read(dem_path)?;
     let sim: SimConfig = match &args.config {
         Some(p) => SimConfig::from_toml(
             &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?,
@@ -484,19 +518,22 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         }
     };
     let window = args.window.unwrap_or(100.0 * sim.resolution_m);
-    let name = args
-        .dem
+    let name = dem_path
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
+    if args.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let cases = simulate_cases(&dem, &sim, args.count, window, args.seed)?;
     let report = evaluate(
         &dem,
         &name,
-        &sim,
+        cases,
+        &simulated_description(&sim, args.count),
         &args.methods,
         args.model.as_deref(),
         args.embeddings.as_deref(),
-        args.count,
         &args.search,
         window,
         args.seed,
@@ -507,32 +544,79 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
     Ok(())
 }
 
-/// Simulates `count` local maps on `dem`, localizes each with every method,
-/// writes report.md, report.json, errors_cdf.png and errors_box.png into
-/// `out`, and returns the Markdown report.
+fn simulated_description(sim: &SimConfig, count: usize) -> String {
+    format!(
+        "{count} simulated local maps ({} m, noise {} m, occlusion {}), true position within \
+         the window around the prior",
+        sim.map_length_m, sim.noise_m, sim.occlusion
+    )
+}
+
+/// The poses of a rover log that pass the thesis's filters and have a true
+/// position, as cases: recorded local map, truth and prior in map frame.
+fn log_cases(
+    log: &marsloc_core::sim::traverse::RoverLog,
+    dir: &Path,
+    count: usize,
+) -> Result<Vec<Case>> {
+    let res = log.global.resolution_m();
+    if (res - log.manifest.local_resolution_m).abs() > 1e-9 {
+        bail!(
+            "{}: the local maps are {} m per cell and global.tif {res} m; evaluate needs one resolution \
+             (resample global.tif with marsloc dem convert --resolution)",
+            dir.display(),
+            log.manifest.local_resolution_m
+        );
+    }
+    let mut cases = Vec::new();
+    for i in log.filtered(0.65, 0.05)? {
+        let pose = &log.poses[i];
+        let Some((tx, ty)) = pose.truth else {
+            continue;
+        };
+        let (ox, oy) = (log.manifest.offset_x_m, log.manifest.offset_y_m);
+        cases.push(Case {
+            local: log.local_maps[i].clone(),
+            truth: (tx + ox, ty + oy),
+            prior: log.map_position(pose),
+        });
+        if cases.len() == count {
+            break;
+        }
+    }
+    if cases.is_empty() {
+        bail!(
+            "{}: no pose has both a true position (true_x, true_y in poses.csv) and maps that pass the \
+             filters (local map at most 65 % NaN, global patch at most 5 % NaN)",
+            dir.display()
+        );
+    }
+    Ok(cases)
+}
+
+/// Localizes each case with every method, writes report.md, report.json,
+/// errors_cdf.png and errors_box.png into `out`, and returns the Markdown
+/// report; `described` says in a sentence what the cases are.
 #[allow(clippy::too_many_arguments)]
-pub fn evaluate(
+fn evaluate(
     dem: &Raster,
     dem_name: &str,
-    sim: &SimConfig,
+    cases: Vec<Case>,
+    described: &str,
     methods: &[String],
     model: Option<&Path>,
     embeddings: Option<&Path>,
-    count: usize,
     search: &str,
     window: f64,
     seed: u64,
     out: &Path,
     progress: bool,
 ) -> Result<String> {
-    if count == 0 {
-        bail!("--count must be at least 1");
-    }
+    let count = cases.len();
     let matchers: Vec<Box<dyn Matcher>> = methods
         .iter()
         .map(|m| matcher_with(m, model, embeddings))
         .collect::<Result<_>>()?;
-    let cases = simulate_cases(dem, sim, count, window, seed)?;
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     let bar = if progress {
         ProgressBar::new((cases.len() * matchers.len()) as u64)
@@ -607,11 +691,9 @@ pub fn evaluate(
     }
     bar.finish_and_clear();
     let mut md = format!(
-        "# marsloc evaluation on {dem_name}\n\n{count} simulated local maps ({} m, noise {} m, occlusion {}), \
-         true position within a {window} m window around the prior, {search} search, seed {seed}.\n\n\
+        "# marsloc evaluation on {dem_name}\n\n{described}; {window} m window, {search} search, seed {seed}.\n\n\
          | method | median error (m) | p90 (m) | within 2 m | within 5 m | rejected | accepted but > 5 m off | ms per fix | candidates |\n\
-         |---|---|---|---|---|---|---|---|---|\n",
-        sim.map_length_m, sim.noise_m, sim.occlusion
+         |---|---|---|---|---|---|---|---|---|\n"
     );
     for s in &summaries {
         md += &format!(
@@ -752,14 +834,15 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
             )?;
         }
     }
+    let cases = simulate_cases(&dem, &sim, args.count.max(1), 100.0, args.seed + 1)?;
     let md = evaluate(
         &dem,
         "synthesized terrain",
-        &sim,
+        cases,
+        &simulated_description(&sim, args.count.max(1)),
         &methods,
         args.model.as_deref(),
         None,
-        args.count,
         "full",
         100.0,
         args.seed + 1,
