@@ -104,6 +104,19 @@ fn random_net(cfg: &ModelConfig, seed: u64) -> SiameseNet {
     out
 }
 
+/// A model directory (as training writes it) holding `net`.
+fn saved(net: &SiameseNet, cfg: &ModelConfig) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let file = ModelFile {
+        format: MODEL_FORMAT.into(),
+        model: cfg.clone(),
+        scale_m: 15.0,
+        training: Default::default(),
+    };
+    store::save(dir.path(), net, &file).unwrap();
+    dir
+}
+
 fn max_rel(a: &[f32], b: &[f32]) -> f64 {
     let scale = b
         .iter()
@@ -118,18 +131,7 @@ fn max_rel(a: &[f32], b: &[f32]) -> f64 {
 fn check(name: &str, cfg: ModelConfig, seed: u64) {
     cfg.validate().unwrap();
     let net = random_net(&cfg, seed);
-    let dir = tempfile::tempdir().unwrap();
-    store::save(
-        dir.path(),
-        &net,
-        &ModelFile {
-            format: MODEL_FORMAT.into(),
-            model: cfg.clone(),
-            scale_m: 15.0,
-            training: Default::default(),
-        },
-    )
-    .unwrap();
+    let dir = saved(&net, &cfg);
     let mut engine = Engine::load(dir.path()).unwrap();
     let device = Device::flex();
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
@@ -271,18 +273,7 @@ fn pooling_dense_sharing_and_heads_equal_burn() {
 fn batches_threads_and_chunks_give_the_same_embeddings() {
     let cfg = base(InputMode::Symconv);
     let net = random_net(&cfg, 9);
-    let dir = tempfile::tempdir().unwrap();
-    store::save(
-        dir.path(),
-        &net,
-        &ModelFile {
-            format: MODEL_FORMAT.into(),
-            model: cfg.clone(),
-            scale_m: 15.0,
-            training: Default::default(),
-        },
-    )
-    .unwrap();
+    let dir = saved(&net, &cfg);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let n = 7;
     let l = maps(&mut rng, n, 40);

@@ -474,63 +474,57 @@ fn simulate_cases(
 
 /// `marsloc evaluate`.
 pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
-    if let Some(dir) = &args.log {
+    // The orbital map, its name in the report, the cases and what they are.
+    let (dem, name, cases, described, window) = if let Some(dir) = &args.log {
         let log = marsloc_core::sim::traverse::RoverLog::load(dir)?;
         let cases = log_cases(&log, dir, args.count)?;
         let window = args.window.unwrap_or(100.0 * log.global.resolution_m());
-        let name = format!("{} (rover log)", dir.display());
         let described = format!(
             "{} recorded local maps of the rover log (their own noise and occlusion), each \
              localized around its recorded position and scored against its true position",
             cases.len()
         );
-        let report = evaluate(
-            &log.global,
-            &name,
-            cases,
-            &described,
-            &args.methods,
-            args.model.as_deref(),
-            args.embeddings.as_deref(),
-            &args.search,
-            window,
-            args.seed,
-            &args.output,
-            true,
-        )?;
-        print!("{report}");
-        return Ok(());
-    }
-    let dem_path = args.dem.as_deref().context("--dem or --log is needed")?;
-    let dem = read(dem_path)?;
-    let sim: SimConfig = match &args.config {
-        Some(p) => SimConfig::from_toml(
-            &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?,
-        )
-        .with_context(|| format!("{}", p.display()))?,
-        None => {
-            let res = dem.resolution_m();
-            SimConfig {
-                resolution_m: res,
-                map_length_m: 80.0 * res,
-                ..SimConfig::default()
+        let name = format!("{} (rover log)", dir.display());
+        (log.global, name, cases, described, window)
+    } else {
+        let dem_path = args.dem.as_deref().context("--dem or --log is needed")?;
+        let dem = read(dem_path)?;
+        let sim: SimConfig = match &args.config {
+            Some(p) => SimConfig::from_toml(
+                &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?,
+            )
+            .with_context(|| format!("{}", p.display()))?,
+            None => {
+                let res = dem.resolution_m();
+                SimConfig {
+                    resolution_m: res,
+                    map_length_m: 80.0 * res,
+                    ..SimConfig::default()
+                }
             }
+        };
+        let window = args.window.unwrap_or(100.0 * sim.resolution_m);
+        if args.count == 0 {
+            bail!("--count must be at least 1");
         }
+        let cases = simulate_cases(&dem, &sim, args.count, window, args.seed)?;
+        let name = dem_path
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        (
+            dem,
+            name,
+            cases,
+            simulated_description(&sim, args.count),
+            window,
+        )
     };
-    let window = args.window.unwrap_or(100.0 * sim.resolution_m);
-    let name = dem_path
-        .file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    if args.count == 0 {
-        bail!("--count must be at least 1");
-    }
-    let cases = simulate_cases(&dem, &sim, args.count, window, args.seed)?;
     let report = evaluate(
         &dem,
         &name,
         cases,
-        &simulated_description(&sim, args.count),
+        &described,
         &args.methods,
         args.model.as_deref(),
         args.embeddings.as_deref(),
