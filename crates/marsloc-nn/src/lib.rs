@@ -8,9 +8,10 @@
 //! burn 0.22 picks the backend at run time through its [`burn::tensor::Device`]
 //! (tensors carry their device, modules have no backend parameter): the
 //! `flex` feature (default) gives the pure-Rust CPU backend, `cuda` and
-//! `wgpu` add GPUs. The
-//! flight-software user who only localizes with NCC or census depends on
-//! `marsloc-core` alone; this crate is the one that pulls in burn.
+//! `wgpu` add GPUs. Flight software depends on `marsloc-core` alone: it
+//! localizes with NCC, census, or a trained network through the onboard
+//! engine (`marsloc_core::engine`); this crate, which pulls in burn, is for
+//! training.
 #![deny(missing_docs)]
 
 pub mod config;

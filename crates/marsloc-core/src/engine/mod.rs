@@ -11,8 +11,9 @@
 //! - Activations are channels-last (HWC), so a pointwise convolution over a
 //!   chunk of images is a single GEMM (`gemm` crate) and the depthwise 3 x 3
 //!   kernels vectorise over channels ([`kernels`]).
-//! - Every buffer is allocated once, when the engine is built: an inference
-//!   allocates nothing. Batches go through in chunks (default 8 images) so
+//! - Every buffer is allocated once, when the engine is built: an embedding
+//!   call allocates nothing of its own (gemm keeps a per-thread scratch that
+//!   it allocates on first use). Batches go through in chunks (default 8 images) so
 //!   the late, small feature maps still make GEMMs of useful height.
 //! - Single-threaded by default; [`Engine::with_threads`] splits a batch
 //!   over threads, each with its own arena.
@@ -20,7 +21,7 @@
 //! Every input processing mode, pooling, dense layers, shared or separate
 //! branches and both comparisons are supported, and the outputs equal
 //! burn's forward pass (the network crate's tests compare them option by
-//! option). Weights are f32.
+//! option). Weights are held as f32; f16 and bf16 files are widened at load.
 
 pub mod embed;
 pub mod kernels;
