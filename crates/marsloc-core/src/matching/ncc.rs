@@ -147,27 +147,36 @@ impl CcorrPlan {
         let cw = self.w / 2 + 1;
         let mut spec = vec![Complex::new(0.0f32, 0.0); self.h * cw];
         let mut row = vec![0.0f32; self.w];
+        let mut scratch = self.row_fwd.make_scratch_vec();
         for r in 0..src.height {
             row[..src.width].copy_from_slice(&src.data[r * src.width..(r + 1) * src.width]);
             row[src.width..].iter_mut().for_each(|v| *v = 0.0);
             // Lengths match the plan, so the transform cannot fail.
-            let _ = self
-                .row_fwd
-                .process(&mut row, &mut spec[r * cw..(r + 1) * cw]);
+            let _ = self.row_fwd.process_with_scratch(
+                &mut row,
+                &mut spec[r * cw..(r + 1) * cw],
+                &mut scratch,
+            );
         }
         self.columns(&mut spec, cw, self.col_fwd.as_ref());
         spec
     }
 
+    /// Transforms every column: transposed into one buffer, so that one
+    /// call runs all `cw` transforms with one scratch buffer.
     fn columns(&self, spec: &mut [Complex<f32>], cw: usize, fft: &dyn rustfft::Fft<f32>) {
-        let mut column = vec![Complex::new(0.0f32, 0.0); self.h];
-        for c in 0..cw {
-            for (r, v) in column.iter_mut().enumerate() {
-                *v = spec[r * cw + c];
+        let h = self.h;
+        let mut cols = vec![Complex::new(0.0f32, 0.0); cw * h];
+        for r in 0..h {
+            for c in 0..cw {
+                cols[c * h + r] = spec[r * cw + c];
             }
-            fft.process(&mut column);
-            for (r, v) in column.iter().enumerate() {
-                spec[r * cw + c] = *v;
+        }
+        let mut scratch = vec![Complex::new(0.0f32, 0.0); fft.get_inplace_scratch_len()];
+        fft.process_with_scratch(&mut cols, &mut scratch);
+        for c in 0..cw {
+            for r in 0..h {
+                spec[r * cw + c] = cols[c * h + r];
             }
         }
     }
@@ -190,6 +199,7 @@ impl CcorrPlan {
         }
         self.columns(&mut fi, cw, self.col_inv.as_ref());
         let mut corr = vec![0.0f32; self.w * oh];
+        let mut scratch = self.row_inv.make_scratch_vec();
         for r in 0..oh {
             let spec = &mut fi[r * cw..(r + 1) * cw];
             // A real row's spectrum is real at DC (and at Nyquist for even
@@ -198,9 +208,11 @@ impl CcorrPlan {
             if self.w.is_multiple_of(2) {
                 spec[cw - 1].im = 0.0;
             }
-            let _ = self
-                .row_inv
-                .process(spec, &mut corr[r * self.w..(r + 1) * self.w]);
+            let _ = self.row_inv.process_with_scratch(
+                spec,
+                &mut corr[r * self.w..(r + 1) * self.w],
+                &mut scratch,
+            );
         }
         let scale = 1.0 / (self.w * self.h) as f64;
         let w = self.w;
