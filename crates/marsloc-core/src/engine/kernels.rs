@@ -7,11 +7,11 @@
 //! channels-last data, and with channels innermost the compiler vectorises
 //! their inner loops over channels.
 //!
-//! The hot kernels exist twice: compiled for the baseline target, and for
-//! AVX2 + FMA (chosen at run time when the CPU has them, with fused
-//! multiply-adds), because a portable x86-64 build otherwise only gets
-//! SSE2. Channel counts of MobileNetV2 are multiples of 8, so the kernels
-//! keep 8 accumulators in registers per step.
+//! The hot kernels exist in several builds: portable, AVX2 + FMA and (for
+//! the depthwise convolution) AVX-512, chosen at run time by what the CPU
+//! has, because a portable x86-64 build otherwise only gets SSE2. Channel
+//! counts of MobileNetV2 are multiples of 8 (of 16 in every depthwise
+//! layer), so the kernels work on whole vectors.
 
 /// ReLU6 in place.
 pub fn relu6(x: &mut [f32]) {
@@ -152,6 +152,13 @@ pub fn depthwise_relu6(
     assert!(x.len() >= g.h * g.w * c && out.len() >= g.oh * g.ow * c);
     assert!(wt.len() >= 9 * c && bias.len() >= c);
     #[cfg(target_arch = "x86_64")]
+    if has_avx512() && c.is_multiple_of(16) && pad.len() >= (g.h + 2) * (g.w + 2) * c {
+        // SAFETY: the CPU supports AVX-512F (checked just above), which is
+        // all `target_feature` requires; the body is safe code.
+        unsafe { depthwise_avx512(g, c, x, wt, bias, out, pad) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if has_avx2_fma() && c.is_multiple_of(8) && pad.len() >= (g.h + 2) * (g.w + 2) * c {
         // SAFETY: the CPU supports AVX2 and FMA (checked just above), which
         // is all `target_feature` requires; the body is safe code.
@@ -200,70 +207,140 @@ fn pad_one(h: usize, w: usize, c: usize, x: &[f32], pad: &mut [f32]) {
     }
 }
 
+/// Sixteen lanes from an array of sixteen.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-fn depthwise_avx2(
-    g: &Geometry,
-    c: usize,
-    x: &[f32],
-    wt: &[f32],
-    bias: &[f32],
-    out: &mut [f32],
-    pad: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    // With a one-pixel zero border every window lies inside: no edge cases
-    // (same padding never pads more than one pixel on a side for k = 3).
-    pad_one(g.h, g.w, c, x, pad);
-    let x: &[f32] = pad;
-    let pw = g.w + 2;
-    let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
-    let blocks = c / 8;
-    // Offsets of the nine taps from the window's top-left pixel.
-    let offs: [usize; 9] = std::array::from_fn(|t| ((t / 3) * pw + t % 3) * c);
-    let step = g.stride * c;
-    // Weight-stationary: one 8-channel block's nine weights and bias stay in
-    // registers while the block sweeps every output pixel.
-    for blk in 0..blocks {
-        let base = blk * 8;
-        let w9: [__m256; 9] = std::array::from_fn(|t| load8(eight(wt, t * c + base)));
-        let b = load8(eight(bias, base));
-        for oy in 0..g.oh {
-            // Padded row of the window's top: oy * stride - top + 1 >= 0.
-            let row = (oy * g.stride + 1 - g.top) * pw;
-            let first = (row + 1 - g.left) * c + base;
-            let mut ox = 0;
-            // Four output pixels at a time: four independent FMA chains
-            // hide the latency that a single chain of nine would expose.
-            while ox + 4 <= g.ow {
-                let tl = first + ox * step;
-                let mut acc = [b; 4];
-                for t in 0..9 {
-                    for (p, a) in acc.iter_mut().enumerate() {
-                        *a = _mm256_fmadd_ps(load8(eight(x, tl + p * step + offs[t])), w9[t], *a);
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn load16(v: &[f32; 16]) -> std::arch::x86_64::__m512 {
+    // SAFETY: `v` is a valid, readable array of exactly 16 f32 (the type
+    // says so); the unaligned load has no alignment requirement.
+    unsafe { std::arch::x86_64::_mm512_loadu_ps(v.as_ptr()) }
+}
+
+/// Stores sixteen lanes into an array of sixteen.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn store16(v: &mut [f32; 16], x: std::arch::x86_64::__m512) {
+    // SAFETY: `v` is a valid, writable array of exactly 16 f32, borrowed
+    // mutably so nothing else aliases it; the store is unaligned.
+    unsafe { std::arch::x86_64::_mm512_storeu_ps(v.as_mut_ptr(), x) }
+}
+
+/// The `N` values of `s` at `at`.
+#[inline(always)]
+fn lanes<const N: usize>(s: &[f32], at: usize) -> &[f32; N] {
+    s[at..at + N].try_into().expect("a full vector")
+}
+
+/// The weight-stationary depthwise kernel on a zero-bordered input, for
+/// one vector width: `$lanes` channels per block, the intrinsics given.
+macro_rules! depthwise_simd {
+    ($name:ident, $feature:literal, $lanes:literal, $vec:ty, $load:ident, $store:ident,
+     $fmadd:ident, $max:ident, $min:ident, $set1:ident, $zero:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        #[allow(clippy::too_many_arguments)]
+        fn $name(
+            g: &Geometry,
+            c: usize,
+            x: &[f32],
+            wt: &[f32],
+            bias: &[f32],
+            out: &mut [f32],
+            pad: &mut [f32],
+        ) {
+            use std::arch::x86_64::*;
+            // With a one-pixel zero border every window lies inside: no
+            // edge cases (same padding never pads more than one pixel on a
+            // side for k = 3).
+            pad_one(g.h, g.w, c, x, pad);
+            let x: &[f32] = pad;
+            let pw = g.w + 2;
+            let (zero, six): ($vec, $vec) = ($zero(), $set1(6.0));
+            // Offsets of the nine taps from the window's top-left pixel.
+            let offs: [usize; 9] = std::array::from_fn(|t| ((t / 3) * pw + t % 3) * c);
+            let step = g.stride * c;
+            let put = |out: &mut [f32], o: usize, v: $vec| {
+                $store(
+                    (&mut out[o..o + $lanes]).try_into().expect("a full vector"),
+                    $min($max(v, zero), six),
+                );
+            };
+            // Weight-stationary: one block's nine weights and bias stay in
+            // registers while the block sweeps every output pixel.
+            for blk in 0..c / $lanes {
+                let base = blk * $lanes;
+                let w9: [$vec; 9] = std::array::from_fn(|t| $load(lanes(wt, t * c + base)));
+                let b = $load(lanes(bias, base));
+                for oy in 0..g.oh {
+                    // Padded row of the window's top: oy * stride - top + 1 >= 0.
+                    let row = (oy * g.stride + 1 - g.top) * pw;
+                    let first = (row + 1 - g.left) * c + base;
+                    let mut ox = 0;
+                    // Four output pixels at a time: four independent FMA
+                    // chains hide the latency a single chain would expose.
+                    while ox + 4 <= g.ow {
+                        let tl = first + ox * step;
+                        let mut acc = [b; 4];
+                        for t in 0..9 {
+                            for (p, a) in acc.iter_mut().enumerate() {
+                                *a = $fmadd($load(lanes(x, tl + p * step + offs[t])), w9[t], *a);
+                            }
+                        }
+                        for (p, a) in acc.into_iter().enumerate() {
+                            put(out, (oy * g.ow + ox + p) * c + base, a);
+                        }
+                        ox += 4;
+                    }
+                    while ox < g.ow {
+                        let tl = first + ox * step;
+                        let mut a = b;
+                        for t in 0..9 {
+                            a = $fmadd($load(lanes(x, tl + offs[t])), w9[t], a);
+                        }
+                        put(out, (oy * g.ow + ox) * c + base, a);
+                        ox += 1;
                     }
                 }
-                for (p, a) in acc.into_iter().enumerate() {
-                    let o = (oy * g.ow + ox + p) * c + base;
-                    let v = _mm256_min_ps(_mm256_max_ps(a, zero), six);
-                    store8((&mut out[o..o + 8]).try_into().expect("8 values"), v);
-                }
-                ox += 4;
-            }
-            while ox < g.ow {
-                let tl = first + ox * step;
-                let mut a = b;
-                for t in 0..9 {
-                    a = _mm256_fmadd_ps(load8(eight(x, tl + offs[t])), w9[t], a);
-                }
-                let o = (oy * g.ow + ox) * c + base;
-                let v = _mm256_min_ps(_mm256_max_ps(a, zero), six);
-                store8((&mut out[o..o + 8]).try_into().expect("8 values"), v);
-                ox += 1;
             }
         }
-    }
+    };
+}
+
+depthwise_simd!(
+    depthwise_avx2,
+    "avx2,fma",
+    8,
+    __m256,
+    load8,
+    store8,
+    _mm256_fmadd_ps,
+    _mm256_max_ps,
+    _mm256_min_ps,
+    _mm256_set1_ps,
+    _mm256_setzero_ps
+);
+depthwise_simd!(
+    depthwise_avx512,
+    "avx512f",
+    16,
+    __m512,
+    load16,
+    store16,
+    _mm512_fmadd_ps,
+    _mm512_max_ps,
+    _mm512_min_ps,
+    _mm512_set1_ps,
+    _mm512_setzero_ps
+);
+
+/// Whether this CPU runs the AVX-512 variant.
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx512f"))
 }
 
 #[inline(always)]
@@ -448,6 +525,41 @@ mod tests {
                     let want: f32 = 1.0 + (0..k).map(|p| a[i * k + p] * b[p * n + j]).sum::<f32>();
                     assert!((c[i * n + j] - want).abs() < 1e-4, "{m}x{n}x{k} at {i},{j}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn every_depthwise_variant_equals_the_portable_one() {
+        for (side, stride) in [(9, 1), (10, 2), (5, 2), (3, 1)] {
+            let g = Geometry::same(side, side, stride);
+            let c = 32;
+            let x: Vec<f32> = (0..side * side * c)
+                .map(|i| (i as f32 * 0.13).sin())
+                .collect();
+            let wt: Vec<f32> = (0..9 * c).map(|i| (i as f32 * 0.07).cos()).collect();
+            let bias: Vec<f32> = (0..c).map(|i| i as f32 * 0.01).collect();
+            let n = g.oh * g.ow * c;
+            let mut want = vec![0.0; n];
+            depthwise_body::<false>(&g, c, &x, &wt, &bias, &mut want);
+            let mut pad = vec![0.0; (side + 2) * (side + 2) * c];
+            let mut got = vec![0.0; n];
+            if has_avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA (checked on this line).
+                unsafe { depthwise_avx2(&g, c, &x, &wt, &bias, &mut got, &mut pad) };
+                assert!(
+                    got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
+                    "avx2 {side}/{stride}"
+                );
+            }
+            if has_avx512() {
+                // SAFETY: the CPU has AVX-512F (checked on this line).
+                unsafe { depthwise_avx512(&g, c, &x, &wt, &bias, &mut got, &mut pad) };
+                assert!(
+                    got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
+                    "avx512 {side}/{stride}"
+                );
             }
         }
     }
