@@ -188,12 +188,6 @@ fn store8(v: &mut [f32; 8], x: std::arch::x86_64::__m256) {
     unsafe { std::arch::x86_64::_mm256_storeu_ps(v.as_mut_ptr(), x) }
 }
 
-/// The eight values of `s` at `at`.
-#[inline(always)]
-fn eight(s: &[f32], at: usize) -> &[f32; 8] {
-    s[at..at + 8].try_into().expect("8 values")
-}
-
 /// Copies `h x w x c` into the middle of a zero border one pixel wide.
 fn pad_one(h: usize, w: usize, c: usize, x: &[f32], pad: &mut [f32]) {
     let pw = (w + 2) * c;
@@ -445,7 +439,7 @@ fn bias_act_avx2(x: &mut [f32], bias: &[f32], act: bool) {
         for blk in 0..blocks {
             let at = blk * 8;
             let v: &mut [f32; 8] = (&mut row[at..at + 8]).try_into().expect("8 values");
-            let mut y = _mm256_add_ps(load8(v), load8(eight(bias, at)));
+            let mut y = _mm256_add_ps(load8(v), load8(lanes(bias, at)));
             if act {
                 y = _mm256_min_ps(_mm256_max_ps(y, zero), six);
             }
