@@ -871,11 +871,12 @@ pub fn load_backbone(net: &mut SiameseNet, path: &Path) -> Result<()> {
 }
 
 /// Rewrites a network's tensors through its safetensors form: `edit` gets
-/// every tensor by name and returns the tensors to load back (a name it
-/// returns must exist in the network; the rest keep their values).
+/// every tensor by name and returns the tensors to load back, same shape
+/// (a name it returns must exist in the network; the rest keep their
+/// values).
 fn edit_tensors(
     net: &mut SiameseNet,
-    edit: impl Fn(&str, &[usize], Vec<f32>) -> Option<(String, Vec<f32>)>,
+    edit: impl Fn(&str, Vec<f32>) -> Option<(String, Vec<f32>)>,
 ) -> Result<()> {
     let bytes = store::weights_bytes(net)?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
@@ -887,7 +888,7 @@ fn edit_tensors(
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
-        if let Some((target, values)) = edit(&name, view.shape(), values) {
+        if let Some((target, values)) = edit(&name, values) {
             let raw = values.iter().flat_map(|v| v.to_le_bytes()).collect();
             edited.push((target, view.shape().to_vec(), raw));
         }
@@ -912,11 +913,12 @@ fn edit_tensors(
 }
 
 /// Zero-initialises the last batch-norm scale of every residual block
-/// (Goyal et al. 2017), so that each such block starts as the identity. A
-/// randomly initialised MobileNetV2 is so sensitive to its input that a
-/// 2 m shift already moves the embedding as far as an unrelated patch
-/// does; starting the residual blocks as identities makes the distance grow
-/// smoothly with the shift from the first step.
+/// (Goyal et al. 2017), so that each such block starts as the identity and
+/// the network starts effectively shallower. Meant for the observation that
+/// a randomly initialised MobileNetV2 is so sensitive to its input that a
+/// 2 m shift already moves the embedding as far as an unrelated patch does;
+/// measured at alpha 0.35, this alone does not change that (the stride-2
+/// and expanding blocks remain).
 pub fn zero_residual_gammas(net: &mut SiameseNet, alpha: f64) -> Result<()> {
     let residual: Vec<String> = crate::mobilenet::residual_blocks(alpha)
         .into_iter()
@@ -924,7 +926,7 @@ pub fn zero_residual_gammas(net: &mut SiameseNet, alpha: f64) -> Result<()> {
             ["local", "global"].map(|b| format!("{b}.backbone.blocks.{id}.project.bn.gamma"))
         })
         .collect();
-    edit_tensors(net, |name, _, v| {
+    edit_tensors(net, |name, v| {
         residual
             .iter()
             .any(|r| r == name)
@@ -934,16 +936,14 @@ pub fn zero_residual_gammas(net: &mut SiameseNet, alpha: f64) -> Result<()> {
 
 /// Starts the global branch as an exact copy of the local one (separate
 /// weights that then train apart). Two independently initialised branches
-/// map the same terrain to unrelated embeddings, so at the start the
-/// distance carries no shift information and training has to align them
-/// first; mirrored branches give a zero-shift pair equal embeddings from
-/// step 0, and avg pooling of overlapping windows already makes the
-/// distance grow with the shift. No-op with shared weights.
+/// map the same terrain to unrelated embeddings, so training first has to
+/// align them; mirrored branches give an unshifted, undistorted pair equal
+/// embeddings from step 0. No-op with shared weights.
 pub fn mirror_global(net: &mut SiameseNet) -> Result<()> {
     if net.global.is_none() {
         return Ok(());
     }
-    edit_tensors(net, |name, _, v| {
+    edit_tensors(net, |name, v| {
         name.strip_prefix("local.")
             .map(|rest| (format!("global.{rest}"), v))
     })

@@ -440,3 +440,53 @@ fn a_backbone_from_a_file_seeds_both_branches() {
         .to_string();
     assert!(e.contains("another alpha"), "{e}");
 }
+
+/// Values of one tensor of a network, by name.
+fn tensor_values(net: &SiameseNet, name: &str) -> Vec<f32> {
+    let bytes = store::weights_bytes(net).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let view = st.tensor(name).unwrap();
+    view.data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+#[test]
+fn start_options_mirror_the_branches_and_zero_residual_scales() {
+    let ad = device().autodiff();
+    ad.seed(3);
+    let cfg = small(InputMode::Symconv);
+    let mut net = SiameseNet::new(&cfg, &ad);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let x: Vec<f32> = (0..4).flat_map(|_| map(&mut rng, 32, true)).collect();
+    // Training mode (batch statistics), where random branches really differ.
+    let gap = |net: &SiameseNet| {
+        let l = net.embed_local(tensor4(x.clone(), [4, 1, 32, 32], &ad));
+        let g = net.embed_global(tensor4(x.clone(), [4, 1, 32, 32], &ad));
+        let d: Vec<f32> = (l - g).abs().into_data().try_to_vec().unwrap();
+        d.into_iter().fold(0.0f32, f32::max)
+    };
+    assert!(gap(&net) > 1e-3, "separate random branches should differ");
+    marsloc_nn::train::mirror_global(&mut net).unwrap();
+    assert!(gap(&net) < 1e-6, "mirrored branches: {}", gap(&net));
+
+    marsloc_nn::train::zero_residual_gammas(&mut net, cfg.alpha).unwrap();
+    let residual = marsloc_nn::mobilenet::residual_blocks(cfg.alpha);
+    assert!(!residual.is_empty() && !residual.contains(&1));
+    for branch in ["local", "global"] {
+        for id in &residual {
+            let g = tensor_values(
+                &net,
+                &format!("{branch}.backbone.blocks.{id}.project.bn.gamma"),
+            );
+            assert!(g.iter().all(|&v| v == 0.0), "{branch} block {id}");
+        }
+        // Block 1 changes the channel count: no residual, scale untouched.
+        let g = tensor_values(
+            &net,
+            &format!("{branch}.backbone.blocks.1.project.bn.gamma"),
+        );
+        assert!(g.iter().all(|&v| v == 1.0));
+    }
+}

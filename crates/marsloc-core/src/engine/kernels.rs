@@ -1,24 +1,16 @@
 //! The engine's compute kernels, on channels-last (HWC) activations.
 //!
 //! Pointwise convolutions and dense layers are one GEMM each on the `gemm`
-//! crate (the rows of a batch chunk's feature maps are the GEMM's rows). The
-//! 3 x 3 kernels (the stem, depthwise convolutions, input processing) are
-//! written here: no well-kept crate does a NaN-aware or depthwise 3 x 3 on
-//! channels-last data, and with channels innermost the compiler vectorises
-//! their inner loops over channels.
+//! crate (the rows of a batch chunk's feature maps are the GEMM's rows), and
+//! so is the stem after an im2col. The depthwise 3 x 3 convolution is
+//! written here: no well-kept crate does a depthwise 3 x 3 on channels-last
+//! data with batch norm folded in and ReLU6 fused.
 //!
 //! The hot kernels exist in several builds: portable, AVX2 + FMA and (for
 //! the depthwise convolution) AVX-512, chosen at run time by what the CPU
 //! has, because a portable x86-64 build otherwise only gets SSE2. Channel
 //! counts of MobileNetV2 are multiples of 8 (of 16 in every depthwise
 //! layer), so the kernels work on whole vectors.
-
-/// ReLU6 in place.
-pub fn relu6(x: &mut [f32]) {
-    for v in x {
-        *v = v.clamp(0.0, 6.0);
-    }
-}
 
 /// ReLU in place.
 pub fn relu(x: &mut [f32]) {
@@ -122,12 +114,6 @@ impl Geometry {
     }
 }
 
-/// `a + x * w`, fused when `FMA` (the caller is compiled with FMA).
-#[inline(always)]
-fn madd<const FMA: bool>(a: f32, x: f32, w: f32) -> f32 {
-    if FMA { x.mul_add(w, a) } else { a + x * w }
-}
-
 /// Whether this CPU runs the AVX2 + FMA variants.
 #[cfg(target_arch = "x86_64")]
 fn has_avx2_fma() -> bool {
@@ -165,7 +151,7 @@ pub fn depthwise_relu6(
         unsafe { depthwise_avx2(g, c, x, wt, bias, out, pad) };
         return;
     }
-    depthwise_body::<false>(g, c, x, wt, bias, out);
+    depthwise_portable(g, c, x, wt, bias, out);
 }
 
 /// Eight lanes from an array of eight.
@@ -337,8 +323,8 @@ fn has_avx512() -> bool {
     *HAS.get_or_init(|| is_x86_feature_detected!("avx512f"))
 }
 
-#[inline(always)]
-fn depthwise_body<const FMA: bool>(
+/// The portable depthwise kernel: taps outside the map are skipped.
+fn depthwise_portable(
     g: &Geometry,
     c: usize,
     x: &[f32],
@@ -346,47 +332,27 @@ fn depthwise_body<const FMA: bool>(
     bias: &[f32],
     out: &mut [f32],
 ) {
-    const L: usize = 8;
-    let blocks = c / L;
     for oy in 0..g.oh {
-        let rows: [Option<usize>; 3] =
-            [0, 1, 2].map(|k| Geometry::src(oy, k, g.stride, g.top, g.h));
         for ox in 0..g.ow {
-            let cols: [Option<usize>; 3] =
-                [0, 1, 2].map(|k| Geometry::src(ox, k, g.stride, g.left, g.w));
-            // The valid taps and where their pixels start.
-            let mut taps = [(0usize, 0usize); 9];
-            let mut n = 0;
-            for (ky, iy) in rows.iter().enumerate() {
-                let Some(iy) = iy else { continue };
-                for (kx, ix) in cols.iter().enumerate() {
-                    let Some(ix) = ix else { continue };
-                    taps[n] = ((iy * g.w + ix) * c, (ky * 3 + kx) * c);
-                    n += 1;
-                }
-            }
-            let taps = &taps[..n];
             let o = &mut out[(oy * g.ow + ox) * c..][..c];
-            for blk in 0..blocks {
-                let base = blk * L;
-                let mut acc: [f32; L] = bias[base..base + L].try_into().expect("8 lanes");
-                for &(xo, wo) in taps {
-                    let xv = &x[xo + base..][..L];
-                    let wv = &wt[wo + base..][..L];
-                    for i in 0..L {
-                        acc[i] = madd::<FMA>(acc[i], xv[i], wv[i]);
+            o.copy_from_slice(&bias[..c]);
+            for ky in 0..3 {
+                let Some(iy) = Geometry::src(oy, ky, g.stride, g.top, g.h) else {
+                    continue;
+                };
+                for kx in 0..3 {
+                    let Some(ix) = Geometry::src(ox, kx, g.stride, g.left, g.w) else {
+                        continue;
+                    };
+                    let xv = &x[(iy * g.w + ix) * c..][..c];
+                    let wv = &wt[(ky * 3 + kx) * c..][..c];
+                    for ((o, &xv), &wv) in o.iter_mut().zip(xv).zip(wv) {
+                        *o += xv * wv;
                     }
                 }
-                for i in 0..L {
-                    o[base + i] = acc[i].clamp(0.0, 6.0);
-                }
             }
-            for ch in blocks * L..c {
-                let mut acc = bias[ch];
-                for &(xo, wo) in taps {
-                    acc = madd::<FMA>(acc, x[xo + ch], wt[wo + ch]);
-                }
-                o[ch] = acc.clamp(0.0, 6.0);
+            for v in o.iter_mut() {
+                *v = v.clamp(0.0, 6.0);
             }
         }
     }
@@ -536,7 +502,7 @@ mod tests {
             let bias: Vec<f32> = (0..c).map(|i| i as f32 * 0.01).collect();
             let n = g.oh * g.ow * c;
             let mut want = vec![0.0; n];
-            depthwise_body::<false>(&g, c, &x, &wt, &bias, &mut want);
+            depthwise_portable(&g, c, &x, &wt, &bias, &mut want);
             let mut pad = vec![0.0; (side + 2) * (side + 2) * c];
             let mut got = vec![0.0; n];
             if has_avx2_fma() {

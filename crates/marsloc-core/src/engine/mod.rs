@@ -107,10 +107,9 @@ enum Input {
 #[derive(Debug, Clone)]
 struct BranchWeights {
     input: Input,
-    stem_c: usize,
-    /// `[ky][kx][3][stem_c]`.
-    stem_w: Vec<f32>,
-    stem_b: Vec<f32>,
+    /// The stem as a product with its im2col columns: `w` is
+    /// `[ky][kx][3][cout]`.
+    stem: Pointwise,
     blocks: Vec<Block>,
     head: Pointwise,
     pooling: Pooling,
@@ -368,6 +367,7 @@ fn branch_weights(
     let w = t.get(&format!("{bb}.stem.conv.weight"), &[stem_c, 3, 3, 3])?;
     let (scale, stem_b) = t.bn(&format!("{bb}.stem"), stem_c, eps)?;
     let mut stem_w = vec![0.0; 27 * stem_c];
+    // burn's [cout][3][ky][kx] to the im2col order [ky][kx][3][cout].
     for o in 0..stem_c {
         for ci in 0..3 {
             for tap in 0..9 {
@@ -409,9 +409,13 @@ fn branch_weights(
         .transpose()?;
     Ok(BranchWeights {
         input,
-        stem_c,
-        stem_w,
-        stem_b,
+        stem: Pointwise {
+            cin: 27,
+            cout: stem_c,
+            w: stem_w,
+            b: stem_b,
+            relu6: true,
+        },
         blocks,
         head,
         pooling: cfg.pooling,
@@ -458,7 +462,7 @@ impl Branch {
     /// The arena this branch needs for `chunk` images.
     fn arena(&self, chunk: usize) -> Arena {
         let w = &self.weights;
-        let mut big = self.stem.oh * self.stem.ow * w.stem_c.max(27);
+        let mut big = self.stem.oh * self.stem.ow * w.stem.cout.max(27);
         let mut pad = 0;
         let mut n = self.stem.oh;
         for (b, g) in w.blocks.iter().zip(&self.geoms) {
@@ -508,9 +512,7 @@ impl Branch {
                 &mut a.t1[i * shw * 27..][..shw * 27],
             );
         }
-        let stem = &mut a.x[..n * shw * w.stem_c];
-        matmul(n * shw, w.stem_c, 27, &a.t1, &w.stem_w, stem, false);
-        bias_act(stem, &w.stem_b, true);
+        pointwise(&w.stem, n * shw, &a.t1, &mut a.x);
         let mut side = s.oh;
         for (b, g) in w.blocks.iter().zip(&self.geoms) {
             let (inp, hid, ohw) = (side * side, b.depthwise.c, g.oh * g.ow);
@@ -635,6 +637,7 @@ fn input_layer(input: &Input, cells: usize, map: &[f32], out: &mut [f32]) {
         symconv(coef, cells, map, out);
         return;
     }
+    // Other modes, cell by cell.
     let at = |y: isize, x: isize| -> f32 {
         if y < 0 || x < 0 || y >= cells as isize || x >= cells as isize {
             return 0.0;
@@ -678,21 +681,8 @@ fn input_layer(input: &Input, cells: usize, map: &[f32], out: &mut [f32]) {
                         *oc = s;
                     }
                 }
-                Input::Sym(coef) => {
-                    if !valid(y, x) {
-                        o.fill(0.0);
-                        continue;
-                    }
-                    let d = [
-                        at(yi - 1, xi - 1) - at(yi + 1, xi + 1),
-                        at(yi - 1, xi) - at(yi + 1, xi),
-                        at(yi - 1, xi + 1) - at(yi + 1, xi - 1),
-                        at(yi, xi - 1) - at(yi, xi + 1),
-                    ];
-                    for (c, oc) in o.iter_mut().enumerate() {
-                        *oc = (0..4).map(|j| coef[c * 4 + j] * d[j]).sum();
-                    }
-                }
+                // Handled by `symconv` above.
+                Input::Sym(_) => unreachable!("symconv returns early"),
             }
         }
     }
