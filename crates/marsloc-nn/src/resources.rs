@@ -3,8 +3,8 @@
 //! prediction (Table 4.3) for each width multiplier and dense-layer size.
 //!
 //! Sizes are of real files: the f32 safetensors the trainer writes, and the
-//! same tensors stored as f16 or as int8 with one f32 scale per tensor
-//! (symmetric, per-tensor), serialized with the `safetensors` crate.
+//! files `marsloc export` writes from it with f16 or int8 weights (int8:
+//! symmetric, one f32 scale per output channel, batch norm and biases f32).
 //! Latency is the median wall time of one prediction (both branches and the
 //! comparison, batch 1) on the fastest inference path the project has, the
 //! onboard engine ([`marsloc_core::engine`], single-threaded), and for
@@ -16,8 +16,8 @@ use crate::error::{Error, Result};
 use crate::params::branch_param_count;
 use crate::siamese::SiameseNet;
 use crate::store;
-use burn::store::ModuleSnapshot;
 use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::engine::weights::WeightFormat;
 use marsloc_core::engine::{Engine, Side};
 use std::time::Instant;
 
@@ -34,7 +34,7 @@ pub struct ResourceRow {
     pub size_mb_f32: f64,
     /// Weights file size, MB (f16).
     pub size_mb_f16: f64,
-    /// Weights file size, MB (int8 + per-tensor scale).
+    /// Weights file size, MB (int8 with per-channel scales).
     pub size_mb_int8: f64,
     /// Median latency of one prediction on the onboard engine, ms.
     pub latency_ms: f64,
@@ -42,57 +42,16 @@ pub struct ResourceRow {
     pub latency_burn_ms: f64,
 }
 
-/// The weights of a network re-encoded as f16 or int8, serialized.
-pub fn encoded_size(net: &SiameseNet, encoding: &str) -> Result<usize> {
-    let tensors = net.collect(None, None, false);
-    let mut owned: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-    for t in tensors {
-        let name = t.name.clone();
-        let shape = t.shape.to_vec();
-        let bytes = t
-            .to_bytes()
-            .map_err(|e| Error::Training(format!("cannot read tensor {name}: {e}")))?;
-        let values: Vec<f32> = bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        match encoding {
-            "f16" => {
-                let out: Vec<u8> = values
-                    .iter()
-                    .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
-                    .collect();
-                owned.push((name, safetensors::Dtype::F16, shape, out));
-            }
-            "int8" => {
-                let max = values.iter().fold(0f32, |m, v| m.max(v.abs()));
-                let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
-                let q: Vec<u8> = values
-                    .iter()
-                    .map(|&v| ((v / scale).round().clamp(-127.0, 127.0) as i8) as u8)
-                    .collect();
-                owned.push((
-                    format!("{name}.scale"),
-                    safetensors::Dtype::F32,
-                    vec![1],
-                    scale.to_le_bytes().to_vec(),
-                ));
-                owned.push((name, safetensors::Dtype::I8, shape, q));
-            }
-            _ => return Err(Error::Config(format!("unknown encoding {encoding}"))),
-        }
-    }
-    let views: Vec<(String, safetensors::tensor::TensorView)> = owned
-        .iter()
-        .map(|(n, d, s, b)| {
-            safetensors::tensor::TensorView::new(*d, s.clone(), b)
-                .map(|v| (n.clone(), v))
-                .map_err(|e| Error::Training(format!("cannot encode {n}: {e}")))
-        })
-        .collect::<Result<_>>()?;
-    let bytes = safetensors::serialize(views, None)
-        .map_err(|e| Error::Training(format!("cannot serialise: {e}")))?;
-    Ok(bytes.len())
+/// The size in bytes of a network's weights file in `format`: the file
+/// `marsloc export` writes (int8: per-output-channel scales, see
+/// [`marsloc_core::engine::weights`]).
+pub fn encoded_size(net: &SiameseNet, format: WeightFormat) -> Result<usize> {
+    let bytes = store::weights_bytes(net)?;
+    let tensors = marsloc_core::engine::parse_safetensors(&bytes)
+        .map_err(|e| Error::Training(format!("cannot re-read the weights: {e}")))?;
+    let encoded = marsloc_core::engine::weights::encode(&tensors, format)
+        .map_err(|e| Error::Training(format!("cannot encode the weights as {format}: {e}")))?;
+    Ok(encoded.len())
 }
 
 fn inputs(cfg: &ModelConfig) -> (Vec<f32>, Vec<f32>) {
@@ -187,8 +146,8 @@ pub fn measure(
                 layer_size,
                 params: branch_param_count(&cfg, cells),
                 size_mb_f32: mb(store::weights_bytes(&net)?.len()),
-                size_mb_f16: mb(encoded_size(&net, "f16")?),
-                size_mb_int8: mb(encoded_size(&net, "int8")?),
+                size_mb_f16: mb(encoded_size(&net, WeightFormat::F16)?),
+                size_mb_int8: mb(encoded_size(&net, WeightFormat::Int8)?),
                 latency_ms: engine_latency_ms(&cfg, repeats)?,
                 latency_burn_ms: latency_ms(&net, &cfg, repeats, device),
             });

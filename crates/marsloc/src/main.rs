@@ -40,6 +40,8 @@ enum Command {
     Train(commands::train::TrainArgs),
     /// Predict the distance between a local map and a global patch with a trained model.
     Predict(commands::train::PredictArgs),
+    /// Re-encode a trained model's weights (f16, bf16, int8 with per-channel scales) for a rover.
+    Export(commands::train::ExportArgs),
     /// Hyperparameter search over list-valued fields of a training config (thesis 4.2).
     Tune(commands::tune::TuneArgs),
     /// Parameters, model size and latency by width and layer size (thesis Tables 4.1-4.3).
@@ -58,6 +60,7 @@ fn main() {
         Command::Dataset(cmd) => commands::dataset::run(cmd),
         Command::Train(args) => commands::train::run_train(args),
         Command::Predict(args) => commands::train::run_predict(args),
+        Command::Export(args) => commands::train::run_export(args),
         Command::Tune(args) => commands::tune::run_tune(args),
         Command::Resources(args) => commands::tune::run_resources(args),
     };

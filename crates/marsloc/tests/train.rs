@@ -122,6 +122,78 @@ fn train_writes_a_run_and_predict_uses_its_model() {
     let d = v["distance_m"].as_f64().unwrap();
     assert!(d.is_finite() && d >= 0.0, "{v}");
     assert!((0.0..=1.0).contains(&v["score"].as_f64().unwrap()));
+    assert_eq!(v["runtime"], "engine");
+    let predict = |model: &Path, extra: &[&str]| -> f64 {
+        let out = marsloc()
+            .args(["predict", "--json", "--model"])
+            .arg(model)
+            .arg("--local")
+            .arg(&a)
+            .arg("--global")
+            .arg(&b)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["distance_m"].as_f64().unwrap()
+    };
+    // burn's forward pass gives the engine's answer.
+    let burn = predict(&run.join("model"), &["--device", "flex"]);
+    assert!(
+        (burn - d).abs() <= 1e-4 * d.max(1.0),
+        "burn {burn} against engine {d}"
+    );
+
+    // export: int8 weights, a third of the file. (How close its answers are
+    // is measured on the shipped model, crates/marsloc-core/tests/weights.rs:
+    // this barely trained network is still chaotic enough to amplify the
+    // rounding.)
+    let q = dir.path().join("int8");
+    let out = marsloc()
+        .args(["export", "--json", "--weights", "int8", "--model"])
+        .arg(run.join("model"))
+        .arg("-o")
+        .arg(&q)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ratio = v["size_mb_in"].as_f64().unwrap() / v["size_mb_out"].as_f64().unwrap();
+    assert!(ratio > 2.5, "int8 is only {ratio:.2}x smaller: {v}");
+    assert!(v["max_abs_diff_m"].as_f64().unwrap().is_finite(), "{v}");
+    let dq = predict(&q, &[]);
+    assert!(
+        dq.is_finite() && dq >= 0.0 && dq != d,
+        "int8 {dq} against f32 {d}"
+    );
+    // Exporting onto the input is refused; burn reads f32 only, and says so.
+    marsloc()
+        .args(["export", "--model"])
+        .arg(&q)
+        .arg("-o")
+        .arg(&q)
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("must not be the input"));
+    marsloc()
+        .args(["predict", "--device", "flex", "--model"])
+        .arg(&q)
+        .arg("--local")
+        .arg(&a)
+        .arg("--global")
+        .arg(&b)
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("expected F32"));
 
     // A local map smaller than the model's input is a clear error.
     let small = dir.path().join("small.tif");

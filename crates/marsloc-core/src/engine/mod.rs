@@ -21,11 +21,13 @@
 //! Every input processing mode, pooling, dense layers, shared or separate
 //! branches and both comparisons are supported, and the outputs equal
 //! burn's forward pass (the network crate's tests compare them option by
-//! option). Weights are held as f32; f16 and bf16 files are widened at load.
+//! option). Weights are held as f32; f16, bf16 and int8 files
+//! ([`weights`]) are widened at load.
 
 pub mod embed;
 pub mod kernels;
 pub mod matcher;
+pub mod weights;
 
 use crate::error::{Error, Result};
 use crate::netconfig::{
@@ -181,10 +183,12 @@ pub fn read_safetensors(path: &Path) -> Result<Tensors> {
     })
 }
 
-/// Parses safetensors bytes (f32, f16 or bf16 tensors, returned as f32).
+/// Parses safetensors bytes (f32, f16, bf16, or int8 with per-channel
+/// scales as [`weights`] writes them), every tensor returned as f32.
 pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
     let mut out = HashMap::new();
+    let mut int8 = Vec::new();
     for (name, view) in st.tensors() {
         let data = view.data();
         let values: Vec<f32> = match view.dtype() {
@@ -200,14 +204,20 @@ pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
                 .chunks_exact(2)
                 .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
                 .collect(),
+            safetensors::Dtype::I8 => {
+                let codes = data.iter().map(|&b| b as i8).collect();
+                int8.push((name, view.shape().to_vec(), codes));
+                continue;
+            }
             other => {
                 return Err(format!(
-                    "tensor {name} is {other:?}; f32, f16 or bf16 expected"
+                    "tensor {name} is {other:?}; f32, f16, bf16 or int8 expected"
                 ));
             }
         };
         out.insert(name, (view.shape().to_vec(), values));
     }
+    weights::dequantize_all(&mut out, int8)?;
     Ok(out)
 }
 
@@ -225,12 +235,13 @@ impl Take<'_> {
             Take::Tensors(t) => t,
             Take::Random(rng) => return Ok(random_tensor(name, shape, rng)),
         };
-        let (s, v) = tensors
-            .remove(name)
-            .ok_or_else(|| format!("tensor {name} is missing"))?;
+        let (s, v) = tensors.remove(name).ok_or_else(|| {
+            format!("tensor {name} is missing: the weights do not match model.toml's config")
+        })?;
         if s != shape {
             return Err(format!(
-                "tensor {name} is {s:?}, the model.toml needs {shape:?}"
+                "tensor {name} is {s:?}, model.toml's config needs {shape:?}: \
+                 the weights do not match the config"
             ));
         }
         Ok(v)

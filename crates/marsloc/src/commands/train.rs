@@ -1,11 +1,17 @@
-//! `marsloc train` and `marsloc predict`: train the Siamese network, and ask
-//! a trained one for the distance between a local map and a global patch.
+//! `marsloc train`, `marsloc predict` and `marsloc export`: train the
+//! Siamese network, ask a trained one for the distance between a local map
+//! and a global patch, and re-encode its weights (f16, bf16, int8) for a
+//! rover.
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use marsloc_core::Raster;
+use marsloc_core::engine::weights::{WeightFormat, encode};
+use marsloc_core::engine::{Engine, read_safetensors};
 use marsloc_core::inpaint::inpaint;
-use marsloc_core::io::{ReadOptions, read_dem};
+use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
+use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
+use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_nn::config::ModelConfig;
 use marsloc_nn::loss::LossKind;
 use marsloc_nn::store;
@@ -215,9 +221,10 @@ pub struct PredictArgs {
     /// Print JSON instead of a sentence.
     #[arg(long)]
     pub json: bool,
-    /// Device: flex (CPU), cuda or wgpu.
-    #[arg(long, default_value = "flex")]
-    pub device: String,
+    /// Run burn's forward pass on this device (flex = CPU, cuda, wgpu)
+    /// instead of the onboard engine; f32 weights only.
+    #[arg(long)]
+    pub device: Option<String>,
 }
 
 /// The centre `cells` x `cells` of a map, mean removed (and inpainted for
@@ -251,9 +258,8 @@ fn prepare(raster: &Raster, path: &Path, cells: usize, fill: bool) -> Result<Vec
 
 /// `marsloc predict`.
 pub fn run_predict(args: PredictArgs) -> Result<()> {
-    let device = marsloc_nn::device::select(&args.device)?;
     let dir = store::model_dir(&args.model);
-    let (net, file) = store::load(&dir, &device)?;
+    let file = store::read_model_file(&dir)?;
     let m: &ModelConfig = &file.model;
     let read = |p: &Path| -> Result<Raster> {
         Ok(read_dem(p, &ReadOptions::default())
@@ -262,20 +268,16 @@ pub fn run_predict(args: PredictArgs) -> Result<()> {
     };
     let local = prepare(&read(&args.local)?, &args.local, m.local_cells, false)?;
     let global = prepare(&read(&args.global)?, &args.global, m.global_cells, true)?;
-    use burn::tensor::{Tensor, TensorData};
-    let l = Tensor::<4>::from_data(
-        TensorData::new(local, [1, 1, m.local_cells, m.local_cells]),
-        &device,
-    );
-    let g = Tensor::<4>::from_data(
-        TensorData::new(global, [1, 1, m.global_cells, m.global_cells]),
-        &device,
-    );
-    let d = net
-        .forward(l, g)
-        .into_data()
-        .try_to_vec::<f32>()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?[0];
+    let (d, runtime) = match &args.device {
+        None => (
+            Engine::load(&dir)?.predict(&local, &global)?,
+            "engine".to_string(),
+        ),
+        Some(name) => (
+            burn_predict(&dir, name, m, local, global)?,
+            format!("burn-{name}"),
+        ),
+    };
     let score = 1.0 - (d as f64 / file.scale_m).tanh();
     if args.json {
         println!(
@@ -286,10 +288,150 @@ pub fn run_predict(args: PredictArgs) -> Result<()> {
                 "model": dir,
                 "local": args.local,
                 "global": args.global,
+                "runtime": runtime,
             })
         );
     } else {
         println!("predicted distance {d:.2} m (score {score:.3})");
+    }
+    Ok(())
+}
+
+/// One prediction on burn's forward pass (the training implementation), for
+/// users who want it on a GPU or to cross-check the engine.
+fn burn_predict(
+    dir: &Path,
+    device: &str,
+    m: &ModelConfig,
+    local: Vec<f32>,
+    global: Vec<f32>,
+) -> Result<f32> {
+    use burn::tensor::{Tensor, TensorData};
+    let device = marsloc_nn::device::select(device)?;
+    let (net, _) = store::load(dir, &device)?;
+    let l = Tensor::<4>::from_data(
+        TensorData::new(local, [1, 1, m.local_cells, m.local_cells]),
+        &device,
+    );
+    let g = Tensor::<4>::from_data(
+        TensorData::new(global, [1, 1, m.global_cells, m.global_cells]),
+        &device,
+    );
+    Ok(net
+        .forward(l, g)
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?[0])
+}
+
+/// Arguments of `marsloc export`.
+#[derive(Debug, Args)]
+#[command(
+    after_long_help = "The copy holds the same model.toml and the weights re-encoded. \
+    int8 stores every convolution and dense weight as I8 with one f32 scale per output channel \
+    in a tensor named NAME.qscale (value = code * scale); batch-norm statistics and biases stay \
+    f32. localize, evaluate, embed and predict read every format; training and \
+    `predict --device` need f32. The command checks the copy: predictions of both on \
+    synthesized terrain pairs, and the largest difference."
+)]
+pub struct ExportArgs {
+    /// Model directory to read (model.toml + model.safetensors).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Weight format of the copy: f32, f16, bf16 or int8.
+    #[arg(long, default_value = "int8")]
+    pub weights: WeightFormat,
+    /// Output model directory (created; must not be the input).
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Synthesized pairs to compare the two models on.
+    #[arg(long, default_value_t = 64)]
+    pub check_pairs: usize,
+    /// Print JSON instead of a sentence.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `marsloc export`.
+pub fn run_export(args: ExportArgs) -> Result<()> {
+    let src = store::model_dir(&args.model);
+    let src_weights = src.join(store::WEIGHTS_FILE);
+    let toml_path = src.join("model.toml");
+    let mut original = Engine::load(&src)?;
+    let toml_text =
+        std::fs::read_to_string(&toml_path).with_context(|| format!("{}", toml_path.display()))?;
+    let tensors = read_safetensors(&src_weights)?;
+    let bytes = encode(&tensors, args.weights)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", src_weights.display()))?;
+    if std::fs::canonicalize(&args.out).ok() == std::fs::canonicalize(&src).ok() {
+        bail!(
+            "{}: the output must not be the input model",
+            args.out.display()
+        );
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    // The weights first: a model.toml without its weights is never left.
+    write_atomic(args.out.join(store::WEIGHTS_FILE), &bytes)?;
+    write_atomic(args.out.join("model.toml"), toml_text.as_bytes())?;
+    let mut copy = Engine::load(&args.out)?;
+
+    // The check: both models on the same synthesized pairs.
+    let cfg = original.config().clone();
+    let terrain = synthesize(&TerrainConfig {
+        width: 512,
+        height: 512,
+        seed: 1,
+        ..TerrainConfig::default()
+    })?;
+    let sim = SimConfig {
+        map_length_m: cfg.local_cells as f64,
+        global_map_length_m: Some(cfg.global_cells as f64),
+        ..SimConfig::default()
+    };
+    let pairs = PairGenerator::new(&terrain, sim)?.batch(7, 0, args.check_pairs)?;
+    let mut diffs = Vec::with_capacity(pairs.len());
+    for p in &pairs {
+        let a = original.predict(&p.local, &p.global)?;
+        let b = copy.predict(&p.local, &p.global)?;
+        diffs.push(((a - b).abs() as f64, a.abs() as f64));
+    }
+    let max_diff = diffs.iter().map(|d| d.0).fold(0.0, f64::max);
+    // Relative to the mean predicted distance: near-zero predictions would
+    // make a per-pair ratio meaningless.
+    let mean = diffs.iter().map(|d| d.1).sum::<f64>() / diffs.len().max(1) as f64;
+    let max_rel = max_diff / mean.max(1e-9);
+    let (from_mb, to_mb) = (
+        std::fs::metadata(&src_weights)
+            .map(|m| m.len())
+            .unwrap_or(0) as f64
+            / 1e6,
+        bytes.len() as f64 / 1e6,
+    );
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "model": src,
+                "out": args.out,
+                "weights": args.weights.to_string(),
+                "size_mb_in": from_mb,
+                "size_mb_out": to_mb,
+                "check_pairs": pairs.len(),
+                "max_abs_diff_m": max_diff,
+                "max_diff_over_mean": max_rel,
+            })
+        );
+    } else {
+        println!(
+            "{} -> {} ({}): {from_mb:.2} MB -> {to_mb:.2} MB; on {} synthesized pairs the \
+             predicted distances differ by at most {max_diff:.3} m ({:.2} % of their mean)",
+            src.display(),
+            args.out.display(),
+            args.weights,
+            pairs.len(),
+            100.0 * max_rel
+        );
     }
     Ok(())
 }
