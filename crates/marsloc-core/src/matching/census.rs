@@ -55,7 +55,9 @@ pub fn census_transform(g: &Grid) -> Vec<u32> {
 }
 
 /// Census similarity of `templ` over every placement inside `image`, both
-/// already census-transformed: a `(iw - tw + 1) x (ih - th + 1)` map in [0, 1].
+/// already census-transformed: a `(iw - tw + 1) x (ih - th + 1)` map in
+/// [0, 1], the fraction of agreeing bits over the cells valid in both,
+/// shrunk toward 1/2 where part of the template falls on no data.
 pub fn census_scores(
     image: &[u32],
     iw: usize,
@@ -88,10 +90,16 @@ pub fn census_scores(
                     n += 1;
                 }
             }
+            // Shrunk toward chance (1/2) by the fraction of the template's
+            // valid cells that overlap valid image cells: a placement
+            // reaching past the orbital map's edge is judged on fewer cells,
+            // so without this its agreement is noisier and it wins by
+            // chance. With full overlap the score is the plain agreement.
             *v = if n == 0 {
-                0.0
+                0.5
             } else {
-                agree as f32 / (24 * n) as f32
+                let agreement = agree as f32 / (24 * n) as f32;
+                0.5 + (agreement - 0.5) * (n as f32 / cells.len() as f32)
             };
         }
     });
@@ -167,5 +175,41 @@ mod tests {
         assert_eq!((k % ow, k / ow), (tx, ty));
         assert_eq!(*best, 1.0);
         assert!(census_scores(&img, w, h, &tpl, 50, th).is_err());
+    }
+
+    #[test]
+    fn a_placement_mostly_past_the_edge_cannot_win_on_a_few_cells() {
+        let (w, h, tw, th) = (40, 36, 15, 13);
+        let mut seed = 0x2545_f491u32;
+        let mut img: Vec<u32> = (0..w * h)
+            .map(|_| {
+                seed ^= seed << 13;
+                seed ^= seed >> 17;
+                seed ^= seed << 5;
+                seed & 0x00ff_ffff
+            })
+            .collect();
+        // The rover's map: the image at (20, 12), 3 of 24 bits off everywhere.
+        let (tx, ty) = (20, 12);
+        let tpl: Vec<u32> = (0..th * tw)
+            .map(|k| img[(ty + k / tw) * w + tx + k % tw] ^ 0b111)
+            .collect();
+        // West of column 14 is no data; column 14 holds the template's last
+        // column exactly, so placement (0, 2) agrees perfectly on 13 cells.
+        for r in 0..h {
+            for c in 0..14 {
+                img[r * w + c] = INVALID;
+            }
+        }
+        for r in 0..th {
+            img[(2 + r) * w + 14] = tpl[r * tw + tw - 1];
+        }
+        let s = census_scores(&img, w, h, &tpl, tw, th).unwrap();
+        let ow = w - tw + 1;
+        let best = (0..s.len()).max_by(|&a, &b| s[a].total_cmp(&s[b])).unwrap();
+        assert_eq!((best % ow, best / ow), (tx, ty), "{}", s[best]);
+        assert!((s[ty * ow + tx] - 21.0 / 24.0).abs() < 1e-6);
+        let edge = s[2 * ow];
+        assert!((edge - (0.5 + 0.5 * 13.0 / 195.0)).abs() < 1e-6, "{edge}");
     }
 }
