@@ -99,6 +99,15 @@ pub struct TrainSettings {
     /// Start every residual block as the identity; see
     /// [`zero_residual_gammas`].
     pub zero_residual: bool,
+    /// Start from every tensor of a trained marsloc model (its directory or
+    /// its `model.safetensors`) instead of a fresh initialisation: to
+    /// fine-tune a model on new terrain, or to train in stages (a curriculum,
+    /// as the shipped model is). The architecture must match `[model]`;
+    /// `mirror_init` and `zero_residual` are then ignored. Empty: none.
+    pub init: String,
+    /// Start every depthwise 3 x 3 kernel as a binomial blur plus a little
+    /// noise; see [`blur_depthwise`].
+    pub blur_init: bool,
 }
 
 impl Default for TrainSettings {
@@ -121,6 +130,8 @@ impl Default for TrainSettings {
             prefetch: 4,
             mirror_init: false,
             zero_residual: false,
+            init: String::new(),
+            blur_init: false,
         }
     }
 }
@@ -179,8 +190,8 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// Parses and validates a training TOML; relative DEM paths are taken
-    /// relative to `base` (the config file's directory).
+    /// Parses and validates a training TOML; relative DEM and `train.init`
+    /// paths are taken relative to `base` (the config file's directory).
     pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Self> {
         let mut cfg: TrainConfig =
             toml::from_str(text).map_err(|e| Error::Config(e.message().to_string()))?;
@@ -192,6 +203,9 @@ impl TrainConfig {
             };
             cfg.data.train.iter_mut().for_each(fix);
             fix(&mut cfg.data.validation);
+            if !cfg.train.init.is_empty() {
+                fix(&mut cfg.train.init);
+            }
         }
         cfg.validate()?;
         Ok(cfg)
@@ -274,12 +288,24 @@ pub struct EpochMetrics {
     pub val_loss: f64,
     /// Validation mean absolute error, metres.
     pub val_mae_m: f64,
-    /// Pearson correlation of predicted and true validation distances.
+    /// Pearson correlation of predicted and true validation distances (NaN
+    /// when the predictions are constant).
+    #[serde(deserialize_with = "nan_if_null")]
     pub val_corr: f64,
     /// Training throughput, pairs per second (data waits included).
     pub pairs_per_s: f64,
     /// Wall time of the epoch, seconds.
     pub seconds: f64,
+    /// Pearson correlation of the training-mode predictions and the true
+    /// distances over the epoch's batches: whether the network learns at
+    /// all, apart from how well it carries over to the validation DEM.
+    #[serde(default, deserialize_with = "nan_if_null")]
+    pub train_corr: f64,
+}
+
+/// JSON has no NaN: serde_json writes it as `null`, which reads back as NaN.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// What `checkpoint.json` holds: everything but the tensors.
@@ -291,6 +317,9 @@ struct TrainerState {
     step: usize,
     /// Sum of the training loss over those steps.
     loss_sum: f64,
+    /// (predicted, true) distance of every training pair of those steps.
+    #[serde(default)]
+    train_pred: Vec<(f32, f32)>,
     /// Elapsed training seconds of the epoch in progress.
     epoch_seconds: f64,
     /// Best validation loss so far.
@@ -423,11 +452,20 @@ fn all_finite(net: &SiameseNet) -> bool {
 }
 
 fn write_metrics(out: &Path, history: &[EpochMetrics]) -> Result<()> {
-    let mut s = String::from("epoch,train_loss,val_loss,val_mae_m,val_corr,pairs_per_s,seconds\n");
+    let mut s = String::from(
+        "epoch,train_loss,val_loss,val_mae_m,val_corr,pairs_per_s,seconds,train_corr\n",
+    );
     for m in history {
         s += &format!(
-            "{},{:.6},{:.6},{:.4},{:.4},{:.1},{:.1}\n",
-            m.epoch, m.train_loss, m.val_loss, m.val_mae_m, m.val_corr, m.pairs_per_s, m.seconds
+            "{},{:.6},{:.6},{:.4},{:.4},{:.1},{:.1},{:.4}\n",
+            m.epoch,
+            m.train_loss,
+            m.val_loss,
+            m.val_mae_m,
+            m.val_corr,
+            m.pairs_per_s,
+            m.seconds,
+            m.train_corr
         );
     }
     Ok(write_atomic(out.join("metrics.csv"), s.as_bytes())?)
@@ -606,11 +644,17 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
     let val_truth: Vec<f32> = val_pairs.iter().map(|p| p.distance_m as f32).collect();
 
     let mut net = SiameseNet::new(&cfg.model, &ad);
-    if !opts.resume {
+    if !opts.resume && !t.init.is_empty() {
+        let dir = store::model_dir(Path::new(&t.init));
+        store::load_weights(&mut net, &dir.join(store::WEIGHTS_FILE))?;
+    } else if !opts.resume {
         if cfg.model.weights != "scratch" {
             load_backbone(&mut net, Path::new(&cfg.model.weights))?;
         } else if t.zero_residual {
             zero_residual_gammas(&mut net, cfg.model.alpha)?;
+        }
+        if t.blur_init {
+            blur_depthwise(&mut net, cfg.seed)?;
         }
         if t.mirror_init {
             mirror_global(&mut net)?;
@@ -621,6 +665,7 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
         epoch: 0,
         step: 0,
         loss_sum: 0.0,
+        train_pred: Vec::new(),
         epoch_seconds: 0.0,
         best_val: f64::MAX, // JSON has no infinity
         best_epoch: 0,
@@ -691,6 +736,13 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
             let pairs = stream.next_batch()?;
             let (l, g, truth) = batch_tensors(&pairs, &cfg.model, &ad);
             let pred = net.forward(l, g);
+            if let Ok(values) = pred.clone().into_data().try_to_vec::<f32>() {
+                state.train_pred.extend(
+                    values
+                        .into_iter()
+                        .zip(pairs.iter().map(|p| p.distance_m as f32)),
+                );
+            }
             let loss = loss_fn.forward(pred, truth);
             let value = loss
                 .clone()
@@ -748,6 +800,8 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
             .sum::<f64>()
             / pred.len() as f64;
         let val_corr = correlation(&pred, &val_truth);
+        let (tp, tt): (Vec<f32>, Vec<f32>) = state.train_pred.drain(..).unzip();
+        let train_corr = correlation(&tp, &tt);
         let m = EpochMetrics {
             epoch,
             train_loss,
@@ -757,9 +811,10 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
             pairs_per_s: ((t.steps_per_epoch - steps_before) * t.batch_size) as f64
                 / started.elapsed().as_secs_f64().max(1e-9),
             seconds,
+            train_corr,
         };
         let line = format!(
-            "epoch {epoch}: train {loss_name} {train_loss:.4}, validation {val_loss:.4}, MAE {val_mae_m:.2} m, r {val_corr:.3}, {:.0} pairs/s",
+            "epoch {epoch}: train {loss_name} {train_loss:.4} (r {train_corr:.3}), validation {val_loss:.4}, MAE {val_mae_m:.2} m, r {val_corr:.3}, {:.0} pairs/s",
             m.pairs_per_s
         );
         if log_lines {
@@ -931,6 +986,38 @@ pub fn zero_residual_gammas(net: &mut SiameseNet, alpha: f64) -> Result<()> {
             .iter()
             .any(|r| r == name)
             .then(|| (name.to_string(), vec![0.0; v.len()]))
+    })
+}
+
+/// Starts every depthwise 3 x 3 kernel of both backbones as the binomial
+/// blur `[1 2 1]^T [1 2 1] / 16` with a random sign, plus uniform noise of
+/// up to 0.025 per tap. A stride-2 depthwise convolution then low-passes before
+/// it subsamples (the anti-aliasing of Zhang 2019, "Making convolutional
+/// networks shift-invariant again", here only as a starting point: the
+/// kernels train freely). Meant for the observation that a randomly
+/// initialised MobileNetV2 aliases so strongly that a 1-2 m shift moves the
+/// embedding as far as an unrelated patch does; the architecture and
+/// parameter count are Keras's.
+pub fn blur_depthwise(net: &mut SiameseNet, seed: u64) -> Result<()> {
+    use rand::{RngExt, SeedableRng};
+    const BLUR: [f32; 9] = [1.0, 2.0, 1.0, 2.0, 4.0, 2.0, 1.0, 2.0, 1.0];
+    let rng = std::sync::Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xb1u64));
+    edit_tensors(net, |name, v| {
+        if !(name.contains(".depthwise.conv.weight") && v.len() % 9 == 0) {
+            return None;
+        }
+        let mut rng = rng.lock().expect("no panic holds the lock");
+        // Batch norm follows every depthwise convolution, so the kernel's
+        // overall scale does not matter; its shape does.
+        let mut out = Vec::with_capacity(v.len());
+        for _ in 0..v.len() / 9 {
+            let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            for b in BLUR {
+                let noise: f32 = rng.random_range(-0.1f32..0.1);
+                out.push(sign * (b / 16.0 + noise * 0.25));
+            }
+        }
+        Some((name.to_string(), out))
     })
 }
 

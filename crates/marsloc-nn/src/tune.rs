@@ -206,7 +206,8 @@ fn read_metrics(run: &Path) -> Vec<EpochMetrics> {
         .skip(1)
         .filter_map(|l| {
             let f: Vec<f64> = l.split(',').filter_map(|x| x.parse().ok()).collect();
-            (f.len() == 7).then(|| EpochMetrics {
+            // Runs from before train_corr have 7 columns.
+            (f.len() == 7 || f.len() == 8).then(|| EpochMetrics {
                 epoch: f[0] as usize,
                 train_loss: f[1],
                 val_loss: f[2],
@@ -214,6 +215,7 @@ fn read_metrics(run: &Path) -> Vec<EpochMetrics> {
                 val_corr: f[4],
                 pairs_per_s: f[5],
                 seconds: f[6],
+                train_corr: f.get(7).copied().unwrap_or(f64::NAN),
             })
         })
         .collect()

@@ -490,3 +490,28 @@ fn start_options_mirror_the_branches_and_zero_residual_scales() {
         assert!(g.iter().all(|&v| v == 1.0));
     }
 }
+
+#[test]
+fn blur_init_makes_every_depthwise_kernel_a_signed_blur() {
+    let ad = device().autodiff();
+    let cfg = small(InputMode::Symconv);
+    let mut net = SiameseNet::new(&cfg, &ad);
+    marsloc_nn::train::blur_depthwise(&mut net, 7).unwrap();
+    let names: Vec<String> = store::tensor_shapes(&net)
+        .into_keys()
+        .filter(|n| n.contains(".depthwise.conv.weight"))
+        .collect();
+    assert!(names.len() >= 2 * 16, "{names:?}");
+    let mut signs = [0usize; 2];
+    for name in &names {
+        for k in tensor_values(&net, name).chunks_exact(9) {
+            let s = k[4].signum();
+            signs[(s > 0.0) as usize] += 1;
+            // Centre 4/16, edges 2/16, corners 1/16, each within 0.025.
+            for (v, b) in k.iter().zip([1.0, 2.0, 1.0, 2.0, 4.0, 2.0, 1.0, 2.0, 1.0]) {
+                assert!((v * s - b / 16.0).abs() <= 0.025 + 1e-6, "{name}: {k:?}");
+            }
+        }
+    }
+    assert!(signs[0] > 100 && signs[1] > 100, "random signs: {signs:?}");
+}
