@@ -51,6 +51,13 @@ pub trait Matcher {
             .map(|&p| Ok(self.score_map(local, global, p, res)?.scores[0]))
             .collect()
     }
+
+    /// The lowest best score that can mean a fix with this matcher, whatever
+    /// [`Acceptance::min_score`] says: matchers score on different scales.
+    /// The default sets no floor.
+    fn min_score_floor(&self) -> f32 {
+        f32::NEG_INFINITY
+    }
 }
 
 /// GA SLAM's matcher: NCC of Sobel gradient magnitudes, by FFT.
@@ -351,10 +358,10 @@ pub fn localize(
     };
     let (col, row) = global.world_to_pixel(best.0, best.1);
     let mut reason = None;
-    if score.is_nan() || score < acceptance.min_score {
+    let min_score = acceptance.min_score.max(matcher.min_score_floor());
+    if score.is_nan() || score < min_score {
         reason = Some(format!(
-            "best score {score:.3} is under the acceptance threshold {}",
-            acceptance.min_score
+            "best score {score:.3} is under the acceptance threshold {min_score:.3}"
         ));
     } else if distinct.is_finite() && distinct < acceptance.min_distinctiveness {
         reason = Some(format!(

@@ -68,9 +68,20 @@ impl NetMatcher {
     }
 }
 
+/// The network must predict its best candidate within this distance of
+/// the local map for a fix to be accepted, metres.
+pub const MAX_PREDICTED_DISTANCE_M: f64 = 5.0;
+
 impl Matcher for NetMatcher {
     fn name(&self) -> &str {
         "nn"
+    }
+
+    /// `1 - tanh(5 m / scale)`: a network that puts no candidate within
+    /// [`MAX_PREDICTED_DISTANCE_M`] of the local map has not recognised the
+    /// place, however its scores rank (0.68 at the thesis's 15 m scale).
+    fn min_score_floor(&self) -> f32 {
+        (1.0 - (MAX_PREDICTED_DISTANCE_M / self.lock().scale_m()).tanh()) as f32
     }
 
     fn score_map(
