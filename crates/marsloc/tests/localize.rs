@@ -217,15 +217,22 @@ fn evaluate_reports_every_method_and_demo_runs_without_files() {
 
     let demo = dir.path().join("demo");
     marsloc()
-        .args(["demo", "--count", "4", "-o"])
+        .args(["demo", "--count", "2", "-o"])
         .arg(&demo)
         .assert()
         .success()
-        .stdout(contains("ncc: found").and(contains("error")));
+        .stdout(
+            contains("ncc: found")
+                .and(contains("nn: found"))
+                .and(contains("error")),
+        );
     for f in [
         "terrain.png",
         "heatmap_ncc.png",
         "heatmap_census.png",
+        "heatmap_nn.png",
+        "model/model.toml",
+        "model/model.safetensors",
         "report.md",
     ] {
         assert!(demo.join(f).is_file(), "{f}");

@@ -757,9 +757,28 @@ pub struct DemoArgs {
     /// Local maps to evaluate after the single fix.
     #[arg(long, default_value_t = 20)]
     pub count: usize,
-    /// A trained model to add the network to the comparison.
+    /// A trained model for the network (default: the shipped model, built
+    /// into the binary and written to OUTPUT/model/).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Leave the network out (NCC and census only).
+    #[arg(long, conflicts_with = "model")]
+    pub no_network: bool,
+}
+
+/// The shipped network (`models/shipped/`, see its README section), built
+/// into the binary so that `marsloc demo` runs with no files.
+const SHIPPED_MODEL_TOML: &str = include_str!("../../../../models/shipped/model.toml");
+/// The shipped network's weights.
+const SHIPPED_MODEL_WEIGHTS: &[u8] = include_bytes!("../../../../models/shipped/model.safetensors");
+
+/// Writes the built-in shipped model into `dir` (a model directory that
+/// `localize --model` and `evaluate --model` also read).
+fn write_shipped_model(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    write_atomic(dir.join("model.safetensors"), SHIPPED_MODEL_WEIGHTS)?;
+    write_atomic(dir.join("model.toml"), SHIPPED_MODEL_TOML.as_bytes())?;
+    Ok(())
 }
 
 /// `marsloc demo`.
@@ -787,7 +806,16 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
     let sim = SimConfig::default();
     let case = simulate_cases(&dem, &sim, 1, 100.0, args.seed)?.remove(0);
     let mut methods = vec!["ncc".to_string(), "census".to_string()];
-    if args.model.is_some() {
+    let model = match (&args.model, args.no_network) {
+        (_, true) => None,
+        (Some(m), false) => Some(m.clone()),
+        (None, false) => {
+            let dir = out.join("model");
+            write_shipped_model(&dir)?;
+            Some(dir)
+        }
+    };
+    if model.is_some() {
         methods.insert(0, "nn".into());
     }
     println!(
@@ -799,7 +827,7 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
         (case.truth.0 - case.prior.0).hypot(case.truth.1 - case.prior.1)
     );
     for name in &methods {
-        let m = matcher(name, args.model.as_deref())?;
+        let m = matcher(name, model.as_deref())?;
         let (fix, map) = localize(
             m.as_ref(),
             &case.local,
@@ -835,7 +863,7 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
         cases,
         &simulated_description(&sim, args.count.max(1)),
         &methods,
-        args.model.as_deref(),
+        model.as_deref(),
         None,
         "full",
         100.0,
