@@ -138,9 +138,11 @@ fn resources_reproduce_table_4_1_and_time_predictions() {
         .collect();
     assert_eq!(rows.len(), 4);
     for r in &rows {
-        // f16 halves the f32 file; int8 quarters it, plus one scale per tensor.
+        // f16 halves the f32 file; int8 (the file `marsloc export` writes:
+        // per-channel scales, batch norm kept f32) makes it a third to a
+        // quarter (a dense layer adds weights but no batch norm).
         assert!((r[4] / r[3] - 0.5).abs() < 0.02, "{r:?}");
-        assert!(r[5] / r[3] > 0.25 && r[5] / r[3] < 0.3, "{r:?}");
+        assert!(r[5] / r[3] > 0.25 && r[5] / r[3] < 0.36, "{r:?}");
         assert!(r[6] > 0.0);
     }
     assert!(dir.path().join("latency.png").is_file());
