@@ -164,8 +164,8 @@ pub struct Fix {
     pub row: f64,
     /// Score of the best candidate.
     pub score: f32,
-    /// Best score minus the best score outside `peak_radius_m` (full grid
-    /// searches only; NaN otherwise).
+    /// Best score minus the best score outside `peak_radius_m`, among the
+    /// candidates the search scored (NaN when it scored none that far).
     pub distinctiveness: f32,
     /// True when every acceptance rule passed.
     pub accepted: bool,
@@ -287,13 +287,9 @@ pub fn localize(
             let centre = pts[k];
             let fine = matcher.score_map(local, global, centre, 2.0 * step + res)?;
             let (i, j, s) = fine.best();
-            (
-                fine.position(i, j),
-                s,
-                f32::NAN,
-                pts.len() + fine.scores.len(),
-                None,
-            )
+            let at = fine.position(i, j);
+            let d = sparse_distinctiveness(at, s, &pts, &scores, acceptance.peak_radius_m);
+            (at, s, d, pts.len() + fine.scores.len(), None)
         }
         Search::Particles {
             particles,
@@ -317,10 +313,13 @@ pub fn localize(
                 .collect();
             let mut evals = 0;
             let mut best = (prior, f32::NEG_INFINITY);
+            let (mut seen, mut seen_scores) = (Vec::new(), Vec::new());
             let mut spread = half / 2.0;
             for _ in 0..iterations.max(1) {
                 let scores = matcher.score_points(local, global, &pts)?;
                 evals += pts.len();
+                seen.extend_from_slice(&pts);
+                seen_scores.extend_from_slice(&scores);
                 for (p, &s) in pts.iter().zip(&scores) {
                     if s > best.1 {
                         best = (*p, s);
@@ -353,7 +352,14 @@ pub fn localize(
                 pts = next;
                 spread = (spread * 0.5).max(res);
             }
-            (best.0, best.1, f32::NAN, evals, None)
+            let d = sparse_distinctiveness(
+                best.0,
+                best.1,
+                &seen,
+                &seen_scores,
+                acceptance.peak_radius_m,
+            );
+            (best.0, best.1, d, evals, None)
         }
     };
     let (col, row) = global.world_to_pixel(best.0, best.1);
@@ -513,10 +519,49 @@ pub fn render_heatmap(
     })
 }
 
+/// [`ScoreMap::distinctiveness`] for searches that score scattered points:
+/// the best score minus the best score among the points farther than
+/// `radius_m` from the best position (NaN when none is).
+fn sparse_distinctiveness(
+    best_at: (f64, f64),
+    best: f32,
+    points: &[(f64, f64)],
+    scores: &[f32],
+    radius_m: f64,
+) -> f32 {
+    let other = points
+        .iter()
+        .zip(scores)
+        .filter(|(p, _)| (p.0 - best_at.0).hypot(p.1 - best_at.1) > radius_m)
+        .map(|(_, &s)| s)
+        .fold(f32::NEG_INFINITY, f32::max);
+    if other.is_finite() {
+        best - other
+    } else {
+        f32::NAN
+    }
+}
+
 fn argmax(v: &[f32]) -> usize {
     v.iter()
         .enumerate()
         .max_by(|a, b| a.1.total_cmp(b.1))
         .map(|(k, _)| k)
         .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sparse_distinctiveness_ignores_points_near_the_best() {
+        let points = [(0.0, 0.0), (3.0, 0.0), (10.0, 0.0), (0.0, -20.0)];
+        let scores = [0.9, 0.88, 0.5, 0.7];
+        // (3, 0) lies inside the 5 m radius; the runner-up is (0, -20).
+        let d = sparse_distinctiveness((0.0, 0.0), 0.9, &points, &scores, 5.0);
+        assert!((d - 0.2).abs() < 1e-6, "{d}");
+        // Nothing farther than 50 m: no runner-up, NaN.
+        assert!(sparse_distinctiveness((0.0, 0.0), 0.9, &points, &scores, 50.0).is_nan());
+    }
 }
