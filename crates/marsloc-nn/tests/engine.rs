@@ -47,7 +47,8 @@ fn random_net(cfg: &ModelConfig, seed: u64) -> SiameseNet {
         bn_momentum: 0.0,
         ..cfg.clone()
     };
-    let net = SiameseNet::new(&calib, &ad);
+    let mut net = SiameseNet::new(&calib, &ad);
+    deterministic_weights(&mut net, &mut rng);
     let n = 6;
     let l = maps(&mut rng, n, cfg.local_cells);
     let g = maps(&mut rng, n, cfg.global_cells);
@@ -102,6 +103,51 @@ fn random_net(cfg: &ModelConfig, seed: u64) -> SiameseNet {
     let mut out = SiameseNet::new(cfg, &Device::flex());
     store::load_weights_bytes(&mut out, packed, std::path::Path::new("random")).unwrap();
     out
+}
+
+/// Replaces every convolution and dense weight and bias by Glorot-uniform
+/// values from `rng`. burn draws its initial weights from one process-wide
+/// generator, which tests running in parallel threads share, so without
+/// this a test's network would depend on the interleaving.
+fn deterministic_weights(net: &mut SiameseNet, rng: &mut ChaCha8Rng) {
+    let bytes = store::weights_bytes(net).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (name, view) in st.tensors() {
+        let shape = view.shape().to_vec();
+        let n: usize = shape.iter().product();
+        let (fan_in, fan_out) = match shape.as_slice() {
+            [o, i, kh, kw] => (i * kh * kw, o * kh * kw),
+            [i, o] => (*i, *o),
+            [o] => (*o, *o),
+            _ => (n, n),
+        };
+        let is_bn = name.contains(".bn.");
+        let values: Vec<f32> = if !is_bn && name.ends_with("weight") {
+            let b = (6.0 / (fan_in + fan_out) as f64).sqrt() as f32;
+            (0..n).map(|_| rng.random_range(-b..b)).collect()
+        } else if !is_bn && name.ends_with("bias") {
+            (0..n).map(|_| rng.random_range(-0.05f32..0.05)).collect()
+        } else {
+            continue;
+        };
+        owned.push((
+            name.to_string(),
+            shape,
+            values.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ));
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView)> = owned
+        .iter()
+        .map(|(name, shape, b)| {
+            let v = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), b);
+            (name.clone(), v.unwrap())
+        })
+        .collect();
+    let packed = safetensors::serialize(views, None).unwrap();
+    let mut store = burn::store::SafetensorsStore::from_bytes(Some(packed)).allow_partial(true);
+    use burn::store::ModuleSnapshot;
+    net.load_from(&mut store).unwrap();
 }
 
 /// A model directory (as training writes it) holding `net`.
