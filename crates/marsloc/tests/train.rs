@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{data, marsloc};
+use common::{data, json_of, marsloc};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -104,46 +104,27 @@ fn train_writes_a_run_and_predict_uses_its_model() {
             .assert()
             .success();
     }
-    let out = marsloc()
-        .args(["predict", "--json", "--model"])
-        .arg(run.join("model"))
-        .arg("--local")
-        .arg(&a)
-        .arg("--global")
-        .arg(&b)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let predict = |model: &Path, extra: &[&str]| -> serde_json::Value {
+        json_of(
+            marsloc()
+                .args(["predict", "--json", "--model"])
+                .arg(model)
+                .arg("--local")
+                .arg(&a)
+                .arg("--global")
+                .arg(&b)
+                .args(extra),
+        )
+    };
+    let v = predict(&run.join("model"), &[]);
     let d = v["distance_m"].as_f64().unwrap();
     assert!(d.is_finite() && d >= 0.0, "{v}");
     assert!((0.0..=1.0).contains(&v["score"].as_f64().unwrap()));
     assert_eq!(v["runtime"], "engine");
-    let predict = |model: &Path, extra: &[&str]| -> f64 {
-        let out = marsloc()
-            .args(["predict", "--json", "--model"])
-            .arg(model)
-            .arg("--local")
-            .arg(&a)
-            .arg("--global")
-            .arg(&b)
-            .args(extra)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        v["distance_m"].as_f64().unwrap()
-    };
     // burn's forward pass gives the engine's answer.
-    let burn = predict(&run.join("model"), &["--device", "flex"]);
+    let burn = predict(&run.join("model"), &["--device", "flex"])["distance_m"]
+        .as_f64()
+        .unwrap();
     assert!(
         (burn - d).abs() <= 1e-4 * d.max(1.0),
         "burn {burn} against engine {d}"
@@ -154,23 +135,17 @@ fn train_writes_a_run_and_predict_uses_its_model() {
     // this barely trained network is still chaotic enough to amplify the
     // rounding.)
     let q = dir.path().join("int8");
-    let out = marsloc()
-        .args(["export", "--json", "--weights", "int8", "--model"])
-        .arg(run.join("model"))
-        .arg("-o")
-        .arg(&q)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let v = json_of(
+        marsloc()
+            .args(["export", "--json", "--weights", "int8", "--model"])
+            .arg(run.join("model"))
+            .arg("-o")
+            .arg(&q),
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let ratio = v["size_mb_in"].as_f64().unwrap() / v["size_mb_out"].as_f64().unwrap();
     assert!(ratio > 2.5, "int8 is only {ratio:.2}x smaller: {v}");
     assert!(v["max_abs_diff_m"].as_f64().unwrap().is_finite(), "{v}");
-    let dq = predict(&q, &[]);
+    let dq = predict(&q, &[])["distance_m"].as_f64().unwrap();
     assert!(
         dq.is_finite() && dq >= 0.0 && dq != d,
         "int8 {dq} against f32 {d}"

@@ -19,12 +19,18 @@ pub fn marsloc() -> Command {
 
 /// `marsloc dem info --json PATH EXTRA...`, parsed.
 pub fn info_json(path: &Path, extra: &[&str]) -> serde_json::Value {
-    let out = marsloc()
-        .args(["dem", "info", "--json"])
-        .arg(path)
-        .args(extra)
-        .output()
-        .unwrap();
+    json_of(
+        marsloc()
+            .args(["dem", "info", "--json"])
+            .arg(path)
+            .args(extra),
+    )
+}
+
+/// Runs a command that prints JSON and parses it; a failure fails the test
+/// with the command's stderr.
+pub fn json_of(cmd: &mut Command) -> serde_json::Value {
+    let out = cmd.output().unwrap();
     assert!(
         out.status.success(),
         "{}",
