@@ -101,9 +101,10 @@ pub struct TrainSettings {
     pub zero_residual: bool,
     /// Start from every tensor of a trained marsloc model (its directory or
     /// its `model.safetensors`) instead of a fresh initialisation: to
-    /// fine-tune a model on new terrain, or to train in stages (a curriculum,
-    /// as the shipped model is). The architecture must match `[model]`;
-    /// `mirror_init` and `zero_residual` are then ignored. Empty: none.
+    /// fine-tune a model on new terrain, or to train in stages (a
+    /// curriculum). The architecture must match `[model]`; `model.weights`,
+    /// `mirror_init`, `zero_residual` and `blur_init` are then ignored.
+    /// Empty: none.
     pub init: String,
     /// Start every depthwise 3 x 3 kernel as a binomial blur plus a little
     /// noise; see [`blur_depthwise`].
@@ -644,10 +645,12 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
     let val_truth: Vec<f32> = val_pairs.iter().map(|p| p.distance_m as f32).collect();
 
     let mut net = SiameseNet::new(&cfg.model, &ad);
-    if !opts.resume && !t.init.is_empty() {
+    if opts.resume {
+        // The checkpoint brings the weights.
+    } else if !t.init.is_empty() {
         let dir = store::model_dir(Path::new(&t.init));
         store::load_weights(&mut net, &dir.join(store::WEIGHTS_FILE))?;
-    } else if !opts.resume {
+    } else {
         if cfg.model.weights != "scratch" {
             load_backbone(&mut net, Path::new(&cfg.model.weights))?;
         } else if t.zero_residual {

@@ -190,6 +190,41 @@ fn train_writes_a_run_and_predict_uses_its_model() {
             "small.tif: the map is 20 x 20 cells; the model takes 32 x 32",
         ));
 
+    // train.init starts a run from the trained model (path relative to the
+    // config or absolute); a model of another architecture is refused.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let staged = dir.path().join("staged.toml");
+    let init = format!("init = \"{}\"\n", run.join("model").display());
+    std::fs::write(
+        &staged,
+        text.replace("[train]\n", &format!("[train]\n{init}")),
+    )
+    .unwrap();
+    let staged_run = dir.path().join("staged");
+    marsloc()
+        .args(["train", "--quiet", "--config"])
+        .arg(&staged)
+        .arg("--out")
+        .arg(&staged_run)
+        .assert()
+        .success();
+    let wider = dir.path().join("wider.toml");
+    std::fs::write(
+        &wider,
+        std::fs::read_to_string(&staged)
+            .unwrap()
+            .replace("alpha = 0.35", "alpha = 0.5"),
+    )
+    .unwrap();
+    marsloc()
+        .args(["train", "--quiet", "--config"])
+        .arg(&wider)
+        .arg("--out")
+        .arg(dir.path().join("wider"))
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("do not match"));
+
     // A model whose config disagrees with its weights is refused.
     let bad = dir.path().join("bad");
     std::fs::create_dir(&bad).unwrap();

@@ -134,19 +134,13 @@ pub fn encode(tensors: &Tensors, format: WeightFormat) -> Result<Vec<u8>, String
                 name.clone(),
                 safetensors::Dtype::F16,
                 shape.clone(),
-                values
-                    .iter()
-                    .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
-                    .collect(),
+                half_bytes(values, |v| half::f16::from_f32(v).to_le_bytes()),
             )),
             (WeightFormat::Bf16, _) => owned.push((
                 name.clone(),
                 safetensors::Dtype::BF16,
                 shape.clone(),
-                values
-                    .iter()
-                    .flat_map(|&v| half::bf16::from_f32(v).to_le_bytes())
-                    .collect(),
+                half_bytes(values, |v| half::bf16::from_f32(v).to_le_bytes()),
             )),
             (WeightFormat::Int8, Some(axis)) => {
                 let (codes, scales) = quantize(values, shape, axis);
@@ -174,6 +168,11 @@ pub fn encode(tensors: &Tensors, format: WeightFormat) -> Result<Vec<u8>, String
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| e.to_string())?;
     safetensors::serialize(views, None).map_err(|e| e.to_string())
+}
+
+/// Little-endian bytes of `values` narrowed to a 16-bit float by `narrow`.
+fn half_bytes(values: &[f32], narrow: impl Fn(f32) -> [u8; 2]) -> Vec<u8> {
+    values.iter().flat_map(|&v| narrow(v)).collect()
 }
 
 /// Replaces every int8 tensor of a parsed file by its f32 values, consuming
