@@ -16,13 +16,18 @@
 //! - [`io`]: GeoTIFF, PDS3, PLY and NPY readers and writers,
 //! - [`render`]: shaded-relief PNG pictures,
 //! - [`localize`]: the Matcher trait, search strategies, fixes and heatmaps,
+//! - [`matching`]: the matchers (NCC, census, the learned dense matcher) and
+//!   their correlation machinery,
+//! - [`eval`]: simulated evaluation cases (local map, truth, prior),
 //! - [`plot`]: charts (scatter, lines, box plots, CDFs) as PNG,
 //! - [`netconfig`]: the Siamese network's architecture (the `[model]` table),
-//! - [`engine`]: the onboard inference engine for trained networks.
+//! - [`engine`]: the onboard inference engine for trained networks (the
+//!   thesis's Siamese network and the dense matcher's branches).
 #![deny(missing_docs)]
 
 pub mod engine;
 pub mod error;
+pub mod eval;
 pub mod gradient;
 pub mod inpaint;
 pub mod io;

@@ -58,6 +58,29 @@ pub trait Matcher {
     fn min_score_floor(&self) -> f32 {
         f32::NEG_INFINITY
     }
+
+    /// True for a matcher that judges its own fixes ([`Matcher::confidence`]):
+    /// GA SLAM's feature criterion, score threshold and distinctiveness rule
+    /// are then not applied. The default is false.
+    fn has_own_acceptance(&self) -> bool {
+        false
+    }
+
+    /// The matcher's confidence in the best candidate of a full score map,
+    /// with the lowest confidence it accepts (for matchers with their own
+    /// acceptance).
+    fn confidence(&self, _map: &ScoreMap) -> Option<Confidence> {
+        None
+    }
+}
+
+/// A matcher's own confidence in a fix and the lowest one it accepts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Confidence {
+    /// The confidence, 0..1.
+    pub value: f32,
+    /// The lowest accepted confidence.
+    pub min: f32,
 }
 
 /// GA SLAM's matcher: NCC of Sobel gradient magnitudes, by FFT.
@@ -167,6 +190,10 @@ pub struct Fix {
     /// Best score minus the best score outside `peak_radius_m`, among the
     /// candidates the search scored (NaN when it scored none that far).
     pub distinctiveness: f32,
+    /// The matcher's own confidence (0..1), for matchers that judge their
+    /// own fixes (the dense matcher); absent for the others.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub confidence: Option<f32>,
     /// True when every acceptance rule passed.
     pub accepted: bool,
     /// Why the fix was rejected, when it was.
@@ -242,6 +269,7 @@ pub fn localize(
                 row: r,
                 score: f32::NAN,
                 distinctiveness: f32::NAN,
+                confidence: None,
                 accepted: false,
                 reason: Some(why),
                 evaluations: 0,
@@ -250,7 +278,8 @@ pub fn localize(
             None,
         ))
     };
-    if features < acceptance.min_feature_fraction {
+    let own = matcher.has_own_acceptance();
+    if !own && features < acceptance.min_feature_fraction {
         return rejected(format!(
             "too little relief: {:.1} % of the local map is steeper than {}, the feature criterion needs {:.1} %",
             100.0 * features,
@@ -364,8 +393,27 @@ pub fn localize(
     };
     let (col, row) = global.world_to_pixel(best.0, best.1);
     let mut reason = None;
+    let mut confidence = None;
     let min_score = acceptance.min_score.max(matcher.min_score_floor());
-    if score.is_nan() || score < min_score {
+    if own {
+        match map.as_ref().and_then(|m| matcher.confidence(m)) {
+            Some(c) => {
+                confidence = Some(c.value);
+                if c.value.is_nan() || c.value < c.min {
+                    reason = Some(format!(
+                        "confidence {:.3} is under the calibrated threshold {:.3}",
+                        c.value, c.min
+                    ));
+                }
+            }
+            None => {
+                reason = Some(format!(
+                    "{} judges its fixes on the full score map; use the full search",
+                    matcher.name()
+                ))
+            }
+        }
+    } else if score.is_nan() || score < min_score {
         reason = Some(format!(
             "best score {score:.3} is under the acceptance threshold {min_score:.3}"
         ));
@@ -384,6 +432,7 @@ pub fn localize(
             row,
             score,
             distinctiveness: distinct,
+            confidence,
             accepted: reason.is_none(),
             reason,
             evaluations,

@@ -15,6 +15,7 @@
 #![deny(missing_docs)]
 
 pub mod config;
+pub mod dense;
 pub mod device;
 pub mod embed;
 pub mod error;

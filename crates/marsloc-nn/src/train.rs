@@ -260,9 +260,21 @@ impl TrainConfig {
     }
 }
 
-/// Reads a DEM by name: a file, or `synth:SEED` synthesized at the
-/// configured size.
+/// Reads a DEM by name: a file, `synth:SEED` (the default Mars-like style)
+/// or `synthvar:SEED` (a style drawn from the seed,
+/// [`TerrainConfig::varied`]) synthesized at the configured size.
 pub fn load_dem(name: &str, data: &DataConfig) -> Result<Raster> {
+    if let Some(seed) = name.strip_prefix("synthvar:") {
+        let seed: u64 = seed
+            .parse()
+            .map_err(|_| Error::Config(format!("\"{name}\": synthvar: needs an integer seed")))?;
+        return Ok(synthesize(&TerrainConfig::varied(
+            data.synth_cells,
+            data.synth_cells,
+            data.synth_resolution_m,
+            seed,
+        ))?);
+    }
     if let Some(seed) = name.strip_prefix("synth:") {
         let seed: u64 = seed
             .parse()
@@ -368,12 +380,18 @@ pub struct TrainOutcome {
 }
 
 fn make_optimizer(t: &TrainSettings) -> ModuleOptimizer {
-    match t.optimizer {
+    make_optimizer_of(t.optimizer, t.momentum)
+}
+
+/// An optimizer of `kind` (Adam with Keras's epsilon, or SGD with
+/// `momentum`, 0 for none).
+pub(crate) fn make_optimizer_of(kind: OptimizerKind, momentum: f64) -> ModuleOptimizer {
+    match kind {
         OptimizerKind::Adam => AdamConfig::new().with_epsilon(1e-7).init(),
         OptimizerKind::Sgd => {
-            let momentum = (t.momentum > 0.0).then(|| {
+            let momentum = (momentum > 0.0).then(|| {
                 MomentumConfig::new()
-                    .with_momentum(t.momentum)
+                    .with_momentum(momentum)
                     .with_dampening(0.0)
             });
             SgdConfig::new().with_momentum(momentum).init()
@@ -524,13 +542,43 @@ fn write_scatter(out: &Path, epoch: usize, truth: &[f32], pred: &[f32], corr: f6
     Ok(plot::save(&img, out.join("scatter.png"))?)
 }
 
+/// A trainer's `checkpoint.json` contents: serialisable, with the
+/// checkpoint directory it points at.
+pub(crate) trait CheckpointState: Serialize + for<'de> Deserialize<'de> {
+    /// The checkpoint directory, relative to the run.
+    fn dir_mut(&mut self) -> &mut String;
+    /// The name of the checkpoint to write now.
+    fn name(&self) -> String;
+}
+
+impl CheckpointState for TrainerState {
+    fn dir_mut(&mut self) -> &mut String {
+        &mut self.dir
+    }
+    fn name(&self) -> String {
+        format!("epoch-{:04}-step-{:05}", self.epoch, self.step)
+    }
+}
+
 fn save_checkpoint(
     out: &Path,
     net: &SiameseNet,
     optim: &ModuleOptimizer,
     state: &mut TrainerState,
 ) -> Result<()> {
-    let name = format!("epoch-{:04}-step-{:05}", state.epoch, state.step);
+    save_checkpoint_state(out, net, optim, state)
+}
+
+/// Writes the weights and optimizer state into a new checkpoint directory,
+/// then `checkpoint.json` (atomically) pointing at it, then removes the
+/// previous checkpoint: a kill at any moment leaves one whole checkpoint.
+pub(crate) fn save_checkpoint_state<M: ModuleSnapshot, S: CheckpointState>(
+    out: &Path,
+    net: &M,
+    optim: &ModuleOptimizer,
+    state: &mut S,
+) -> Result<()> {
+    let name = state.name();
     let dir = out.join("checkpoints").join(&name);
     if dir.exists() {
         std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
@@ -549,10 +597,10 @@ fn save_checkpoint(
             dir.display()
         ))
     })?;
-    let previous = std::mem::replace(&mut state.dir, format!("checkpoints/{name}"));
+    let previous = std::mem::replace(state.dir_mut(), format!("checkpoints/{name}"));
     let json = serde_json::to_vec_pretty(state).expect("trainer state serialises");
     write_atomic(out.join("checkpoint.json"), &json)?;
-    if !previous.is_empty() && previous != state.dir {
+    if !previous.is_empty() && previous != *state.dir_mut() {
         let _ = std::fs::remove_dir_all(out.join(previous));
     }
     Ok(())
@@ -563,11 +611,21 @@ fn load_checkpoint(
     net: &mut SiameseNet,
     optim: ModuleOptimizer,
 ) -> Result<(TrainerState, ModuleOptimizer)> {
+    load_checkpoint_state(out, net, optim)
+}
+
+/// Reads `checkpoint.json` and loads the weights and optimizer state it
+/// points at.
+pub(crate) fn load_checkpoint_state<M: ModuleSnapshot, S: CheckpointState>(
+    out: &Path,
+    net: &mut M,
+    optim: ModuleOptimizer,
+) -> Result<(S, ModuleOptimizer)> {
     let path = out.join("checkpoint.json");
     let text = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-    let state: TrainerState = serde_json::from_slice(&text)
+    let mut state: S = serde_json::from_slice(&text)
         .map_err(|e| Error::model(&path, format!("not a marsloc checkpoint: {e}")))?;
-    let dir = out.join(&state.dir);
+    let dir = out.join(state.dir_mut().as_str());
     let mut store = BurnpackStore::from_file(dir.join("model.bpk"));
     net.load_from(&mut store).map_err(|e| {
         Error::model(

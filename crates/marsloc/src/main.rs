@@ -36,10 +36,12 @@ enum Command {
     /// Preview and export training pairs.
     #[command(subcommand)]
     Dataset(commands::dataset::DatasetCommand),
-    /// Train the Siamese network (thesis chapter 3) into a run directory.
+    /// Train the Siamese network (thesis chapter 3), or the dense matcher with a config holding kind = "dense", into a run directory.
     Train(commands::train::TrainArgs),
     /// Predict the distance between a local map and a global patch with a trained model.
     Predict(commands::train::PredictArgs),
+    /// Re-choose a dense model's acceptance threshold on simulated fixes of a validation DEM.
+    Calibrate(commands::train::CalibrateArgs),
     /// Re-encode a trained model's weights (f16, bf16, int8 with per-channel scales) for a rover.
     Export(commands::train::ExportArgs),
     /// Hyperparameter search over list-valued fields of a training config (thesis 4.2).
@@ -60,6 +62,7 @@ fn main() {
         Command::Dataset(cmd) => commands::dataset::run(cmd),
         Command::Train(args) => commands::train::run_train(args),
         Command::Predict(args) => commands::train::run_predict(args),
+        Command::Calibrate(args) => commands::train::run_calibrate(args),
         Command::Export(args) => commands::train::run_export(args),
         Command::Tune(args) => commands::tune::run_tune(args),
         Command::Resources(args) => commands::tune::run_resources(args),

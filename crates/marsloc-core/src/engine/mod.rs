@@ -24,6 +24,7 @@
 //! option). Weights are held as f32; f16, bf16 and int8 files
 //! ([`weights`]) are widened at load.
 
+pub mod dense;
 pub mod embed;
 pub mod kernels;
 pub mod matcher;
@@ -39,7 +40,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 /// Which branch of the Siamese network.
@@ -161,16 +162,6 @@ pub struct Engine {
     chunk: usize,
     /// One (local, global) arena pair per thread.
     arenas: Vec<(Arena, Arena)>,
-}
-
-/// The model directory's files, for error messages.
-fn files(dir: &Path) -> (PathBuf, PathBuf) {
-    let dir = if dir.is_file() {
-        dir.parent().unwrap_or(Path::new(".")).to_path_buf()
-    } else {
-        dir.to_path_buf()
-    };
-    (dir.join("model.toml"), dir.join("model.safetensors"))
 }
 
 /// Reads every tensor of a safetensors file as f32.
@@ -723,24 +714,22 @@ impl Engine {
     /// Loads a model directory (or its `model.safetensors`): `model.toml`
     /// gives the architecture, the weights must match it exactly.
     pub fn load(dir: &Path) -> Result<Self> {
-        let (toml_path, st_path) = files(dir);
+        let (toml_path, st_path) = dense::model_files(dir);
+        let kind = dense::model_kind(dir)?;
         let text = std::fs::read_to_string(&toml_path).map_err(|e| Error::io(&toml_path, e))?;
         let bad = |reason: String| Error::Format {
             path: toml_path.clone(),
             format: "model.toml",
             reason,
         };
+        if kind != dense::SIAMESE_KIND {
+            return Err(bad(format!(
+                "this is a {kind} model, not the thesis's Siamese network: use --method {kind} for it"
+            )));
+        }
         let table: toml::Table = text
             .parse()
             .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
-        match table.get("format").and_then(|v| v.as_str()) {
-            Some("marsloc-model/1") => {}
-            other => {
-                return Err(bad(format!(
-                    "format is {other:?}, expected \"marsloc-model/1\""
-                )));
-            }
-        }
         let config = ModelConfig::from_toml(&text).map_err(|e| bad(e.to_string()))?;
         let scale_m = table
             .get("scale_m")

@@ -8,6 +8,8 @@
 //! gradient images, which only keep the order of neighbouring values.
 
 pub mod census;
+pub mod correlate;
+pub mod dense;
 pub mod ncc;
 
 use crate::error::{Error, Result};
@@ -92,7 +94,7 @@ pub fn ncc_score_map(
     prior: (f64, f64),
     window_m: f64,
 ) -> Result<ScoreMap> {
-    let (size, region) = search_region(local, global, prior, window_m)?;
+    let (size, region) = search_region(local, global, prior, window_m, 0)?;
     let (lw, lh) = (local.width(), local.height());
     let image = gradient_zero_nan(&region)?;
     let templ = gradient_zero_nan(local)?;
@@ -117,12 +119,14 @@ pub fn ncc_score_map(
 }
 
 /// Checks a search and cuts the global region holding every placement (the
-/// window plus the local map); returns the candidates per side and the region.
-fn search_region(
+/// window plus the local map, plus `margin` cells on every side); returns
+/// the candidates per side and the region.
+pub(crate) fn search_region(
     local: &Raster,
     global: &Raster,
     prior: (f64, f64),
     window_m: f64,
+    margin: usize,
 ) -> Result<(usize, Raster)> {
     let res = global.resolution_m();
     if (local.resolution_m() - res).abs() > 1e-6 * res {
@@ -146,7 +150,10 @@ fn search_region(
         )));
     }
     let size = ((window_m / res).round() as usize).max(1);
-    let (rw, rh) = (size + local.width() - 1, size + local.height() - 1);
+    let (rw, rh) = (
+        size + local.width() - 1 + 2 * margin,
+        size + local.height() - 1 + 2 * margin,
+    );
     Ok((size, window_at_world(global, prior.0, prior.1, rw, rh)?))
 }
 
@@ -159,7 +166,7 @@ pub fn census_score_map(
     prior: (f64, f64),
     window_m: f64,
 ) -> Result<ScoreMap> {
-    let (size, region) = search_region(local, global, prior, window_m)?;
+    let (size, region) = search_region(local, global, prior, window_m, 0)?;
     let (lw, lh) = (local.width(), local.height());
     let image = sobel_magnitude(&region)?;
     let templ = sobel_magnitude(local)?;

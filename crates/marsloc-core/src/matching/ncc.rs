@@ -191,34 +191,101 @@ impl CcorrPlan {
                 self.image.0, self.image.1, image.width, image.height
             )));
         }
-        let cw = self.w / 2 + 1;
         let mut fi = self.spectrum(image);
         let ft = self.spectrum(templ);
         for (a, b) in fi.iter_mut().zip(&ft) {
             *a *= b.conj();
         }
-        self.columns(&mut fi, cw, self.col_inv.as_ref());
-        let mut corr = vec![0.0f32; self.w * oh];
-        let mut scratch = self.row_inv.make_scratch_vec();
-        for r in 0..oh {
-            let spec = &mut fi[r * cw..(r + 1) * cw];
-            // A real row's spectrum is real at DC (and at Nyquist for even
-            // lengths); drop the rounding noise there.
-            spec[0].im = 0.0;
-            if self.w.is_multiple_of(2) {
-                spec[cw - 1].im = 0.0;
-            }
-            let _ = self.row_inv.process_with_scratch(
-                spec,
-                &mut corr[r * self.w..(r + 1) * self.w],
-                &mut scratch,
-            );
-        }
+        let corr = self.inverse(fi, oh);
         let scale = 1.0 / (self.w * self.h) as f64;
         let w = self.w;
         Ok(normalised_scores(image, templ, ow, oh, |x, y| {
             f64::from(corr[y * w + x]) * scale
         }))
+    }
+
+    /// The first `oh` rows (each `w` long, unscaled) of the inverse
+    /// transform of a product spectrum.
+    fn inverse(&self, mut spec: Vec<Complex<f32>>, oh: usize) -> Vec<f32> {
+        let cw = self.w / 2 + 1;
+        self.columns(&mut spec, cw, self.col_inv.as_ref());
+        let mut corr = vec![0.0f32; self.w * oh];
+        let mut scratch = self.row_inv.make_scratch_vec();
+        for r in 0..oh {
+            let row = &mut spec[r * cw..(r + 1) * cw];
+            // A real row's spectrum is real at DC (and at Nyquist for even
+            // lengths); drop the rounding noise there.
+            row[0].im = 0.0;
+            if self.w.is_multiple_of(2) {
+                row[cw - 1].im = 0.0;
+            }
+            let _ = self.row_inv.process_with_scratch(
+                row,
+                &mut corr[r * self.w..(r + 1) * self.w],
+                &mut scratch,
+            );
+        }
+        corr
+    }
+
+    /// The plain (unnormalised) valid cross-correlation of a channel-major
+    /// template over a channel-major image of the plan's size, summed over
+    /// channels: the same scores as
+    /// [`correlate_valid`](super::correlate::correlate_valid), by FFT (one
+    /// inverse transform for all channels).
+    pub fn ccorr_channels(
+        &self,
+        image: &[f32],
+        templ: &[f32],
+        t: super::correlate::MapShape,
+    ) -> Result<Vec<f32>> {
+        let (iw, ih) = self.image;
+        if t.channels == 0 || image.len() != t.channels * iw * ih || templ.len() != t.len() {
+            return Err(Error::invalid(format!(
+                "channel correlation: {} image and {} template values for {} channels of {iw} x {ih} and {} x {}",
+                image.len(),
+                templ.len(),
+                t.channels,
+                t.width,
+                t.height
+            )));
+        }
+        let (ow, oh) = check(
+            &Grid {
+                data: &image[..iw * ih],
+                width: iw,
+                height: ih,
+            },
+            &Grid {
+                data: &templ[..t.width * t.height],
+                width: t.width,
+                height: t.height,
+            },
+        )?;
+        let cw = self.w / 2 + 1;
+        let mut acc = vec![Complex::new(0.0f32, 0.0); self.h * cw];
+        for c in 0..t.channels {
+            let fi = self.spectrum(&Grid {
+                data: &image[c * iw * ih..(c + 1) * iw * ih],
+                width: iw,
+                height: ih,
+            });
+            let ft = self.spectrum(&Grid {
+                data: &templ[c * t.width * t.height..(c + 1) * t.width * t.height],
+                width: t.width,
+                height: t.height,
+            });
+            for ((a, x), y) in acc.iter_mut().zip(&fi).zip(&ft) {
+                *a += x * y.conj();
+            }
+        }
+        let corr = self.inverse(acc, oh);
+        let scale = 1.0 / (self.w * self.h) as f32;
+        let mut out = Vec::with_capacity(ow * oh);
+        for y in 0..oh {
+            out.extend(corr[y * self.w..y * self.w + ow].iter().map(|v| v * scale));
+        }
+        Ok(out)
     }
 }
 

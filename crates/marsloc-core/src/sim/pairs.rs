@@ -31,6 +31,11 @@ pub enum ShiftMode {
     /// The thesis's boolean mode: half the pairs unshifted, half shifted by
     /// exactly `shift_std_m` in a random direction.
     Boolean,
+    /// Each axis uniform within `+-shift_std_m`, then moved (by at most half
+    /// a cell) so that the global patch lies on whole cells of the DEM, as
+    /// an orbital window cut at a fix does: the dense matcher's training
+    /// pairs, whose offset is then anywhere in the window, sub-cell.
+    Uniform,
 }
 
 /// Everything that shapes a pair; the TOML a user writes (`[sim]` table).
@@ -346,7 +351,10 @@ impl PairGenerator {
         for _ in 0..self.config.max_tries {
             let x = rng.random_range(self.bounds.0..=self.bounds.2);
             let y = rng.random_range(self.bounds.1..=self.bounds.3);
-            let (dx, dy) = self.draw_shift(&mut rng);
+            let (mut dx, mut dy) = self.draw_shift(&mut rng);
+            if self.config.shift_mode == ShiftMode::Uniform {
+                (dx, dy) = self.aligned(x, y, dx, dy);
+            }
             match self.try_pair(&mut rng, x, y, dx, dy, &mut rej)? {
                 Some(p) => return Ok(p),
                 None => continue,
@@ -389,6 +397,16 @@ impl PairGenerator {
         Ok(Some(self.distort(rng, patch.data())?))
     }
 
+    /// The shift moved so that the global patch's cells are whole DEM cells.
+    fn aligned(&self, x: f64, y: f64, dx: f64, dy: f64) -> (f64, f64) {
+        let g = self.config.global_size();
+        let half = g.cells as f64 / 2.0;
+        let (c, r) = self.global_dem.world_to_pixel(x + dx, y + dy);
+        let (c, r) = ((c - half).round() + half, (r - half).round() + half);
+        let (gx, gy) = self.global_dem.pixel_to_world(c, r);
+        (gx - x, gy - y)
+    }
+
     fn draw_shift(&self, rng: &mut ChaCha8Rng) -> (f64, f64) {
         let s = self.config.shift_std_m;
         match self.config.shift_mode {
@@ -398,6 +416,13 @@ impl PairGenerator {
                     (0.0, 0.0)
                 } else {
                     (n.sample(rng), n.sample(rng))
+                }
+            }
+            ShiftMode::Uniform => {
+                if s == 0.0 {
+                    (0.0, 0.0)
+                } else {
+                    (rng.random_range(-s..=s), rng.random_range(-s..=s))
                 }
             }
             ShiftMode::Boolean => {

@@ -89,6 +89,37 @@ impl Default for TerrainConfig {
 }
 
 impl TerrainConfig {
+    /// A terrain of `width x height` cells at `resolution_m` whose
+    /// statistics are drawn from `seed`: roughness (Hurst 0.5..0.95),
+    /// relief (0.5..15 m, log-uniform), longest wavelength (100..1,000 m),
+    /// crater density (20..1,500 per km², log-uniform), crater depth
+    /// (0.1..0.22 of the diameter) and rocks (none to 0.01 per m²). Training
+    /// on many of these instead of one style keeps a learned matcher from
+    /// fitting one kind of terrain; the same seed also gives the same
+    /// terrain.
+    pub fn varied(width: usize, height: usize, resolution_m: f64, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7661_7269_6564);
+        let log_uniform =
+            |rng: &mut ChaCha8Rng, lo: f64, hi: f64| (rng.random_range(lo.ln()..hi.ln())).exp();
+        Self {
+            width,
+            height,
+            resolution_m,
+            seed,
+            hurst: rng.random_range(0.5..0.95),
+            relief_std_m: log_uniform(&mut rng, 0.5, 15.0),
+            relief_max_wavelength_m: rng.random_range(100.0..1000.0),
+            crater_density_per_km2: log_uniform(&mut rng, 20.0, 1500.0),
+            crater_depth_ratio: rng.random_range(0.1..0.22),
+            rock_density_per_m2: if rng.random_bool(0.3) {
+                0.0
+            } else {
+                rng.random_range(0.0..0.01)
+            },
+            ..Self::default()
+        }
+    }
+
     fn validate(&self) -> Result<()> {
         let bad = |what: &str| Err(Error::invalid(format!("terrain config: {what}")));
         if self.width < 2 || self.height < 2 {

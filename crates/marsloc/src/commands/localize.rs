@@ -5,47 +5,70 @@
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use marsloc_core::Raster;
 use marsloc_core::engine::Engine;
+use marsloc_core::engine::dense::DenseModel;
+use marsloc_core::eval::{Case, simulate_cases};
 use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
 use marsloc_core::localize::{
     Acceptance, CensusMatcher, Fix, Mark, Matcher, NccMatcher, Search, localize, render_heatmap,
 };
+use marsloc_core::matching::dense::DenseMatcher;
 use marsloc_core::matching::{ScoreMap, YawSearch, score_map_with_yaw};
 use marsloc_core::plot::{self, ChartStyle, Series, cdf_points};
-use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
+use marsloc_core::sim::pairs::SimConfig;
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
-use marsloc_core::{GeoTransform, Raster};
 use marsloc_nn::matcher::NetMatcher;
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
-/// Which matcher.
-fn matcher(method: &str, model: Option<&Path>) -> Result<Box<dyn Matcher>> {
-    matcher_with(method, model, None)
+/// The trained models a run may use, by method.
+#[derive(Debug, Clone, Copy, Default)]
+struct Models<'a> {
+    /// The thesis's network (`nn`).
+    nn: Option<&'a Path>,
+    /// The dense matcher (`dense`).
+    dense: Option<&'a Path>,
+    /// The nn method's global-embedding cache.
+    embeddings: Option<&'a Path>,
 }
 
-/// Which matcher, with an optional global-embedding cache for `nn`.
-fn matcher_with(
-    method: &str,
-    model: Option<&Path>,
-    embeddings: Option<&Path>,
-) -> Result<Box<dyn Matcher>> {
+impl<'a> Models<'a> {
+    /// From a verb's flags: `--model` serves whichever learned method is
+    /// asked for, `--dense-model` the dense one when both are.
+    fn of(model: Option<&'a Path>, dense: Option<&'a Path>, embeddings: Option<&'a Path>) -> Self {
+        Self {
+            nn: model,
+            dense: dense.or(model),
+            embeddings,
+        }
+    }
+}
+
+/// Which matcher.
+fn matcher(method: &str, models: &Models) -> Result<Box<dyn Matcher>> {
     Ok(match method {
         "ncc" => Box::new(NccMatcher),
         "census" => Box::new(CensusMatcher),
         "nn" => {
-            let Some(m) = model else {
+            let Some(m) = models.nn else {
                 bail!("--method nn needs --model DIR (a directory written by marsloc train)");
             };
             let mut m = NetMatcher::new(Engine::load(m)?);
-            if let Some(e) = embeddings {
+            if let Some(e) = models.embeddings {
                 m = m.with_cache(marsloc_nn::embed::EmbeddingMap::load(e)?, e)?;
             }
             Box::new(m)
         }
-        other => bail!("unknown method \"{other}\"; use nn, ncc or census"),
+        "dense" => {
+            let Some(m) = models.dense else {
+                bail!(
+                    "--method dense needs --model DIR (or --dense-model DIR): a dense model written by marsloc train"
+                );
+            };
+            Box::new(DenseMatcher::new(DenseModel::load(m)?))
+        }
+        other => bail!("unknown method \"{other}\"; use dense, nn, ncc or census"),
     })
 }
 
@@ -85,10 +108,11 @@ pub struct LocalizeArgs {
     /// Side of the square search window around the prior, metres.
     #[arg(long, default_value_t = 100.0)]
     pub window: f64,
-    /// Matcher: nn (needs --model), ncc (GA SLAM) or census.
+    /// Matcher: dense (the learned dense matcher, needs --model), nn (the
+    /// thesis's network, needs --model), ncc (GA SLAM) or census.
     #[arg(long, default_value = "ncc")]
     pub method: String,
-    /// Model directory for --method nn.
+    /// Model directory for --method nn or dense.
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Global embeddings made by `marsloc embed` with the same model (nn only).
@@ -173,6 +197,7 @@ fn run_fix(
                     row,
                     score: s,
                     distinctiveness: d,
+                    confidence: None,
                     accepted: reason.is_none(),
                     reason,
                     evaluations: n,
@@ -226,10 +251,9 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         .map(parse_xy)
         .transpose()
         .context("--truth")?;
-    let m = matcher_with(
+    let m = matcher(
         &args.method,
-        args.model.as_deref(),
-        args.embeddings.as_deref(),
+        &Models::of(args.model.as_deref(), None, args.embeddings.as_deref()),
     )?;
     let acceptance = Acceptance {
         min_score: args.min_score,
@@ -263,12 +287,15 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!(
-            "{}: ({:.2}, {:.2}), score {:.3}, distinctiveness {:.3}, {} ({} candidates, {:.1} ms){}",
+            "{}: ({:.2}, {:.2}), score {:.3}, distinctiveness {:.3}{}, {} ({} candidates, {:.1} ms){}",
             fix.method,
             fix.x,
             fix.y,
             fix.score,
             fix.distinctiveness,
+            fix.confidence
+                .map(|c| format!(", confidence {c:.3}"))
+                .unwrap_or_default(),
             if fix.accepted {
                 "accepted".to_string()
             } else {
@@ -348,9 +375,12 @@ pub struct EvaluateArgs {
     /// its true position; the log's global.tif is the orbital map.
     #[arg(long)]
     pub log: Option<PathBuf>,
-    /// Model directory for the nn method.
+    /// Model directory for the nn method (or for dense, when nn is not evaluated).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Model directory for the dense method, when nn is evaluated beside it.
+    #[arg(long)]
+    pub dense_model: Option<PathBuf>,
     /// Global embeddings made by `marsloc embed` on this DEM with --model (nn only).
     #[arg(long)]
     pub embeddings: Option<PathBuf>,
@@ -393,6 +423,10 @@ pub struct MethodSummary {
     pub within_2m: f64,
     /// Fraction within 5 m.
     pub within_5m: f64,
+    /// Median error in orbital cells.
+    pub median_cells: f64,
+    /// Fraction within 2 orbital cells.
+    pub within_2_cells: f64,
     /// Rejected fixes.
     pub rejects: usize,
     /// Accepted fixes more than 5 m off (confident and wrong).
@@ -412,64 +446,6 @@ fn quantile(v: &[f64], q: f64) -> f64 {
     let t = q * (s.len() - 1) as f64;
     let (i, f) = (t.floor() as usize, t.fract());
     s[i] + f * (s[(i + 1).min(s.len() - 1)] - s[i])
-}
-
-/// One simulated test case.
-struct Case {
-    local: Raster,
-    truth: (f64, f64),
-    prior: (f64, f64),
-}
-
-fn simulate_cases(
-    dem: &Raster,
-    sim: &SimConfig,
-    count: usize,
-    window: f64,
-    seed: u64,
-) -> Result<Vec<Case>> {
-    let generator = PairGenerator::new(dem, sim.clone())?;
-    let n = sim.local_size().cells;
-    let res = sim.local_size().resolution_m;
-    let half_l = n as f64 * res / 2.0;
-    let (x0, y0, x1, y1) = dem.extent();
-    let margin = window / 2.0 + half_l + 2.0;
-    if x1 - x0 <= 2.0 * margin || y1 - y0 <= 2.0 * margin {
-        bail!(
-            "the DEM ({:.0} x {:.0} m) is too small for a {window:.0} m window and {:.0} m local maps",
-            x1 - x0,
-            y1 - y0,
-            2.0 * half_l
-        );
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut cases = Vec::with_capacity(count);
-    let mut tries = 0;
-    while cases.len() < count {
-        tries += 1;
-        if tries > 50 * count + 100 {
-            bail!("could not place {count} local maps with valid data on this DEM");
-        }
-        let truth = (
-            rng.random_range(x0 + margin..x1 - margin),
-            rng.random_range(y0 + margin..y1 - margin),
-        );
-        let Some(data) = generator.local_map_at(&mut rng, truth.0, truth.1)? else {
-            continue;
-        };
-        let off = window / 2.0 - half_l.min(window / 4.0);
-        let prior = (
-            truth.0 + rng.random_range(-off..=off),
-            truth.1 + rng.random_range(-off..=off),
-        );
-        let gt = GeoTransform::new(truth.0 - half_l, truth.1 + half_l, res, res)?;
-        cases.push(Case {
-            local: Raster::new(n, n, data, gt)?,
-            truth,
-            prior,
-        });
-    }
-    Ok(cases)
 }
 
 /// `marsloc evaluate`.
@@ -526,8 +502,11 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         cases,
         &described,
         &args.methods,
-        args.model.as_deref(),
-        args.embeddings.as_deref(),
+        &Models::of(
+            args.model.as_deref(),
+            args.dense_model.as_deref(),
+            args.embeddings.as_deref(),
+        ),
         &args.search,
         window,
         args.seed,
@@ -598,8 +577,7 @@ fn evaluate(
     cases: Vec<Case>,
     described: &str,
     methods: &[String],
-    model: Option<&Path>,
-    embeddings: Option<&Path>,
+    models: &Models,
     search: &str,
     window: f64,
     seed: u64,
@@ -609,7 +587,7 @@ fn evaluate(
     let count = cases.len();
     let matchers: Vec<Box<dyn Matcher>> = methods
         .iter()
-        .map(|m| matcher_with(m, model, embeddings))
+        .map(|m| matcher(m, models))
         .collect::<Result<_>>()?;
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     let bar = if progress {
@@ -661,7 +639,7 @@ fn evaluate(
             per_fix.push(serde_json::json!({
                 "case": k, "method": m.name(), "true_x": c.truth.0, "true_y": c.truth.1,
                 "prior_x": c.prior.0, "prior_y": c.prior.1, "x": fix.x, "y": fix.y,
-                "error_m": e, "score": fix.score, "accepted": fix.accepted, "ms": fix.search_ms,
+                "error_m": e, "score": fix.score, "distinctiveness": fix.distinctiveness, "confidence": fix.confidence, "accepted": fix.accepted, "ms": fix.search_ms,
             }));
             errors.push(e);
             times.push(fix.search_ms);
@@ -676,6 +654,12 @@ fn evaluate(
             p90_m: quantile(&errors, 0.9),
             within_2m: errors.iter().filter(|&&e| e <= 2.0).count() as f64 / n,
             within_5m: errors.iter().filter(|&&e| e <= 5.0).count() as f64 / n,
+            median_cells: quantile(&errors, 0.5) / dem.resolution_m(),
+            within_2_cells: errors
+                .iter()
+                .filter(|&&e| e <= 2.0 * dem.resolution_m())
+                .count() as f64
+                / n,
             rejects,
             accepted_wrong: wrong,
             median_ms: quantile(&times, 0.5),
@@ -686,17 +670,19 @@ fn evaluate(
     bar.finish_and_clear();
     let mut md = format!(
         "# marsloc evaluation on {dem_name}\n\n{described}; {window} m window, {search} search, seed {seed}.\n\n\
-         | method | median error (m) | p90 (m) | within 2 m | within 5 m | rejected | accepted but > 5 m off | ms per fix | candidates |\n\
-         |---|---|---|---|---|---|---|---|---|\n"
+         | method | median error (m) | p90 (m) | within 2 m | within 5 m | median (cells) | within 2 cells | rejected | accepted but > 5 m off | ms per fix | candidates |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for s in &summaries {
         md += &format!(
-            "| {} | {:.2} | {:.2} | {:.0} % | {:.0} % | {} | {} | {:.1} | {} |\n",
+            "| {} | {:.2} | {:.2} | {:.0} % | {:.0} % | {:.2} | {:.0} % | {} | {} | {:.1} | {} |\n",
             s.method,
             s.median_m,
             s.p90_m,
             100.0 * s.within_2m,
             100.0 * s.within_5m,
+            s.median_cells,
+            100.0 * s.within_2_cells,
             s.rejects,
             s.accepted_wrong,
             s.median_ms,
@@ -761,8 +747,12 @@ pub struct DemoArgs {
     /// into the binary and written to OUTPUT/model/).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Leave the network out (NCC and census only).
-    #[arg(long, conflicts_with = "model")]
+    /// A dense model for the dense matcher (default: the shipped one, built
+    /// into the binary and written to OUTPUT/dense-model/).
+    #[arg(long)]
+    pub dense_model: Option<PathBuf>,
+    /// Leave the networks out (NCC and census only).
+    #[arg(long, conflicts_with_all = ["model", "dense_model"])]
     pub no_network: bool,
 }
 
@@ -772,12 +762,17 @@ const SHIPPED_MODEL_TOML: &str = include_str!("../../../../models/shipped/model.
 /// The shipped network's weights.
 const SHIPPED_MODEL_WEIGHTS: &[u8] = include_bytes!("../../../../models/shipped/model.safetensors");
 
-/// Writes the built-in shipped model into `dir` (a model directory that
+/// The shipped dense matcher (`models/dense/`), built into the binary.
+const SHIPPED_DENSE_TOML: &str = include_str!("../../../../models/dense/model.toml");
+/// The shipped dense matcher's weights.
+const SHIPPED_DENSE_WEIGHTS: &[u8] = include_bytes!("../../../../models/dense/model.safetensors");
+
+/// Writes a built-in model into `dir` (a model directory that
 /// `localize --model` and `evaluate --model` also read).
-fn write_shipped_model(dir: &Path) -> Result<()> {
+fn write_builtin_model(dir: &Path, toml: &str, weights: &[u8]) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    write_atomic(dir.join("model.safetensors"), SHIPPED_MODEL_WEIGHTS)?;
-    write_atomic(dir.join("model.toml"), SHIPPED_MODEL_TOML.as_bytes())?;
+    write_atomic(dir.join("model.safetensors"), weights)?;
+    write_atomic(dir.join("model.toml"), toml.as_bytes())?;
     Ok(())
 }
 
@@ -806,18 +801,40 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
     let sim = SimConfig::default();
     let case = simulate_cases(&dem, &sim, 1, 100.0, args.seed)?.remove(0);
     let mut methods = vec!["ncc".to_string(), "census".to_string()];
-    let model = match (&args.model, args.no_network) {
-        (_, true) => None,
-        (Some(m), false) => Some(m.clone()),
-        (None, false) => {
-            let dir = out.join("model");
-            write_shipped_model(&dir)?;
-            Some(dir)
-        }
+    let builtin = |given: &Option<PathBuf>,
+                   name: &str,
+                   toml: &str,
+                   weights: &[u8]|
+     -> Result<Option<PathBuf>> {
+        Ok(match (given, args.no_network) {
+            (_, true) => None,
+            (Some(m), false) => Some(m.clone()),
+            (None, false) => {
+                let dir = out.join(name);
+                write_builtin_model(&dir, toml, weights)?;
+                Some(dir)
+            }
+        })
     };
+    let model = builtin(
+        &args.model,
+        "model",
+        SHIPPED_MODEL_TOML,
+        SHIPPED_MODEL_WEIGHTS,
+    )?;
+    let dense = builtin(
+        &args.dense_model,
+        "dense-model",
+        SHIPPED_DENSE_TOML,
+        SHIPPED_DENSE_WEIGHTS,
+    )?;
     if model.is_some() {
         methods.insert(0, "nn".into());
     }
+    if dense.is_some() {
+        methods.insert(0, "dense".into());
+    }
+    let models = Models::of(model.as_deref(), dense.as_deref(), None);
     println!(
         "rover at ({:.1}, {:.1}); prior ({:.1}, {:.1}), {:.1} m off",
         case.truth.0,
@@ -827,7 +844,7 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
         (case.truth.0 - case.prior.0).hypot(case.truth.1 - case.prior.1)
     );
     for name in &methods {
-        let m = matcher(name, model.as_deref())?;
+        let m = matcher(name, &models)?;
         let (fix, map) = localize(
             m.as_ref(),
             &case.local,
@@ -863,8 +880,7 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
         cases,
         &simulated_description(&sim, args.count.max(1)),
         &methods,
-        model.as_deref(),
-        None,
+        &models,
         "full",
         100.0,
         args.seed + 1,

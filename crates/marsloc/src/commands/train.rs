@@ -13,6 +13,7 @@ use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_nn::config::ModelConfig;
+use marsloc_nn::dense::{DenseTrainConfig, calibrate, train_dense};
 use marsloc_nn::loss::LossKind;
 use marsloc_nn::store;
 use marsloc_nn::train::{OptimizerKind, TrainConfig, TrainOptions, train};
@@ -140,25 +141,9 @@ pub fn set_threads(threads: Option<usize>) -> Result<()> {
     Ok(())
 }
 
-/// `marsloc train`.
-pub fn run_train(args: TrainArgs) -> Result<()> {
-    if args.print_config {
-        print!("{DEFAULT_CONFIG}");
-        return Ok(());
-    }
-    let out = args.out.clone().expect("clap requires --out");
-    set_threads(args.threads)?;
-    let cfg = if args.resume {
-        if args.config.is_some() {
-            bail!(
-                "--resume continues with {}/train.toml; drop --config",
-                out.display()
-            );
-        }
-        TrainConfig::default()
-    } else {
-        read_config(&args)?
-    };
+/// Training options with a Ctrl-C handler: the first interrupt stops
+/// after the current step with a checkpoint, a second one quits at once.
+fn train_options(args: &TrainArgs) -> TrainOptions {
     let flag = Arc::new(AtomicBool::new(false));
     {
         let flag = flag.clone();
@@ -172,12 +157,113 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             );
         });
     }
-    let opts = TrainOptions {
+    TrainOptions {
         resume: args.resume,
         quiet: args.quiet,
         interrupt: Some(flag),
         command: std::env::args().collect::<Vec<_>>().join(" "),
+    }
+}
+
+/// `marsloc train` with a dense config (`kind = "dense"`).
+fn run_train_dense(args: &TrainArgs, out: &Path, text: &str) -> Result<()> {
+    if args.alpha.is_some() || args.optimizer.is_some() || args.loss.is_some() {
+        bail!(
+            "--alpha, --optimizer and --loss belong to the thesis network; a dense config sets [dense] and [train] itself"
+        );
+    }
+    let mut cfg = if args.resume {
+        DenseTrainConfig::default()
+    } else {
+        let p = args
+            .config
+            .as_deref()
+            .expect("a dense config comes from --config");
+        let mut cfg = DenseTrainConfig::from_toml(text, p.parent())
+            .with_context(|| format!("{}", p.display()))?;
+        if let Some(v) = args.seed {
+            cfg.seed = v;
+        }
+        if let Some(v) = args.epochs {
+            cfg.train.epochs = v;
+        }
+        if let Some(v) = args.steps_per_epoch {
+            cfg.train.steps_per_epoch = v;
+        }
+        if let Some(v) = args.batch_size {
+            cfg.train.batch_size = v;
+        }
+        if let Some(v) = args.learning_rate {
+            cfg.train.learning_rate = v;
+        }
+        if let Some(v) = &args.device {
+            cfg.train.device = v.clone();
+        }
+        cfg.validate()?;
+        cfg
     };
+    cfg.kind = "dense".into();
+    let opts = train_options(args);
+    let outcome = train_dense(&cfg, out, &opts)?;
+    if outcome.interrupted {
+        eprintln!(
+            "stopped after {} finished epochs; continue with: marsloc train --out {} --resume",
+            outcome.history.len(),
+            out.display()
+        );
+        std::process::exit(130);
+    }
+    let last = outcome.history.last();
+    println!(
+        "trained {} epochs; validation: median error {:.2} cells, {:.1} % within 2 cells; {}; model in {}",
+        outcome.history.len(),
+        last.map_or(f64::NAN, |m| m.val_median_cells),
+        100.0 * last.map_or(f64::NAN, |m| m.val_within_2),
+        match outcome.calibration {
+            Some(c) => format!(
+                "accepts confidence >= {:.3} ({} of {} calibration fixes)",
+                c.min_confidence, c.accepted, c.fixes
+            ),
+            None => "not calibrated".into(),
+        },
+        outcome
+            .model_dir
+            .as_deref()
+            .unwrap_or(Path::new("?"))
+            .display()
+    );
+    Ok(())
+}
+
+/// `marsloc train`.
+pub fn run_train(args: TrainArgs) -> Result<()> {
+    if args.print_config {
+        print!("{DEFAULT_CONFIG}");
+        return Ok(());
+    }
+    let out = args.out.clone().expect("clap requires --out");
+    set_threads(args.threads)?;
+    let dense_text = match (&args.config, args.resume) {
+        (Some(p), false) => {
+            std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?
+        }
+        _ => std::fs::read_to_string(out.join("train.toml")).unwrap_or_default(),
+    };
+    if DenseTrainConfig::is_dense(&dense_text) {
+        return run_train_dense(&args, &out, &dense_text);
+    }
+    let cfg = if args.resume {
+        if args.config.is_some() {
+            bail!(
+                "--resume continues with {}/train.toml; drop --config",
+                out.display()
+            );
+        }
+        TrainConfig::default()
+    } else {
+        read_config(&args)?
+    };
+    let opts = train_options(&args);
     let outcome = train(&cfg, &out, &opts)?;
     if outcome.interrupted {
         eprintln!(
@@ -202,6 +288,69 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             .as_deref()
             .unwrap_or(Path::new("?"))
             .display()
+    );
+    Ok(())
+}
+
+/// Arguments of `marsloc calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// The dense model directory; its model.toml gets the new threshold.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The dense training config (a run's train.toml): the simulation and
+    /// the calibration settings ([train] calibration_*).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Calibration DEMs, comma-separated: files, synth:SEED or synthvar:SEED
+    /// (default: the config's train.calibration_dems, else data.validation);
+    /// never one the model trained on.
+    #[arg(long, value_delimiter = ',')]
+    pub dem: Vec<String>,
+    /// Calibration fixes (default: the config's train.calibration_fixes).
+    #[arg(long)]
+    pub fixes: Option<usize>,
+}
+
+/// `marsloc calibrate`.
+pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("{}", args.config.display()))?;
+    let mut cfg = DenseTrainConfig::from_toml(&text, args.config.parent())
+        .with_context(|| format!("{}", args.config.display()))?;
+    if let Some(n) = args.fixes {
+        if n == 0 {
+            bail!("--fixes must be at least 1");
+        }
+        cfg.train.calibration_fixes = n;
+    }
+    let mut names = args.dem.clone();
+    if names.is_empty() {
+        names = cfg.train.calibration_dems.clone();
+    }
+    if names.is_empty() {
+        names.push(cfg.data.validation.clone());
+    }
+    if let Some(n) = names.iter().find(|n| cfg.data.train.contains(n)) {
+        bail!("{n} is a training DEM of this model; calibrate on terrain it never saw");
+    }
+    let model = marsloc_core::engine::dense::DenseModel::load(&args.model)?;
+    let dems = names
+        .iter()
+        .map(|n| marsloc_nn::train::load_dem(n, &cfg.data).with_context(|| n.clone()))
+        .collect::<Result<Vec<_>>>()?;
+    let cal = calibrate(&model, &dems, &cfg, false)?;
+    let dem_name = names.join(", ");
+    let mut file = model.file.clone();
+    file.calibration = Some(cal);
+    let (toml_path, _) = marsloc_core::engine::dense::model_files(&args.model);
+    write_atomic(&toml_path, toml::to_string_pretty(&file)?.as_bytes())?;
+    println!(
+        "{}: accepts confidence >= {:.3} ({} of {} fixes on {dem_name})",
+        toml_path.display(),
+        cal.min_confidence,
+        cal.accepted,
+        cal.fixes
     );
     Ok(())
 }

@@ -1,0 +1,599 @@
+//! The learned dense matcher's network, onboard: a fully convolutional
+//! branch (SiamFC, Bertinetto et al. 2016) that turns an elevation grid
+//! into a map of unit-length descriptors at full resolution, and the model
+//! directory it is stored in.
+//!
+//! The branch and its input are defined here once, for training and for
+//! flight: `marsloc-nn` trains the same layers in burn and writes the
+//! tensors this module reads.
+//!
+//! - **Input** ([`dense_input`]): three channels per cell, the slope east
+//!   and south (Horn's Sobel difference, rise over run) compressed by
+//!   `asinh(slope / slope_scale)`, and a mask that is 1 where the cell and
+//!   its eight neighbours hold data. Slopes make the network blind to the
+//!   absolute elevation (adding a constant changes nothing), the `asinh`
+//!   keeps gentle Mars plains and steep Earth volcanoes in one range, and
+//!   unobserved cells (occlusion, no-data) are 0 with mask 0, so the
+//!   network knows them from flat ground.
+//! - **Branch**: 3 x 3 convolutions with zero padding, a bias and ReLU
+//!   between them, the last one linear; every cell's descriptor is then
+//!   scaled to unit length and multiplied by the mask. The local and the
+//!   global branch have their own weights unless `shared`.
+//! - **Score**: the correlation of the local descriptor map over the
+//!   window's, divided by the local map's observed cells, so it lies in
+//!   -1..1 (1: every observed cell's descriptor equals the orbital one).
+//!
+//! Convolutions run as im2col + one GEMM per layer (`gemm` crate, through
+//! [`super::kernels::matmul`]) on channels-last buffers; a map larger than
+//! a strip is processed in strips of rows with a halo as deep as the
+//! receptive field, so the result is exactly that of one pass and memory
+//! stays bounded for a whole orbital DTM.
+
+use super::Tensors;
+use super::kernels::{Geometry, im2col3x3, matmul, relu};
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// `kind` of a dense model in `model.toml`.
+pub const DENSE_KIND: &str = "dense";
+/// `kind` of the thesis's Siamese distance network (the default when absent).
+pub const SIAMESE_KIND: &str = "siamese";
+/// Format tag of `model.toml`, shared by every kind.
+pub const MODEL_FORMAT: &str = "marsloc-model/1";
+/// Config file name inside a model directory.
+pub const CONFIG_FILE: &str = "model.toml";
+/// Weights file name inside a model directory.
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+
+/// The dense branch's architecture and input (`[dense]` in `model.toml`
+/// and in a training config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DenseConfig {
+    /// Output channels of each hidden 3 x 3 convolution (each followed by ReLU).
+    pub channels: Vec<usize>,
+    /// Channels of the descriptor (the last, linear convolution).
+    pub descriptor: usize,
+    /// Slopes are fed as `asinh(slope / slope_scale)`.
+    pub slope_scale: f64,
+    /// One set of weights for the local and the global branch.
+    pub shared: bool,
+}
+
+impl Default for DenseConfig {
+    fn default() -> Self {
+        Self {
+            channels: vec![32, 32, 32],
+            descriptor: 16,
+            slope_scale: 0.1,
+            shared: false,
+        }
+    }
+}
+
+/// Input channels of the branch (slope east, slope south, mask).
+pub const INPUT_CHANNELS: usize = 3;
+
+impl DenseConfig {
+    /// Checks every field; the error names the field at fault.
+    pub fn validate(&self) -> Result<()> {
+        if self.channels.len() > 16 || self.channels.iter().any(|&c| c == 0 || c > 512) {
+            return Err(Error::invalid(
+                "dense config: channels must hold at most 16 layer widths, each 1..512",
+            ));
+        }
+        if self.descriptor == 0 || self.descriptor > 512 {
+            return Err(Error::invalid(
+                "dense config: descriptor must be within 1..512",
+            ));
+        }
+        if !(self.slope_scale.is_finite() && self.slope_scale > 0.0) {
+            return Err(Error::invalid("dense config: slope_scale must be positive"));
+        }
+        Ok(())
+    }
+
+    /// (input, output) channels of every convolution, in order.
+    pub fn layers(&self) -> Vec<(usize, usize)> {
+        let mut cin = INPUT_CHANNELS;
+        let mut out = Vec::new();
+        for &c in self
+            .channels
+            .iter()
+            .chain(std::iter::once(&self.descriptor))
+        {
+            out.push((cin, c));
+            cin = c;
+        }
+        out
+    }
+
+    /// Cells beyond a map's edge that influence a descriptor: one for the
+    /// slope, one per convolution. A window cut with this margin and
+    /// cropped after the branch gives exactly the descriptors of the whole
+    /// map.
+    pub fn margin(&self) -> usize {
+        1 + self.layers().len()
+    }
+
+    /// Tensor names and shapes of a branch (`local` or `global`).
+    pub fn tensor_shapes(&self, branch: &str) -> Vec<(String, Vec<usize>)> {
+        self.layers()
+            .iter()
+            .enumerate()
+            .flat_map(|(k, &(cin, cout))| {
+                [
+                    (format!("{branch}.layers.{k}.weight"), vec![cout, cin, 3, 3]),
+                    (format!("{branch}.layers.{k}.bias"), vec![cout]),
+                ]
+            })
+            .collect()
+    }
+}
+
+/// The network input of an elevation grid (`width x height`, row-major,
+/// NaN for no data) at `resolution_m`: channel-major
+/// `[slope east, slope south, mask]`, each `height x width`. A cell whose
+/// 3 x 3 neighbourhood is not complete (no data, or past the edge) is 0 in
+/// every channel.
+pub fn dense_input(
+    map: &[f32],
+    width: usize,
+    height: usize,
+    resolution_m: f64,
+    slope_scale: f64,
+) -> Vec<f32> {
+    let n = width * height;
+    let mut out = vec![0.0f32; INPUT_CHANNELS * n];
+    let k = (1.0 / (8.0 * resolution_m * slope_scale)) as f32;
+    if width < 3 || height < 3 || map.len() != n {
+        return out;
+    }
+    for r in 1..height - 1 {
+        let (up, mid, down) = (
+            &map[(r - 1) * width..r * width],
+            &map[r * width..(r + 1) * width],
+            &map[(r + 1) * width..(r + 2) * width],
+        );
+        for c in 1..width - 1 {
+            let gx = (up[c + 1] - up[c - 1])
+                + 2.0 * (mid[c + 1] - mid[c - 1])
+                + (down[c + 1] - down[c - 1]);
+            let gy =
+                (down[c - 1] - up[c - 1]) + 2.0 * (down[c] - up[c]) + (down[c + 1] - up[c + 1]);
+            // NaN anywhere in the neighbourhood reaches gx or gy (every
+            // neighbour but the centre has weight; the centre is checked).
+            if gx.is_finite() && gy.is_finite() && mid[c].is_finite() {
+                let at = r * width + c;
+                out[at] = (gx * k).asinh();
+                out[n + at] = (gy * k).asinh();
+                out[2 * n + at] = 1.0;
+            }
+        }
+    }
+    out
+}
+
+/// One 3 x 3 convolution: `w` is `[ky][kx][cin][cout]`.
+#[derive(Debug, Clone)]
+struct Conv {
+    cin: usize,
+    cout: usize,
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+/// One branch's convolutions.
+#[derive(Debug, Clone)]
+pub struct DenseBranch {
+    convs: Vec<Conv>,
+}
+
+/// Rows per strip when a large map is processed in strips.
+const STRIP_ROWS: usize = 96;
+
+impl DenseBranch {
+    fn from_tensors(
+        config: &DenseConfig,
+        branch: &str,
+        t: &mut Tensors,
+    ) -> std::result::Result<Self, String> {
+        let mut convs = Vec::new();
+        for (k, &(cin, cout)) in config.layers().iter().enumerate() {
+            let take = |t: &mut Tensors, name: String, shape: &[usize]| {
+                let (s, v) = t.remove(&name).ok_or_else(|| {
+                    format!("tensor {name} is missing: the weights do not match model.toml")
+                })?;
+                if s != shape {
+                    return Err(format!(
+                        "tensor {name} is {s:?}, model.toml's config needs {shape:?}"
+                    ));
+                }
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(format!("tensor {name} holds non-finite values"));
+                }
+                Ok(v)
+            };
+            let w = take(t, format!("{branch}.layers.{k}.weight"), &[cout, cin, 3, 3])?;
+            let b = take(t, format!("{branch}.layers.{k}.bias"), &[cout])?;
+            // [cout][cin][ky][kx] -> [ky][kx][cin][cout], the im2col order.
+            let mut hwio = vec![0.0f32; w.len()];
+            for o in 0..cout {
+                for i in 0..cin {
+                    for tap in 0..9 {
+                        hwio[(tap * cin + i) * cout + o] = w[(o * cin + i) * 9 + tap];
+                    }
+                }
+            }
+            convs.push(Conv {
+                cin,
+                cout,
+                w: hwio,
+                b,
+            });
+        }
+        Ok(Self { convs })
+    }
+
+    /// Output channels (the descriptor length).
+    pub fn descriptor(&self) -> usize {
+        self.convs.last().map_or(0, |c| c.cout)
+    }
+
+    /// The descriptors of a prepared input ([`dense_input`], channel-major,
+    /// `width x height`): channel-major `descriptor x height x width`, unit
+    /// length per cell where the mask is 1, zero elsewhere.
+    pub fn descriptors(&self, input: &[f32], width: usize, height: usize) -> Vec<f32> {
+        let n = width * height;
+        let d = self.descriptor();
+        let mut out = vec![0.0f32; d * n];
+        if n == 0 || input.len() != INPUT_CHANNELS * n {
+            return out;
+        }
+        let halo = self.convs.len();
+        let mut r0 = 0;
+        while r0 < height {
+            let r1 = (r0 + STRIP_ROWS).min(height);
+            let (s0, s1) = (r0.saturating_sub(halo), (r1 + halo).min(height));
+            let rows = s1 - s0;
+            // Channels-last strip of the input.
+            let mut x = vec![0.0f32; rows * width * INPUT_CHANNELS];
+            for ch in 0..INPUT_CHANNELS {
+                for r in 0..rows {
+                    for c in 0..width {
+                        x[(r * width + c) * INPUT_CHANNELS + ch] =
+                            input[ch * n + (s0 + r) * width + c];
+                    }
+                }
+            }
+            let y = self.forward_hwc(&x, width, rows);
+            for r in r0..r1 {
+                for c in 0..width {
+                    let at = r * width + c;
+                    if input[2 * n + at] == 0.0 {
+                        continue;
+                    }
+                    let v = &y[((r - s0) * width + c) * d..][..d];
+                    let norm = v.iter().map(|a| a * a).sum::<f32>().sqrt();
+                    if norm > 1e-12 {
+                        for (k, a) in v.iter().enumerate() {
+                            out[k * n + at] = a / norm;
+                        }
+                    }
+                }
+            }
+            r0 = r1;
+        }
+        out
+    }
+
+    /// The convolutions on a channels-last map (zero padding).
+    fn forward_hwc(&self, x: &[f32], width: usize, height: usize) -> Vec<f32> {
+        let g = Geometry::same(height, width, 1);
+        let hw = width * height;
+        let mut x = x.to_vec();
+        let last = self.convs.len().saturating_sub(1);
+        let mut cols = Vec::new();
+        for (k, conv) in self.convs.iter().enumerate() {
+            cols.resize(hw * 9 * conv.cin, 0.0);
+            im2col3x3(&g, conv.cin, &x, &mut cols);
+            let mut y = vec![0.0f32; hw * conv.cout];
+            for row in y.chunks_exact_mut(conv.cout) {
+                row.copy_from_slice(&conv.b);
+            }
+            matmul(hw, conv.cout, 9 * conv.cin, &cols, &conv.w, &mut y, true);
+            if k < last {
+                relu(&mut y);
+            }
+            x = y;
+        }
+        x
+    }
+}
+
+/// What the training calibrated for acceptance, kept in `model.toml`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DenseCalibration {
+    /// Lowest confidence (softmax mass near the peak) that is accepted.
+    pub min_confidence: f32,
+    /// Radius around the best candidate whose softmax mass is the
+    /// confidence, cells.
+    pub radius_cells: f64,
+    /// Local map side the calibration used, cells.
+    pub local_cells: usize,
+    /// Search window the calibration used, cells.
+    pub window_cells: usize,
+    /// Validation fixes the threshold was chosen on.
+    pub fixes: usize,
+    /// Of those, accepted at the threshold.
+    pub accepted: usize,
+}
+
+/// The contents of a dense model's `model.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DenseModelFile {
+    /// Always [`MODEL_FORMAT`].
+    pub format: String,
+    /// Always [`DENSE_KIND`].
+    pub kind: String,
+    /// The architecture.
+    pub dense: DenseConfig,
+    /// Cell size the model was trained at, metres.
+    pub resolution_m: f64,
+    /// The softmax temperature learned with the score map.
+    pub temperature: f32,
+    /// The acceptance operating point, when calibrated.
+    pub calibration: Option<DenseCalibration>,
+    /// Free-form training provenance (DEMs, pairs, time, command).
+    #[serde(default)]
+    pub training: toml::Table,
+}
+
+/// A model directory's `model.toml` and `model.safetensors` (a path to
+/// either file names its directory).
+pub fn model_files(dir: &Path) -> (PathBuf, PathBuf) {
+    let dir = if dir.is_file() {
+        dir.parent().unwrap_or(Path::new(".")).to_path_buf()
+    } else {
+        dir.to_path_buf()
+    };
+    (dir.join(CONFIG_FILE), dir.join(WEIGHTS_FILE))
+}
+
+/// The `kind` of the model in `dir` ([`SIAMESE_KIND`] when `model.toml`
+/// names none), after checking its format tag.
+pub fn model_kind(dir: &Path) -> Result<String> {
+    let (config, _) = model_files(dir);
+    let text = std::fs::read_to_string(&config).map_err(|e| Error::io(&config, e))?;
+    let table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| Error::format(&config, "model.toml", e.message()))?;
+    match table.get("format").and_then(|v| v.as_str()) {
+        Some(MODEL_FORMAT) => {}
+        other => {
+            return Err(Error::format(
+                &config,
+                "model.toml",
+                format!("format is {other:?}, expected \"{MODEL_FORMAT}\""),
+            ));
+        }
+    }
+    Ok(table
+        .get("kind")
+        .and_then(|v| v.as_str())
+        .unwrap_or(SIAMESE_KIND)
+        .to_string())
+}
+
+/// A trained dense model, ready for inference.
+#[derive(Debug, Clone)]
+pub struct DenseModel {
+    /// What `model.toml` says.
+    pub file: DenseModelFile,
+    local: DenseBranch,
+    global: Option<DenseBranch>,
+    fingerprint: u64,
+}
+
+impl DenseModel {
+    /// Loads a dense model directory; a model of another kind, weights that
+    /// do not match the config, or values that make no sense are refused
+    /// with the file named.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let (config, weights) = model_files(dir);
+        let kind = model_kind(dir)?;
+        if kind != DENSE_KIND {
+            return Err(Error::format(
+                &config,
+                "model.toml",
+                format!("this is a {kind} model, not a dense one: use --method nn for it"),
+            ));
+        }
+        let text = std::fs::read_to_string(&config).map_err(|e| Error::io(&config, e))?;
+        let file: DenseModelFile =
+            toml::from_str(&text).map_err(|e| Error::format(&config, "model.toml", e.message()))?;
+        let bytes = std::fs::read(&weights).map_err(|e| Error::io(&weights, e))?;
+        let tensors = super::parse_safetensors(&bytes).map_err(|reason| Error::Format {
+            path: weights.clone(),
+            format: "safetensors",
+            reason,
+        })?;
+        Self::from_tensors(file, tensors, fnv1a(&bytes))
+            .map_err(|e| Error::format(&weights, "model.safetensors", e))
+    }
+
+    /// A model from its file contents and tensors; `fingerprint` identifies
+    /// the weights (descriptor caches record it).
+    pub fn from_tensors(
+        file: DenseModelFile,
+        mut tensors: Tensors,
+        fingerprint: u64,
+    ) -> std::result::Result<Self, String> {
+        file.dense.validate().map_err(|e| e.to_string())?;
+        if !(file.resolution_m.is_finite() && file.resolution_m > 0.0) {
+            return Err("resolution_m must be positive".into());
+        }
+        if !(file.temperature.is_finite() && file.temperature > 0.0) {
+            return Err(format!(
+                "temperature must be positive, got {}",
+                file.temperature
+            ));
+        }
+        if let Some(c) = file.calibration
+            && !(c.min_confidence.is_finite()
+                && (0.0..=1.0).contains(&c.min_confidence)
+                && c.radius_cells >= 0.0)
+        {
+            return Err("calibration.min_confidence must be within 0..1".into());
+        }
+        let local = DenseBranch::from_tensors(&file.dense, "local", &mut tensors)?;
+        let global = if file.dense.shared {
+            None
+        } else {
+            Some(DenseBranch::from_tensors(
+                &file.dense,
+                "global",
+                &mut tensors,
+            )?)
+        };
+        tensors.remove("log_temperature");
+        if let Some(extra) = tensors.keys().next() {
+            return Err(format!(
+                "tensor {extra} is not part of the model model.toml describes"
+            ));
+        }
+        Ok(Self {
+            file,
+            local,
+            global,
+            fingerprint,
+        })
+    }
+
+    /// The branch for local maps.
+    pub fn local(&self) -> &DenseBranch {
+        &self.local
+    }
+
+    /// The branch for the orbital map.
+    pub fn global(&self) -> &DenseBranch {
+        self.global.as_ref().unwrap_or(&self.local)
+    }
+
+    /// A hash of the weights file's bytes.
+    pub fn fingerprint(&self) -> u64 {
+        self.fingerprint
+    }
+}
+
+/// FNV-1a, 64 bit: a fingerprint for weights and rasters (not a
+/// cryptographic hash; it tells files apart, it does not authenticate them).
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn input_is_blind_to_absolute_elevation_and_marks_gaps() {
+        let (w, h) = (7, 6);
+        let map: Vec<f32> = (0..w * h).map(|k| ((k * 37 % 11) as f32) * 0.3).collect();
+        let a = dense_input(&map, w, h, 1.0, 0.1);
+        let raised: Vec<f32> = map.iter().map(|v| v + 1234.0).collect();
+        let b = dense_input(&raised, w, h, 1.0, 0.1);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-3, "{x} {y}");
+        }
+        let n = w * h;
+        // The border ring has no complete neighbourhood.
+        assert_eq!(a[2 * n], 0.0);
+        assert_eq!(a[2 * n + w + 1], 1.0);
+        let mut holed = map.clone();
+        holed[2 * w + 3] = f32::NAN;
+        let c = dense_input(&holed, w, h, 1.0, 0.1);
+        // The hole and its eight neighbours are masked and zero.
+        for (dr, dc) in [(-1i32, -1i32), (0, 0), (1, 1), (0, 1)] {
+            let at = ((2 + dr) as usize) * w + (3 + dc) as usize;
+            assert_eq!((c[at], c[n + at], c[2 * n + at]), (0.0, 0.0, 0.0));
+        }
+        assert!(c.iter().all(|v| v.is_finite()));
+    }
+
+    fn random_model(shared: bool) -> DenseModel {
+        use rand::{RngExt, SeedableRng};
+        let cfg = DenseConfig {
+            channels: vec![5, 4],
+            descriptor: 3,
+            shared,
+            ..DenseConfig::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut t = Tensors::new();
+        for branch in if shared {
+            vec!["local"]
+        } else {
+            vec!["local", "global"]
+        } {
+            for (name, shape) in cfg.tensor_shapes(branch) {
+                let n = shape.iter().product();
+                t.insert(
+                    name,
+                    (
+                        shape,
+                        (0..n).map(|_| rng.random_range(-0.5f32..0.5)).collect(),
+                    ),
+                );
+            }
+        }
+        let file = DenseModelFile {
+            format: MODEL_FORMAT.into(),
+            kind: DENSE_KIND.into(),
+            dense: cfg,
+            resolution_m: 1.0,
+            temperature: 20.0,
+            calibration: None,
+            training: toml::Table::new(),
+        };
+        DenseModel::from_tensors(file, t, 0).unwrap()
+    }
+
+    #[test]
+    fn strips_give_the_descriptors_of_one_pass_and_unit_length() {
+        let m = random_model(false);
+        let (w, h) = (23, 2 * STRIP_ROWS + 17);
+        let map: Vec<f32> = (0..w * h)
+            .map(|k| (((k % w) as f32) * 0.31).sin() * 3.0 + (((k / w) as f32) * 0.17).cos() * 2.0)
+            .collect();
+        let input = dense_input(&map, w, h, 1.0, 0.1);
+        let d = m.global().descriptors(&input, w, h);
+        // The same rows computed as one small map (with the halo) agree.
+        let (r0, rows) = (STRIP_ROWS - 4, 12);
+        let sub: Vec<f32> = map[(r0 - 5) * w..(r0 + rows + 5) * w].to_vec();
+        let sin = dense_input(&sub, w, rows + 10, 1.0, 0.1);
+        let sd = m.global().descriptors(&sin, w, rows + 10);
+        let (n, sn) = (w * h, w * (rows + 10));
+        for k in 0..3 {
+            for r in 0..rows {
+                for c in 0..w {
+                    let a = d[k * n + (r0 + r) * w + c];
+                    let b = sd[k * sn + (r + 5) * w + c];
+                    assert!((a - b).abs() < 1e-5, "{a} {b}");
+                }
+            }
+        }
+        let at = 40 * w + 10;
+        let len: f32 = (0..3).map(|k| d[k * n + at].powi(2)).sum();
+        assert!((len - 1.0).abs() < 1e-4);
+        assert!((0..3).all(|k| d[k * n] == 0.0), "masked cells are zero");
+        let shared = random_model(true);
+        assert!(std::ptr::eq(shared.global(), shared.local()));
+    }
+}

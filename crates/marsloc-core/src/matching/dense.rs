@@ -1,0 +1,161 @@
+//! The learned dense matcher (`--method dense`): census made learnable.
+//!
+//! Both maps go through the fully convolutional branches of a
+//! [`DenseModel`](crate::engine::dense::DenseModel); the local descriptor
+//! map is correlated over the window's by FFT (all channels, one inverse
+//! transform), and each score is divided by the local map's observed
+//! cells, so scores lie in -1..1. One pass gives the whole score map. The
+//! prior is snapped (by at most half a cell) so that the window lies on
+//! whole orbital cells, as the training windows do.
+//!
+//! Acceptance is the network's own: the peak's margin over its strongest
+//! rival, at the softmax temperature the network was trained with, gives a
+//! confidence ([`confidence`]), and a fix is accepted when it reaches the
+//! threshold the training calibrated on validation maps (`model.toml`,
+//! `[calibration]`). GA SLAM's fixed feature criterion is not applied to
+//! this matcher: the network judges from the map itself whether the place
+//! is recognisable.
+
+use super::ScoreMap;
+use super::correlate::MapShape;
+use super::ncc::CcorrPlan;
+use crate::engine::dense::{DenseModel, dense_input};
+use crate::error::{Error, Result};
+use crate::localize::{Confidence, Matcher};
+use crate::raster::Raster;
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+/// A trained dense model as a [`Matcher`].
+pub struct DenseMatcher {
+    model: DenseModel,
+    /// FFT plans by region size, reused across fixes.
+    plans: Mutex<HashMap<(usize, usize), std::sync::Arc<CcorrPlan>>>,
+}
+
+impl DenseMatcher {
+    /// Wraps a loaded model.
+    pub fn new(model: DenseModel) -> Self {
+        Self {
+            model,
+            plans: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// The model.
+    pub fn model(&self) -> &DenseModel {
+        &self.model
+    }
+
+    fn plan(&self, w: usize, h: usize) -> std::sync::Arc<CcorrPlan> {
+        let mut plans = self.plans.lock().unwrap_or_else(|e| e.into_inner());
+        plans
+            .entry((w, h))
+            .or_insert_with(|| std::sync::Arc::new(CcorrPlan::new(w, h)))
+            .clone()
+    }
+
+    /// The local map's descriptors and its observed cell count.
+    fn local_descriptors(&self, local: &Raster) -> Result<(Vec<f32>, usize)> {
+        let cfg = &self.model.file.dense;
+        let (w, h) = (local.width(), local.height());
+        let input = dense_input(local.data(), w, h, local.resolution_m(), cfg.slope_scale);
+        let observed = input[2 * w * h..].iter().filter(|&&m| m > 0.0).count();
+        if observed == 0 {
+            return Err(Error::invalid(
+                "the local map has no observed cell with all eight neighbours observed",
+            ));
+        }
+        Ok((self.model.local().descriptors(&input, w, h), observed))
+    }
+}
+
+impl Matcher for DenseMatcher {
+    fn name(&self) -> &str {
+        "dense"
+    }
+
+    fn score_map(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        prior: (f64, f64),
+        window_m: f64,
+    ) -> Result<ScoreMap> {
+        let m = self.model.file.dense.margin();
+        // Snap the prior so that the region lies on whole orbital cells: the
+        // descriptors are then those of the orbital map itself (as in
+        // training), never of a resampled copy.
+        let res = global.resolution_m();
+        let size = ((window_m / res).round() as usize).max(1);
+        let (half_w, half_h) = (
+            (size + local.width() - 1 + 2 * m) as f64 / 2.0,
+            (size + local.height() - 1 + 2 * m) as f64 / 2.0,
+        );
+        let (c, r) = global.world_to_pixel(prior.0, prior.1);
+        let prior =
+            global.pixel_to_world((c - half_w).round() + half_w, (r - half_h).round() + half_h);
+        let (size, region) = super::search_region(local, global, prior, window_m, m)?;
+        let (ld, observed) = self.local_descriptors(local)?;
+        let cfg = &self.model.file.dense;
+        let (fw, fh) = (region.width(), region.height());
+        let input = dense_input(
+            region.data(),
+            fw,
+            fh,
+            region.resolution_m(),
+            cfg.slope_scale,
+        );
+        let full = self.model.global().descriptors(&input, fw, fh);
+        // Crop the margin: the descriptors of the region proper.
+        let (rw, rh) = (fw - 2 * m, fh - 2 * m);
+        let d = cfg.descriptor;
+        let mut gd = Vec::with_capacity(d * rw * rh);
+        for k in 0..d {
+            for r in m..m + rh {
+                gd.extend_from_slice(&full[k * fw * fh + r * fw + m..][..rw]);
+            }
+        }
+        let shape = MapShape {
+            channels: d,
+            height: local.height(),
+            width: local.width(),
+        };
+        let mut scores = self.plan(rw, rh).ccorr_channels(&gd, &ld, shape)?;
+        let inv = 1.0 / observed as f32;
+        scores.iter_mut().for_each(|s| *s *= inv);
+        Ok(ScoreMap {
+            size,
+            step_m: global.resolution_m(),
+            prior,
+            scores,
+        })
+    }
+
+    fn has_own_acceptance(&self) -> bool {
+        self.model.file.calibration.is_some()
+    }
+
+    fn confidence(&self, map: &ScoreMap) -> Option<Confidence> {
+        let c = self.model.file.calibration?;
+        Some(Confidence {
+            value: confidence(map, self.model.file.temperature, c.radius_cells),
+            min: c.min_confidence,
+        })
+    }
+}
+
+/// The dense matcher's confidence in the best candidate of a score map:
+/// `1 - exp(-T * gap)`, with `gap` the best score minus the best score
+/// farther than `radius_cells` from it and `T` the temperature the model
+/// learned with its softmax. `T * gap` is the log-odds of the peak against
+/// its strongest rival under that softmax, so the confidence does not
+/// depend on the window's size; 0 means another place matches as well.
+pub fn confidence(map: &ScoreMap, temperature: f32, radius_cells: f64) -> f32 {
+    let gap = map.distinctiveness(radius_cells * map.step_m);
+    if gap.is_finite() {
+        1.0 - (-temperature * gap.max(0.0)).exp()
+    } else {
+        0.0
+    }
+}

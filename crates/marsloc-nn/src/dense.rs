@@ -1,0 +1,1162 @@
+//! The learned dense matcher in burn: the fully convolutional branches of
+//! [`marsloc_core::engine::dense`] and their training on whole score maps.
+//!
+//! A training example is a simulated local map and an orbital window that
+//! holds it anywhere within `radius_cells` of the window's centre. Both go
+//! through their branch; the local descriptor map is correlated over every
+//! placement of the window, and the loss is the softmax cross-entropy of
+//! the score map (times a learned temperature) against a Gaussian around
+//! the true, sub-cell offset, so every candidate of the window is
+//! supervised at once.
+//!
+//! The correlation and its gradients run on the host, in
+//! [`marsloc_core::matching::correlate`] (direct, vectorised loops, the same
+//! code the tests check against the onboard FFT path), and reach the model
+//! through the chain rule: with `g_l` and `g_g` the loss's gradients with
+//! respect to the local and global descriptor maps, the scalar
+//! `sum(local * g_l) + sum(global * g_g)` has exactly the gradients of the
+//! loss with respect to every weight, and burn's autodiff backpropagates it
+//! through the convolutions. So the model stays one burn model on every
+//! backend, and no large-kernel convolution is asked of burn-flex.
+//!
+//! A run directory holds `train.toml`, `metrics.csv`, `loss.png`,
+//! `error.png`, `checkpoint.json` with `checkpoints/` (resume with
+//! `--resume`), `best/` and, at the end, `model/` with its acceptance
+//! threshold calibrated on validation fixes ([`calibrate`]).
+
+use crate::error::{Error, Result};
+use crate::train::{
+    CheckpointState, DataConfig, OptimizerKind, TrainOptions, load_checkpoint_state, load_dem,
+    make_optimizer_of, save_checkpoint_state,
+};
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Initializer, PaddingConfig2d};
+use burn::optim::GradientsParams;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor, TensorData};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use marsloc_core::Raster;
+use marsloc_core::engine::dense::{
+    CONFIG_FILE, DENSE_KIND, DenseCalibration, DenseConfig, DenseModel, DenseModelFile,
+    INPUT_CHANNELS, MODEL_FORMAT, WEIGHTS_FILE, dense_input,
+};
+use marsloc_core::eval::simulate_cases;
+use marsloc_core::io::write_atomic;
+use marsloc_core::localize::{Acceptance, Search, localize};
+use marsloc_core::matching::correlate::{
+    MapShape, correlate_grad_image, correlate_grad_template, correlate_valid,
+};
+use marsloc_core::matching::dense::{DenseMatcher, confidence};
+use marsloc_core::plot::{self, ChartStyle, Series};
+use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource, ShiftMode, SimConfig};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::io::IsTerminal;
+use std::path::Path;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+/// One branch: 3 x 3 convolutions, ReLU between them.
+#[derive(Module, Debug)]
+pub struct DenseBranchNet {
+    /// The convolutions, in order.
+    pub layers: Vec<Conv2d>,
+}
+
+impl DenseBranchNet {
+    /// A freshly initialised branch (He-uniform weights, zero bias).
+    pub fn new(config: &DenseConfig, device: &Device) -> Self {
+        let layers = config
+            .layers()
+            .into_iter()
+            .map(|(cin, cout)| {
+                Conv2dConfig::new([cin, cout], [3, 3])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .with_initializer(Initializer::KaimingUniform {
+                        gain: 1.0 / 3f64.sqrt(),
+                        fan_out_only: false,
+                    })
+                    .init(device)
+            })
+            .collect();
+        Self { layers }
+    }
+
+    /// Unit-length descriptors `[b, d, h, w]` of inputs `[b, 3, h, w]`
+    /// ([`dense_input`]), zero where the mask channel is 0.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [b, _, h, w] = x.dims();
+        let mask = x.clone().slice([0..b, 2..3, 0..h, 0..w]);
+        let last = self.layers.len() - 1;
+        let mut y = x;
+        for (k, conv) in self.layers.iter().enumerate() {
+            y = conv.forward(y);
+            if k < last {
+                y = relu(y);
+            }
+        }
+        let norm = (y.clone() * y.clone()).sum_dim(1).add_scalar(1e-12).sqrt();
+        y / norm * mask
+    }
+}
+
+/// The dense matcher's network: a local and (unless shared) a global
+/// branch, and the softmax temperature of the score map.
+#[derive(Module, Debug)]
+pub struct DenseNet {
+    /// The local map's branch.
+    pub local: DenseBranchNet,
+    /// The orbital map's branch (absent with shared weights).
+    pub global: Option<DenseBranchNet>,
+    /// Natural log of the temperature.
+    pub log_temperature: Param<Tensor<1>>,
+}
+
+impl DenseNet {
+    /// A fresh network.
+    pub fn new(config: &DenseConfig, device: &Device) -> Self {
+        Self {
+            local: DenseBranchNet::new(config, device),
+            global: (!config.shared).then(|| DenseBranchNet::new(config, device)),
+            log_temperature: Param::from_tensor(Tensor::from_data(
+                TensorData::new(vec![20f32.ln()], [1]),
+                device,
+            )),
+        }
+    }
+
+    /// The orbital branch.
+    pub fn global_branch(&self) -> &DenseBranchNet {
+        self.global.as_ref().unwrap_or(&self.local)
+    }
+
+    /// The temperature's current value.
+    pub fn temperature(&self) -> f32 {
+        self.log_temperature
+            .val()
+            .into_data()
+            .try_to_vec::<f32>()
+            .map(|v| v[0].exp())
+            .unwrap_or(f32::NAN)
+    }
+}
+
+/// The `[train]` table of a dense training config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DenseTrainSettings {
+    /// `adam` or `sgd`.
+    pub optimizer: OptimizerKind,
+    /// Learning rate.
+    pub learning_rate: f64,
+    /// Pairs per step.
+    pub batch_size: usize,
+    /// Most epochs.
+    pub epochs: usize,
+    /// Steps per epoch.
+    pub steps_per_epoch: usize,
+    /// Validation pairs, made once from the validation DEM.
+    pub validation_pairs: usize,
+    /// The true offset lies anywhere within this many cells of the
+    /// window's centre, on each axis; the score map is `2r + 1` square.
+    pub radius_cells: usize,
+    /// Standard deviation of the Gaussian target around the true offset, cells.
+    pub sigma_cells: f64,
+    /// Each pair's elevations are scaled by a factor drawn log-uniformly
+    /// from `1 / relief_augment .. relief_augment` (1: off), so the network
+    /// sees gentler and steeper versions of every terrain.
+    pub relief_augment: f64,
+    /// Training DEM `k` simulates its local maps with noise
+    /// `noise_levels_m[k % n]` (empty: `sim.noise_m` for all), so one run
+    /// sees clean and rough sensors.
+    pub noise_levels_m: Vec<f64>,
+    /// Likewise the mast height, `mast_heights_m[k % n]` (empty: `sim.mast_height_m`).
+    pub mast_heights_m: Vec<f64>,
+    /// Epochs without improvement of the validation error before stopping; 0: never.
+    pub patience: usize,
+    /// `flex` (CPU), `cuda` or `wgpu`.
+    pub device: String,
+    /// Validation fixes (localize at the evaluation's sizes) the acceptance
+    /// threshold is calibrated on; 0 skips calibration.
+    pub calibration_fixes: usize,
+    /// DEMs the calibration fixes are spread over (empty: the validation
+    /// DEM alone); never training DEMs. Several styles of terrain give the
+    /// threshold wrong fixes to stay above.
+    pub calibration_dems: Vec<String>,
+    /// Local map side for calibration fixes, cells.
+    pub calibration_local_cells: usize,
+    /// Search window for calibration fixes, cells.
+    pub calibration_window_cells: usize,
+    /// A fix more than this many cells off is wrong; the threshold is set
+    /// so that no wrong calibration fix is accepted.
+    pub calibration_wrong_cells: f64,
+}
+
+impl Default for DenseTrainSettings {
+    fn default() -> Self {
+        Self {
+            optimizer: OptimizerKind::Adam,
+            learning_rate: 1e-3,
+            batch_size: 16,
+            epochs: 40,
+            steps_per_epoch: 50,
+            validation_pairs: 200,
+            radius_cells: 16,
+            sigma_cells: 0.8,
+            relief_augment: 3.0,
+            noise_levels_m: Vec::new(),
+            mast_heights_m: Vec::new(),
+            patience: 0,
+            device: "flex".into(),
+            calibration_fixes: 200,
+            calibration_dems: Vec::new(),
+            calibration_local_cells: 80,
+            calibration_window_cells: 100,
+            calibration_wrong_cells: 5.0,
+        }
+    }
+}
+
+/// A whole dense training config (`marsloc train --config` with a `[dense]` table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DenseTrainConfig {
+    /// Always `dense`: tells this config from the thesis network's.
+    pub kind: String,
+    /// Seed of weights and data.
+    pub seed: u64,
+    /// The branches.
+    pub dense: DenseConfig,
+    /// How local maps are simulated (`map_length_m` is the local map's
+    /// side; the window follows from `train.radius_cells`).
+    pub sim: SimConfig,
+    /// Optimisation, stopping and calibration.
+    pub train: DenseTrainSettings,
+    /// Training and validation DEMs (`synthvar:SEED` for terrain of varied style).
+    pub data: DataConfig,
+}
+
+impl Default for DenseTrainConfig {
+    fn default() -> Self {
+        Self {
+            kind: DENSE_KIND.into(),
+            seed: 1,
+            dense: DenseConfig::default(),
+            sim: SimConfig {
+                map_length_m: 48.0,
+                ..SimConfig::default()
+            },
+            train: DenseTrainSettings::default(),
+            data: DataConfig::default(),
+        }
+    }
+}
+
+impl DenseTrainConfig {
+    /// True when a training TOML is a dense one (`kind = "dense"` or a `[dense]` table).
+    pub fn is_dense(text: &str) -> bool {
+        text.parse::<toml::Table>().is_ok_and(|t| {
+            t.get("kind").and_then(|k| k.as_str()) == Some(DENSE_KIND) || t.contains_key("dense")
+        })
+    }
+
+    /// Parses and validates; relative DEM paths are taken relative to `base`.
+    pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Self> {
+        let mut cfg: DenseTrainConfig =
+            toml::from_str(text).map_err(|e| Error::Config(e.message().to_string()))?;
+        if let Some(base) = base {
+            let fix = |p: &mut String| {
+                if !p.starts_with("synth") && Path::new(p.as_str()).is_relative() {
+                    *p = base.join(&*p).to_string_lossy().into_owned();
+                }
+            };
+            cfg.data.train.iter_mut().for_each(fix);
+            fix(&mut cfg.data.validation);
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every field against the others.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::Config(m.to_string()));
+        if self.kind != DENSE_KIND {
+            return bad("kind must be \"dense\" in a dense training config");
+        }
+        self.dense.validate()?;
+        self.sim.validate()?;
+        let t = &self.train;
+        if t.batch_size == 0 || t.epochs == 0 || t.steps_per_epoch == 0 || t.validation_pairs == 0 {
+            return bad(
+                "train.batch_size, epochs, steps_per_epoch and validation_pairs must be at least 1",
+            );
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return bad("train.learning_rate must be positive");
+        }
+        if t.radius_cells == 0 || t.radius_cells > 64 {
+            return bad("train.radius_cells must be within 1..64");
+        }
+        if !(t.sigma_cells > 0.0 && t.sigma_cells.is_finite()) {
+            return bad("train.sigma_cells must be positive");
+        }
+        if !(t.relief_augment >= 1.0 && t.relief_augment.is_finite()) {
+            return bad("train.relief_augment must be at least 1");
+        }
+        if t.calibration_fixes > 0
+            && (t.calibration_local_cells < 8 || t.calibration_window_cells < 3)
+        {
+            return bad(
+                "train.calibration_local_cells must be at least 8 and calibration_window_cells at least 3",
+            );
+        }
+        if self
+            .sim
+            .global_resolution_m
+            .is_some_and(|g| (g - self.sim.resolution_m).abs() > 1e-9)
+        {
+            return bad(
+                "the dense matcher trains local and orbital maps at one resolution: leave sim.global_resolution_m out",
+            );
+        }
+        if t.noise_levels_m
+            .iter()
+            .chain(&t.mast_heights_m)
+            .any(|v| !(v.is_finite() && *v >= 0.0))
+        {
+            return bad("train.noise_levels_m and mast_heights_m must not be negative");
+        }
+        if self.data.train.is_empty() {
+            return bad("data.train must name at least one DEM");
+        }
+        if self.data.train.contains(&self.data.validation) {
+            return bad("data.validation must not be one of the training DEMs");
+        }
+        if t.calibration_dems
+            .iter()
+            .any(|d| self.data.train.contains(d))
+        {
+            return bad("train.calibration_dems must not hold training DEMs");
+        }
+        Ok(())
+    }
+
+    /// The pair simulation: the local map as `[sim]` says, the window
+    /// `local + 2 radius + 2 margin` cells square, the offset uniform.
+    pub fn pair_sim(&self) -> SimConfig {
+        let res = self.sim.resolution_m;
+        let l = self.sim.local_size().cells;
+        let g = l + 2 * self.train.radius_cells + 2 * self.dense.margin();
+        SimConfig {
+            global_map_length_m: Some(g as f64 * res),
+            global_resolution_m: None,
+            // Aligned-uniform shifts: whole cells for the window, any offset for the truth.
+            shift_mode: ShiftMode::Uniform,
+            shift_std_m: (self.train.radius_cells as f64 - 0.5) * res,
+            ..self.sim.clone()
+        }
+    }
+}
+
+/// One batch ready for the network: inputs, true offsets, observed counts.
+struct Batch {
+    local: Vec<f32>,
+    global: Vec<f32>,
+    /// True placement (u, v) in the score map, cells (sub-cell).
+    truth: Vec<(f64, f64)>,
+    observed: Vec<usize>,
+    b: usize,
+}
+
+/// One pair's local and global inputs, true placement and observed cells.
+type PreparedPair = (Vec<f32>, Vec<f32>, (f64, f64), usize);
+
+fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, seed: u64) -> Batch {
+    use rand::{RngExt, SeedableRng};
+    let res = cfg.sim.resolution_m;
+    let l = cfg.sim.local_size().cells;
+    let g = l + 2 * cfg.train.radius_cells + 2 * cfg.dense.margin();
+    let r = cfg.train.radius_cells as f64;
+    let s = cfg.dense.slope_scale;
+    let aug = cfg.train.relief_augment.ln();
+    let parts: Vec<PreparedPair> = pairs
+        .par_iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let mut rng =
+                rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (k as u64).wrapping_mul(0x9e37));
+            let f = if aug > 0.0 {
+                rng.random_range(-aug..aug).exp() as f32
+            } else {
+                1.0
+            };
+            let lm: Vec<f32> = p.local.iter().map(|v| v * f).collect();
+            let gm: Vec<f32> = p.global.iter().map(|v| v * f).collect();
+            let li = dense_input(&lm, l, l, res, s);
+            let gi = dense_input(&gm, g, g, res, s);
+            let observed = li[2 * l * l..].iter().filter(|&&m| m > 0.0).count().max(1);
+            (li, gi, (r - p.dx / res, r + p.dy / res), observed)
+        })
+        .collect();
+    let mut batch = Batch {
+        local: Vec::with_capacity(pairs.len() * INPUT_CHANNELS * l * l),
+        global: Vec::with_capacity(pairs.len() * INPUT_CHANNELS * g * g),
+        truth: Vec::new(),
+        observed: Vec::new(),
+        b: pairs.len(),
+    };
+    for (li, gi, t, o) in parts {
+        batch.local.extend(li);
+        batch.global.extend(gi);
+        batch.truth.push(t);
+        batch.observed.push(o);
+    }
+    batch
+}
+
+/// What one pass gives per pair: the score map's loss, argmax error and peak mass.
+struct PairResult {
+    loss: f64,
+    error_cells: f64,
+    peak_mass: f64,
+    grad_local: Vec<f32>,
+    grad_global: Vec<f32>,
+    grad_log_t: f64,
+}
+
+/// Scores, loss and gradients of one pair on the host.
+#[allow(clippy::too_many_arguments)]
+fn score_pair(
+    ld: &[f32],
+    gd: &[f32],
+    t: MapShape,
+    g: MapShape,
+    truth: (f64, f64),
+    observed: usize,
+    temperature: f64,
+    sigma: f64,
+    grads: bool,
+) -> Result<PairResult> {
+    let raw = correlate_valid(ld, t, gd, g)?;
+    let side = g.width - t.width + 1;
+    let inv = 1.0 / observed as f64;
+    let s: Vec<f64> = raw.iter().map(|&v| f64::from(v) * inv).collect();
+    let max = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = s.iter().map(|&v| ((v - max) * temperature).exp()).collect();
+    let z: f64 = e.iter().sum();
+    let p: Vec<f64> = e.iter().map(|v| v / z).collect();
+    let mut q: Vec<f64> = (0..s.len())
+        .map(|k| {
+            let (u, v) = ((k % side) as f64, (k / side) as f64);
+            (-((u - truth.0).powi(2) + (v - truth.1).powi(2)) / (2.0 * sigma * sigma)).exp()
+        })
+        .collect();
+    let qs: f64 = q.iter().sum::<f64>().max(1e-300);
+    q.iter_mut().for_each(|v| *v /= qs);
+    let loss = -q
+        .iter()
+        .zip(&p)
+        .map(|(a, b)| a * b.max(1e-30).ln())
+        .sum::<f64>();
+    let best = (0..s.len())
+        .max_by(|&a, &b| s[a].total_cmp(&s[b]))
+        .unwrap_or(0);
+    let (bu, bv) = ((best % side) as f64, (best / side) as f64);
+    let peak_mass = (0..s.len())
+        .filter(|&k| ((k % side) as f64 - bu).hypot((k / side) as f64 - bv) <= 2.0)
+        .map(|k| p[k])
+        .sum();
+    let mut out = PairResult {
+        loss,
+        error_cells: (bu - truth.0).hypot(bv - truth.1),
+        peak_mass,
+        grad_local: Vec::new(),
+        grad_global: Vec::new(),
+        grad_log_t: 0.0,
+    };
+    if grads {
+        // d loss / d s = T (p - q); s = raw / observed; d / d log T = T sum s (p - q).
+        let d_raw: Vec<f32> = p
+            .iter()
+            .zip(&q)
+            .map(|(a, b)| (temperature * (a - b) * inv) as f32)
+            .collect();
+        out.grad_log_t = temperature
+            * s.iter()
+                .zip(p.iter().zip(&q))
+                .map(|(sv, (a, b))| sv * (a - b))
+                .sum::<f64>();
+        out.grad_local = correlate_grad_template(&d_raw, gd, g, t)?;
+        out.grad_global = correlate_grad_image(&d_raw, ld, t, g)?;
+    }
+    Ok(out)
+}
+
+/// One forward pass of a batch; with `ad` set, the surrogate whose gradients
+/// are the loss's (see the module doc). Returns per-pair results.
+fn pass(
+    net: &DenseNet,
+    batch: &Batch,
+    cfg: &DenseTrainConfig,
+    device: &Device,
+    train: bool,
+) -> Result<(Vec<PairResult>, Option<Tensor<1>>)> {
+    let l = cfg.sim.local_size().cells;
+    let m = cfg.dense.margin();
+    let g = l + 2 * cfg.train.radius_cells + 2 * m;
+    let gc = g - 2 * m;
+    let d = cfg.dense.descriptor;
+    let b = batch.b;
+    let li = Tensor::from_data(
+        TensorData::new(batch.local.clone(), [b, INPUT_CHANNELS, l, l]),
+        device,
+    );
+    let gi = Tensor::from_data(
+        TensorData::new(batch.global.clone(), [b, INPUT_CHANNELS, g, g]),
+        device,
+    );
+    let ld = net.local.forward(li);
+    let gd = net
+        .global_branch()
+        .forward(gi)
+        .slice([0..b, 0..d, m..g - m, m..g - m]);
+    let read = |t: &Tensor<4>| {
+        t.clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| Error::Training(format!("cannot read the descriptors: {e:?}")))
+    };
+    let (lv, gv) = (read(&ld)?, read(&gd)?);
+    let temperature = f64::from(net.temperature());
+    let ts = MapShape {
+        channels: d,
+        height: l,
+        width: l,
+    };
+    let gs = MapShape {
+        channels: d,
+        height: gc,
+        width: gc,
+    };
+    let sigma = cfg.train.sigma_cells;
+    let results: Vec<PairResult> = (0..b)
+        .into_par_iter()
+        .map(|k| {
+            score_pair(
+                &lv[k * ts.len()..(k + 1) * ts.len()],
+                &gv[k * gs.len()..(k + 1) * gs.len()],
+                ts,
+                gs,
+                batch.truth[k],
+                batch.observed[k],
+                temperature,
+                sigma,
+                train,
+            )
+        })
+        .collect::<Result<_>>()?;
+    if !train {
+        return Ok((results, None));
+    }
+    let scale = 1.0 / b as f32;
+    let gl: Vec<f32> = results
+        .iter()
+        .flat_map(|r| r.grad_local.iter().map(|v| v * scale))
+        .collect();
+    let gg: Vec<f32> = results
+        .iter()
+        .flat_map(|r| r.grad_global.iter().map(|v| v * scale))
+        .collect();
+    let gt = results.iter().map(|r| r.grad_log_t).sum::<f64>() / b as f64;
+    let gl = Tensor::from_data(TensorData::new(gl, [b, d, l, l]), device);
+    let gg = Tensor::from_data(TensorData::new(gg, [b, d, gc, gc]), device);
+    let surrogate =
+        (ld * gl).sum() + (gd * gg).sum() + net.log_temperature.val().mul_scalar(gt as f32);
+    Ok((results, Some(surrogate)))
+}
+
+/// One finished epoch of dense training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DenseEpoch {
+    /// 1-based epoch.
+    pub epoch: usize,
+    /// Mean training cross-entropy.
+    pub train_loss: f64,
+    /// Validation cross-entropy.
+    pub val_loss: f64,
+    /// Median validation argmax error, cells.
+    pub val_median_cells: f64,
+    /// Fraction of validation pairs whose argmax is within 2 cells.
+    pub val_within_2: f64,
+    /// Mean validation peak mass (softmax mass within 2 cells of the argmax).
+    pub val_peak_mass: f64,
+    /// The temperature at the end of the epoch.
+    pub temperature: f64,
+    /// Training pairs per second.
+    pub pairs_per_s: f64,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// `checkpoint.json` of a dense run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct DenseState {
+    epoch: usize,
+    best_val: f64,
+    best_epoch: usize,
+    wait: usize,
+    dir: String,
+    history: Vec<DenseEpoch>,
+    finished: bool,
+    #[serde(default)]
+    train_seconds: f64,
+}
+
+impl CheckpointState for DenseState {
+    fn dir_mut(&mut self) -> &mut String {
+        &mut self.dir
+    }
+    fn name(&self) -> String {
+        format!("epoch-{:04}", self.epoch)
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Trains a dense matcher into the run directory `out`; `--resume`
+/// continues from its checkpoint.
+pub fn train_dense(
+    config: &DenseTrainConfig,
+    out: &Path,
+    opts: &TrainOptions,
+) -> Result<DenseOutcome> {
+    let cfg_path = out.join("train.toml");
+    let cfg = if opts.resume {
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
+        DenseTrainConfig::from_toml(&text, None)
+            .map_err(|e| Error::model(&cfg_path, e.to_string()))?
+    } else {
+        config.validate()?;
+        if out.join("checkpoint.json").exists() {
+            return Err(Error::Training(format!(
+                "{} already holds a run; pass --resume to continue it or choose another --out",
+                out.display()
+            )));
+        }
+        config.clone()
+    };
+    let t = &cfg.train;
+    let device = crate::device::select(&t.device)?;
+    // Check and load everything before creating anything.
+    let sim = cfg.pair_sim();
+    let mut generators = Vec::new();
+    for (k, name) in cfg.data.train.iter().enumerate() {
+        let dem = load_dem(name, &cfg.data)?;
+        let mut sim_k = sim.clone();
+        if !t.noise_levels_m.is_empty() {
+            sim_k.noise_m = t.noise_levels_m[k % t.noise_levels_m.len()];
+        }
+        if !t.mast_heights_m.is_empty() {
+            sim_k.mast_height_m = t.mast_heights_m[k % t.mast_heights_m.len()];
+        }
+        generators.push(
+            PairGenerator::new(&dem, sim_k).map_err(|e| Error::Config(format!("{name}: {e}")))?,
+        );
+    }
+    let source = PairMix::new(generators)?;
+    let val_dem = load_dem(&cfg.data.validation, &cfg.data)?;
+    let val_gen = PairGenerator::new(&val_dem, sim.clone())
+        .map_err(|e| Error::Config(format!("{}: {e}", cfg.data.validation)))?;
+    let val_pairs = val_gen.batch(cfg.seed ^ 0x7661_6c69_6461_7465, 0, t.validation_pairs)?;
+    let val_batches: Vec<Batch> = val_pairs
+        .chunks(t.batch_size)
+        .enumerate()
+        .map(|(k, c)| {
+            prepare(
+                c,
+                &DenseTrainConfig {
+                    train: DenseTrainSettings {
+                        relief_augment: 1.0,
+                        ..t.clone()
+                    },
+                    ..cfg.clone()
+                },
+                k as u64,
+            )
+        })
+        .collect();
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    if !opts.resume {
+        let text = toml::to_string_pretty(&cfg).map_err(|e| Error::Config(e.to_string()))?;
+        write_atomic(&cfg_path, text.as_bytes())?;
+    }
+    let ad = device.clone().autodiff();
+    ad.seed(cfg.seed);
+    let mut net = DenseNet::new(&cfg.dense, &ad);
+    let mut optim = make_optimizer_of(t.optimizer, 0.0);
+    let mut state = DenseState {
+        epoch: 0,
+        best_val: f64::MAX,
+        best_epoch: 0,
+        wait: 0,
+        dir: String::new(),
+        history: Vec::new(),
+        finished: false,
+        train_seconds: 0.0,
+    };
+    if opts.resume {
+        (state, optim) = load_checkpoint_state(out, &mut net, optim)?;
+        if state.finished {
+            return Err(Error::Training(format!(
+                "the run in {} has already finished ({} epochs); its model is in {}",
+                out.display(),
+                state.history.len(),
+                out.join("model").display()
+            )));
+        }
+    }
+    let bar = if opts.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::with_draw_target(
+            Some(t.steps_per_epoch as u64),
+            ProgressDrawTarget::stderr(),
+        );
+        b.set_style(
+            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        b
+    };
+    let log_lines = !std::io::stderr().is_terminal() && !opts.quiet;
+    let interrupted = || {
+        opts.interrupt
+            .as_ref()
+            .is_some_and(|f| f.load(Ordering::SeqCst))
+    };
+    while state.epoch < t.epochs {
+        let epoch = state.epoch + 1;
+        bar.set_prefix(format!("epoch {epoch}/{}", t.epochs));
+        bar.set_position(0);
+        let started = Instant::now();
+        let mut loss_sum = 0.0;
+        for step in 0..t.steps_per_epoch {
+            if interrupted() {
+                bar.abandon_with_message("interrupted; the last finished epoch is checkpointed");
+                return Ok(DenseOutcome {
+                    history: state.history,
+                    model_dir: None,
+                    interrupted: true,
+                    calibration: None,
+                });
+            }
+            let index = (state.epoch * t.steps_per_epoch + step) as u64;
+            let pairs = source.batch(cfg.seed, index * t.batch_size as u64, t.batch_size)?;
+            let batch = prepare(&pairs, &cfg, cfg.seed ^ index.wrapping_mul(0x5851_f42d));
+            let (results, surrogate) = pass(&net, &batch, &cfg, &ad, true)?;
+            let loss = results.iter().map(|r| r.loss).sum::<f64>() / results.len() as f64;
+            if !loss.is_finite() {
+                bar.abandon();
+                return Err(Error::Training(format!(
+                    "the loss became {loss} at epoch {epoch}, step {}; the last good checkpoint is kept (lower train.learning_rate, then --resume)",
+                    step + 1
+                )));
+            }
+            let surrogate = surrogate.expect("training pass gives a surrogate");
+            let grads = GradientsParams::from_grads(surrogate.backward(), &net);
+            net = optim.step(t.learning_rate, net, grads);
+            loss_sum += loss;
+            let rate =
+                ((step + 1) * t.batch_size) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            bar.set_position(step as u64 + 1);
+            bar.set_message(format!(
+                "loss {:.3} {rate:.1} pairs/s",
+                loss_sum / (step + 1) as f64
+            ));
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        let plain = net.valid();
+        let mut val = Vec::new();
+        for b in &val_batches {
+            val.extend(pass(&plain, b, &cfg, &device, false)?.0);
+        }
+        let val_loss = val.iter().map(|r| r.loss).sum::<f64>() / val.len() as f64;
+        if !val_loss.is_finite() {
+            bar.abandon();
+            return Err(Error::Training(format!(
+                "the weights became non-finite in epoch {epoch}; the last good checkpoint is kept"
+            )));
+        }
+        let mut errors: Vec<f64> = val.iter().map(|r| r.error_cells).collect();
+        let within = errors.iter().filter(|&&e| e <= 2.0).count() as f64 / errors.len() as f64;
+        let m = DenseEpoch {
+            epoch,
+            train_loss: loss_sum / t.steps_per_epoch as f64,
+            val_loss,
+            val_median_cells: median(&mut errors),
+            val_within_2: within,
+            val_peak_mass: val.iter().map(|r| r.peak_mass).sum::<f64>() / val.len() as f64,
+            temperature: f64::from(net.temperature()),
+            pairs_per_s: (t.steps_per_epoch * t.batch_size) as f64 / seconds.max(1e-9),
+            seconds,
+        };
+        let line = format!(
+            "epoch {epoch}: train CE {:.4}, validation CE {:.4}, median error {:.2} cells, within 2 cells {:.1} %, peak mass {:.2}, T {:.1}, {:.1} pairs/s",
+            m.train_loss,
+            m.val_loss,
+            m.val_median_cells,
+            100.0 * m.val_within_2,
+            m.val_peak_mass,
+            m.temperature,
+            m.pairs_per_s
+        );
+        if log_lines {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
+        state.history.push(m);
+        state.epoch = epoch;
+        state.train_seconds += seconds;
+        if val_loss < state.best_val {
+            state.best_val = val_loss;
+            state.best_epoch = epoch;
+            state.wait = 0;
+            save_model(&out.join("best"), &plain, &cfg, &state, opts, None)?;
+        } else {
+            state.wait += 1;
+        }
+        write_plots(out, &state.history)?;
+        if (t.patience > 0 && state.wait >= t.patience) || state.epoch >= t.epochs {
+            state.finished = true;
+        }
+        save_checkpoint_state(out, &net, &optim, &mut state)?;
+        if state.finished {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    // The final model: the best epoch's weights, calibrated.
+    let best = DenseModel::load(&out.join("best"))?;
+    let calibration = if t.calibration_fixes > 0 {
+        let mut dems = Vec::new();
+        for name in &t.calibration_dems {
+            dems.push(load_dem(name, &cfg.data)?);
+        }
+        if dems.is_empty() {
+            dems.push(val_dem);
+        }
+        Some(calibrate(&best, &dems, &cfg, opts.quiet)?)
+    } else {
+        None
+    };
+    let (best_net, _) = load_net(&out.join("best"), &device)?;
+    let model_dir = out.join("model");
+    save_model(&model_dir, &best_net, &cfg, &state, opts, calibration)?;
+    Ok(DenseOutcome {
+        history: state.history,
+        model_dir: Some(model_dir),
+        interrupted: false,
+        calibration,
+    })
+}
+
+/// How a dense training call ended.
+#[derive(Debug, Clone)]
+pub struct DenseOutcome {
+    /// Every finished epoch.
+    pub history: Vec<DenseEpoch>,
+    /// The final model directory (absent when interrupted).
+    pub model_dir: Option<std::path::PathBuf>,
+    /// True when stopped by an interrupt.
+    pub interrupted: bool,
+    /// The calibrated acceptance.
+    pub calibration: Option<DenseCalibration>,
+}
+
+fn write_plots(out: &Path, history: &[DenseEpoch]) -> Result<()> {
+    let mut csv = String::from(
+        "epoch,train_loss,val_loss,val_median_cells,val_within_2,val_peak_mass,temperature,pairs_per_s,seconds\n",
+    );
+    for m in history {
+        csv += &format!(
+            "{},{:.6},{:.6},{:.4},{:.4},{:.4},{:.3},{:.2},{:.1}\n",
+            m.epoch,
+            m.train_loss,
+            m.val_loss,
+            m.val_median_cells,
+            m.val_within_2,
+            m.val_peak_mass,
+            m.temperature,
+            m.pairs_per_s,
+            m.seconds
+        );
+    }
+    write_atomic(out.join("metrics.csv"), csv.as_bytes())?;
+    let series = |name: &str, f: &dyn Fn(&DenseEpoch) -> f64| Series {
+        name: name.into(),
+        points: history.iter().map(|m| (m.epoch as f64, f(m))).collect(),
+    };
+    plot::save(
+        &plot::lines(
+            &ChartStyle::new("score-map cross-entropy", "epoch", "cross-entropy"),
+            &[
+                series("training", &|m| m.train_loss),
+                series("validation", &|m| m.val_loss),
+            ],
+        )?,
+        out.join("loss.png"),
+    )?;
+    plot::save(
+        &plot::lines(
+            &ChartStyle::new("validation argmax", "epoch", "fraction / cells"),
+            &[
+                series("within 2 cells", &|m| m.val_within_2),
+                series("peak mass", &|m| m.val_peak_mass),
+                series("median error (cells)", &|m| m.val_median_cells),
+            ],
+        )?,
+        out.join("error.png"),
+    )?;
+    Ok(())
+}
+
+/// Writes a dense model directory in the format
+/// [`marsloc_core::engine::dense`] reads.
+fn save_model(
+    dir: &Path,
+    net: &DenseNet,
+    cfg: &DenseTrainConfig,
+    state: &DenseState,
+    opts: &TrainOptions,
+    calibration: Option<DenseCalibration>,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let mut store = SafetensorsStore::from_bytes(None);
+    net.save_into(&mut store)
+        .map_err(|e| Error::Training(format!("cannot serialise the weights: {e}")))?;
+    let bytes = store
+        .get_bytes()
+        .map_err(|e| Error::Training(format!("cannot serialise the weights: {e}")))?;
+    let mut training = toml::Table::new();
+    training.insert(
+        "train_dems".into(),
+        toml::Value::Array(cfg.data.train.iter().map(|s| s.clone().into()).collect()),
+    );
+    training.insert("validation_dem".into(), cfg.data.validation.clone().into());
+    training.insert("epochs".into(), (state.history.len() as i64).into());
+    training.insert("best_epoch".into(), (state.best_epoch as i64).into());
+    training.insert(
+        "pairs_seen".into(),
+        ((state.epoch * cfg.train.steps_per_epoch * cfg.train.batch_size) as i64).into(),
+    );
+    training.insert("train_seconds".into(), state.train_seconds.into());
+    training.insert("command".into(), opts.command.clone().into());
+    let file = DenseModelFile {
+        format: MODEL_FORMAT.into(),
+        kind: DENSE_KIND.into(),
+        dense: cfg.dense.clone(),
+        resolution_m: cfg.sim.resolution_m,
+        temperature: net.temperature(),
+        calibration,
+        training,
+    };
+    let text = toml::to_string_pretty(&file)
+        .map_err(|e| Error::Training(format!("cannot write model.toml: {e}")))?;
+    write_atomic(dir.join(WEIGHTS_FILE), &bytes)?;
+    write_atomic(dir.join(CONFIG_FILE), text.as_bytes())?;
+    Ok(())
+}
+
+/// A dense model directory as a burn network (for fine-tuning and tests).
+pub fn load_net(dir: &Path, device: &Device) -> Result<(DenseNet, DenseModelFile)> {
+    let model = DenseModel::load(dir)?;
+    let mut net = DenseNet::new(&model.file.dense, device);
+    let path = dir.join(WEIGHTS_FILE);
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).validate(true);
+    net.load_from(&mut store)
+        .map_err(|e| Error::model(&path, format!("cannot apply the weights: {e}")))?;
+    Ok((net, model.file))
+}
+
+/// The rival peak is sought farther than this from the best candidate, cells.
+pub const CONFIDENCE_RADIUS_CELLS: f64 = 3.0;
+/// Added to the highest confidence of a wrong calibration fix.
+pub const CALIBRATION_MARGIN: f32 = 0.05;
+/// The lowest threshold calibration may choose (a peak whose log-odds
+/// against its rival is at least 0.29); the wrong calibration fixes set it
+/// higher.
+pub const CONFIDENCE_FLOOR: f32 = 0.25;
+
+/// Chooses the acceptance threshold on validation fixes: localizes
+/// `calibration_fixes` simulated local maps spread over `dems` (the
+/// evaluation's sizes; on each DEM half with the base sensor, half with the
+/// roughest noise and lowest mast of the training) and takes the lowest
+/// confidence above every wrong fix's (more than `calibration_wrong_cells`
+/// off), plus [`CALIBRATION_MARGIN`], at least [`CONFIDENCE_FLOOR`].
+pub fn calibrate(
+    model: &DenseModel,
+    dems: &[Raster],
+    cfg: &DenseTrainConfig,
+    quiet: bool,
+) -> Result<DenseCalibration> {
+    if dems.is_empty() {
+        return Err(Error::Config("calibration needs at least one DEM".into()));
+    }
+    let t = &cfg.train;
+    let n = t.calibration_fixes;
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(n as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("calibrating [{bar:30}] {pos}/{len} ETA {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    let mut seen = Vec::new();
+    for (k, dem) in dems.iter().enumerate() {
+        let share = n / dems.len() + usize::from(k < n % dems.len());
+        if share > 0 {
+            seen.extend(calibration_fixes(model, dem, cfg, share, k as u64, &bar)?);
+        }
+    }
+    bar.finish_and_clear();
+    let worst_wrong = seen
+        .iter()
+        .filter(|(_, e)| *e > t.calibration_wrong_cells)
+        .map(|(c, _)| *c)
+        .fold(0.0f32, f32::max);
+    let min_confidence = (worst_wrong + CALIBRATION_MARGIN).clamp(CONFIDENCE_FLOOR, 0.99);
+    let accepted = seen.iter().filter(|(c, _)| *c >= min_confidence).count();
+    Ok(DenseCalibration {
+        min_confidence,
+        radius_cells: CONFIDENCE_RADIUS_CELLS,
+        local_cells: t.calibration_local_cells,
+        window_cells: t.calibration_window_cells,
+        fixes: seen.len(),
+        accepted,
+    })
+}
+
+/// (confidence, error in cells) of `count` simulated fixes on `dem`.
+fn calibration_fixes(
+    model: &DenseModel,
+    dem: &Raster,
+    cfg: &DenseTrainConfig,
+    count: usize,
+    salt: u64,
+    bar: &ProgressBar,
+) -> Result<Vec<(f32, f64)>> {
+    let t = &cfg.train;
+    let res = dem.resolution_m();
+    let sim = SimConfig {
+        map_length_m: t.calibration_local_cells as f64 * res,
+        resolution_m: res,
+        global_map_length_m: None,
+        ..cfg.sim.clone()
+    };
+    let window = t.calibration_window_cells as f64 * res;
+    // Half the fixes with the base sensor, half with the roughest one the
+    // training saw (most noise, lowest mast): the threshold must hold there too.
+    let hard = SimConfig {
+        noise_m: t.noise_levels_m.iter().copied().fold(sim.noise_m, f64::max),
+        mast_height_m: t
+            .mast_heights_m
+            .iter()
+            .copied()
+            .fold(sim.mast_height_m, f64::min),
+        ..sim.clone()
+    };
+    let half = count / 2;
+    let seed = cfg.seed ^ 0xca11 ^ salt.wrapping_mul(0x9e37_79b9);
+    let mut cases = simulate_cases(dem, &sim, count - half, window, seed)?;
+    if half > 0 {
+        cases.extend(simulate_cases(dem, &hard, half, window, seed ^ 1)?);
+    }
+    let matcher = DenseMatcher::new(model.clone());
+    let mut seen = Vec::new();
+    for c in &cases {
+        let (fix, map) = localize(
+            &matcher,
+            &c.local,
+            dem,
+            c.prior,
+            window,
+            Search::Full,
+            &Acceptance::default(),
+        )?;
+        let map = map.expect("the full search returns its map");
+        let conf = confidence(&map, model.file.temperature, CONFIDENCE_RADIUS_CELLS);
+        seen.push((conf, (fix.x - c.truth.0).hypot(fix.y - c.truth.1) / res));
+        bar.inc(1);
+    }
+    Ok(seen)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn host_gradients_match_finite_differences_of_the_loss() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let t = MapShape {
+            channels: 2,
+            height: 4,
+            width: 4,
+        };
+        let g = MapShape {
+            channels: 2,
+            height: 9,
+            width: 9,
+        };
+        let ld: Vec<f32> = (0..t.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let gd: Vec<f32> = (0..g.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let (truth, obs, temp) = ((2.3, 3.6), 12, 3.0);
+        let r = score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, true).unwrap();
+        let loss = |ld: &[f32], gd: &[f32], temp: f64| {
+            score_pair(ld, gd, t, g, truth, obs, temp, 0.8, false)
+                .unwrap()
+                .loss
+        };
+        let h = 1e-3f32;
+        for k in [0, 7, 21] {
+            let (mut a, mut b) = (ld.clone(), ld.clone());
+            a[k] += h;
+            b[k] -= h;
+            let num = (loss(&a, &gd, temp) - loss(&b, &gd, temp)) / (2.0 * f64::from(h));
+            assert!(
+                (num - f64::from(r.grad_local[k])).abs() < 1e-3,
+                "local {k}: {num} {}",
+                r.grad_local[k]
+            );
+        }
+        for k in [0, 40, 100, 161] {
+            let (mut a, mut b) = (gd.clone(), gd.clone());
+            a[k] += h;
+            b[k] -= h;
+            let num = (loss(&ld, &a, temp) - loss(&ld, &b, temp)) / (2.0 * f64::from(h));
+            assert!(
+                (num - f64::from(r.grad_global[k])).abs() < 1e-3,
+                "global {k}: {num} {}",
+                r.grad_global[k]
+            );
+        }
+        let e = 1e-4;
+        let num = (loss(&ld, &gd, temp * (1.0 + e)) - loss(&ld, &gd, temp * (1.0 - e))) / (2.0 * e);
+        assert!((num - r.grad_log_t).abs() < 1e-3, "{num} {}", r.grad_log_t);
+    }
+}

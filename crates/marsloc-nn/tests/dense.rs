@@ -1,0 +1,131 @@
+//! The dense matcher end to end on a tiny configuration: training on
+//! synthesized terrain, the run directory, calibration, and the onboard
+//! engine's descriptors against burn's forward pass.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::engine::dense::{DenseModel, INPUT_CHANNELS, dense_input};
+use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use marsloc_nn::dense::{DenseTrainConfig, load_net, train_dense};
+use marsloc_nn::train::TrainOptions;
+
+fn tiny() -> DenseTrainConfig {
+    let cfg: DenseTrainConfig = toml::from_str(
+        r#"
+        kind = "dense"
+        seed = 5
+        [dense]
+        channels = [6, 6]
+        descriptor = 4
+        [sim]
+        map_length_m = 20.0
+        [train]
+        batch_size = 3
+        epochs = 2
+        steps_per_epoch = 2
+        validation_pairs = 4
+        radius_cells = 5
+        calibration_fixes = 4
+        calibration_local_cells = 20
+        calibration_window_cells = 24
+        noise_levels_m = [0.1, 0.5]
+        [data]
+        train = ["synthvar:1", "synthvar:2"]
+        validation = "synthvar:3"
+        synth_cells = 160
+        "#,
+    )
+    .unwrap();
+    cfg.validate().unwrap();
+    cfg
+}
+
+#[test]
+fn a_tiny_dense_run_trains_calibrates_and_runs_onboard() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let opts = TrainOptions {
+        quiet: true,
+        ..TrainOptions::default()
+    };
+    let outcome = train_dense(&tiny(), &out, &opts).unwrap();
+    assert_eq!(outcome.history.len(), 2);
+    assert!(
+        outcome
+            .history
+            .iter()
+            .all(|m| m.train_loss.is_finite() && m.val_loss.is_finite())
+    );
+    let cal = outcome.calibration.unwrap();
+    assert_eq!(cal.fixes, 4);
+    assert!((0.25..=0.99).contains(&cal.min_confidence));
+    for f in [
+        "train.toml",
+        "metrics.csv",
+        "loss.png",
+        "error.png",
+        "checkpoint.json",
+        "model/model.toml",
+        "model/model.safetensors",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    assert_eq!(
+        std::fs::read_to_string(out.join("metrics.csv"))
+            .unwrap()
+            .lines()
+            .count(),
+        3
+    );
+    // A finished run is not trained again.
+    let again = train_dense(
+        &tiny(),
+        &out,
+        &TrainOptions {
+            resume: true,
+            quiet: true,
+            ..TrainOptions::default()
+        },
+    );
+    assert!(again.unwrap_err().to_string().contains("already finished"));
+
+    // The onboard engine gives burn's descriptors.
+    let model = DenseModel::load(&out.join("model")).unwrap();
+    assert_eq!(model.file.calibration, Some(cal));
+    let device = Device::flex();
+    let (net, _) = load_net(&out.join("model"), &device).unwrap();
+    let dem = synthesize(&TerrainConfig {
+        width: 40,
+        height: 30,
+        seed: 9,
+        ..TerrainConfig::default()
+    })
+    .unwrap();
+    let (w, h) = (dem.width(), dem.height());
+    let mut data = dem.data().to_vec();
+    data[5 * w + 7] = f32::NAN;
+    let input = dense_input(&data, w, h, 1.0, model.file.dense.slope_scale);
+    for (side, ours) in [("local", model.local()), ("global", model.global())] {
+        let branch = if side == "local" {
+            &net.local
+        } else {
+            net.global_branch()
+        };
+        let x = Tensor::from_data(
+            TensorData::new(input.clone(), [1, INPUT_CHANNELS, h, w]),
+            &device,
+        );
+        let theirs = branch.forward(x).into_data().try_to_vec::<f32>().unwrap();
+        let mine = ours.descriptors(&input, w, h);
+        assert_eq!(theirs.len(), mine.len());
+        let worst = theirs
+            .iter()
+            .zip(&mine)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{side}: {worst}");
+        assert!(
+            mine.iter().any(|v| v.abs() > 0.1),
+            "descriptors are not all zero"
+        );
+    }
+}

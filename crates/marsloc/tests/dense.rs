@@ -1,0 +1,132 @@
+//! `marsloc train` with a dense config and `localize --method dense`: the
+//! shipped dense model finds a crop of the real DTM, models of the other
+//! kind are refused with a clear error, and a tiny dense run trains from
+//! the CLI.
+
+mod common;
+
+use common::{data, json_of, marsloc};
+use marsloc_core::io::{ReadOptions, read_dem, write_raster};
+use marsloc_core::window::window_at_world;
+use predicates::prelude::PredicateBooleanExt;
+use predicates::str::contains;
+use std::path::PathBuf;
+
+fn models(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models")
+        .join(name)
+}
+
+#[test]
+fn the_shipped_dense_model_localizes_and_kinds_are_not_mixed() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = data("gale_hirise_1m.tif");
+    let dem = read_dem(&g, &ReadOptions::default()).unwrap().raster;
+    let (x0, y0) = (8142406.0 + 170.0, -276455.0 - 170.0);
+    let truth = (x0 - 14.0, y0 + 8.0);
+    let local = dir.path().join("local.tif");
+    write_raster(
+        &window_at_world(&dem, truth.0, truth.1, 80, 80).unwrap(),
+        &local,
+    )
+    .unwrap();
+    let prior = format!("{x0},{y0}");
+    let dense = models("dense");
+    let heat = dir.path().join("heat.png");
+    let v = json_of(
+        marsloc()
+            .args(["localize", "--method", "dense", "--json", "--prior", &prior])
+            .arg("--global")
+            .arg(&g)
+            .arg("--local")
+            .arg(&local)
+            .arg("--model")
+            .arg(&dense)
+            .arg("--heatmap")
+            .arg(&heat),
+    );
+    let e = (v["x"].as_f64().unwrap() - truth.0).hypot(v["y"].as_f64().unwrap() - truth.1);
+    assert!(e < 1.5, "dense fix {e:.2} m off: {v}");
+    assert_eq!(v["accepted"], true, "{v}");
+    let c = v["confidence"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&c), "{c}");
+    assert!(heat.exists());
+    // Each learned method refuses the other's model, naming the file.
+    marsloc()
+        .args(["localize", "--method", "nn", "--prior", &prior])
+        .arg("--global")
+        .arg(&g)
+        .arg("--local")
+        .arg(&local)
+        .arg("--model")
+        .arg(&dense)
+        .assert()
+        .code(1)
+        .stderr(contains("model.toml").and(contains("use --method dense")));
+    marsloc()
+        .args(["localize", "--method", "dense", "--prior", &prior])
+        .arg("--global")
+        .arg(&g)
+        .arg("--local")
+        .arg(&local)
+        .arg("--model")
+        .arg(models("shipped"))
+        .assert()
+        .code(1)
+        .stderr(contains("siamese model, not a dense one"));
+}
+
+#[test]
+fn a_tiny_dense_config_trains_from_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("dense.toml");
+    std::fs::write(
+        &cfg,
+        r#"
+kind = "dense"
+[dense]
+channels = [4]
+descriptor = 3
+[sim]
+map_length_m = 16.0
+[train]
+batch_size = 2
+epochs = 1
+steps_per_epoch = 2
+validation_pairs = 2
+radius_cells = 4
+calibration_fixes = 2
+calibration_local_cells = 16
+calibration_window_cells = 20
+[data]
+train = ["synthvar:4"]
+validation = "synthvar:5"
+synth_cells = 120
+"#,
+    )
+    .unwrap();
+    let out = dir.path().join("run");
+    marsloc()
+        .args(["train", "--quiet", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out)
+        .assert()
+        .success()
+        .stdout(contains("trained 1 epochs").and(contains("calibration fixes")));
+    let text = std::fs::read_to_string(out.join("model/model.toml")).unwrap();
+    assert!(
+        text.contains("kind = \"dense\"") && text.contains("min_confidence"),
+        "{text}"
+    );
+    // A thesis-network flag is refused for a dense config.
+    marsloc()
+        .args(["train", "--alpha", "0.5", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(dir.path().join("other"))
+        .assert()
+        .code(1)
+        .stderr(contains("--alpha"));
+}
