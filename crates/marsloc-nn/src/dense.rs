@@ -26,8 +26,8 @@
 
 use crate::error::{Error, Result};
 use crate::train::{
-    CheckpointState, DataConfig, OptimizerKind, TrainOptions, load_checkpoint_state, load_dem,
-    make_optimizer_of, save_checkpoint_state,
+    CheckpointState, DataConfig, OptimizerKind, TrainOptions, epoch_bar, load_checkpoint_state,
+    load_dem, make_optimizer_of, save_checkpoint_state,
 };
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -36,7 +36,7 @@ use burn::optim::GradientsParams;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
 use marsloc_core::engine::dense::{
     CONFIG_FILE, DENSE_KIND, DenseCalibration, DenseConfig, DenseModel, DenseModelFile,
@@ -723,20 +723,7 @@ pub fn train_dense(
             )));
         }
     }
-    let bar = if opts.quiet {
-        ProgressBar::hidden()
-    } else {
-        let b = ProgressBar::with_draw_target(
-            Some(t.steps_per_epoch as u64),
-            ProgressDrawTarget::stderr(),
-        );
-        b.set_style(
-            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
-                .expect("valid template")
-                .progress_chars("=> "),
-        );
-        b
-    };
+    let bar = epoch_bar(t.steps_per_epoch, opts.quiet);
     let log_lines = !std::io::stderr().is_terminal() && !opts.quiet;
     let interrupted = || {
         opts.interrupt

@@ -659,6 +659,20 @@ fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val:
     }
 }
 
+/// The progress bar of one epoch of `steps` steps (hidden when `quiet`).
+pub(crate) fn epoch_bar(steps: usize, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::with_draw_target(Some(steps as u64), ProgressDrawTarget::stderr());
+    b.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    b
+}
+
 /// Trains a network as `config` says into the run directory `out`.
 ///
 /// With `opts.resume`, the config is read from `out/train.toml` and the run
@@ -751,20 +765,7 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
     let first_batch = (state.epoch * t.steps_per_epoch + state.step) as u64;
     let mut stream = PairStream::new(source, cfg.seed, t.batch_size, first_batch, t.prefetch)?;
 
-    let bar = if opts.quiet {
-        ProgressBar::hidden()
-    } else {
-        let b = ProgressBar::with_draw_target(
-            Some(t.steps_per_epoch as u64),
-            ProgressDrawTarget::stderr(),
-        );
-        b.set_style(
-            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
-                .expect("valid template")
-                .progress_chars("=> "),
-        );
-        b
-    };
+    let bar = epoch_bar(t.steps_per_epoch, opts.quiet);
     let log_lines = !std::io::stderr().is_terminal() && !opts.quiet;
     let interrupted = || {
         opts.interrupt
