@@ -676,23 +676,28 @@ pub fn train_dense(
     let val_gen = PairGenerator::new(&val_dem, sim.clone())
         .map_err(|e| Error::Config(format!("{}: {e}", cfg.data.validation)))?;
     let val_pairs = val_gen.batch(cfg.seed ^ 0x7661_6c69_6461_7465, 0, t.validation_pairs)?;
+    // Validation pairs are never relief-scaled.
+    let plain_cfg = DenseTrainConfig {
+        train: DenseTrainSettings {
+            relief_augment: 1.0,
+            ..t.clone()
+        },
+        ..cfg.clone()
+    };
     let val_batches: Vec<Batch> = val_pairs
         .chunks(t.batch_size)
         .enumerate()
-        .map(|(k, c)| {
-            prepare(
-                c,
-                &DenseTrainConfig {
-                    train: DenseTrainSettings {
-                        relief_augment: 1.0,
-                        ..t.clone()
-                    },
-                    ..cfg.clone()
-                },
-                k as u64,
-            )
-        })
+        .map(|(k, c)| prepare(c, &plain_cfg, k as u64))
         .collect();
+    // The calibration DEMs are read now, so a bad name fails before training.
+    let mut calibration_dems = Vec::new();
+    for name in &t.calibration_dems {
+        calibration_dems
+            .push(load_dem(name, &cfg.data).map_err(|e| Error::Config(format!("{name}: {e}")))?);
+    }
+    if calibration_dems.is_empty() {
+        calibration_dems.push(val_dem);
+    }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     if !opts.resume {
         let text = toml::to_string_pretty(&cfg).map_err(|e| Error::Config(e.to_string()))?;
@@ -835,14 +840,7 @@ pub fn train_dense(
     // The final model: the best epoch's weights, calibrated.
     let best = DenseModel::load(&out.join("best"))?;
     let calibration = if t.calibration_fixes > 0 {
-        let mut dems = Vec::new();
-        for name in &t.calibration_dems {
-            dems.push(load_dem(name, &cfg.data)?);
-        }
-        if dems.is_empty() {
-            dems.push(val_dem);
-        }
-        Some(calibrate(&best, &dems, &cfg, opts.quiet)?)
+        Some(calibrate(&best, &calibration_dems, &cfg, opts.quiet)?)
     } else {
         None
     };

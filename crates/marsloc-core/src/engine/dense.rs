@@ -424,7 +424,7 @@ impl DenseModel {
     }
 
     /// A model from its file contents and tensors; `fingerprint` identifies
-    /// the weights (descriptor caches record it).
+    /// the weights (a hash of the file, to tell models apart).
     pub fn from_tensors(
         file: DenseModelFile,
         mut tensors: Tensors,
