@@ -63,9 +63,11 @@ fn main() {
     if let Some(dir) = std::env::var_os("MARSLOC_NCC_DUMP") {
         let dir = std::path::PathBuf::from(dir);
         let scores = ccorr_normed(&image, &templ).unwrap();
-        marsloc_core::io::write_npy_f32(dir.join("ncc_image.npy"), &[179, 179], image.data)
+        marsloc_core::io::npy::write_npy_f32(dir.join("ncc_image.npy"), &[179, 179], image.data)
             .unwrap();
-        marsloc_core::io::write_npy_f32(dir.join("ncc_templ.npy"), &[80, 80], templ.data).unwrap();
-        marsloc_core::io::write_npy_f32(dir.join("ncc_scores.npy"), &[100, 100], &scores).unwrap();
+        marsloc_core::io::npy::write_npy_f32(dir.join("ncc_templ.npy"), &[80, 80], templ.data)
+            .unwrap();
+        marsloc_core::io::npy::write_npy_f32(dir.join("ncc_scores.npy"), &[100, 100], &scores)
+            .unwrap();
     }
 }

@@ -1,12 +1,22 @@
-//! Evaluation cases: simulated rover local maps with their true positions
-//! and drifted priors, the input of `marsloc evaluate` and of a learned
-//! matcher's calibration.
+//! Evaluation: localize many cases (a local map, its true position and a
+//! drifted prior) with each matcher and one search, and summarize the
+//! errors per method; what `marsloc evaluate` and `marsloc demo` run, and
+//! what a Rust user or a binding calls.
+//!
+//! [`evaluate`] takes the matchers and the search as values and returns an
+//! [`Evaluation`] (per-method [`MethodSummary`] and per-fix [`FixRecord`]);
+//! [`write_report`] writes it as `report.md`, `report.json` (with the
+//! [`ReportSetup`]: models and their fingerprints, simulation, seed,
+//! version) and pictures. [`simulate_cases`] makes cases on a DEM.
 
 use crate::error::{Error, Result};
-use crate::raster::{GeoTransform, Raster};
-use crate::sim::pairs::{PairGenerator, SimConfig};
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use crate::localize::{Acceptance, Fix, localize};
+use crate::matching::{Matcher, ScoreMap};
+use crate::model::ModelInfo;
+use crate::raster::Raster;
+use crate::search::Search;
+use serde::Serialize;
+use std::path::Path;
 
 /// One test case: a local map, where it truly is and where the rover
 /// thinks it is.
@@ -20,17 +30,19 @@ pub struct Case {
     pub prior: (f64, f64),
 }
 
+#[cfg(feature = "sim")]
 /// `count` simulated local maps on `dem` (noise, warp and occlusion as
 /// `sim` says), each with a prior anywhere in a `window_m` square around
 /// the truth that still holds the whole local map; reproducible from `seed`.
 pub fn simulate_cases(
     dem: &Raster,
-    sim: &SimConfig,
+    sim: &crate::sim::pairs::SimConfig,
     count: usize,
     window_m: f64,
     seed: u64,
 ) -> Result<Vec<Case>> {
-    let generator = PairGenerator::new(dem, sim.clone())?;
+    use rand::{RngExt, SeedableRng};
+    let generator = crate::sim::pairs::PairGenerator::new(dem, sim.clone())?;
     let n = sim.local_size().cells;
     let res = sim.local_size().resolution_m;
     let half_l = n as f64 * res / 2.0;
@@ -44,7 +56,7 @@ pub fn simulate_cases(
             2.0 * half_l
         )));
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut cases = Vec::with_capacity(count);
     let mut tries = 0;
     while cases.len() < count {
@@ -66,7 +78,7 @@ pub fn simulate_cases(
             truth.0 + rng.random_range(-off..=off),
             truth.1 + rng.random_range(-off..=off),
         );
-        let gt = GeoTransform::new(truth.0 - half_l, truth.1 + half_l, res, res)?;
+        let gt = crate::raster::GeoTransform::new(truth.0 - half_l, truth.1 + half_l, res, res)?;
         cases.push(Case {
             local: Raster::new(n, n, data, gt)?,
             truth,
@@ -74,4 +86,327 @@ pub fn simulate_cases(
         });
     }
     Ok(cases)
+}
+
+/// Per-method summary of an evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodSummary {
+    /// Method name.
+    pub method: String,
+    /// Fixes.
+    pub fixes: usize,
+    /// Median error, metres.
+    pub median_m: f64,
+    /// 90th percentile error, metres.
+    pub p90_m: f64,
+    /// Fraction within 2 m.
+    pub within_2m: f64,
+    /// Fraction within 5 m.
+    pub within_5m: f64,
+    /// Median error in orbital cells.
+    pub median_cells: f64,
+    /// Fraction within 2 orbital cells.
+    pub within_2_cells: f64,
+    /// Rejected fixes.
+    pub rejects: usize,
+    /// Accepted fixes more than 5 m off (confident and wrong).
+    pub accepted_wrong: usize,
+    /// Median time per fix, milliseconds.
+    pub median_ms: f64,
+    /// Median candidates scored per fix.
+    pub evaluations: usize,
+}
+
+/// One fix of an evaluation, for `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct FixRecord {
+    /// Index of the case.
+    pub case: usize,
+    /// Method name.
+    pub method: String,
+    /// True position, world x.
+    pub true_x: f64,
+    /// True position, world y.
+    pub true_y: f64,
+    /// Prior, world x.
+    pub prior_x: f64,
+    /// Prior, world y.
+    pub prior_y: f64,
+    /// Fix, world x.
+    pub x: f64,
+    /// Fix, world y.
+    pub y: f64,
+    /// Distance from the fix to the truth, metres.
+    pub error_m: f64,
+    /// Best score.
+    pub score: f32,
+    /// How much the best peak stands out.
+    pub distinctiveness: f32,
+    /// The matcher's own confidence, when it gives one.
+    pub confidence: Option<f32>,
+    /// Whether the fix was accepted.
+    pub accepted: bool,
+    /// Why it was rejected.
+    pub reason: Option<String>,
+    /// Wall time, milliseconds.
+    pub ms: f64,
+}
+
+/// A fix kept with its score map, for a heatmap.
+#[derive(Debug, Clone)]
+pub struct KeptMap {
+    /// Index of the case.
+    pub case: usize,
+    /// The fix.
+    pub fix: Fix,
+    /// The full score map.
+    pub map: ScoreMap,
+    /// The case's true position.
+    pub truth: (f64, f64),
+}
+
+/// What [`evaluate`] returns.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// One per matcher, in the order given.
+    pub summaries: Vec<MethodSummary>,
+    /// Every fix, matcher by matcher.
+    pub fixes: Vec<FixRecord>,
+    /// The score maps of the first cases per matcher (full search only).
+    pub maps: Vec<KeptMap>,
+    /// Errors per matcher, metres, for charts.
+    pub errors: Vec<(String, Vec<f64>)>,
+}
+
+/// The `q` quantile of the finite values (linear interpolation; NaN when
+/// none is finite).
+pub fn quantile(v: &[f64], q: f64) -> f64 {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if s.is_empty() {
+        return f64::NAN;
+    }
+    s.sort_by(f64::total_cmp);
+    let t = q * (s.len() - 1) as f64;
+    let (i, f) = (t.floor() as usize, t.fract());
+    s[i] + f * (s[(i + 1).min(s.len() - 1)] - s[i])
+}
+
+/// Localizes every case with every matcher: `search` (reseeded per case
+/// from `seed`, so that a particle filter draws differently per fix but
+/// reproducibly) in a `window_m` square around each prior, judged by
+/// `acceptance`. The score maps of the first `keep_maps` cases per matcher
+/// are kept. `progress` is called after each fix with the matcher's name.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate(
+    dem: &Raster,
+    cases: &[Case],
+    matchers: &[&dyn Matcher],
+    search: &Search,
+    window_m: f64,
+    seed: u64,
+    acceptance: &Acceptance,
+    keep_maps: usize,
+    mut progress: impl FnMut(&str),
+) -> Result<Evaluation> {
+    if cases.is_empty() {
+        return Err(Error::invalid("no case to evaluate"));
+    }
+    let res = dem.resolution_m();
+    let mut out = Evaluation {
+        summaries: Vec::new(),
+        fixes: Vec::new(),
+        maps: Vec::new(),
+        errors: Vec::new(),
+    };
+    for m in matchers {
+        let mut errors = Vec::new();
+        let mut times = Vec::new();
+        let mut evals = Vec::new();
+        let (mut rejects, mut wrong) = (0, 0);
+        for (k, c) in cases.iter().enumerate() {
+            let (fix, map) = localize(
+                *m,
+                &c.local,
+                dem,
+                c.prior,
+                window_m,
+                &search.reseeded(seed + k as u64),
+                acceptance,
+            )?;
+            let e = (fix.x - c.truth.0).hypot(fix.y - c.truth.1);
+            if !fix.accepted {
+                rejects += 1;
+            } else if e > 5.0 {
+                wrong += 1;
+            }
+            out.fixes.push(FixRecord {
+                case: k,
+                method: m.name().to_string(),
+                true_x: c.truth.0,
+                true_y: c.truth.1,
+                prior_x: c.prior.0,
+                prior_y: c.prior.1,
+                x: fix.x,
+                y: fix.y,
+                error_m: e,
+                score: fix.score,
+                distinctiveness: fix.distinctiveness,
+                confidence: fix.confidence,
+                accepted: fix.accepted,
+                reason: fix.reason.as_ref().map(|r| r.to_string()),
+                ms: fix.search_ms,
+            });
+            errors.push(e);
+            times.push(fix.search_ms);
+            evals.push(fix.evaluations as f64);
+            if k < keep_maps
+                && let Some(map) = map
+            {
+                out.maps.push(KeptMap {
+                    case: k,
+                    fix,
+                    map,
+                    truth: c.truth,
+                });
+            }
+            progress(m.name());
+        }
+        let n = errors.len() as f64;
+        let within = |d: f64| errors.iter().filter(|&&e| e <= d).count() as f64 / n;
+        out.summaries.push(MethodSummary {
+            method: m.name().to_string(),
+            fixes: errors.len(),
+            median_m: quantile(&errors, 0.5),
+            p90_m: quantile(&errors, 0.9),
+            within_2m: within(2.0),
+            within_5m: within(5.0),
+            median_cells: quantile(&errors, 0.5) / res,
+            within_2_cells: within(2.0 * res),
+            rejects,
+            accepted_wrong: wrong,
+            median_ms: quantile(&times, 0.5),
+            evaluations: quantile(&evals, 0.5) as usize,
+        });
+        out.errors.push((m.name().to_string(), errors));
+    }
+    Ok(out)
+}
+
+/// What a report records besides the results, so that a run can be
+/// compared with another months later.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReportSetup {
+    /// The orbital map's name.
+    pub dem: String,
+    /// What the cases are, in a sentence.
+    pub described: String,
+    /// The search.
+    pub search: Search,
+    /// The acceptance rules.
+    pub acceptance: Acceptance,
+    /// Side of the search window, metres.
+    pub window_m: f64,
+    /// The seed of the cases and the searches.
+    pub seed: u64,
+    /// The simulation settings of the cases, when simulated (as JSON).
+    pub sim: Option<serde_json::Value>,
+    /// The trained model behind each learned method, by method.
+    pub models: Vec<(String, ModelInfo)>,
+    /// marsloc's version.
+    pub version: String,
+}
+
+impl Evaluation {
+    /// The Markdown report: a sentence on the setup and a table per method.
+    pub fn markdown(&self, setup: &ReportSetup) -> String {
+        let mut md = format!(
+            "# marsloc evaluation on {}\n\n{}; {} m window, {} search, seed {}.\n\n\
+             | method | median error (m) | p90 (m) | within 2 m | within 5 m | median (cells) | within 2 cells | rejected | accepted but > 5 m off | ms per fix | candidates |\n\
+             |---|---|---|---|---|---|---|---|---|---|---|\n",
+            setup.dem,
+            setup.described,
+            setup.window_m,
+            setup.search.describe(),
+            setup.seed
+        );
+        for s in &self.summaries {
+            md += &format!(
+                "| {} | {:.2} | {:.2} | {:.0} % | {:.0} % | {:.2} | {:.0} % | {} | {} | {:.1} | {} |\n",
+                s.method,
+                s.median_m,
+                s.p90_m,
+                100.0 * s.within_2m,
+                100.0 * s.within_5m,
+                s.median_cells,
+                100.0 * s.within_2_cells,
+                s.rejects,
+                s.accepted_wrong,
+                s.median_ms,
+                s.evaluations
+            );
+        }
+        md
+    }
+
+    /// `report.json`: the setup, the summaries and every fix.
+    pub fn json(&self, setup: &ReportSetup) -> serde_json::Value {
+        let count = self.summaries.first().map_or(0, |s| s.fixes);
+        serde_json::json!({
+            "dem": setup.dem, "count": count, "window_m": setup.window_m,
+            "search": setup.search.describe(), "search_config": setup.search,
+            "acceptance": setup.acceptance, "seed": setup.seed, "sim": setup.sim,
+            "models": setup.models.iter().map(|(m, i)| serde_json::json!({"method": m, "model": i})).collect::<Vec<_>>(),
+            "version": setup.version, "summary": self.summaries, "fixes": self.fixes,
+        })
+    }
+}
+
+/// Writes `report.md` and `report.json` into `out` (created if needed),
+/// and, with the `pictures` feature, `errors_cdf.png`, `errors_box.png`
+/// and a heatmap per kept score map; returns the Markdown.
+pub fn write_report(out: &Path, eval: &Evaluation, setup: &ReportSetup) -> Result<String> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    #[cfg(feature = "pictures")]
+    pictures(out, eval, &setup.dem)?;
+    let md = eval.markdown(setup);
+    crate::io::write_atomic(out.join("report.md"), md.as_bytes())?;
+    let json = serde_json::to_vec_pretty(&eval.json(setup))
+        .map_err(|e| Error::invalid(format!("report.json: {e}")))?;
+    crate::io::write_atomic(out.join("report.json"), &json)?;
+    Ok(md)
+}
+
+/// The error CDF, the box plot and the kept heatmaps.
+#[cfg(feature = "pictures")]
+fn pictures(out: &Path, eval: &Evaluation, dem: &str) -> Result<()> {
+    use crate::plot::{self, ChartStyle, Series, cdf_points};
+    for k in &eval.maps {
+        let title = format!("{} on {dem}, case {}", k.fix.method, k.case + 1);
+        plot::fix_heatmap(&k.map, &k.fix, Some(k.truth), &title)?.save_png(out.join(format!(
+            "heatmap_{}_{}.png",
+            k.fix.method,
+            k.case + 1
+        )))?;
+    }
+    let cdf: Vec<Series> = eval
+        .errors
+        .iter()
+        .map(|(n, e)| Series {
+            name: n.clone(),
+            points: cdf_points(e),
+        })
+        .collect();
+    let title = format!("localization error on {dem}");
+    plot::save(
+        &plot::lines(
+            &ChartStyle::new(title.clone(), "error (m)", "fraction of fixes"),
+            &cdf,
+        )?,
+        out.join("errors_cdf.png"),
+    )?;
+    plot::save(
+        &plot::boxplot(&ChartStyle::new(title, "method", "error (m)"), &eval.errors)?,
+        out.join("errors_box.png"),
+    )?;
+    Ok(())
 }

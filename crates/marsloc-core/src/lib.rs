@@ -1,28 +1,34 @@
 //! # marsloc-core
 //!
 //! The part of marsloc a flight-software team embeds: elevation rasters, DEM
-//! and point-cloud I/O, and the terrain operations the localizers build on.
-//! It has no machine-learning dependency.
+//! and point-cloud I/O, the matchers, the searches, acceptance, and the
+//! onboard inference engine for trained networks. It has no
+//! machine-learning framework dependency.
 //!
-//! The pipeline is terrain -> simulation -> matching -> search -> report; this
-//! crate holds the terrain layer. A [`Raster`] is plain data (f32 cells, NaN
-//! for no data, a north-up [`GeoTransform`]); each operation on it lives in
-//! its own module as a function over that data:
+//! The pipeline is terrain -> simulation -> matching -> search -> report. A
+//! [`Raster`] is plain data (f32 cells, NaN for no data, a north-up
+//! [`GeoTransform`]); each operation on it lives in its own module:
 //!
-//! - [`window`]: sub-pixel windows (OpenCV `getRectSubPix` semantics, NaN-aware),
-//! - [`resample`]: area-averaging resample (OpenCV `INTER_AREA`, NaN-aware),
-//! - [`gradient`]: Sobel gradients, gradient magnitude and slope,
-//! - [`inpaint`]: smooth filling of no-data holes,
-//! - [`io`]: GeoTIFF, PDS3, PLY and NPY readers and writers,
-//! - [`render`]: shaded-relief PNG pictures,
-//! - [`localize`]: the Matcher trait, search strategies, fixes and heatmaps,
-//! - [`matching`]: the matchers (NCC, census, the learned dense matcher) and
-//!   their correlation machinery,
-//! - [`eval`]: simulated evaluation cases (local map, truth, prior),
-//! - [`plot`]: charts (scatter, lines, box plots, CDFs) as PNG,
-//! - [`netconfig`]: the Siamese network's architecture (the `[model]` table),
-//! - [`engine`]: the onboard inference engine for trained networks (the
-//!   thesis's Siamese network and the dense matcher's branches).
+//! - [`window`], [`resample`], [`gradient`], [`inpaint`]: sub-pixel windows
+//!   (OpenCV `getRectSubPix` semantics), area resampling (`INTER_AREA`),
+//!   Sobel gradients and slope, hole filling, all NaN-aware;
+//! - [`io`]: one module per format (GeoTIFF, PDS3, PLY, NPY, rover logs),
+//!   found by sniffing through one table;
+//! - `sim` (feature `sim`): synthesized terrain, rover local maps, training
+//!   pairs, traverses;
+//! - [`matching`]: the [`matching::Matcher`] trait and every matcher (NCC,
+//!   census, the dense matcher, the thesis's network);
+//! - [`search`]: the strategies (full, coarse-to-fine, particles) and yaw;
+//! - [`localize`]: one fix, with the one acceptance rule;
+//! - [`eval`]: many fixes per matcher, summarized and reported;
+//! - [`model`]: the model directory format and weight files;
+//! - [`netconfig`], [`engine`]: the Siamese network's architecture and the
+//!   onboard engine (the thesis's network and the dense branches);
+//! - `plot`, `render` (feature `pictures`): charts, heatmaps and shaded
+//!   relief as PNG.
+//!
+//! With `default-features = false` the crate builds without simulation and
+//! pictures (no plotters, image or embedded font), for flight software.
 #![deny(missing_docs)]
 
 pub mod engine;
@@ -33,11 +39,16 @@ pub mod inpaint;
 pub mod io;
 pub mod localize;
 pub mod matching;
+pub mod model;
 pub mod netconfig;
+#[cfg(feature = "pictures")]
 pub mod plot;
 pub mod raster;
+#[cfg(feature = "pictures")]
 pub mod render;
 pub mod resample;
+pub mod search;
+#[cfg(feature = "sim")]
 pub mod sim;
 pub mod window;
 

@@ -1,12 +1,15 @@
 //! Charts as PNG: scatter plots (predicted against true distance), line
 //! charts (loss curves), box plots (validation loss per hyperparameter
-//! value) and empirical CDFs (localization error per method).
+//! value), empirical CDFs (localization error per method) and score-map
+//! heatmaps (thesis figures 4.8 and 4.9).
 //!
 //! They share one look (white background, the embedded font, a legend where
 //! there is more than one series) and are drawn with `plotters` into a
 //! buffer that is written atomically, so a chart is never half a file.
 
 use crate::error::{Error, Result};
+use crate::localize::Fix;
+use crate::matching::ScoreMap;
 use crate::render::{FONT_FAMILY, RgbImage, ensure_font};
 use plotters::prelude::*;
 use std::path::Path;
@@ -310,6 +313,152 @@ pub fn cdf_points(values: &[f64]) -> Vec<(f64, f64)> {
 /// Writes a chart as PNG (atomically).
 pub fn save(image: &RgbImage, path: impl AsRef<Path>) -> Result<()> {
     image.save_png(path)
+}
+
+/// A mark on a heatmap: a label and a world position.
+#[derive(Debug, Clone)]
+pub struct Mark {
+    /// Legend text.
+    pub label: String,
+    /// World position.
+    pub at: (f64, f64),
+    /// RGB colour.
+    pub color: [u8; 3],
+}
+
+/// The score map as a heatmap (thesis figures 4.8 and 4.9): axes in metres
+/// east and north of the prior, marks drawn as circles with a legend.
+pub fn render_heatmap(map: &ScoreMap, marks: &[Mark], title: &str) -> Result<RgbImage> {
+    ensure_font();
+    let (w, h) = (820u32, 760u32);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    let finite: Vec<f32> = map
+        .scores
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .collect();
+    let lo = finite.iter().copied().fold(f32::INFINITY, f32::min);
+    let hi = finite.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    let half = map.size as f64 * map.step_m / 2.0;
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let (plot, bar) = root.split_horizontally(w - 110);
+        let mut chart = ChartBuilder::on(&plot)
+            .caption(title, (FONT_FAMILY, 20))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(-half..half, -half..half)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("east of prior (m)")
+            .y_desc("north of prior (m)")
+            .label_style((FONT_FAMILY, 13))
+            .draw()
+            .map_err(err)?;
+        let step = map.step_m;
+        chart
+            .draw_series(map.scores.iter().enumerate().map(|(k, &s)| {
+                let (i, j) = (k % map.size, k / map.size);
+                let (x, y) = map.position(i, j);
+                let (x, y) = (x - map.prior.0, y - map.prior.1);
+                let t = if s.is_finite() {
+                    f64::from((s - lo) / span)
+                } else {
+                    0.0
+                };
+                let c = colorous::VIRIDIS.eval_continuous(t.clamp(0.0, 1.0));
+                Rectangle::new(
+                    [
+                        (x - step / 2.0, y - step / 2.0),
+                        (x + step / 2.0, y + step / 2.0),
+                    ],
+                    RGBColor(c.r, c.g, c.b).filled(),
+                )
+            }))
+            .map_err(err)?;
+        for m in marks {
+            let c = RGBColor(m.color[0], m.color[1], m.color[2]);
+            let p = (m.at.0 - map.prior.0, m.at.1 - map.prior.1);
+            chart
+                .draw_series([Circle::new(p, 9, c.stroke_width(3))])
+                .map_err(err)?
+                .label(&m.label)
+                .legend(move |(x, y)| Circle::new((x + 6, y), 6, c.stroke_width(3)));
+        }
+        if !marks.is_empty() {
+            chart
+                .configure_series_labels()
+                .label_font((FONT_FAMILY, 14))
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()
+                .map_err(err)?;
+        }
+        // Colour bar.
+        let bar = bar.margin(60, 60, 10, 40);
+        let (bw, bh) = bar.dim_in_pixel();
+        for y in 0..bh {
+            let t = 1.0 - y as f64 / bh.max(1) as f64;
+            let c = colorous::VIRIDIS.eval_continuous(t);
+            bar.draw(&Rectangle::new(
+                [(0, y as i32), (24, y as i32 + 1)],
+                RGBColor(c.r, c.g, c.b).filled(),
+            ))
+            .map_err(err)?;
+        }
+        let style = (FONT_FAMILY, 13).into_font().color(&BLACK);
+        for (t, v) in [(0.0, hi), (1.0, lo)] {
+            bar.draw(&Text::new(
+                format!("{v:.3}"),
+                (28, (t * (bh as f64 - 12.0)) as i32),
+                style.clone(),
+            ))
+            .map_err(err)?;
+        }
+        bar.draw(&Text::new("score", (0, bh as i32 + 6), style))
+            .map_err(err)?;
+        let _ = bw;
+        root.present().map_err(err)?;
+    }
+    Ok(RgbImage {
+        width: w as usize,
+        height: h as usize,
+        pixels: buf,
+    })
+}
+
+/// The heatmap of a fix: the found position (red), the true one when known
+/// (white) and the prior (orange) marked on the score map.
+pub fn fix_heatmap(
+    map: &ScoreMap,
+    fix: &Fix,
+    truth: Option<(f64, f64)>,
+    title: &str,
+) -> Result<RgbImage> {
+    let mut marks = vec![Mark {
+        label: format!("found ({})", fix.method),
+        at: (fix.x, fix.y),
+        color: [230, 30, 30],
+    }];
+    if let Some(t) = truth {
+        marks.push(Mark {
+            label: "true".into(),
+            at: t,
+            color: [255, 255, 255],
+        });
+    }
+    marks.push(Mark {
+        label: "prior".into(),
+        at: map.prior,
+        color: [255, 160, 0],
+    });
+    render_heatmap(map, &marks, title)
 }
 
 #[cfg(test)]

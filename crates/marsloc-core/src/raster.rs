@@ -391,14 +391,7 @@ impl Raster {
     /// Subtracts the mean of the valid cells from every cell (NaN stays NaN)
     /// and returns the mean removed.
     pub fn subtract_mean(&mut self) -> f64 {
-        let mean = self.stats().mean;
-        if mean.is_finite() {
-            let m = mean as f32;
-            for v in &mut self.data {
-                *v -= m;
-            }
-        }
-        mean
+        crate::engine::input::remove_mean(&mut self.data)
     }
 }
 

@@ -3,8 +3,9 @@
 //! f32 model's on simulated rover pairs. Measured on the trained model on
 //! purpose: a random network amplifies rounding far more than a trained one.
 
-use marsloc_core::engine::weights::{WeightFormat, encode};
-use marsloc_core::engine::{Engine, read_safetensors};
+use marsloc_core::engine::Engine;
+use marsloc_core::model::weights::read_safetensors;
+use marsloc_core::model::weights::{WeightFormat, encode};
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use std::path::PathBuf;
@@ -65,8 +66,10 @@ fn f16_and_int8_copies_of_the_shipped_model_predict_nearly_the_same() {
 
 #[test]
 fn the_shipped_network_accepts_only_fixes_it_predicts_within_5_m() {
-    use marsloc_core::engine::matcher::NetMatcher;
-    use marsloc_core::localize::{Acceptance, Matcher, Search, localize};
+    use marsloc_core::localize::{Acceptance, localize};
+    use marsloc_core::matching::Matcher;
+    use marsloc_core::matching::net::NetMatcher;
+    use marsloc_core::search::Search;
     use marsloc_core::window::window_at_world;
     let matcher = NetMatcher::new(Engine::load(&shipped()).unwrap());
     let floor = matcher.min_score_floor();
@@ -94,14 +97,14 @@ fn the_shipped_network_accepts_only_fixes_it_predicts_within_5_m() {
         &terrain,
         (truth.0 + 12.0, truth.1 - 9.0),
         100.0,
-        Search::Full,
+        &Search::FULL,
         &lenient,
     )
     .unwrap();
     let error = (fix.x - truth.0).hypot(fix.y - truth.1);
     if fix.score < floor {
         assert!(!fix.accepted);
-        let reason = fix.reason.unwrap();
+        let reason = fix.reason.unwrap().to_string();
         assert!(reason.contains("threshold 0.678"), "{reason}");
     } else {
         assert!(fix.accepted || fix.distinctiveness < lenient.min_distinctiveness);

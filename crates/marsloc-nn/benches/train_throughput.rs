@@ -9,10 +9,10 @@
 
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::Device;
+use marsloc_core::netconfig::ModelConfig;
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_nn::SiameseNet;
-use marsloc_nn::config::ModelConfig;
 use marsloc_nn::loss::Loss;
 use marsloc_nn::train::batch_tensors;
 use std::time::Instant;

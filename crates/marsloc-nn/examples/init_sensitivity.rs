@@ -16,9 +16,9 @@
 
 use burn::module::Module;
 use burn::tensor::Device;
+use marsloc_core::netconfig::{InputMode, ModelConfig, Pooling};
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
 use marsloc_nn::SiameseNet;
-use marsloc_nn::config::{InputMode, ModelConfig, Pooling};
 use marsloc_nn::train::{
     DataConfig, batch_tensors, blur_depthwise, correlation, load_dem, predict_pairs,
     zero_residual_gammas,

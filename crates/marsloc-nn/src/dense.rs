@@ -39,17 +39,18 @@ use burn::tensor::{Device, Tensor, TensorData};
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
 use marsloc_core::engine::dense::{
-    CONFIG_FILE, DENSE_KIND, DenseCalibration, DenseConfig, DenseModel, DenseModelFile,
-    INPUT_CHANNELS, MODEL_FORMAT, WEIGHTS_FILE, dense_input,
+    DenseCalibration, DenseConfig, DenseModel, DenseModelFile, INPUT_CHANNELS, dense_input,
 };
 use marsloc_core::eval::simulate_cases;
 use marsloc_core::io::write_atomic;
-use marsloc_core::localize::{Acceptance, Search, localize};
+use marsloc_core::localize::{Acceptance, localize};
 use marsloc_core::matching::correlate::{
     MapShape, correlate_grad_image, correlate_grad_template, correlate_valid,
 };
 use marsloc_core::matching::dense::{DenseMatcher, confidence};
+use marsloc_core::model::{CONFIG_FILE, DENSE_KIND, MODEL_FORMAT, WEIGHTS_FILE};
 use marsloc_core::plot::{self, ChartStyle, Series};
+use marsloc_core::search::Search;
 use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource, ShiftMode, SimConfig};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -1079,7 +1080,7 @@ fn calibration_fixes(
             dem,
             c.prior,
             window,
-            Search::Full,
+            &Search::FULL,
             &Acceptance::default(),
         )?;
         let map = map.expect("the full search returns its map");

@@ -15,13 +15,13 @@
 //!   so the output, exactly unchanged whenever the shifted elevations are
 //!   themselves exact floats, which a full 3 x 3 convolution cannot promise.
 
-use crate::config::InputMode;
 use burn::module::{Module, Param};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::module::{conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions, PadMode};
 use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::netconfig::InputMode;
 
 pub use marsloc_core::netconfig::SOBEL_ABCD;
 

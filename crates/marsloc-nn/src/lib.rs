@@ -14,14 +14,11 @@
 //! training.
 #![deny(missing_docs)]
 
-pub mod config;
 pub mod dense;
 pub mod device;
-pub mod embed;
 pub mod error;
 pub mod input;
 pub mod loss;
-pub mod matcher;
 pub mod mobilenet;
 pub mod params;
 pub mod resources;
@@ -30,6 +27,6 @@ pub mod store;
 pub mod train;
 pub mod tune;
 
-pub use config::ModelConfig;
 pub use error::{Error, Result};
+pub use marsloc_core::netconfig::ModelConfig;
 pub use siamese::SiameseNet;

@@ -2,8 +2,8 @@
 //! (batch-norm running statistics included), for the resource tables
 //! (thesis Table 4.1) without building a network.
 
-use crate::config::{ALPHAS, Comparison, InputMode, ModelConfig, Pooling};
 use crate::mobilenet::{keras_param_count, last_channels};
+use marsloc_core::netconfig::{ALPHAS, Comparison, InputMode, ModelConfig, Pooling};
 
 /// Parameters of the input layer of a mode.
 pub fn input_param_count(mode: InputMode) -> usize {

@@ -11,14 +11,14 @@
 //! comparison on burn's forward pass (as many threads as the caller's rayon
 //! pool has; the CLI uses 1).
 
-use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::params::branch_param_count;
 use crate::siamese::SiameseNet;
 use crate::store;
 use burn::tensor::{Device, Tensor, TensorData};
-use marsloc_core::engine::weights::WeightFormat;
 use marsloc_core::engine::{Engine, Side};
+use marsloc_core::model::weights::WeightFormat;
+use marsloc_core::netconfig::ModelConfig;
 use std::time::Instant;
 
 /// One row of the resource tables.
@@ -44,12 +44,12 @@ pub struct ResourceRow {
 
 /// The size in bytes of a network's weights file in `format`: the file
 /// `marsloc export` writes (int8: per-output-channel scales, see
-/// [`marsloc_core::engine::weights`]).
+/// [`marsloc_core::model::weights`]).
 pub fn encoded_size(net: &SiameseNet, format: WeightFormat) -> Result<usize> {
     let bytes = store::weights_bytes(net)?;
-    let tensors = marsloc_core::engine::parse_safetensors(&bytes)
+    let tensors = marsloc_core::model::weights::parse_safetensors(&bytes)
         .map_err(|e| Error::Training(format!("cannot re-read the weights: {e}")))?;
-    let encoded = marsloc_core::engine::weights::encode(&tensors, format)
+    let encoded = marsloc_core::model::weights::encode(&tensors, format)
         .map_err(|e| Error::Training(format!("cannot encode the weights as {format}: {e}")))?;
     Ok(encoded.len())
 }

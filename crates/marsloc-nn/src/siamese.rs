@@ -7,13 +7,13 @@
 //! map, which is what lets the localizer cache global embeddings per
 //! orbital map.
 
-use crate::config::{Activation, Comparison, ModelConfig, Pooling};
 use crate::input::InputLayer;
 use crate::mobilenet::{BnSettings, MobileNetV2, glorot, last_channels};
 use burn::module::Module;
 use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
+use marsloc_core::netconfig::{Activation, Comparison, ModelConfig, Pooling};
 
 fn dense(cin: usize, cout: usize, device: &Device) -> Linear {
     LinearConfig::new(cin, cout)

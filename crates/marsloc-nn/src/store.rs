@@ -24,57 +24,15 @@
 //! tensor missing, extra, or of another shape) is refused with the first
 //! disagreement named. Every file is written to a temporary name, then renamed.
 
-use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::siamese::SiameseNet;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use marsloc_core::io::write_atomic;
-use serde::{Deserialize, Serialize};
+use marsloc_core::model::{CONFIG_FILE, MODEL_FORMAT, ModelFile, WEIGHTS_FILE};
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-
-/// Format tag of `model.toml`.
-pub const MODEL_FORMAT: &str = "marsloc-model/1";
-/// Weights file name inside a model directory.
-pub const WEIGHTS_FILE: &str = "model.safetensors";
-/// Config file name inside a model directory.
-pub const CONFIG_FILE: &str = "model.toml";
-
-/// Where and how a model was trained, kept in `model.toml`.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct Provenance {
-    /// The training DEMs (paths or `synth:SEED` for synthesized terrain).
-    pub train_dems: Vec<String>,
-    /// The validation DEM.
-    pub validation_dem: String,
-    /// Epochs trained.
-    pub epochs: usize,
-    /// Training pairs seen.
-    pub pairs_seen: u64,
-    /// Validation loss of the kept weights.
-    pub validation_loss: f64,
-    /// The loss, by name.
-    pub loss: String,
-    /// The command that trained it.
-    pub command: String,
-}
-
-/// The contents of `model.toml`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ModelFile {
-    /// Always [`MODEL_FORMAT`].
-    pub format: String,
-    /// The network's configuration.
-    pub model: ModelConfig,
-    /// The shift standard deviation the model was trained with, metres: the
-    /// localizer's score scale.
-    pub scale_m: f64,
-    /// Training provenance.
-    #[serde(default)]
-    pub training: Provenance,
-}
 
 /// Names and shapes of every tensor of a network, in path order.
 pub fn tensor_shapes(net: &SiameseNet) -> BTreeMap<String, Vec<usize>> {

@@ -25,11 +25,10 @@
 //! - A non-finite loss or weight stops training with an error naming the
 //!   epoch and step; the last good checkpoint is not overwritten.
 
-use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::loss::{Loss, LossKind};
 use crate::siamese::SiameseNet;
-use crate::store::{self, ModelFile, Provenance};
+use crate::store;
 use burn::module::Module;
 use burn::optim::momentum::MomentumConfig;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, SgdConfig};
@@ -38,6 +37,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use marsloc_core::Raster;
 use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
+use marsloc_core::model::{MODEL_FORMAT, ModelFile, Provenance, WEIGHTS_FILE};
+use marsloc_core::netconfig::ModelConfig;
 use marsloc_core::plot::{self, ChartStyle, Series};
 use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource, SimConfig};
 use marsloc_core::sim::stream::PairStream;
@@ -644,7 +645,7 @@ pub(crate) fn load_checkpoint_state<M: ModuleSnapshot, S: CheckpointState>(
 
 fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val: f64) -> ModelFile {
     ModelFile {
-        format: store::MODEL_FORMAT.into(),
+        format: MODEL_FORMAT.into(),
         model: cfg.model.clone(),
         scale_m: cfg.sim.shift_std_m,
         training: Provenance {
@@ -721,7 +722,7 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
         // The checkpoint brings the weights.
     } else if !t.init.is_empty() {
         let dir = store::model_dir(Path::new(&t.init));
-        store::load_weights(&mut net, &dir.join(store::WEIGHTS_FILE))?;
+        store::load_weights(&mut net, &dir.join(WEIGHTS_FILE))?;
     } else {
         if cfg.model.weights != "scratch" {
             load_backbone(&mut net, Path::new(&cfg.model.weights))?;
@@ -920,7 +921,7 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
 
     // The final model: the best epoch's weights, or the last ones.
     let model_dir = out.join("model");
-    if t.restore_best && out.join("best").join(store::WEIGHTS_FILE).exists() {
+    if t.restore_best && out.join("best").join(WEIGHTS_FILE).exists() {
         let (best, _) = store::load(&out.join("best"), &device)?;
         store::save(
             &model_dir,

@@ -12,9 +12,10 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use marsloc_core::engine::{Engine, Side};
+use marsloc_core::model::{MODEL_FORMAT, ModelFile};
+use marsloc_core::netconfig::{Activation, Comparison, InputMode, ModelConfig, Pooling};
 use marsloc_nn::SiameseNet;
-use marsloc_nn::config::{Activation, Comparison, InputMode, ModelConfig, Pooling};
-use marsloc_nn::store::{self, MODEL_FORMAT, ModelFile};
+use marsloc_nn::store;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -6,8 +6,8 @@
 use burn::module::{Module, Param};
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::netconfig::{Comparison, InputMode, ModelConfig, Pooling};
 use marsloc_nn::SiameseNet;
-use marsloc_nn::config::{Comparison, InputMode, ModelConfig, Pooling};
 use marsloc_nn::input::InputLayer;
 use marsloc_nn::loss::{Loss, LossKind};
 use marsloc_nn::mobilenet::keras_param_count;
@@ -356,8 +356,8 @@ fn models_round_trip_and_refuse_a_foreign_config() {
         ..small(InputMode::Pconv)
     };
     let net = SiameseNet::new(&cfg, &d);
-    let file = store::ModelFile {
-        format: store::MODEL_FORMAT.into(),
+    let file = marsloc_core::model::ModelFile {
+        format: marsloc_core::model::MODEL_FORMAT.into(),
         model: cfg.clone(),
         scale_m: 15.0,
         training: Default::default(),
@@ -408,8 +408,8 @@ fn a_backbone_from_a_file_seeds_both_branches() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = small(InputMode::Symconv);
     let donor = SiameseNet::new(&cfg, &d);
-    let file = store::ModelFile {
-        format: store::MODEL_FORMAT.into(),
+    let file = marsloc_core::model::ModelFile {
+        format: marsloc_core::model::MODEL_FORMAT.into(),
         model: cfg.clone(),
         scale_m: 15.0,
         training: Default::default(),

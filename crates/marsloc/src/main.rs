@@ -20,13 +20,13 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// The main job on embedded defaults: synthesize terrain, simulate a rover, localize it, report.
-    Demo(commands::localize::DemoArgs),
+    Demo(commands::demo::DemoArgs),
     /// Find the rover on the orbital map from its local map and a prior position.
     Localize(commands::localize::LocalizeArgs),
     /// Precompute the global branch's embedding of every candidate of an orbital map.
-    Embed(commands::localize::EmbedArgs),
+    Embed(commands::embed::EmbedArgs),
     /// Localize many simulated local maps per method; errors, plots and a report.
-    Evaluate(commands::localize::EvaluateArgs),
+    Evaluate(commands::evaluate::EvaluateArgs),
     /// Inspect, convert and picture DEMs and point clouds.
     #[command(subcommand)]
     Dem(commands::dem::DemCommand),
@@ -53,10 +53,10 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo(args) => commands::localize::run_demo(args),
+        Command::Demo(args) => commands::demo::run_demo(args),
         Command::Localize(args) => commands::localize::run_localize(args),
-        Command::Evaluate(args) => commands::localize::run_evaluate(args),
-        Command::Embed(args) => commands::localize::run_embed(args),
+        Command::Evaluate(args) => commands::evaluate::run_evaluate(args),
+        Command::Embed(args) => commands::embed::run_embed(args),
         Command::Dem(cmd) => commands::dem::run(cmd),
         Command::Sim(cmd) => commands::sim::run(cmd),
         Command::Dataset(cmd) => commands::dataset::run(cmd),

@@ -130,3 +130,72 @@ synth_cells = 120
         .code(1)
         .stderr(contains("--alpha"));
 }
+
+#[test]
+fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let terrain = |seed: &str, out: &PathBuf| {
+        marsloc()
+            .args(["sim", "terrain", "--size", "200", "--seed", seed, "-o"])
+            .arg(out)
+            .assert()
+            .success();
+    };
+    let (g, other) = (dir.path().join("g.tif"), dir.path().join("other.tif"));
+    terrain("5", &g);
+    terrain("6", &other);
+    let dem = read_dem(&g, &ReadOptions::default()).unwrap().raster;
+    let local = dir.path().join("local.tif");
+    write_raster(&window_at_world(&dem, 93.0, 108.0, 60, 60).unwrap(), &local).unwrap();
+    let cache = dir.path().join("g.desc");
+    marsloc()
+        .args(["embed", "--dem"])
+        .arg(&g)
+        .arg("--model")
+        .arg(models("dense"))
+        .arg("-o")
+        .arg(&cache)
+        .assert()
+        .success()
+        .stdout(contains("200 x 200 cells").and(contains("f16")));
+    let fix = |dem: &PathBuf, embeddings: Option<&PathBuf>| {
+        let mut cmd = marsloc();
+        cmd.args(["localize", "--method", "dense", "--json"])
+            .args(["--prior", "100,100", "--window", "70"])
+            .arg("--dem")
+            .arg(dem)
+            .arg("--local")
+            .arg(&local)
+            .arg("--model")
+            .arg(models("dense"));
+        if let Some(e) = embeddings {
+            cmd.arg("--embeddings").arg(e);
+        }
+        cmd
+    };
+    let plain = json_of(&mut fix(&g, None));
+    let cached = json_of(&mut fix(&g, Some(&cache)));
+    assert_eq!((&plain["x"], &plain["y"]), (&cached["x"], &cached["y"]));
+    let (a, b) = (
+        plain["score"].as_f64().unwrap(),
+        cached["score"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() < 2e-3, "{a} {b}");
+    assert_eq!(plain["accepted"], cached["accepted"]);
+    // The cache of one map is refused on another, naming the file.
+    fix(&other, Some(&cache))
+        .assert()
+        .code(1)
+        .stderr(contains("g.desc").and(contains("another orbital map")));
+    // Descriptors are per cell: no stride.
+    marsloc()
+        .args(["embed", "--stride", "2", "--dem"])
+        .arg(&g)
+        .arg("--model")
+        .arg(models("dense"))
+        .arg("-o")
+        .arg(dir.path().join("x.desc"))
+        .assert()
+        .code(1)
+        .stderr(contains("--stride"));
+}

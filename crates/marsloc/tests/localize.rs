@@ -93,6 +93,42 @@ fn localize_finds_a_crop_of_the_real_dtm_and_refuses_bad_input() {
         "--json",
     ]);
     assert!(v["error_m"].as_f64().unwrap() < 1.5, "{v}");
+    assert_eq!(v["yaw_deg"], 0.0, "{v}");
+    assert_eq!(v["evaluations"], 5 * 10_000, "{v}");
+    // Yaw works with the coarse search too (it used to be ignored there);
+    // --dem is the orbital map's flag (--global, the old one, still works).
+    let v = fix_json(&[
+        "localize",
+        "--dem",
+        gs,
+        "--local",
+        ls,
+        "--prior",
+        &prior,
+        "--search",
+        "coarse",
+        "--coarse-step",
+        "3",
+        "--yaw-range",
+        "4",
+        "--yaw-step",
+        "2",
+        "--truth",
+        &t,
+        "--json",
+    ]);
+    assert!(v["error_m"].as_f64().unwrap() < 1.5, "{v}");
+    assert!(v["yaw_deg"].is_number(), "{v}");
+    let n = v["evaluations"].as_u64().unwrap();
+    assert!(n > 5 * 100 && n < 5 * 10_000, "{v}");
+    // A method or a search that does not exist is a usage error naming the choices.
+    marsloc()
+        .args([
+            "localize", "--global", gs, "--local", ls, "--prior", &prior, "--method", "sift",
+        ])
+        .assert()
+        .code(2)
+        .stderr(contains("census"));
 
     // Bad input: a window smaller than the local map, a prior outside the DEM, an all-NaN map.
     marsloc()
@@ -169,6 +205,15 @@ fn evaluate_reports_every_method_and_demo_runs_without_files() {
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(v["fixes"].as_array().unwrap().len(), 12);
     assert_eq!(v["summary"].as_array().unwrap().len(), 2);
+    // The report says how it was made: version, seed, search, simulation.
+    assert_eq!(v["version"], env!("CARGO_PKG_VERSION"));
+    assert_eq!(v["seed"], 0);
+    assert_eq!(
+        v["search_config"]["strategy"]["kind"], "full",
+        "{}",
+        v["search_config"]
+    );
+    assert_eq!(v["sim"]["map_length_m"], 80.0, "{}", v["sim"]);
     for f in [
         "report.md",
         "errors_cdf.png",
@@ -226,6 +271,13 @@ fn evaluate_reports_every_method_and_demo_runs_without_files() {
                 .and(contains("nn: found"))
                 .and(contains("error")),
         );
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(demo.join("report.json")).unwrap()).unwrap();
+    let models = v["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2, "{}", v["models"]);
+    for m in models {
+        assert_eq!(m["model"]["fingerprint"].as_str().unwrap().len(), 16, "{m}");
+    }
     for f in [
         "terrain.png",
         "heatmap_ncc.png",
@@ -257,7 +309,7 @@ fn the_embedding_cache_gives_the_same_fix_as_the_network() {
     marsloc()
         .args(["train", "--quiet", "--config"])
         .arg(&cfg)
-        .arg("--out")
+        .arg("--output")
         .arg(&run)
         .assert()
         .success();

@@ -29,22 +29,12 @@
 //! receptive field, so the result is exactly that of one pass and memory
 //! stays bounded for a whole orbital DTM.
 
-use super::Tensors;
 use super::kernels::{Geometry, im2col3x3, matmul, relu};
 use crate::error::{Error, Result};
+use crate::model::weights::{Tensors, parse_safetensors};
+use crate::model::{DENSE_KIND, fnv1a, model_files, model_kind};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
-
-/// `kind` of a dense model in `model.toml`.
-pub const DENSE_KIND: &str = "dense";
-/// `kind` of the thesis's Siamese distance network (the default when absent).
-pub const SIAMESE_KIND: &str = "siamese";
-/// Format tag of `model.toml`, shared by every kind.
-pub const MODEL_FORMAT: &str = "marsloc-model/1";
-/// Config file name inside a model directory.
-pub const CONFIG_FILE: &str = "model.toml";
-/// Weights file name inside a model directory.
-pub const WEIGHTS_FILE: &str = "model.safetensors";
+use std::path::Path;
 
 /// The dense branch's architecture and input (`[dense]` in `model.toml`
 /// and in a training config).
@@ -350,42 +340,6 @@ pub struct DenseModelFile {
     pub training: toml::Table,
 }
 
-/// A model directory's `model.toml` and `model.safetensors` (a path to
-/// either file names its directory).
-pub fn model_files(dir: &Path) -> (PathBuf, PathBuf) {
-    let dir = if dir.is_file() {
-        dir.parent().unwrap_or(Path::new(".")).to_path_buf()
-    } else {
-        dir.to_path_buf()
-    };
-    (dir.join(CONFIG_FILE), dir.join(WEIGHTS_FILE))
-}
-
-/// The `kind` of the model in `dir` ([`SIAMESE_KIND`] when `model.toml`
-/// names none), after checking its format tag.
-pub fn model_kind(dir: &Path) -> Result<String> {
-    let (config, _) = model_files(dir);
-    let text = std::fs::read_to_string(&config).map_err(|e| Error::io(&config, e))?;
-    let table: toml::Table = text
-        .parse()
-        .map_err(|e: toml::de::Error| Error::format(&config, "model.toml", e.message()))?;
-    match table.get("format").and_then(|v| v.as_str()) {
-        Some(MODEL_FORMAT) => {}
-        other => {
-            return Err(Error::format(
-                &config,
-                "model.toml",
-                format!("format is {other:?}, expected \"{MODEL_FORMAT}\""),
-            ));
-        }
-    }
-    Ok(table
-        .get("kind")
-        .and_then(|v| v.as_str())
-        .unwrap_or(SIAMESE_KIND)
-        .to_string())
-}
-
 /// A trained dense model, ready for inference.
 #[derive(Debug, Clone)]
 pub struct DenseModel {
@@ -414,7 +368,7 @@ impl DenseModel {
         let file: DenseModelFile =
             toml::from_str(&text).map_err(|e| Error::format(&config, "model.toml", e.message()))?;
         let bytes = std::fs::read(&weights).map_err(|e| Error::io(&weights, e))?;
-        let tensors = super::parse_safetensors(&bytes).map_err(|reason| Error::Format {
+        let tensors = parse_safetensors(&bytes).map_err(|reason| Error::Format {
             path: weights.clone(),
             format: "safetensors",
             reason,
@@ -487,20 +441,10 @@ impl DenseModel {
     }
 }
 
-/// FNV-1a, 64 bit: a fingerprint for weights and rasters (not a
-/// cryptographic hash; it tells files apart, it does not authenticate them).
-pub fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
-
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+    use crate::model::MODEL_FORMAT;
 
     #[test]
     fn input_is_blind_to_absolute_elevation_and_marks_gaps() {
@@ -527,7 +471,7 @@ mod tests {
         assert!(c.iter().all(|v| v.is_finite()));
     }
 
-    fn random_model(shared: bool) -> DenseModel {
+    pub(crate) fn random_model(shared: bool) -> DenseModel {
         use rand::{RngExt, SeedableRng};
         let cfg = DenseConfig {
             channels: vec![5, 4],
@@ -562,7 +506,8 @@ mod tests {
             calibration: None,
             training: toml::Table::new(),
         };
-        DenseModel::from_tensors(file, t, 0).unwrap()
+        // A fingerprint per variant, so that the two are told apart.
+        DenseModel::from_tensors(file, t, 1 + u64::from(shared)).unwrap()
     }
 
     #[test]

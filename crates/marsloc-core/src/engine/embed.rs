@@ -10,8 +10,8 @@
 
 use super::{Engine, Side};
 use crate::Raster;
+use crate::engine::input::global_input;
 use crate::error::{Error, Result};
-use crate::inpaint::inpaint;
 use crate::io::write_atomic;
 use crate::netconfig::ModelConfig;
 use crate::window::window_at_world;
@@ -50,18 +50,15 @@ pub struct EmbeddingMap {
     pub data: Vec<f32>,
 }
 
-/// The orbital patch the global branch sees at `p`: `n` x `n` cells, no-data
-/// (also beyond the map's edge) inpainted, mean removed.
+/// The orbital patch the global branch sees at `p`: `n` x `n` cells
+/// prepared by [`global_input`]; a patch wholly past the map's edge is all
+/// zeros (flat), so that every candidate of a window gets a score.
 pub fn global_patch(global: &Raster, p: (f64, f64), n: usize) -> Result<Vec<f32>> {
-    let mut g = window_at_world(global, p.0, p.1, n, n)?;
+    let g = window_at_world(global, p.0, p.1, n, n)?;
     if g.stats().valid == 0 {
         return Ok(vec![0.0; n * n]);
     }
-    if g.nan_fraction() > 0.0 {
-        g = inpaint(&g)?;
-    }
-    g.subtract_mean();
-    Ok(g.data().to_vec())
+    global_input(&g)
 }
 
 impl EmbeddingMap {

@@ -22,15 +22,17 @@
 //! branches and both comparisons are supported, and the outputs equal
 //! burn's forward pass (the network crate's tests compare them option by
 //! option). Weights are held as f32; f16, bf16 and int8 files
-//! ([`weights`]) are widened at load.
+//! ([`crate::model::weights`]) are widened at load.
 
 pub mod dense;
+pub mod descriptors;
 pub mod embed;
+pub mod input;
 pub mod kernels;
-pub mod matcher;
-pub mod weights;
 
 use crate::error::{Error, Result};
+use crate::model::weights::{Tensors, read_safetensors};
+use crate::model::{ModelFile, model_files};
 use crate::netconfig::{
     Activation, BLOCKS, Comparison, InputMode, ModelConfig, Pooling, block_channels,
     first_channels, last_channels,
@@ -39,7 +41,6 @@ use kernels::{Geometry, bias_act, depthwise_relu6, im2col3x3, matmul, pool, relu
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -51,9 +52,6 @@ pub enum Side {
     /// The branch of the orbital (global) patch.
     Global,
 }
-
-/// Named f32 tensors: shape and row-major values.
-pub type Tensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
 
 /// A pointwise convolution with batch norm folded in: `w` is `[cin][cout]`.
 #[derive(Debug, Clone)]
@@ -162,54 +160,6 @@ pub struct Engine {
     chunk: usize,
     /// One (local, global) arena pair per thread.
     arenas: Vec<(Arena, Arena)>,
-}
-
-/// Reads every tensor of a safetensors file as f32.
-pub fn read_safetensors(path: &Path) -> Result<Tensors> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    parse_safetensors(&bytes).map_err(|reason| Error::Format {
-        path: path.to_path_buf(),
-        format: "safetensors",
-        reason,
-    })
-}
-
-/// Parses safetensors bytes (f32, f16, bf16, or int8 with per-channel
-/// scales as [`weights`] writes them), every tensor returned as f32.
-pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
-    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
-    let mut out = HashMap::new();
-    let mut int8 = Vec::new();
-    for (name, view) in st.tensors() {
-        let data = view.data();
-        let values: Vec<f32> = match view.dtype() {
-            safetensors::Dtype::F32 => data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            safetensors::Dtype::F16 => data
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            safetensors::Dtype::BF16 => data
-                .chunks_exact(2)
-                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            safetensors::Dtype::I8 => {
-                let codes = data.iter().map(|&b| b as i8).collect();
-                int8.push((name, view.shape().to_vec(), codes));
-                continue;
-            }
-            other => {
-                return Err(format!(
-                    "tensor {name} is {other:?}; f32, f16, bf16 or int8 expected"
-                ));
-            }
-        };
-        out.insert(name, (view.shape().to_vec(), values));
-    }
-    weights::dequantize_all(&mut out, int8)?;
-    Ok(out)
 }
 
 /// Takes tensors by name, checking shapes; or, for benchmarks, makes them
@@ -714,27 +664,9 @@ impl Engine {
     /// Loads a model directory (or its `model.safetensors`): `model.toml`
     /// gives the architecture, the weights must match it exactly.
     pub fn load(dir: &Path) -> Result<Self> {
-        let (toml_path, st_path) = dense::model_files(dir);
-        let kind = dense::model_kind(dir)?;
-        let text = std::fs::read_to_string(&toml_path).map_err(|e| Error::io(&toml_path, e))?;
-        let bad = |reason: String| Error::Format {
-            path: toml_path.clone(),
-            format: "model.toml",
-            reason,
-        };
-        if kind != dense::SIAMESE_KIND {
-            return Err(bad(format!(
-                "this is a {kind} model, not the thesis's Siamese network: use --method {kind} for it"
-            )));
-        }
-        let table: toml::Table = text
-            .parse()
-            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
-        let config = ModelConfig::from_toml(&text).map_err(|e| bad(e.to_string()))?;
-        let scale_m = table
-            .get("scale_m")
-            .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)))
-            .ok_or_else(|| bad("scale_m is missing".into()))?;
+        let (_, st_path) = model_files(dir);
+        let file = ModelFile::read(dir)?;
+        let (config, scale_m) = (file.model, file.scale_m);
         let tensors = read_safetensors(&st_path)?;
         Self::from_tensors(config, scale_m, tensors).map_err(|e| match e {
             Error::Invalid(reason) => Error::Format {

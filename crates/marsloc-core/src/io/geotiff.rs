@@ -9,9 +9,11 @@
 //! cells into NaN. GeoKeys are kept verbatim and written back, so a converted
 //! file names the same CRS as its source.
 
+use super::{Dem, DemFormat, ReadOptions};
 use crate::error::{ParseError, parse_bail};
 use crate::raster::{Crs, GeoKeys, GeoTransform, Raster};
 use std::io::Cursor;
+use std::path::Path;
 use tiff::decoder::{Decoder, DecodingResult, Limits};
 use tiff::encoder::{TiffEncoder, colortype::Gray32Float};
 use tiff::tags::Tag;
@@ -375,6 +377,28 @@ fn geokeys_for_writing(raster: &Raster) -> GeoKeys {
         doubles: Vec::new(),
         ascii,
     }
+}
+
+/// TIFF and BigTIFF magic, either byte order.
+pub(crate) fn sniff(bytes: &[u8], _ext: &str) -> bool {
+    bytes.starts_with(b"II*\0")
+        || bytes.starts_with(b"MM\0*")
+        || bytes.starts_with(b"II+\0")
+        || bytes.starts_with(b"MM\0+")
+}
+
+/// Reads a (Geo)TIFF DEM.
+pub(crate) fn read(path: &Path, bytes: &[u8], opts: &ReadOptions) -> crate::error::Result<Dem> {
+    let (raster, meta) = decode(bytes, opts.max_cells).map_err(|e| e.at(path, "GeoTIFF"))?;
+    Ok(Dem {
+        raster,
+        format: DemFormat::GeoTiff,
+        georeferenced: meta.georeferenced,
+        nodata: meta.nodata,
+        sample_type: meta.sample_type.to_string(),
+        color: None,
+        points_used: None,
+    })
 }
 
 #[cfg(test)]

@@ -15,9 +15,12 @@
 //! (`<KM/PIXEL>` or no unit is taken as kilometres and `<CM>` as centimetres,
 //! as GDAL does).
 
+use super::{Dem, DemFormat, ReadOptions, read_bytes};
+use crate::error::Error;
 use crate::error::{ParseError, parse_bail};
 use crate::raster::{Crs, GeoTransform, Raster};
 use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 
 /// A parsed PDS3 label: values by dotted key (`IMAGE.LINES`), raw text.
 #[derive(Debug, Clone, Default)]
@@ -482,6 +485,129 @@ pub fn decode_attached(bytes: &[u8], max_cells: usize) -> Result<(Raster, Pds3Me
         parse_bail!("^IMAGE points to another file; open the label file instead");
     }
     decode_image(&label, bytes, ptr.offset, max_cells)
+}
+
+/// An attached-label PDS3 file, a detached `.LBL` label, or an `.IMG`
+/// (whose label may sit beside it).
+pub(crate) fn sniff(bytes: &[u8], ext: &str) -> bool {
+    looks_like_pds3(bytes) || ext == "img"
+}
+
+/// Reads a PDS3 image: the label attached, or detached in a `.LBL` (given,
+/// or found beside the `.IMG`).
+pub(crate) fn read(path: &Path, bytes: &[u8], opts: &ReadOptions) -> crate::Result<Dem> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    if looks_like_pds3(bytes) {
+        if ext == "lbl" {
+            return read_detached_pds3(path, bytes, opts);
+        }
+        let (raster, meta) =
+            decode_attached(bytes, opts.max_cells).map_err(|e| e.at(path, "PDS3"))?;
+        return Ok(pds3_dem(raster, meta));
+    }
+    if let Some(label) = sibling_with_extension(path, "lbl") {
+        let label_bytes = read_bytes(&label)?;
+        return read_detached_pds3(&label, &label_bytes, opts);
+    }
+    Err(Error::format(
+        path,
+        "PDS3",
+        "no attached label and no .LBL file beside it",
+    ))
+}
+
+fn pds3_dem(raster: Raster, meta: Pds3Meta) -> Dem {
+    Dem {
+        raster,
+        format: DemFormat::Pds3,
+        georeferenced: meta.georeferenced,
+        nodata: meta.nodata,
+        sample_type: meta.sample_type,
+        color: None,
+        points_used: None,
+    }
+}
+
+/// A file in the same directory whose name differs only in the extension,
+/// matched case-insensitively.
+fn sibling_with_extension(path: &Path, ext: &str) -> Option<PathBuf> {
+    let stem = path.file_stem()?.to_str()?.to_ascii_lowercase();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::read_dir(dir)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            p.file_stem()
+                .and_then(|s| s.to_str())
+                .map(str::to_ascii_lowercase)
+                == Some(stem.clone())
+                && p.extension()
+                    .and_then(|e| e.to_str())
+                    .map(str::to_ascii_lowercase)
+                    .as_deref()
+                    == Some(ext)
+        })
+}
+
+/// A file named `name` in `dir`, matched case-insensitively (PDS labels
+/// often name `DTM.IMG` for a file saved as `dtm.img`).
+fn find_case_insensitive(dir: &Path, name: &str) -> Option<PathBuf> {
+    let exact = dir.join(name);
+    if exact.exists() {
+        return Some(exact);
+    }
+    let lower = name.to_ascii_lowercase();
+    std::fs::read_dir(dir)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .map(str::to_ascii_lowercase)
+                == Some(lower.clone())
+        })
+}
+
+fn read_detached_pds3(
+    label_path: &Path,
+    label_bytes: &[u8],
+    opts: &ReadOptions,
+) -> crate::Result<Dem> {
+    let text = String::from_utf8_lossy(attached_label_text(label_bytes));
+    let label = Label::parse(&text).map_err(|e| e.at(label_path, "PDS3"))?;
+    let ptr = label
+        .image_pointer()
+        .map_err(|e| e.at(label_path, "PDS3"))?;
+    let (data_path, data) = match &ptr.file {
+        Some(name) => {
+            let dir = label_path
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .unwrap_or(Path::new("."));
+            let data_path = find_case_insensitive(dir, name).ok_or_else(|| {
+                Error::format(
+                    label_path,
+                    "PDS3",
+                    format!("^IMAGE names {name:?}, which is not beside the label"),
+                )
+            })?;
+            let data = read_bytes(&data_path)?;
+            (data_path, data)
+        }
+        None => (label_path.to_path_buf(), label_bytes.to_vec()),
+    };
+    let (raster, meta) = decode_image(&label, &data, ptr.offset, opts.max_cells)
+        .map_err(|e| e.at(&data_path, "PDS3"))?;
+    Ok(pds3_dem(raster, meta))
 }
 
 #[cfg(test)]

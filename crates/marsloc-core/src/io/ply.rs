@@ -338,6 +338,36 @@ pub fn rasterize(
     })
 }
 
+/// PLY magic.
+pub(crate) fn sniff(bytes: &[u8], _ext: &str) -> bool {
+    bytes.starts_with(b"ply")
+}
+
+/// Reads a PLY point cloud, rasterized as `opts` says.
+pub(crate) fn read(
+    path: &std::path::Path,
+    bytes: &[u8],
+    opts: &super::ReadOptions,
+) -> crate::error::Result<super::Dem> {
+    let cloud = read_points(bytes).map_err(|e| e.at(path, "PLY"))?;
+    let r = rasterize(
+        &cloud,
+        opts.point_resolution_m,
+        opts.point_filter.as_ref(),
+        opts.max_cells,
+    )
+    .map_err(|e| e.at(path, "PLY"))?;
+    Ok(super::Dem {
+        raster: r.raster,
+        format: super::DemFormat::Ply,
+        georeferenced: true,
+        nodata: None,
+        sample_type: format!("{} points", r.points_used),
+        color: r.color,
+        points_used: Some(r.points_used),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -10,8 +10,11 @@
 //! of agreeing bits over the cells valid in both (a window holding no data
 //! gives no code).
 
+use super::ncc::Grid;
+use super::{Matcher, ScoreMap, search_region};
 use crate::error::{Error, Result};
-use crate::matching::ncc::Grid;
+use crate::gradient::sobel_magnitude;
+use crate::raster::Raster;
 use rayon::prelude::*;
 
 /// Code of a cell whose window holds no data.
@@ -104,6 +107,57 @@ pub fn census_scores(
         }
     });
     Ok(out)
+}
+
+/// Census-transform score map over the same candidates as [`ncc_score_map`]:
+/// census codes of both gradient-magnitude images (NaN kept as no data),
+/// scored by the fraction of agreeing bits.
+pub fn census_score_map(
+    local: &Raster,
+    global: &Raster,
+    prior: (f64, f64),
+    window_m: f64,
+) -> Result<ScoreMap> {
+    let (size, region) = search_region(local, global, prior, window_m, 0)?;
+    let (lw, lh) = (local.width(), local.height());
+    let image = sobel_magnitude(&region)?;
+    let templ = sobel_magnitude(local)?;
+    let ci = census_transform(&Grid {
+        data: image.data(),
+        width: region.width(),
+        height: region.height(),
+    });
+    let ct = census_transform(&Grid {
+        data: templ.data(),
+        width: lw,
+        height: lh,
+    });
+    let scores = census_scores(&ci, region.width(), region.height(), &ct, lw, lh)?;
+    Ok(ScoreMap {
+        size,
+        step_m: global.resolution_m(),
+        prior,
+        scores,
+    })
+}
+
+/// Census codes of the gradient images, scored by agreeing bits.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CensusMatcher;
+
+impl Matcher for CensusMatcher {
+    fn name(&self) -> &str {
+        "census"
+    }
+    fn score_map(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        prior: (f64, f64),
+        window_m: f64,
+    ) -> Result<ScoreMap> {
+        census_score_map(local, global, prior, window_m)
+    }
 }
 
 #[cfg(test)]

@@ -8,6 +8,10 @@
 //! prior is snapped (by at most half a cell) so that the window lies on
 //! whole orbital cells, as the training windows do.
 //!
+//! With a descriptor cache ([`DenseMatcher::with_cache`], `marsloc embed`)
+//! the window's descriptors are cut from the precomputed map of the whole
+//! orbital DEM instead of being computed per fix.
+//!
 //! Acceptance is the network's own: the peak's margin over its strongest
 //! rival, at the softmax temperature the network was trained with, gives a
 //! confidence ([`confidence`]), and a fix is accepted when it reaches the
@@ -16,19 +20,22 @@
 //! this matcher: the network judges from the map itself whether the place
 //! is recognisable.
 
-use super::ScoreMap;
 use super::correlate::MapShape;
 use super::ncc::CcorrPlan;
+use super::{Confidence, Matcher, ScoreMap};
 use crate::engine::dense::{DenseModel, dense_input};
+use crate::engine::descriptors::DescriptorMap;
 use crate::error::{Error, Result};
-use crate::localize::{Confidence, Matcher};
 use crate::raster::Raster;
 use std::collections::HashMap;
+use std::path::Path;
 use std::sync::Mutex;
 
 /// A trained dense model as a [`Matcher`].
 pub struct DenseMatcher {
     model: DenseModel,
+    /// The orbital map's descriptors, precomputed (`marsloc embed`).
+    cache: Option<DescriptorMap>,
     /// FFT plans by region size, reused across fixes.
     plans: Mutex<HashMap<(usize, usize), std::sync::Arc<CcorrPlan>>>,
 }
@@ -38,8 +45,24 @@ impl DenseMatcher {
     pub fn new(model: DenseModel) -> Self {
         Self {
             model,
+            cache: None,
             plans: Mutex::new(HashMap::new()),
         }
+    }
+
+    /// Takes the orbital map's descriptors from `cache` (made by
+    /// [`DescriptorMap::compute`] for `global` with this model; refused
+    /// otherwise, naming `path`) instead of running the global branch per
+    /// fix. The matcher then localizes on `global` only.
+    pub fn with_cache(
+        mut self,
+        cache: DescriptorMap,
+        global: &Raster,
+        path: &Path,
+    ) -> Result<Self> {
+        cache.check(&self.model, global, path)?;
+        self.cache = Some(cache);
+        Ok(self)
     }
 
     /// The model.
@@ -99,23 +122,44 @@ impl Matcher for DenseMatcher {
         let (ld, observed) = self.local_descriptors(local)?;
         let cfg = &self.model.file.dense;
         let (fw, fh) = (region.width(), region.height());
-        let input = dense_input(
-            region.data(),
-            fw,
-            fh,
-            region.resolution_m(),
-            cfg.slope_scale,
-        );
-        let full = self.model.global().descriptors(&input, fw, fh);
-        // Crop the margin: the descriptors of the region proper.
         let (rw, rh) = (fw - 2 * m, fh - 2 * m);
         let d = cfg.descriptor;
-        let mut gd = Vec::with_capacity(d * rw * rh);
-        for k in 0..d {
-            for r in m..m + rh {
-                gd.extend_from_slice(&full[k * fw * fh + r * fw + m..][..rw]);
+        let gd = match &self.cache {
+            Some(cache) => {
+                if (cache.header.width, cache.header.height) != (global.width(), global.height()) {
+                    return Err(Error::invalid(format!(
+                        "the descriptor cache is for a {} x {} map, not this {} x {} one",
+                        cache.header.width,
+                        cache.header.height,
+                        global.width(),
+                        global.height()
+                    )));
+                }
+                // The region proper starts `m` cells inside the cut one,
+                // whose corner lies on a whole cell (the snapped prior).
+                let (c, r) = global.world_to_pixel(prior.0, prior.1);
+                let (c0, r0) = ((c - half_w).round() as i64, (r - half_h).round() as i64);
+                cache.crop(c0 + m as i64, r0 + m as i64, rw, rh)
             }
-        }
+            None => {
+                let input = dense_input(
+                    region.data(),
+                    fw,
+                    fh,
+                    region.resolution_m(),
+                    cfg.slope_scale,
+                );
+                let full = self.model.global().descriptors(&input, fw, fh);
+                // Crop the margin: the descriptors of the region proper.
+                let mut gd = Vec::with_capacity(d * rw * rh);
+                for k in 0..d {
+                    for r in m..m + rh {
+                        gd.extend_from_slice(&full[k * fw * fh + r * fw + m..][..rw]);
+                    }
+                }
+                gd
+            }
+        };
         let shape = MapShape {
             channels: d,
             height: local.height(),

@@ -1,22 +1,90 @@
-//! Classical matchers of a local map against the orbital map.
+//! Matchers: how well a local map matches the orbital map at each candidate
+//! centre. One trait, [`Matcher`], and its implementations, one per module:
+//! [`ncc::NccMatcher`] (GA SLAM: NCC of Sobel gradient magnitudes),
+//! [`census::CensusMatcher`] (census codes of the same gradient images),
+//! [`dense::DenseMatcher`] (learned descriptor maps, correlated) and
+//! [`net::NetMatcher`] (the thesis's Siamese network). Every search
+//! strategy ([`crate::search`]) and the evaluation ([`crate::eval`]) take
+//! any of them. To add a matcher: a module here implementing [`Matcher`].
 //!
-//! A score map holds, for every candidate position of the local map's centre
-//! on a grid around a prior position, how well the local map matches the
-//! orbital map there (higher is better). [`ncc_score_map`] is GA SLAM's
-//! matcher: Sobel gradient magnitudes of both maps, NaN as 0, normalized
-//! cross-correlation. [`census_score_map`] compares census codes of the same
-//! gradient images, which only keep the order of neighbouring values.
+//! A [`ScoreMap`] holds, for every candidate position of the local map's
+//! centre on a grid around a prior position, how well the local map matches
+//! the orbital map there (higher is better).
 
 pub mod census;
 pub mod correlate;
 pub mod dense;
 pub mod ncc;
+pub mod net;
 
 use crate::error::{Error, Result};
 use crate::gradient::sobel_magnitude;
 use crate::raster::Raster;
 use crate::window::window_at_world;
-use ncc::{Grid, ccorr_normed};
+pub use census::{CensusMatcher, census_score_map};
+pub use ncc::{NccMatcher, ncc_score_map};
+
+/// Scores a local map against the orbital map at candidate centres
+/// (higher is better).
+pub trait Matcher {
+    /// Short name for reports (`ncc`, `census`, `nn`, `dense`).
+    fn name(&self) -> &str;
+
+    /// Scores of every candidate of a `window_m` square around `prior`, one
+    /// per orbital cell.
+    fn score_map(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        prior: (f64, f64),
+        window_m: f64,
+    ) -> Result<ScoreMap>;
+
+    /// Scores at arbitrary world positions (for searches that do not score
+    /// the whole grid). The default scores a one-cell window at each.
+    fn score_points(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        points: &[(f64, f64)],
+    ) -> Result<Vec<f32>> {
+        let res = global.resolution_m();
+        points
+            .iter()
+            .map(|&p| Ok(self.score_map(local, global, p, res)?.scores[0]))
+            .collect()
+    }
+
+    /// The lowest best score that can mean a fix with this matcher, whatever
+    /// [`crate::localize::Acceptance::min_score`] says: matchers score on
+    /// different scales. The default sets no floor.
+    fn min_score_floor(&self) -> f32 {
+        f32::NEG_INFINITY
+    }
+
+    /// True for a matcher that judges its own fixes ([`Matcher::confidence`]):
+    /// GA SLAM's feature criterion, score threshold and distinctiveness rule
+    /// are then not applied. The default is false.
+    fn has_own_acceptance(&self) -> bool {
+        false
+    }
+
+    /// The matcher's confidence in the best candidate of a full score map,
+    /// with the lowest confidence it accepts (for matchers with their own
+    /// acceptance).
+    fn confidence(&self, _map: &ScoreMap) -> Option<Confidence> {
+        None
+    }
+}
+
+/// A matcher's own confidence in a fix and the lowest one it accepts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Confidence {
+    /// The confidence, 0..1.
+    pub value: f32,
+    /// The lowest accepted confidence.
+    pub min: f32,
+}
 
 /// Scores over a square grid of candidate centres around a prior position.
 #[derive(Debug, Clone, PartialEq)]
@@ -77,45 +145,13 @@ impl ScoreMap {
     }
 }
 
-fn gradient_zero_nan(r: &Raster) -> Result<Vec<f32>> {
+/// Sobel gradient magnitude with NaN as 0 (what GA SLAM correlates).
+pub(crate) fn gradient_zero_nan(r: &Raster) -> Result<Vec<f32>> {
     Ok(sobel_magnitude(r)?
         .into_data()
         .into_iter()
         .map(|v| if v.is_nan() { 0.0 } else { v })
         .collect())
-}
-
-/// GA SLAM's score map: the local map (at the global map's resolution)
-/// correlated against the global map at every cell of a `window_m` square
-/// around `prior`, one candidate per global cell.
-pub fn ncc_score_map(
-    local: &Raster,
-    global: &Raster,
-    prior: (f64, f64),
-    window_m: f64,
-) -> Result<ScoreMap> {
-    let (size, region) = search_region(local, global, prior, window_m, 0)?;
-    let (lw, lh) = (local.width(), local.height());
-    let image = gradient_zero_nan(&region)?;
-    let templ = gradient_zero_nan(local)?;
-    let scores = ccorr_normed(
-        &Grid {
-            data: &image,
-            width: region.width(),
-            height: region.height(),
-        },
-        &Grid {
-            data: &templ,
-            width: lw,
-            height: lh,
-        },
-    )?;
-    Ok(ScoreMap {
-        size,
-        step_m: global.resolution_m(),
-        prior,
-        scores,
-    })
 }
 
 /// Checks a search and cuts the global region holding every placement (the
@@ -157,112 +193,6 @@ pub(crate) fn search_region(
     Ok((size, window_at_world(global, prior.0, prior.1, rw, rh)?))
 }
 
-/// Census-transform score map over the same candidates as [`ncc_score_map`]:
-/// census codes of both gradient-magnitude images (NaN kept as no data),
-/// scored by the fraction of agreeing bits.
-pub fn census_score_map(
-    local: &Raster,
-    global: &Raster,
-    prior: (f64, f64),
-    window_m: f64,
-) -> Result<ScoreMap> {
-    let (size, region) = search_region(local, global, prior, window_m, 0)?;
-    let (lw, lh) = (local.width(), local.height());
-    let image = sobel_magnitude(&region)?;
-    let templ = sobel_magnitude(local)?;
-    let ci = census::census_transform(&Grid {
-        data: image.data(),
-        width: region.width(),
-        height: region.height(),
-    });
-    let ct = census::census_transform(&Grid {
-        data: templ.data(),
-        width: lw,
-        height: lh,
-    });
-    let scores = census::census_scores(&ci, region.width(), region.height(), &ct, lw, lh)?;
-    Ok(ScoreMap {
-        size,
-        step_m: global.resolution_m(),
-        prior,
-        scores,
-    })
-}
-
-/// Yaw hypotheses tried by [`score_map_with_yaw`]: every `step_deg` within
-/// plus or minus `range_deg`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct YawSearch {
-    /// Largest rotation tried either way, degrees.
-    pub range_deg: f64,
-    /// Rotation step, degrees.
-    pub step_deg: f64,
-}
-
-impl YawSearch {
-    /// The rotations tried, degrees, from `-range_deg` to `+range_deg`.
-    pub fn angles(&self) -> Result<Vec<f64>> {
-        if !(self.range_deg >= 0.0
-            && self.step_deg > 0.0
-            && self.range_deg / self.step_deg <= 3600.0)
-        {
-            return Err(Error::invalid(format!(
-                "yaw search needs range >= 0 and a positive step (got {} and {})",
-                self.range_deg, self.step_deg
-            )));
-        }
-        let n = (self.range_deg / self.step_deg).floor() as i64;
-        Ok((-n..=n).map(|k| k as f64 * self.step_deg).collect())
-    }
-}
-
-/// `raster` rotated by `yaw_deg` (counter-clockwise seen from above) about
-/// its centre, bilinear, NaN where the rotation reaches outside.
-pub fn rotated(raster: &Raster, yaw_deg: f64) -> Result<Raster> {
-    if yaw_deg == 0.0 {
-        return Ok(raster.clone());
-    }
-    let (w, h) = (raster.width(), raster.height());
-    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
-    let (s, c) = yaw_deg.to_radians().sin_cos();
-    let data = (0..h)
-        .flat_map(|j| (0..w).map(move |i| (i, j)))
-        .map(|(i, j)| {
-            // Output (i, j) reads the input at the inverse rotation; rows grow southward.
-            let (dx, dy) = (i as f64 - cx, cy - j as f64);
-            let (sx, sy) = (c * dx + s * dy, -s * dx + c * dy);
-            crate::window::sample_bilinear(raster, cx + sx, cy - sy)
-        })
-        .collect();
-    raster.with_data(data)
-}
-
-/// A score map with a yaw search: `score` run on the local map rotated by
-/// each angle of `yaw`, keeping per candidate the best score; also returns
-/// the angle that gave it.
-pub fn score_map_with_yaw(
-    local: &Raster,
-    yaw: &YawSearch,
-    mut score: impl FnMut(&Raster) -> Result<ScoreMap>,
-) -> Result<(ScoreMap, Vec<f64>)> {
-    let mut best: Option<(ScoreMap, Vec<f64>)> = None;
-    for angle in yaw.angles()? {
-        let map = score(&rotated(local, angle)?)?;
-        match best.as_mut() {
-            None => best = Some((map.clone(), vec![angle; map.scores.len()])),
-            Some((b, angles)) => {
-                for ((bs, ba), &s) in b.scores.iter_mut().zip(angles.iter_mut()).zip(&map.scores) {
-                    if s > *bs {
-                        *bs = s;
-                        *ba = angle;
-                    }
-                }
-            }
-        }
-    }
-    best.ok_or_else(|| Error::invalid("no yaw to try"))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -299,45 +229,5 @@ mod tests {
         assert_eq!(census.position(ci, cj), truth);
         assert!(cs > 0.95, "{cs}");
         assert!(map.distinctiveness(5.0) > 0.05);
-    }
-
-    #[test]
-    fn yaw_search_recovers_a_rotated_local_map() {
-        let dem = synthesize(&TerrainConfig {
-            width: 300,
-            height: 300,
-            seed: 12,
-            ..Default::default()
-        })
-        .unwrap();
-        let truth = (148.0, 153.0);
-        let crop = window_at_world(&dem, truth.0, truth.1, 60, 60).unwrap();
-        // The rover's map is turned 10 degrees; the search must turn it back.
-        let local = rotated(&crop, 10.0).unwrap();
-        let prior = (150.0, 150.0);
-        let plain = ncc_score_map(&local, &dem, prior, 31.0).unwrap();
-        let yaw = YawSearch {
-            range_deg: 20.0,
-            step_deg: 5.0,
-        };
-        let (map, angles) =
-            score_map_with_yaw(&local, &yaw, |l| ncc_score_map(l, &dem, prior, 31.0)).unwrap();
-        let (i, j, s) = map.best();
-        assert_eq!(map.position(i, j), truth);
-        assert_eq!(angles[j * map.size + i], -10.0);
-        assert!(
-            s > plain.best().2 + 0.05,
-            "yaw search {s} vs none {}",
-            plain.best().2
-        );
-        assert!(
-            YawSearch {
-                range_deg: 5.0,
-                step_deg: 0.0
-            }
-            .angles()
-            .is_err()
-        );
-        assert_eq!(yaw.angles().unwrap().len(), 9);
     }
 }

@@ -10,7 +10,9 @@
 //! an integral image of `I^2`. This is the matcher of GA SLAM (Geromichalos et al. 2020),
 //! which correlates Sobel gradient magnitudes.
 
+use super::{Matcher, ScoreMap, gradient_zero_nan, search_region};
 use crate::error::{Error, Result};
+use crate::raster::Raster;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
@@ -167,18 +169,12 @@ impl CcorrPlan {
     fn columns(&self, spec: &mut [Complex<f32>], cw: usize, fft: &dyn rustfft::Fft<f32>) {
         let h = self.h;
         let mut cols = vec![Complex::new(0.0f32, 0.0); cw * h];
-        for r in 0..h {
-            for c in 0..cw {
-                cols[c * h + r] = spec[r * cw + c];
-            }
-        }
+        // Cache-blocked transposes (the `transpose` crate, which rustfft
+        // itself uses): the naive loops were a tenth of a dense fix.
+        transpose::transpose(spec, &mut cols, cw, h);
         let mut scratch = vec![Complex::new(0.0f32, 0.0); fft.get_inplace_scratch_len()];
         fft.process_with_scratch(&mut cols, &mut scratch);
-        for c in 0..cw {
-            for r in 0..h {
-                spec[r * cw + c] = cols[c * h + r];
-            }
-        }
+        transpose::transpose(&cols, spec, h, cw);
     }
 
     /// `TM_CCORR_NORMED` of `templ` over `image` (which must be of the
@@ -335,6 +331,58 @@ pub fn ccorr_normed_direct(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
             })
             .sum()
     }))
+}
+
+/// GA SLAM's score map: the local map (at the global map's resolution)
+/// correlated against the global map at every cell of a `window_m` square
+/// around `prior`, one candidate per global cell.
+pub fn ncc_score_map(
+    local: &Raster,
+    global: &Raster,
+    prior: (f64, f64),
+    window_m: f64,
+) -> Result<ScoreMap> {
+    let (size, region) = search_region(local, global, prior, window_m, 0)?;
+    let (lw, lh) = (local.width(), local.height());
+    let image = gradient_zero_nan(&region)?;
+    let templ = gradient_zero_nan(local)?;
+    let scores = ccorr_normed(
+        &Grid {
+            data: &image,
+            width: region.width(),
+            height: region.height(),
+        },
+        &Grid {
+            data: &templ,
+            width: lw,
+            height: lh,
+        },
+    )?;
+    Ok(ScoreMap {
+        size,
+        step_m: global.resolution_m(),
+        prior,
+        scores,
+    })
+}
+
+/// GA SLAM's matcher: NCC of Sobel gradient magnitudes, by FFT.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NccMatcher;
+
+impl Matcher for NccMatcher {
+    fn name(&self) -> &str {
+        "ncc"
+    }
+    fn score_map(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        prior: (f64, f64),
+        window_m: f64,
+    ) -> Result<ScoreMap> {
+        ncc_score_map(local, global, prior, window_m)
+    }
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@
 //! parallelises over pairs with rayon. Sampling retries are bounded: a DEM
 //! that cannot yield a valid patch gives an error saying why, never a loop.
 
+use crate::engine::input::{global_input, remove_mean};
 use crate::error::{Error, Result};
 use crate::gradient::slope;
 use crate::inpaint::inpaint;
@@ -475,16 +476,11 @@ impl PairGenerator {
             rej.global_nan += 1;
             return Ok(None);
         }
-        let mut global = if global.nan_fraction() > 0.0 {
-            inpaint(&global)?
-        } else {
-            global
-        };
-        global.subtract_mean();
+        let global = global_input(&global)?;
         let local_map = self.distort(rng, local.data())?;
         Ok(Some(Pair {
             local: local_map,
-            global: global.into_data(),
+            global,
             x,
             y,
             dx,
@@ -537,14 +533,7 @@ impl PairGenerator {
                 *o = f32::NAN;
             }
         }
-        let (sum, cnt) = out
-            .iter()
-            .filter(|v| !v.is_nan())
-            .fold((0.0f64, 0usize), |(s, c), &v| (s + f64::from(v), c + 1));
-        if cnt > 0 {
-            let m = (sum / cnt as f64) as f32;
-            out.iter_mut().for_each(|v| *v -= m);
-        }
+        remove_mean(&mut out);
         Ok(out)
     }
 }

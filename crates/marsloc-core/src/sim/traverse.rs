@@ -1,22 +1,6 @@
-//! Rover-log datasets like the thesis's Tenerife set, and a traverse
-//! simulator that writes them from any DEM.
-//!
-//! # Directory format (`marsloc-rover-log/1`)
-//!
-//! ```text
-//! LOGDIR/
-//!   manifest.toml   format, global DEM file, pose-to-map offset, local map size
-//!   poses.csv       id,traverse,time,x,y,heading[,true_x,true_y]
-//!   global.tif      the orbital DEM (map frame)
-//!   local/000000.tif ...  one local map per pose row, named by id
-//! ```
-//!
-//! Poses are in the rover's frame: map coordinates are `x + offset_x_m`,
-//! `y + offset_y_m`. `time` is seconds from the start of the traverse,
-//! `heading` degrees clockwise from north. Each local map is a rover-centred
-//! GeoTIFF (NaN where nothing was seen) placed in the pose frame. Logs from
-//! a real rover need only `x, y` (its GPS or best estimate); simulated logs
-//! add `true_x, true_y`, the position before odometry drift.
+//! A traverse simulator that writes rover-log datasets like the thesis's
+//! Tenerife set from any DEM (the format itself, `marsloc-rover-log/1`, is
+//! [`crate::io::rover_log`]'s).
 //!
 //! The simulator drives smooth random paths, and at each pose fuses what a
 //! mast stereo camera saw over the last few poses: a limited field of view
@@ -25,9 +9,10 @@
 //! poses, and now and then a triangular SLAM artefact like those of thesis
 //! figure 2.9.
 
+use crate::engine::input::{global_input, local_input};
 use crate::error::{Error, Result};
 use crate::inpaint::inpaint;
-use crate::io::{self, ReadOptions, write_atomic};
+use crate::io::rover_log::{FORMAT, Manifest, Pose, RoverLog};
 use crate::raster::{GeoTransform, Raster};
 use crate::sim::occlusion::OcclusionPlan;
 use crate::window::window_at_world;
@@ -35,47 +20,6 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
-
-/// The `manifest.toml` of a rover-log directory.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Manifest {
-    /// Always `marsloc-rover-log/1`.
-    pub format: String,
-    /// The global DEM, relative to the directory.
-    pub global_dem: String,
-    /// Map x = pose x + this.
-    pub offset_x_m: f64,
-    /// Map y = pose y + this.
-    pub offset_y_m: f64,
-    /// Cell size of the local maps, metres.
-    pub local_resolution_m: f64,
-    /// Cells per side of the local maps.
-    pub local_cells: usize,
-}
-
-/// The format tag written into manifests.
-pub const FORMAT: &str = "marsloc-rover-log/1";
-
-/// One row of `poses.csv`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Pose {
-    /// Row id; the local map is `local/{id:06}.tif`.
-    pub id: u64,
-    /// Traverse number, for splitting.
-    pub traverse: u32,
-    /// Seconds since the traverse started.
-    pub time_s: f64,
-    /// Recorded position, pose frame.
-    pub x: f64,
-    /// Recorded position, pose frame.
-    pub y: f64,
-    /// Degrees clockwise from north.
-    pub heading_deg: f64,
-    /// Position before drift, when known (simulated logs).
-    pub truth: Option<(f64, f64)>,
-}
 
 /// Parameters of [`simulate`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -133,19 +77,6 @@ impl Default for TraverseConfig {
             seed: 0,
         }
     }
-}
-
-/// A simulated rover log in memory.
-#[derive(Debug, Clone)]
-pub struct RoverLog {
-    /// The manifest.
-    pub manifest: Manifest,
-    /// One pose per local map.
-    pub poses: Vec<Pose>,
-    /// Local maps, rover-centred, in the pose frame.
-    pub local_maps: Vec<Raster>,
-    /// The global DEM.
-    pub global: Raster,
 }
 
 /// Simulates `cfg.traverses` traverses over `dem`.
@@ -388,102 +319,8 @@ fn add_triangle_artefact(map: &mut [f32], n: usize, rng: &mut ChaCha8Rng) {
     }
 }
 
+/// Training pairs from a rover log (the simulation's side of the format).
 impl RoverLog {
-    /// Writes the log as a `marsloc-rover-log/1` directory (created if needed).
-    pub fn write(&self, dir: impl AsRef<Path>) -> Result<()> {
-        let dir = dir.as_ref();
-        std::fs::create_dir_all(dir.join("local")).map_err(|e| Error::io(dir, e))?;
-        io::write_raster(&self.global, dir.join(&self.manifest.global_dem))?;
-        for (p, m) in self.poses.iter().zip(&self.local_maps) {
-            io::write_raster(m, dir.join("local").join(format!("{:06}.tif", p.id)))?;
-        }
-        let mut csv = String::from("id,traverse,time,x,y,heading,true_x,true_y\n");
-        for p in &self.poses {
-            let (tx, ty) = p.truth.map_or((String::new(), String::new()), |(a, b)| {
-                (format!("{a:.3}"), format!("{b:.3}"))
-            });
-            csv.push_str(&format!(
-                "{},{},{:.1},{:.3},{:.3},{:.2},{tx},{ty}\n",
-                p.id, p.traverse, p.time_s, p.x, p.y, p.heading_deg
-            ));
-        }
-        write_atomic(dir.join("poses.csv"), csv.as_bytes())?;
-        let manifest =
-            toml::to_string_pretty(&self.manifest).map_err(|e| Error::invalid(e.to_string()))?;
-        write_atomic(dir.join("manifest.toml"), manifest.as_bytes())
-    }
-
-    /// Reads a rover-log directory.
-    pub fn load(dir: impl AsRef<Path>) -> Result<Self> {
-        let dir = dir.as_ref();
-        let mpath = dir.join("manifest.toml");
-        let text = std::fs::read_to_string(&mpath).map_err(|e| Error::io(&mpath, e))?;
-        let manifest: Manifest = toml::from_str(&text)
-            .map_err(|e| Error::format(&mpath, "rover log", e.message().to_string()))?;
-        if manifest.format != FORMAT {
-            return Err(Error::format(
-                &mpath,
-                "rover log",
-                format!("format {:?} is not {FORMAT}", manifest.format),
-            ));
-        }
-        let global = io::read_dem(dir.join(&manifest.global_dem), &ReadOptions::default())?.raster;
-        let ppath = dir.join("poses.csv");
-        let poses = parse_poses(&ppath)?;
-        for p in &poses {
-            let (x, y) = (p.x + manifest.offset_x_m, p.y + manifest.offset_y_m);
-            if !global.contains_world(x, y) {
-                let (x0, y0, x1, y1) = global.extent();
-                return Err(Error::format(
-                    &ppath,
-                    "poses.csv",
-                    format!(
-                        "pose {} at map ({x:.1}, {y:.1}) lies outside the global DEM ({x0:.1}..{x1:.1}, {y0:.1}..{y1:.1})",
-                        p.id
-                    ),
-                ));
-            }
-        }
-        let local_maps = poses
-            .iter()
-            .map(|p| io::read_dem(local_path(dir, p.id), &ReadOptions::default()).map(|d| d.raster))
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Self {
-            manifest,
-            poses,
-            local_maps,
-            global,
-        })
-    }
-
-    /// The map-frame position of a pose.
-    pub fn map_position(&self, pose: &Pose) -> (f64, f64) {
-        (
-            pose.x + self.manifest.offset_x_m,
-            pose.y + self.manifest.offset_y_m,
-        )
-    }
-
-    /// Indices of the poses that pass the thesis's filters: the local map at
-    /// most `max_local_nan` NaN (0.65), the global patch around the pose at
-    /// most `max_global_nan` NaN (0.05).
-    pub fn filtered(&self, max_local_nan: f64, max_global_nan: f64) -> Result<Vec<usize>> {
-        let n = self.manifest.local_cells;
-        let mut keep = Vec::new();
-        for (i, (p, m)) in self.poses.iter().zip(&self.local_maps).enumerate() {
-            if m.nan_fraction() > max_local_nan {
-                continue;
-            }
-            let (x, y) = self.map_position(p);
-            let g = window_at_world(&self.global, x, y, n, n)?;
-            if g.nan_fraction() > max_global_nan {
-                continue;
-            }
-            keep.push(i);
-        }
-        Ok(keep)
-    }
-
     /// A training pair from pose `index`: its recorded local map (mean
     /// removed) and the global patch at the recorded position shifted by
     /// (`dx`, `dy`) metres (inpainted, mean removed), at the local map's size.
@@ -503,23 +340,12 @@ impl RoverLog {
             )?)
         };
         let global = window_at_world(grid.as_ref().unwrap_or(&self.global), x + dx, y + dy, n, n)?;
-        if global.stats().valid == 0 {
-            return Err(Error::invalid(format!(
-                "pose {}: the global patch holds no data",
-                pose.id
-            )));
-        }
-        let mut global = if global.nan_fraction() > 0.0 {
-            inpaint(&global)?
-        } else {
-            global
-        };
-        global.subtract_mean();
-        let mut local = self.local_maps[index].clone();
-        local.subtract_mean();
+        let at = |e: Error| Error::invalid(format!("pose {}: {e}", pose.id));
+        let global = global_input(&global).map_err(at)?;
+        let local = local_input(&self.local_maps[index]).map_err(at)?;
         Ok(crate::sim::pairs::Pair {
-            local: local.into_data(),
-            global: global.into_data(),
+            local,
+            global,
             x,
             y,
             dx,
@@ -527,77 +353,6 @@ impl RoverLog {
             distance_m: dx.hypot(dy),
         })
     }
-
-    /// Splits pose indices into (training, validation) by traverse.
-    pub fn split_by_traverse(
-        &self,
-        indices: &[usize],
-        validation_traverses: &[u32],
-    ) -> (Vec<usize>, Vec<usize>) {
-        indices
-            .iter()
-            .partition(|&&i| !validation_traverses.contains(&self.poses[i].traverse))
-    }
-}
-
-fn local_path(dir: &Path, id: u64) -> PathBuf {
-    dir.join("local").join(format!("{id:06}.tif"))
-}
-
-fn parse_poses(path: &Path) -> Result<Vec<Pose>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines
-        .next()
-        .unwrap_or("")
-        .split(',')
-        .map(str::trim)
-        .collect();
-    let col = |name: &str| header.iter().position(|h| *h == name);
-    let need = ["id", "traverse", "time", "x", "y", "heading"];
-    let idx: Vec<usize> = need
-        .iter()
-        .map(|n| col(n).ok_or_else(|| Error::format(path, "poses.csv", format!("no column {n:?}"))))
-        .collect::<Result<_>>()?;
-    let (tx, ty) = (col("true_x"), col("true_y"));
-    let mut poses = Vec::new();
-    for (k, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        let bad =
-            |what: &str| Error::format(path, "poses.csv", format!("line {}: bad {what}", k + 2));
-        let num = |i: usize, what: &str| -> Result<f64> {
-            f.get(i)
-                .and_then(|s| s.parse::<f64>().ok())
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| bad(what))
-        };
-        let truth = match (tx.and_then(|i| f.get(i)), ty.and_then(|i| f.get(i))) {
-            (Some(a), Some(b)) if !a.is_empty() && !b.is_empty() => Some((
-                a.parse().map_err(|_| bad("true_x"))?,
-                b.parse().map_err(|_| bad("true_y"))?,
-            )),
-            _ => None,
-        };
-        poses.push(Pose {
-            id: f
-                .get(idx[0])
-                .and_then(|s| s.parse().ok())
-                .ok_or_else(|| bad("id"))?,
-            traverse: f
-                .get(idx[1])
-                .and_then(|s| s.parse().ok())
-                .ok_or_else(|| bad("traverse"))?,
-            time_s: num(idx[2], "time")?,
-            x: num(idx[3], "x")?,
-            y: num(idx[4], "y")?,
-            heading_deg: num(idx[5], "heading")?,
-            truth,
-        });
-    }
-    if poses.is_empty() {
-        return Err(Error::format(path, "poses.csv", "no poses"));
-    }
-    Ok(poses)
 }
 
 #[cfg(test)]
@@ -666,17 +421,6 @@ mod tests {
         let small = Raster::filled(60, 60, 0.0, t).unwrap();
         assert!(simulate(&small, &small_cfg()).is_err());
         let dir = tempfile::tempdir().unwrap();
-        std::fs::write(dir.path().join("manifest.toml"), "format = \"other\"").unwrap();
-        assert!(RoverLog::load(dir.path()).is_err());
-        std::fs::write(
-            dir.path().join("poses.csv"),
-            "id,traverse,time,x,y\n1,0,0,1,2\n",
-        )
-        .unwrap();
-        let e = parse_poses(&dir.path().join("poses.csv"))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("heading"), "{e}");
         // A pose outside the global DEM.
         let dem = test_dem();
         let log = simulate(&dem, &small_cfg()).unwrap();

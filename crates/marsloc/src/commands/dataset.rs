@@ -3,11 +3,11 @@
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use indicatif::{ProgressBar, ProgressStyle};
-use marsloc_core::io::{self, NpyStreamWriter, ReadOptions, write_atomic};
+use marsloc_core::io::npy::NpyStreamWriter;
+use marsloc_core::io::rover_log::RoverLog;
+use marsloc_core::io::{self, ReadOptions, write_atomic};
 use marsloc_core::render::{Panel, render_panels};
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
-use marsloc_core::sim::traverse::RoverLog;
-use marsloc_core::window::window_at_world;
 use marsloc_core::{GeoTransform, Raster};
 use std::path::{Path, PathBuf};
 
@@ -105,11 +105,11 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 let n = log.manifest.local_cells;
                 for &i in keep.iter().step_by((keep.len() / count).max(1)).take(count) {
                     let p = &log.poses[i];
-                    let (x, y) = log.map_position(p);
-                    let mut g = window_at_world(&log.global, x, y, n, n)?;
-                    g.subtract_mean();
-                    let mut l = log.local_maps[i].clone();
-                    l.subtract_mean();
+                    // What training sees: the pair at the recorded pose.
+                    let pair = log.pair(i, 0.0, 0.0)?;
+                    let res = log.manifest.local_resolution_m;
+                    let l = patch_raster(pair.local, n, res)?;
+                    let g = patch_raster(pair.global, n, res)?;
                     let range = stats_range(&l, &g);
                     panels.push(Panel {
                         raster: l,

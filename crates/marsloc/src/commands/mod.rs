@@ -2,7 +2,11 @@
 
 pub mod dataset;
 pub mod dem;
+pub mod demo;
+pub mod embed;
+pub mod evaluate;
 pub mod localize;
+pub mod methods;
 pub mod sim;
 pub mod train;
 pub mod traverse;

@@ -6,13 +6,14 @@
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use marsloc_core::Raster;
-use marsloc_core::engine::weights::{WeightFormat, encode};
-use marsloc_core::engine::{Engine, read_safetensors};
-use marsloc_core::inpaint::inpaint;
+use marsloc_core::engine::Engine;
+use marsloc_core::engine::input::{global_input, local_input};
 use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
+use marsloc_core::model::weights::read_safetensors;
+use marsloc_core::model::weights::{WeightFormat, encode};
+use marsloc_core::netconfig::ModelConfig;
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
-use marsloc_nn::config::ModelConfig;
 use marsloc_nn::dense::{DenseTrainConfig, calibrate, train_dense};
 use marsloc_nn::loss::LossKind;
 use marsloc_nn::store;
@@ -38,10 +39,16 @@ pub struct TrainArgs {
     /// Training config (TOML); without it, the thesis's defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Run directory (created).
-    #[arg(long, required_unless_present = "print_config")]
+    /// Run directory (created; `--out` is the old spelling).
+    #[arg(
+        short,
+        long = "output",
+        alias = "out",
+        value_name = "RUN",
+        required_unless_present = "print_config"
+    )]
     pub out: Option<PathBuf>,
-    /// Continue the run in --out from its last checkpoint (its train.toml is used).
+    /// Continue the run in --output from its last checkpoint (its train.toml is used).
     #[arg(long)]
     pub resume: bool,
     /// Print the default config and exit.
@@ -207,7 +214,7 @@ fn run_train_dense(args: &TrainArgs, out: &Path, text: &str) -> Result<()> {
     let outcome = train_dense(&cfg, out, &opts)?;
     if outcome.interrupted {
         eprintln!(
-            "stopped after {} finished epochs; continue with: marsloc train --out {} --resume",
+            "stopped after {} finished epochs; continue with: marsloc train --output {} --resume",
             outcome.history.len(),
             out.display()
         );
@@ -241,7 +248,7 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         print!("{DEFAULT_CONFIG}");
         return Ok(());
     }
-    let out = args.out.clone().expect("clap requires --out");
+    let out = args.out.clone().expect("clap requires --output");
     set_threads(args.threads)?;
     let dense_text = match (&args.config, args.resume) {
         (Some(p), false) => {
@@ -267,7 +274,7 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     let outcome = train(&cfg, &out, &opts)?;
     if outcome.interrupted {
         eprintln!(
-            "stopped after {} finished epochs; continue with: marsloc train --out {} --resume",
+            "stopped after {} finished epochs; continue with: marsloc train --output {} --resume",
             outcome.history.len(),
             out.display()
         );
@@ -343,7 +350,7 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     let dem_name = names.join(", ");
     let mut file = model.file.clone();
     file.calibration = Some(cal);
-    let (toml_path, _) = marsloc_core::engine::dense::model_files(&args.model);
+    let (toml_path, _) = marsloc_core::model::model_files(&args.model);
     write_atomic(&toml_path, toml::to_string_pretty(&file)?.as_bytes())?;
     println!(
         "{}: accepts confidence >= {:.3} ({} of {} fixes on {dem_name})",
@@ -376,9 +383,9 @@ pub struct PredictArgs {
     pub device: Option<String>,
 }
 
-/// The centre `cells` x `cells` of a map, mean removed (and inpainted for
-/// the global patch), as the network saw patches in training.
-fn prepare(raster: &Raster, path: &Path, cells: usize, fill: bool) -> Result<Vec<f32>> {
+/// The centre `cells` x `cells` of a map, prepared as the network's local
+/// or global input ([`marsloc_core::engine::input`]), as in training.
+fn prepare(raster: &Raster, path: &Path, cells: usize, global: bool) -> Result<Vec<f32>> {
     let (w, h) = (raster.width(), raster.height());
     if w < cells || h < cells {
         bail!(
@@ -393,16 +400,14 @@ fn prepare(raster: &Raster, path: &Path, cells: usize, fill: bool) -> Result<Vec
             data.push(raster.get(x0 + c, y0 + r));
         }
     }
-    let mut patch = Raster::new(cells, cells, data, *raster.transform())
+    let patch = Raster::new(cells, cells, data, *raster.transform())
         .with_context(|| format!("{}", path.display()))?;
-    if patch.stats().valid == 0 {
-        bail!("{}: the map holds no valid cell", path.display());
-    }
-    if fill {
-        patch = inpaint(&patch).with_context(|| format!("{}", path.display()))?;
-    }
-    patch.subtract_mean();
-    Ok(patch.data().to_vec())
+    let prepared = if global {
+        global_input(&patch)
+    } else {
+        local_input(&patch)
+    };
+    prepared.with_context(|| format!("{}", path.display()))
 }
 
 /// `marsloc predict`.
@@ -490,8 +495,9 @@ pub struct ExportArgs {
     /// Weight format of the copy: f32, f16, bf16 or int8.
     #[arg(long, default_value = "int8")]
     pub weights: WeightFormat,
-    /// Output model directory (created; must not be the input).
-    #[arg(long, short)]
+    /// Output model directory (created; must not be the input; `--out` is
+    /// the old spelling).
+    #[arg(short, long = "output", alias = "out")]
     pub out: PathBuf,
     /// Synthesized pairs to compare the two models on.
     #[arg(long, default_value_t = 64)]
@@ -504,7 +510,7 @@ pub struct ExportArgs {
 /// `marsloc export`.
 pub fn run_export(args: ExportArgs) -> Result<()> {
     let src = store::model_dir(&args.model);
-    let src_weights = src.join(store::WEIGHTS_FILE);
+    let src_weights = src.join(marsloc_core::model::WEIGHTS_FILE);
     let toml_path = src.join("model.toml");
     let mut original = Engine::load(&src)?;
     let toml_text =
@@ -521,7 +527,7 @@ pub fn run_export(args: ExportArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     // The weights first: a model.toml without its weights is never left.
-    write_atomic(args.out.join(store::WEIGHTS_FILE), &bytes)?;
+    write_atomic(args.out.join(marsloc_core::model::WEIGHTS_FILE), &bytes)?;
     write_atomic(args.out.join("model.toml"), toml_text.as_bytes())?;
     let mut copy = Engine::load(&args.out)?;
 

@@ -2,9 +2,10 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use marsloc_core::io::rover_log::RoverLog;
 use marsloc_core::io::{self, ReadOptions};
 use marsloc_core::render::{Overlay, RenderOptions, draw_overlays, render_dem_placed};
-use marsloc_core::sim::traverse::{RoverLog, TraverseConfig, simulate};
+use marsloc_core::sim::traverse::{TraverseConfig, simulate};
 use std::path::{Path, PathBuf};
 
 /// Options of `marsloc sim traverse`.

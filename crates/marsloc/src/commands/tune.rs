@@ -26,8 +26,8 @@ pub struct TuneArgs {
     /// The grid (TOML).
     #[arg(long)]
     pub grid: PathBuf,
-    /// Output directory.
-    #[arg(long)]
+    /// Output directory (`--out` is the old spelling).
+    #[arg(short, long = "output", alias = "out")]
     pub out: PathBuf,
     /// Seed of the random sample (with `sample = N`).
     #[arg(long, default_value_t = 0)]

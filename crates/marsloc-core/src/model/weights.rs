@@ -1,5 +1,6 @@
-//! Weight-file encodings: a trained network's `model.safetensors` re-encoded
-//! as f16, bf16 or int8, so that a rover uplinks and stores a model a half or
+//! Weight files (`model.safetensors`), both ways: [`parse_safetensors`]
+//! reads every dtype marsloc writes into f32 [`Tensors`], and [`encode`]
+//! writes f32, f16, bf16 or int8, so that a rover uplinks and stores a model a half or
 //! a third of the f32 size (the shipped model: 3.34 MB, 1.70 MB, 1.11 MB).
 //!
 //! The int8 layout (readable from Python with `safetensors.numpy`): every
@@ -17,9 +18,62 @@
 //! Written here rather than taken from a crate because the layout is ours:
 //! safetensors has an `I8` dtype but no convention for scales.
 
-use super::Tensors;
+use crate::error::Error;
+use std::collections::HashMap;
 use std::fmt;
+use std::path::Path;
 use std::str::FromStr;
+
+/// Named f32 tensors: shape and row-major values.
+pub type Tensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
+/// Reads every tensor of a safetensors file as f32.
+pub fn read_safetensors(path: &Path) -> crate::error::Result<Tensors> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_safetensors(&bytes).map_err(|reason| Error::Format {
+        path: path.to_path_buf(),
+        format: "safetensors",
+        reason,
+    })
+}
+
+/// Parses safetensors bytes (f32, f16, bf16, or int8 with per-channel
+/// scales as [`weights`] writes them), every tensor returned as f32.
+pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
+    let mut out = HashMap::new();
+    let mut int8 = Vec::new();
+    for (name, view) in st.tensors() {
+        let data = view.data();
+        let values: Vec<f32> = match view.dtype() {
+            safetensors::Dtype::F32 => data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            safetensors::Dtype::F16 => data
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            safetensors::Dtype::BF16 => data
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            safetensors::Dtype::I8 => {
+                let codes = data.iter().map(|&b| b as i8).collect();
+                int8.push((name, view.shape().to_vec(), codes));
+                continue;
+            }
+            other => {
+                return Err(format!(
+                    "tensor {name} is {other:?}; f32, f16, bf16 or int8 expected"
+                ));
+            }
+        };
+        out.insert(name, (view.shape().to_vec(), values));
+    }
+    dequantize_all(&mut out, int8)?;
+    Ok(out)
+}
 
 /// Suffix of the tensor that holds an int8 tensor's per-channel scales.
 pub const QSCALE_SUFFIX: &str = ".qscale";
@@ -213,8 +267,8 @@ pub fn dequantize_all(
 
 #[cfg(test)]
 mod tests {
+    use super::parse_safetensors;
     use super::*;
-    use crate::engine::parse_safetensors;
 
     fn sample() -> Tensors {
         let mut t = Tensors::new();

@@ -8,11 +8,11 @@
 //! candidate.) It runs on the onboard [`Engine`], so a flight-software
 //! build localizes with the network without burn.
 
-use super::embed::{EmbeddingMap, global_patch};
-use super::{Engine, Side};
+use super::{Matcher, ScoreMap};
 use crate::Raster;
-use crate::localize::Matcher;
-use crate::matching::ScoreMap;
+use crate::engine::embed::{EmbeddingMap, global_patch};
+use crate::engine::input::local_input;
+use crate::engine::{Engine, Side};
 use crate::{Error, Result};
 use std::sync::Mutex;
 
@@ -62,9 +62,7 @@ impl NetMatcher {
                 local.height()
             )));
         }
-        let mut l = local.clone();
-        l.subtract_mean();
-        Ok(l.data().to_vec())
+        local_input(local)
     }
 }
 

@@ -1,0 +1,205 @@
+//! The model directory format, in one place: what `marsloc train` writes
+//! and every reader (the onboard engine, the dense matcher, training's
+//! resume and init, the CLI) reads.
+//!
+//! A model directory holds `model.toml` ([`CONFIG_FILE`]: the format tag
+//! [`MODEL_FORMAT`], the `kind`, the architecture and how it was trained)
+//! and `model.safetensors` ([`WEIGHTS_FILE`], encoded and decoded by
+//! [`weights`]). The `kind` says which network it is: [`SIAMESE_KIND`] (the
+//! thesis's distance network, the default when absent; [`ModelFile`]) or
+//! [`DENSE_KIND`] (the dense matcher's branches;
+//! [`crate::engine::dense::DenseModelFile`]). A model is told apart from
+//! another by its [`fingerprint`], which reports record.
+
+pub mod weights;
+
+use crate::error::{Error, Result};
+use crate::netconfig::ModelConfig;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Format tag of `model.toml`, shared by every kind.
+pub const MODEL_FORMAT: &str = "marsloc-model/1";
+/// Config file name inside a model directory.
+pub const CONFIG_FILE: &str = "model.toml";
+/// Weights file name inside a model directory.
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+/// `kind` of a dense model in `model.toml`.
+pub const DENSE_KIND: &str = "dense";
+/// `kind` of the thesis's Siamese distance network (the default when absent).
+pub const SIAMESE_KIND: &str = "siamese";
+
+/// Where and how a Siamese model was trained, kept in `model.toml`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Provenance {
+    /// The training DEMs (paths or `synth:SEED` for synthesized terrain).
+    pub train_dems: Vec<String>,
+    /// The validation DEM.
+    pub validation_dem: String,
+    /// Epochs trained.
+    pub epochs: usize,
+    /// Training pairs seen.
+    pub pairs_seen: u64,
+    /// Validation loss of the kept weights.
+    pub validation_loss: f64,
+    /// The loss, by name.
+    pub loss: String,
+    /// The command that trained it.
+    pub command: String,
+}
+
+/// The contents of a Siamese model's `model.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelFile {
+    /// Always [`MODEL_FORMAT`].
+    pub format: String,
+    /// The network's configuration.
+    pub model: ModelConfig,
+    /// The shift standard deviation the model was trained with, metres: the
+    /// localizer's score scale.
+    pub scale_m: f64,
+    /// Training provenance.
+    #[serde(default)]
+    pub training: Provenance,
+}
+
+impl ModelFile {
+    /// Reads and checks a Siamese model's `model.toml` (format tag, kind,
+    /// a valid architecture, a positive score scale).
+    pub fn read(dir: &Path) -> Result<Self> {
+        let (path, _) = model_files(dir);
+        let kind = model_kind(dir)?;
+        let bad = |reason: String| Error::format(&path, "model.toml", reason);
+        if kind != SIAMESE_KIND {
+            return Err(bad(format!(
+                "this is a {kind} model, not the thesis's Siamese network: use --method {kind} for it"
+            )));
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let file: ModelFile = toml::from_str(&text).map_err(|e| bad(e.message().to_string()))?;
+        file.model.validate().map_err(|e| bad(e.to_string()))?;
+        if !(file.scale_m.is_finite() && file.scale_m > 0.0) {
+            return Err(bad(format!(
+                "scale_m must be positive, got {}",
+                file.scale_m
+            )));
+        }
+        Ok(file)
+    }
+}
+
+/// A model directory's `model.toml` and `model.safetensors` (a path to
+/// either file names its directory).
+pub fn model_files(dir: &Path) -> (PathBuf, PathBuf) {
+    let dir = if dir.is_file() {
+        dir.parent().unwrap_or(Path::new(".")).to_path_buf()
+    } else {
+        dir.to_path_buf()
+    };
+    (dir.join(CONFIG_FILE), dir.join(WEIGHTS_FILE))
+}
+
+/// The `kind` of the model in `dir` ([`SIAMESE_KIND`] when `model.toml`
+/// names none), after checking its format tag.
+pub fn model_kind(dir: &Path) -> Result<String> {
+    let (config, _) = model_files(dir);
+    let text = std::fs::read_to_string(&config).map_err(|e| Error::io(&config, e))?;
+    let table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| Error::format(&config, "model.toml", e.message()))?;
+    match table.get("format").and_then(|v| v.as_str()) {
+        Some(MODEL_FORMAT) => {}
+        other => {
+            return Err(Error::format(
+                &config,
+                "model.toml",
+                format!("format is {other:?}, expected \"{MODEL_FORMAT}\""),
+            ));
+        }
+    }
+    Ok(table
+        .get("kind")
+        .and_then(|v| v.as_str())
+        .unwrap_or(SIAMESE_KIND)
+        .to_string())
+}
+
+/// FNV-1a, 64 bit: a fingerprint for weights and rasters (not a
+/// cryptographic hash; it tells files apart, it does not authenticate them).
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    fnv1a_continue(FNV_OFFSET, bytes)
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a over `bytes`, continuing from state `h`.
+fn fnv1a_continue(h: u64, bytes: &[u8]) -> u64 {
+    bytes
+        .iter()
+        .fold(h, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// The fingerprint of a model: [`fnv1a`] of `model.toml`'s bytes followed
+/// by `model.safetensors`'s, so that a change to either (weights, or the
+/// calibrated threshold) is a different model.
+pub fn fingerprint(config: &[u8], weights: &[u8]) -> u64 {
+    fnv1a_continue(fnv1a(config), weights)
+}
+
+/// What a report says about the model behind a matcher.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelInfo {
+    /// `kind` from `model.toml`.
+    pub kind: String,
+    /// The model directory, as given.
+    pub path: String,
+    /// [`fingerprint`] of its two files, 16 hex digits.
+    pub fingerprint: String,
+}
+
+impl ModelInfo {
+    /// Reads the model directory's two files and fingerprints them.
+    pub fn of(dir: &Path) -> Result<Self> {
+        let (config, weights) = model_files(dir);
+        let c = std::fs::read(&config).map_err(|e| Error::io(&config, e))?;
+        let w = std::fs::read(&weights).map_err(|e| Error::io(&weights, e))?;
+        Ok(Self {
+            kind: model_kind(dir)?,
+            path: dir.display().to_string(),
+            fingerprint: format!("{:016x}", fingerprint(&c, &w)),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fingerprint_covers_both_files() {
+        let base = fingerprint(b"kind = \"dense\"", b"weights");
+        assert_ne!(base, fingerprint(b"kind = \"dense\" ", b"weights"));
+        assert_ne!(base, fingerprint(b"kind = \"dense\"", b"weightz"));
+        assert_eq!(fingerprint(b"ab", b"c"), fnv1a(b"abc"));
+    }
+
+    #[test]
+    fn a_model_toml_of_another_format_is_refused_with_its_path() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(CONFIG_FILE), "format = \"other/2\"\n").unwrap();
+        let err = model_kind(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains("model.toml") && err.contains("other/2"),
+            "{err}"
+        );
+        std::fs::write(
+            dir.path().join(CONFIG_FILE),
+            format!("format = \"{MODEL_FORMAT}\"\nkind = \"dense\"\n"),
+        )
+        .unwrap();
+        assert_eq!(model_kind(dir.path()).unwrap(), DENSE_KIND);
+        let err = ModelFile::read(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("use --method dense"), "{err}");
+    }
+}

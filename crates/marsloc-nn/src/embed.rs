@@ -1,4 +1,0 @@
-//! The global-embedding cache (`marsloc embed`): see
-//! [`marsloc_core::engine::embed`], re-exported here.
-
-pub use marsloc_core::engine::embed::*;

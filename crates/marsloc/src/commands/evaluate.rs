@@ -1,0 +1,244 @@
+//! `marsloc evaluate`: localize many simulated local maps (or a rover log's
+//! recorded ones) with each method and report errors, rejects and timings
+//! ([`marsloc_core::eval`] does the work; this verb reads the flags, makes
+//! the cases and shows progress).
+
+use super::methods::{Method, Models, SearchArgs, matcher, read};
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use marsloc_core::Raster;
+use marsloc_core::eval::{Case, ReportSetup, evaluate, simulate_cases, write_report};
+use marsloc_core::localize::Acceptance;
+use marsloc_core::matching::Matcher;
+use marsloc_core::search::Search;
+use marsloc_core::sim::pairs::SimConfig;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `marsloc evaluate`.
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// The orbital DEM to simulate rover local maps on.
+    #[arg(long, required_unless_present = "log", conflicts_with = "log")]
+    pub dem: Option<PathBuf>,
+    /// A rover-log directory (`marsloc sim traverse`, format
+    /// marsloc-rover-log/1) instead: each pose's recorded local map is
+    /// localized around its recorded (drifted) position and scored against
+    /// its true position; the log's global.tif is the orbital map.
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    /// Model directory for the nn method (or for dense, when nn is not evaluated).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Model directory for the dense method, when nn is evaluated beside it.
+    #[arg(long)]
+    pub dense_model: Option<PathBuf>,
+    /// The cache made by `marsloc embed` on this DEM with the model of nn
+    /// or dense (used by the method whose cache it is).
+    #[arg(long)]
+    pub embeddings: Option<PathBuf>,
+    /// Simulated local maps (with --log: at most this many poses).
+    #[arg(long, default_value_t = 100)]
+    pub count: usize,
+    /// Methods, comma-separated (dense and nn need --model).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "ncc,census")]
+    pub methods: Vec<Method>,
+    #[command(flatten)]
+    pub search: SearchArgs,
+    /// Side of the search window, metres (default: 100 cells of the DEM).
+    #[arg(long)]
+    pub window: Option<f64>,
+    /// Seed of poses and local maps.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Simulation settings (SimConfig TOML) for the local maps (default: the
+    /// thesis's, 80 x 80 cells at the DEM's own resolution).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Report directory (report.md, report.json, plots).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+/// `marsloc evaluate`.
+pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
+    if args.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let search = args.search.search(args.seed)?;
+    // The orbital map, its name in the report, the cases, what they are and
+    // the simulation that made them.
+    let (dem, name, cases, described, window, sim) = if let Some(dir) = &args.log {
+        let log = marsloc_core::io::rover_log::RoverLog::load(dir)?;
+        let cases = log_cases(&log, dir, args.count)?;
+        let window = args.window.unwrap_or(100.0 * log.global.resolution_m());
+        let described = format!(
+            "{} recorded local maps of the rover log (their own noise and occlusion), each \
+             localized around its recorded position and scored against its true position",
+            cases.len()
+        );
+        let name = format!("{} (rover log)", dir.display());
+        (log.global, name, cases, described, window, None)
+    } else {
+        let dem_path = args.dem.as_deref().context("--dem or --log is needed")?;
+        let dem = read(dem_path)?;
+        let sim: SimConfig = match &args.config {
+            Some(p) => SimConfig::from_toml(
+                &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?,
+            )
+            .with_context(|| format!("{}", p.display()))?,
+            None => {
+                let res = dem.resolution_m();
+                SimConfig {
+                    resolution_m: res,
+                    map_length_m: 80.0 * res,
+                    ..SimConfig::default()
+                }
+            }
+        };
+        let window = args.window.unwrap_or(100.0 * sim.resolution_m);
+        let cases = simulate_cases(&dem, &sim, args.count, window, args.seed)?;
+        let name = dem_path
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        (
+            dem,
+            name,
+            cases,
+            simulated_description(&sim, args.count),
+            window,
+            Some(sim),
+        )
+    };
+    let report = evaluate_methods(
+        &dem,
+        &name,
+        &cases,
+        &described,
+        sim.as_ref(),
+        &args.methods,
+        &Models::of(
+            args.model.as_deref(),
+            args.dense_model.as_deref(),
+            args.embeddings.as_deref(),
+        ),
+        &search,
+        window,
+        args.seed,
+        &args.output,
+    )?;
+    print!("{report}");
+    Ok(())
+}
+
+/// What simulated cases are, in a sentence for the report.
+pub fn simulated_description(sim: &SimConfig, count: usize) -> String {
+    format!(
+        "{count} simulated local maps ({} m, noise {} m, occlusion {}), true position within \
+         the window around the prior",
+        sim.map_length_m, sim.noise_m, sim.occlusion
+    )
+}
+
+/// The poses of a rover log that pass the thesis's filters and have a true
+/// position, as cases: recorded local map, truth and prior in map frame.
+fn log_cases(
+    log: &marsloc_core::io::rover_log::RoverLog,
+    dir: &Path,
+    count: usize,
+) -> Result<Vec<Case>> {
+    let res = log.global.resolution_m();
+    if (res - log.manifest.local_resolution_m).abs() > 1e-9 {
+        bail!(
+            "{}: the local maps are {} m per cell and global.tif {res} m; evaluate needs one resolution \
+             (resample global.tif with marsloc dem convert --resolution)",
+            dir.display(),
+            log.manifest.local_resolution_m
+        );
+    }
+    let mut cases = Vec::new();
+    for i in log.filtered(0.65, 0.05)? {
+        let pose = &log.poses[i];
+        let Some((tx, ty)) = pose.truth else {
+            continue;
+        };
+        let (ox, oy) = (log.manifest.offset_x_m, log.manifest.offset_y_m);
+        cases.push(Case {
+            local: log.local_maps[i].clone(),
+            truth: (tx + ox, ty + oy),
+            prior: log.map_position(pose),
+        });
+        if cases.len() == count {
+            break;
+        }
+    }
+    if cases.is_empty() {
+        bail!(
+            "{}: no pose has both a true position (true_x, true_y in poses.csv) and maps that pass the \
+             filters (local map at most 65 % NaN, global patch at most 5 % NaN)",
+            dir.display()
+        );
+    }
+    Ok(cases)
+}
+
+/// How many cases per method keep their score map for a heatmap.
+const HEATMAPS_PER_METHOD: usize = 3;
+
+/// Localizes every case with every method (a progress bar on stderr),
+/// writes the report into `out` and returns its Markdown; `described` says
+/// in a sentence what the cases are, `sim` what simulated them.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_methods(
+    dem: &Raster,
+    dem_name: &str,
+    cases: &[Case],
+    described: &str,
+    sim: Option<&SimConfig>,
+    methods: &[Method],
+    models: &Models,
+    search: &Search,
+    window: f64,
+    seed: u64,
+    out: &Path,
+) -> Result<String> {
+    let matchers: Vec<Box<dyn Matcher>> = methods
+        .iter()
+        .map(|&m| matcher(m, models, dem))
+        .collect::<Result<_>>()?;
+    let setup = ReportSetup {
+        dem: dem_name.to_string(),
+        described: described.to_string(),
+        search: *search,
+        acceptance: Acceptance::default(),
+        window_m: window,
+        seed,
+        sim: sim.map(serde_json::to_value).transpose()?,
+        models: models.infos(methods)?,
+        version: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
+    let bar = ProgressBar::new((cases.len() * matchers.len()) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("localizing [{bar:30}] {pos}/{len} {msg} ETA {eta}")
+            .expect("template"),
+    );
+    let refs: Vec<&dyn Matcher> = matchers.iter().map(|m| m.as_ref()).collect();
+    let result = evaluate(
+        dem,
+        cases,
+        &refs,
+        search,
+        window,
+        seed,
+        &setup.acceptance,
+        HEATMAPS_PER_METHOD,
+        |name| {
+            bar.set_message(name.to_string());
+            bar.inc(1);
+        },
+    )?;
+    bar.finish_and_clear();
+    Ok(write_report(out, &result, &setup)?)
+}
