@@ -1,5 +1,5 @@
 //! Models on disk: a directory with `model.safetensors` (the weights) and
-//! `model.toml` (the full [`ModelConfig`] and where the model was trained).
+//! `model.toml` (the full [`ModelConfig`](marsloc_core::netconfig::ModelConfig) and where the model was trained).
 //!
 //! Tensor names are the module paths, dot-separated, all f32:
 //!

@@ -323,7 +323,7 @@ pub struct DenseCalibration {
 /// The contents of a dense model's `model.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DenseModelFile {
-    /// Always [`MODEL_FORMAT`].
+    /// Always [`crate::model::MODEL_FORMAT`].
     pub format: String,
     /// Always [`DENSE_KIND`].
     pub kind: String,

@@ -109,7 +109,7 @@ pub fn census_scores(
     Ok(out)
 }
 
-/// Census-transform score map over the same candidates as [`ncc_score_map`]:
+/// Census-transform score map over the same candidates as [`super::ncc_score_map`]:
 /// census codes of both gradient-magnitude images (NaN kept as no data),
 /// scored by the fraction of agreeing bits.
 pub fn census_score_map(

@@ -1,7 +1,7 @@
 //! The learned dense matcher (`--method dense`): census made learnable.
 //!
 //! Both maps go through the fully convolutional branches of a
-//! [`DenseModel`](crate::engine::dense::DenseModel); the local descriptor
+//! [`DenseModel`]; the local descriptor
 //! map is correlated over the window's by FFT (all channels, one inverse
 //! transform), and each score is divided by the local map's observed
 //! cells, so scores lie in -1..1. One pass gives the whole score map. The

@@ -38,7 +38,7 @@ pub fn read_safetensors(path: &Path) -> crate::error::Result<Tensors> {
 }
 
 /// Parses safetensors bytes (f32, f16, bf16, or int8 with per-channel
-/// scales as [`weights`] writes them), every tensor returned as f32.
+/// scales as [`encode`] writes them), every tensor returned as f32.
 pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
     let mut out = HashMap::new();
