@@ -38,6 +38,10 @@ pub struct Acceptance {
     pub min_distinctiveness: f32,
     /// Radius around the best peak ignored when finding the runner-up, metres.
     pub peak_radius_m: f64,
+    /// Lowest fraction of the local map's observed cells that must fall on
+    /// orbital data (not past the map's edge, not on no-data) at the fix:
+    /// a placement mostly off the map is never accepted, whatever it scores.
+    pub min_orbital_coverage: f64,
 }
 
 impl Default for Acceptance {
@@ -48,6 +52,7 @@ impl Default for Acceptance {
             min_score: 0.3,
             min_distinctiveness: 0.02,
             peak_radius_m: 5.0,
+            min_orbital_coverage: 0.5,
         }
     }
 }
@@ -85,6 +90,13 @@ pub enum Rejection {
         /// The calibrated threshold.
         min: f32,
     },
+    /// Too little of the local map lies on orbital data at the fix.
+    OffMap {
+        /// Fraction of the local map's observed cells on orbital data.
+        coverage: f64,
+        /// The lowest accepted.
+        min: f64,
+    },
     /// The matcher judges fixes on the full score map, which this search
     /// does not make.
     NeedsFullSearch {
@@ -95,13 +107,14 @@ pub enum Rejection {
 
 impl Rejection {
     /// A stable short name for scripts: `relief`, `score`, `distinctiveness`,
-    /// `confidence` or `search`.
+    /// `confidence`, `coverage` or `search`.
     pub fn kind(&self) -> &'static str {
         match self {
             Rejection::TooLittleRelief { .. } => "relief",
             Rejection::LowScore { .. } => "score",
             Rejection::NotDistinctive { .. } => "distinctiveness",
             Rejection::LowConfidence { .. } => "confidence",
+            Rejection::OffMap { .. } => "coverage",
             Rejection::NeedsFullSearch { .. } => "search",
         }
     }
@@ -134,6 +147,12 @@ impl fmt::Display for Rejection {
             Rejection::LowConfidence { confidence, min } => write!(
                 f,
                 "confidence {confidence:.3} is under the calibrated threshold {min:.3}"
+            ),
+            Rejection::OffMap { coverage, min } => write!(
+                f,
+                "only {:.0} % of the local map lies on orbital data at the fix (needs {:.0} %): it is off the map or on no-data",
+                100.0 * coverage,
+                100.0 * min
             ),
             Rejection::NeedsFullSearch { method } => write!(
                 f,
@@ -260,6 +279,26 @@ pub fn feature_fraction(local: &Raster, threshold: f64) -> Result<f64> {
     Ok(if n == 0 { 0.0 } else { steep as f64 / n as f64 })
 }
 
+/// The fraction of the local map's observed cells that land on orbital
+/// data when the map is centred at `at`.
+pub fn orbital_coverage(local: &Raster, global: &Raster, at: (f64, f64)) -> Result<f64> {
+    let under = crate::window::window_at_world(global, at.0, at.1, local.width(), local.height())?;
+    let (mut seen, mut covered) = (0usize, 0usize);
+    for (l, g) in local.data().iter().zip(under.data()) {
+        if l.is_finite() {
+            seen += 1;
+            if g.is_finite() {
+                covered += 1;
+            }
+        }
+    }
+    Ok(if seen == 0 {
+        0.0
+    } else {
+        covered as f64 / seen as f64
+    })
+}
+
 /// Localizes `local` on `global` around `prior` within a `window_m` square.
 /// Returns the fix and, for the full grid, the score map (best over the
 /// rotations, with yaw).
@@ -316,7 +355,16 @@ pub fn localize(
     }
     let scorer = Scorer::new(matcher, local, global, search.yaw.as_ref())?;
     let mut found = search::run(search, &scorer, prior, window_m, acceptance.peak_radius_m)?;
-    let (confidence, reason) = acceptance.judge(matcher, &found);
+    let (confidence, mut reason) = acceptance.judge(matcher, &found);
+    if reason.is_none() {
+        let coverage = orbital_coverage(local, global, found.at)?;
+        if coverage < acceptance.min_orbital_coverage {
+            reason = Some(Rejection::OffMap {
+                coverage,
+                min: acceptance.min_orbital_coverage,
+            });
+        }
+    }
     let map = found.map.take();
     Ok((fix(found.at, Some(&found), confidence, reason), map))
 }
@@ -421,6 +469,40 @@ mod tests {
         )
         .unwrap();
         assert!(fix.accepted, "{:?}", fix.reason);
+    }
+
+    #[test]
+    fn a_best_candidate_off_the_map_is_never_accepted() {
+        // The fixed map's best candidate is west of the map's edge: most of
+        // the local map centred there is off the orbital map.
+        let (local, global) = maps(|k| (k % 10) as f32);
+        let mut scores = vec![0.0; 11 * 11];
+        scores[5 * 11] = 0.9;
+        let matcher = Fixed {
+            map: ScoreMap {
+                size: 11,
+                step_m: 1.0,
+                prior: (3.5, 20.5),
+                scores,
+            },
+            floor: 0.0,
+        };
+        let (fix, _) = localize(
+            &matcher,
+            &local,
+            &global,
+            (3.5, 20.5),
+            11.0,
+            &Search::FULL,
+            &Acceptance::default(),
+        )
+        .unwrap();
+        assert_eq!(fix.x, -1.5);
+        assert!(!fix.accepted);
+        let reason = fix.reason.unwrap();
+        assert_eq!(reason.kind(), "coverage", "{reason}");
+        assert!(reason.to_string().contains("off the map"), "{reason}");
+        assert!(orbital_coverage(&local, &global, (20.0, 20.0)).unwrap() == 1.0);
     }
 
     #[test]

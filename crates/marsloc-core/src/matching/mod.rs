@@ -230,4 +230,55 @@ mod tests {
         assert!(cs > 0.95, "{cs}");
         assert!(map.distinctiveness(5.0) > 0.05);
     }
+
+    #[test]
+    fn scores_stay_in_range_and_off_map_fixes_are_never_accepted() {
+        use crate::localize::{Acceptance, localize};
+        use crate::search::Search;
+        let dem = synthesize(&TerrainConfig {
+            width: 200,
+            height: 200,
+            seed: 13,
+            ..Default::default()
+        })
+        .unwrap();
+        let local = window_at_world(&dem, 60.0, 140.0, 60, 60).unwrap();
+        // Priors at the map's corner and edge: most placements of a large
+        // window lie off the map, where the orbital gradients are all zero
+        // (or the window holds only rounding noise).
+        for prior in [(2.0, 198.0), (100.0, 1.0), (199.0, 100.0)] {
+            for window in [100.0, 301.0] {
+                for m in [&NccMatcher as &dyn Matcher, &CensusMatcher] {
+                    let map = m.score_map(&local, &dem, prior, window).unwrap();
+                    let worst = map
+                        .scores
+                        .iter()
+                        .copied()
+                        .filter(|v| v.is_finite())
+                        .fold(0.0f32, |a, v| a.max(v.abs()));
+                    assert!(
+                        worst <= 1.0,
+                        "{} at {prior:?}, {window} m: {worst}",
+                        m.name()
+                    );
+                    let (fix, _) = localize(
+                        m,
+                        &local,
+                        &dem,
+                        prior,
+                        window,
+                        &Search::FULL,
+                        &Acceptance::default(),
+                    )
+                    .unwrap();
+                    if fix.accepted {
+                        assert!(dem.contains_world(fix.x, fix.y), "{} {fix:?}", m.name());
+                        let c = crate::localize::orbital_coverage(&local, &dem, (fix.x, fix.y))
+                            .unwrap();
+                        assert!(c >= 0.5, "{} accepted at coverage {c}", m.name());
+                    }
+                }
+            }
+        }
+    }
 }

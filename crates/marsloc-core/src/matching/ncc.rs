@@ -91,11 +91,13 @@ fn window_energy(image: &Grid, tw: usize, th: usize, ow: usize, oh: usize) -> Ve
     out
 }
 
-fn normalise(num: f64, energy: f64, templ_energy: f64) -> f32 {
+/// `num / sqrt(energy * templ_energy)`, clamped to -1..1 (Cauchy-Schwarz
+/// bounds it there; beyond is rounding), and 0 for a window with no energy
+/// (as OpenCV gives): one whose energy is at most `floor`.
+fn normalise(num: f64, energy: f64, templ_energy: f64, floor: f64) -> f32 {
     let den = (energy * templ_energy).sqrt();
-    // OpenCV gives 0 where a window has no energy; so do we.
-    if den > f64::EPSILON * 1e3 {
-        (num / den) as f32
+    if energy > floor && den > f64::EPSILON * 1e3 {
+        (num / den).clamp(-1.0, 1.0) as f32
     } else {
         0.0
     }
@@ -307,10 +309,15 @@ fn normalised_scores(
         .map(|&v| f64::from(v) * f64::from(v))
         .sum();
     let energy = window_energy(image, templ.width, templ.height, ow, oh);
+    // "No energy" is relative: the integral image's differences carry
+    // rounding of the order of the whole image's energy, so a window (off
+    // the map, on filled no-data) with a millionth of the strongest one's
+    // energy is treated as empty rather than divided by noise.
+    let floor = 1e-6 * energy.iter().copied().fold(0.0f64, f64::max);
     let mut out = vec![0.0f32; ow * oh];
     for y in 0..oh {
         for x in 0..ow {
-            out[y * ow + x] = normalise(numerator(x, y), energy[y * ow + x], templ_energy);
+            out[y * ow + x] = normalise(numerator(x, y), energy[y * ow + x], templ_energy, floor);
         }
     }
     out
