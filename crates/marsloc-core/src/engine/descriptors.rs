@@ -19,7 +19,7 @@
 
 use super::dense::{DenseModel, dense_input};
 use crate::error::{Error, Result};
-use crate::io::write_atomic;
+use crate::io::framed;
 use crate::model::fnv1a;
 use crate::raster::Raster;
 use serde::{Deserialize, Serialize};
@@ -179,55 +179,32 @@ impl DescriptorMap {
 
     /// Writes the file (atomically).
     pub fn save(&self, path: &Path) -> Result<()> {
-        let header = serde_json::to_vec(&self.header).expect("header serialises");
-        let mut bytes = Vec::with_capacity(MAGIC.len() + 4 + header.len() + 2 * self.data.len());
-        bytes.extend_from_slice(MAGIC);
-        bytes.extend_from_slice(&(header.len() as u32).to_le_bytes());
-        bytes.extend_from_slice(&header);
-        for v in &self.data {
-            bytes.extend_from_slice(&v.to_le_bytes());
-        }
-        write_atomic(path, &bytes)
+        let body: Vec<u8> = self.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        framed::write(path, MAGIC, &self.header, &body)
     }
 
     /// True when the file at `path` starts like a descriptor file.
     pub fn sniff(path: &Path) -> bool {
-        use std::io::Read;
-        let mut head = [0u8; 8];
-        std::fs::File::open(path)
-            .and_then(|mut f| f.read_exact(&mut head))
-            .is_ok()
-            && head == MAGIC
+        framed::sniff(path, MAGIC)
     }
 
     /// Reads a file; the error names it and what is wrong.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let (header, body): (DescriptorHeader, _) = framed::read(path, MAGIC, "descriptor file")?;
         let bad = |r: &str| Error::format(path, "descriptor file", r);
-        if bytes.len() < MAGIC.len() + 4 || &bytes[..MAGIC.len()] != MAGIC {
-            return Err(bad("not a marsloc descriptor file (no MLDESC1 header)"));
-        }
-        let at = MAGIC.len();
-        let hlen = u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes")) as usize;
-        let body = at + 4 + hlen;
-        if bytes.len() < body {
-            return Err(bad("truncated header"));
-        }
-        let header: DescriptorHeader = serde_json::from_slice(&bytes[at + 4..body])
-            .map_err(|e| bad(&format!("bad header: {e}")))?;
         let n = header
             .width
             .checked_mul(header.height)
             .and_then(|v| v.checked_mul(header.descriptor))
             .ok_or_else(|| bad("header sizes overflow"))?;
-        if (bytes.len() - body) as u128 != 2 * n as u128 {
+        if body.len() as u128 != 2 * n as u128 {
             return Err(bad(&format!(
                 "holds {} bytes of descriptors, the header says {}",
-                bytes.len() - body,
+                body.len(),
                 2 * n as u128
             )));
         }
-        let data = bytes[body..]
+        let data = body
             .chunks_exact(2)
             .map(|c| half::f16::from_le_bytes([c[0], c[1]]))
             .collect();

@@ -12,7 +12,7 @@ use super::{Engine, Side};
 use crate::Raster;
 use crate::engine::input::global_input;
 use crate::error::{Error, Result};
-use crate::io::write_atomic;
+use crate::io::framed;
 use crate::netconfig::ModelConfig;
 use crate::window::window_at_world;
 use serde::{Deserialize, Serialize};
@@ -132,46 +132,27 @@ impl EmbeddingMap {
 
     /// Writes the file (atomically).
     pub fn save(&self, path: &Path) -> Result<()> {
-        let header = serde_json::to_vec(&self.header).expect("header serialises");
-        let mut bytes = Vec::with_capacity(MAGIC.len() + 4 + header.len() + 4 * self.data.len());
-        bytes.extend_from_slice(MAGIC);
-        bytes.extend_from_slice(&(header.len() as u32).to_le_bytes());
-        bytes.extend_from_slice(&header);
-        for v in &self.data {
-            bytes.extend_from_slice(&v.to_le_bytes());
-        }
-        write_atomic(path, &bytes)
+        let body: Vec<u8> = self.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        framed::write(path, MAGIC, &self.header, &body)
     }
 
     /// Reads a file; the error names it and what is wrong.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let (header, body): (EmbeddingHeader, _) = framed::read(path, MAGIC, "embedding file")?;
         let bad = |r: &str| Error::format(path, "embedding file", r);
-        if bytes.len() < MAGIC.len() + 4 || &bytes[..MAGIC.len()] != MAGIC {
-            return Err(bad("not a marsloc embedding file (no MLEMB1 header)"));
-        }
-        let len_at = MAGIC.len();
-        let hlen =
-            u32::from_le_bytes(bytes[len_at..len_at + 4].try_into().expect("4 bytes")) as usize;
-        let body = len_at + 4 + hlen;
-        if bytes.len() < body {
-            return Err(bad("truncated header"));
-        }
-        let header: EmbeddingHeader = serde_json::from_slice(&bytes[len_at + 4..body])
-            .map_err(|e| bad(&format!("bad header: {e}")))?;
         let n = header
             .rows
             .checked_mul(header.cols)
             .and_then(|v| v.checked_mul(header.dim))
             .ok_or_else(|| bad("header sizes overflow"))?;
-        if bytes.len() - body != 4 * n {
+        if body.len() as u128 != 4 * n as u128 {
             return Err(bad(&format!(
                 "holds {} bytes of embeddings, the header says {}",
-                bytes.len() - body,
-                4 * n
+                body.len(),
+                4 * n as u128
             )));
         }
-        let data = bytes[body..]
+        let data = body
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();

@@ -8,6 +8,7 @@
 //! partial file: they write to a temporary name in the target's directory and
 //! rename it into place.
 
+pub mod framed;
 pub mod geotiff;
 pub mod npy;
 pub mod pds3;
