@@ -273,3 +273,42 @@ fn help_explains_every_verb() {
             .stdout(predicate::str::contains("Usage: marsloc dem"));
     }
 }
+
+#[test]
+fn an_output_that_is_the_input_is_refused_and_the_input_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.tif");
+    std::fs::copy(data("gale_hirise_1m.tif"), &a).unwrap();
+    let before = std::fs::read(&a).unwrap();
+    // The same file under another spelling is still the input.
+    let same = dir.path().join(".").join("a.tif");
+    for args in [
+        vec![
+            "dem",
+            "convert",
+            a.to_str().unwrap(),
+            same.to_str().unwrap(),
+        ],
+        vec![
+            "dem",
+            "render",
+            a.to_str().unwrap(),
+            "-o",
+            same.to_str().unwrap(),
+        ],
+        vec![
+            "sim",
+            "occlude",
+            a.to_str().unwrap(),
+            same.to_str().unwrap(),
+        ],
+    ] {
+        marsloc()
+            .args(&args)
+            .assert()
+            .code(1)
+            .stderr(predicate::str::contains("the output is the input"));
+    }
+    assert_eq!(std::fs::read(&a).unwrap(), before);
+    assert_eq!(files_in(dir.path()), vec!["a.tif".to_string()]);
+}

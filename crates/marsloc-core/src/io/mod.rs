@@ -145,6 +145,25 @@ pub fn read_dem(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Dem> {
     ))
 }
 
+/// Refuses an output path that names one of the inputs (the same file,
+/// through any spelling or link), so that no verb overwrites what it
+/// reads. Checked before any work; a path that does not exist yet is fine.
+pub fn check_not_input(output: &Path, inputs: &[&Path]) -> Result<()> {
+    let Ok(out) = output.canonicalize() else {
+        return Ok(());
+    };
+    for input in inputs {
+        if input.canonicalize().is_ok_and(|i| i == out) {
+            return Err(Error::invalid(format!(
+                "{}: the output is the input {}; write to another path",
+                output.display(),
+                input.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory,
 /// so that readers never see a partial file and a failure leaves nothing.
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {

@@ -225,6 +225,10 @@ pub fn run(cmd: DemCommand) -> Result<()> {
         } => {
             // Check the output name before reading anything.
             io::RasterFormat::from_path(&output)?;
+            io::check_not_input(&output, &[input.as_path()])?;
+            if let Some(png) = &color {
+                io::check_not_input(png, &[input.as_path(), output.as_path()])?;
+            }
             let dem = points.read(&input)?;
             if color.is_some() && dem.color.is_none() {
                 bail!(
@@ -263,6 +267,7 @@ pub fn run(cmd: DemCommand) -> Result<()> {
             if max_size < 16 {
                 bail!("--max-size must be at least 16 pixels");
             }
+            io::check_not_input(&output, &[input.as_path()])?;
             let dem = points.read(&input)?;
             let title = title.unwrap_or_else(|| {
                 input

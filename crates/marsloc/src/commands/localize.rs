@@ -4,6 +4,7 @@
 use super::methods::{Method, Models, SearchArgs, matcher, read};
 use anyhow::{Context, Result};
 use clap::Args;
+use marsloc_core::io::check_not_input;
 use marsloc_core::localize::{Acceptance, localize};
 use marsloc_core::plot::fix_heatmap;
 use std::path::PathBuf;
@@ -68,6 +69,9 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         .transpose()
         .context("--truth")?;
     let search = args.search.search(0)?;
+    if let Some(h) = &args.heatmap {
+        check_not_input(h, &[args.dem.as_path(), args.local.as_path()])?;
+    }
     let global = read(&args.dem)?;
     let local = read(&args.local)?;
     let m = matcher(

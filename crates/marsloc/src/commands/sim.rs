@@ -107,6 +107,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 bail!("--max-range must be positive, got {r}");
             }
             io::RasterFormat::from_path(&output)?;
+            io::check_not_input(&output, &[input.as_path()])?;
             let dem = io::read_dem(&input, &ReadOptions::default())?;
             let out = occlude(
                 &dem.raster,
