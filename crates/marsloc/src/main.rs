@@ -50,8 +50,17 @@ enum Command {
     Resources(commands::tune::ResourcesArgs),
 }
 
+/// `cmd` and every subcommand below it taking negative numbers as values
+/// (`--min-score -1`, `--prior -5,3`), not as unknown flags.
+fn negative_numbers(cmd: clap::Command) -> clap::Command {
+    cmd.allow_negative_numbers(true)
+        .mut_subcommands(negative_numbers)
+}
+
 fn main() {
-    let cli = Cli::parse();
+    use clap::{CommandFactory, FromArgMatches};
+    let matches = negative_numbers(Cli::command()).get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let result = match cli.command {
         Command::Demo(args) => commands::demo::run_demo(args),
         Command::Localize(args) => commands::localize::run_localize(args),

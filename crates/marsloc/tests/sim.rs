@@ -243,3 +243,29 @@ fn bad_simulation_inputs_fail_cleanly() {
         .collect();
     assert_eq!(leftovers.len(), 3, "{leftovers:?}");
 }
+
+#[test]
+fn negative_numbers_are_values_not_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("o.tif");
+    // A negative mast is read as a value and refused for what it is (exit 1),
+    // not taken for an unknown flag (a usage error, exit 2).
+    marsloc()
+        .args(["sim", "occlude"])
+        .arg(data("gale_hirise_1m.tif"))
+        .arg(&out)
+        .args(["--mast-height", "-2"])
+        .assert()
+        .code(1)
+        .stderr(predicates::str::contains(
+            "mast height must be a non-negative",
+        ));
+    assert!(!out.exists());
+    // An unsigned flag given a negative number is a usage error naming it.
+    marsloc()
+        .args(["sim", "terrain", "--size", "64", "--seed", "-3", "-o"])
+        .arg(&out)
+        .assert()
+        .code(2)
+        .stderr(predicates::str::contains("--seed"));
+}
