@@ -20,7 +20,7 @@
 use super::dense::{DenseModel, dense_input};
 use crate::error::{Error, Result};
 use crate::io::framed;
-use crate::model::fnv1a;
+use crate::model::{FNV_OFFSET, fnv1a_continue};
 use crate::raster::Raster;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -55,8 +55,9 @@ pub struct DescriptorMap {
 
 /// A fingerprint of a raster: its size, its geotransform and every cell.
 pub fn dem_fingerprint(dem: &Raster) -> String {
+    // Streamed, so that a large DEM is not copied to be hashed.
     let t = dem.transform();
-    let mut bytes = Vec::with_capacity(48 + 4 * dem.data().len());
+    let mut h = FNV_OFFSET;
     for v in [
         dem.width() as f64,
         dem.height() as f64,
@@ -65,12 +66,12 @@ pub fn dem_fingerprint(dem: &Raster) -> String {
         t.pixel_width(),
         t.pixel_height(),
     ] {
-        bytes.extend_from_slice(&v.to_le_bytes());
+        h = fnv1a_continue(h, &v.to_le_bytes());
     }
     for v in dem.data() {
-        bytes.extend_from_slice(&v.to_le_bytes());
+        h = fnv1a_continue(h, &v.to_le_bytes());
     }
-    format!("{:016x}", fnv1a(&bytes))
+    format!("{h:016x}")
 }
 
 impl DescriptorMap {
