@@ -79,9 +79,6 @@ pub struct ModelConfig {
     pub alpha: f64,
     /// Pooling after the backbone (thesis: `avg`).
     pub pooling: Pooling,
-    /// Backbone initial weights: `"scratch"`, or the path of a marsloc
-    /// `model.safetensors` whose `local.backbone.*` tensors are copied in.
-    pub weights: String,
     /// Units of the first dense layer; 0 removes it (thesis: 0).
     pub dense1: usize,
     /// Units of the second dense layer; 0 removes it (thesis: 0).
@@ -113,7 +110,6 @@ impl Default for ModelConfig {
             input: InputMode::Symconv,
             alpha: 1.0,
             pooling: Pooling::Avg,
-            weights: "scratch".into(),
             dense1: 0,
             dense2: 0,
             activation: Activation::Relu,
@@ -179,9 +175,6 @@ impl ModelConfig {
         {
             return bad("model.bn_momentum must be in [0, 1) and bn_epsilon > 0".into());
         }
-        if self.weights != "scratch" && self.weights.is_empty() {
-            return bad("model.weights must be \"scratch\" or a file path".into());
-        }
         Ok(())
     }
 
@@ -191,10 +184,11 @@ impl ModelConfig {
         let value: toml::Table = text
             .parse()
             .map_err(|e: toml::de::Error| Error::Invalid(format!("config: {e}")))?;
-        let table = match value.get("model") {
+        let mut table = match value.get("model") {
             Some(toml::Value::Table(t)) => t.clone(),
             _ => value,
         };
+        drop_legacy_weights(&mut table);
         let cfg: ModelConfig = table.try_into().map_err(|e: toml::de::Error| {
             Error::Invalid(format!("config: [model]: {}", e.message()))
         })?;
@@ -337,6 +331,14 @@ pub fn keras_param_count(alpha: f64) -> usize {
     }
     let last = last_channels(alpha);
     n + cin * last + bn(last)
+}
+
+/// Removes `weights` from a `[model]` table. Until `[train] start` (in
+/// marsloc-nn) took its place, every `model.toml` carried this training
+/// option, which never changed what a trained model computes; such files
+/// still read.
+pub fn drop_legacy_weights(model: &mut toml::Table) {
+    model.remove("weights");
 }
 
 #[cfg(test)]

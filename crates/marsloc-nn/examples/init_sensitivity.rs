@@ -1,6 +1,6 @@
 //! How much an untrained network's predicted distance already says about
-//! the true shift, for each start option of `[train]`: the measurement
-//! behind `train.blur_init` (see `models/shipped.toml`).
+//! the true shift, for each shaping of a fresh `[train] start`: the
+//! measurement behind `blur_depthwise` (see `models/shipped.toml`).
 //!
 //! 256 pairs from synthesized terrain (clean: no noise, warp or occlusion,
 //! so that only the network's own response to a shift is measured), one
@@ -69,9 +69,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("{:<40}   {}", "", header.join("  "));
     for (name, blur, zero) in [
         ("plain random", false, false),
-        ("zero_residual", false, true),
-        ("blur_init", true, false),
-        ("blur_init+zero_residual", true, true),
+        ("identity_residuals", false, true),
+        ("blur_depthwise", true, false),
+        ("blur_depthwise+identity_residuals", true, true),
     ] {
         let ad = Device::flex().autodiff();
         ad.seed(1);

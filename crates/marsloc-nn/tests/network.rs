@@ -492,7 +492,7 @@ fn start_options_mirror_the_branches_and_zero_residual_scales() {
 }
 
 #[test]
-fn blur_init_makes_every_depthwise_kernel_a_signed_blur() {
+fn blur_depthwise_makes_every_depthwise_kernel_a_signed_blur() {
     let ad = device().autodiff();
     let cfg = small(InputMode::Symconv);
     let mut net = SiameseNet::new(&cfg, &ad);

@@ -190,11 +190,15 @@ fn train_writes_a_run_and_predict_uses_its_model() {
             "small.tif: the map is 20 x 20 cells; the model takes 32 x 32",
         ));
 
-    // train.init starts a run from the trained model (path relative to the
-    // config or absolute); a model of another architecture is refused.
+    // train.start = { model = ... } starts a run from the trained model
+    // (path relative to the config or absolute); a model of another
+    // architecture is refused.
     let text = std::fs::read_to_string(&cfg).unwrap();
     let staged = dir.path().join("staged.toml");
-    let init = format!("init = \"{}\"\n", run.join("model").display());
+    let init = format!(
+        "start = {{ model = \"{}\" }}\n",
+        run.join("model").display()
+    );
     std::fs::write(
         &staged,
         text.replace("[train]\n", &format!("[train]\n{init}")),

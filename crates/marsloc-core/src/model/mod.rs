@@ -47,6 +47,10 @@ pub struct Provenance {
     pub loss: String,
     /// The command that trained it.
     pub command: String,
+    /// How its weights started (`fresh+blur_depthwise`, `model:PATH`, ...;
+    /// empty in models from before `[train] start`).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub start: String,
 }
 
 /// The contents of a Siamese model's `model.toml`.
@@ -77,7 +81,15 @@ impl ModelFile {
             )));
         }
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let file: ModelFile = toml::from_str(&text).map_err(|e| bad(e.message().to_string()))?;
+        let mut table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        if let Some(model) = table.get_mut("model").and_then(|m| m.as_table_mut()) {
+            crate::netconfig::drop_legacy_weights(model);
+        }
+        let file: ModelFile = table
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
         file.model.validate().map_err(|e| bad(e.to_string()))?;
         if !(file.scale_m.is_finite() && file.scale_m > 0.0) {
             return Err(bad(format!(

@@ -1,0 +1,267 @@
+//! The training config of the thesis network: the `[train]` and `[data]`
+//! tables and the whole TOML of `marsloc train --config`.
+
+use crate::error::{Error, Result};
+use crate::loss::{Loss, LossKind};
+use crate::train::start::{Start, migrate_legacy_start};
+use burn::optim::momentum::MomentumConfig;
+use burn::optim::{AdamConfig, ModuleOptimizer, SgdConfig};
+use marsloc_core::Raster;
+use marsloc_core::io::{ReadOptions, read_dem};
+use marsloc_core::netconfig::ModelConfig;
+use marsloc_core::sim::pairs::SimConfig;
+use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The optimizer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimizerKind {
+    /// Stochastic gradient descent, with optional momentum (Keras's form).
+    Sgd,
+    /// Adam (Keras's epsilon, 1e-7).
+    Adam,
+}
+
+/// The `[train]` table: optimisation, schedule and stopping.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainSettings {
+    /// `sgd` or `adam` (thesis: SGD, section 4.2.1).
+    pub optimizer: OptimizerKind,
+    /// Learning rate (thesis: "low"; no value given).
+    pub learning_rate: f64,
+    /// SGD momentum, 0 for none.
+    pub momentum: f64,
+    /// Pairs per step.
+    pub batch_size: usize,
+    /// Most epochs to train.
+    pub epochs: usize,
+    /// Steps per epoch.
+    pub steps_per_epoch: usize,
+    /// Validation pairs, made once from the validation DEM.
+    pub validation_pairs: usize,
+    /// Loss: `mae`, `mse`, `wmse`, `pcl`, `msle` (thesis: `wmse`).
+    pub loss: LossKind,
+    /// WMSE scale, metres (thesis: the shift std; default: `sim.shift_std_m`).
+    pub loss_scale_m: Option<f64>,
+    /// PCL margin, metres.
+    pub pcl_margin_m: f64,
+    /// Epochs without improvement before stopping; 0 disables early stopping.
+    pub patience: usize,
+    /// Smallest validation-loss decrease that counts as improvement.
+    pub min_delta: f64,
+    /// End with the weights of the best validation epoch.
+    pub restore_best: bool,
+    /// `flex` (CPU), `cuda` or `wgpu`.
+    pub device: String,
+    /// Batches made ahead of the trainer.
+    pub prefetch: usize,
+    /// How the weights start (ignored on resume); see [`Start`].
+    pub start: Start,
+}
+
+impl Default for TrainSettings {
+    fn default() -> Self {
+        Self {
+            optimizer: OptimizerKind::Sgd,
+            learning_rate: 1e-3,
+            momentum: 0.0,
+            batch_size: 32,
+            epochs: 100,
+            steps_per_epoch: 100,
+            validation_pairs: 320,
+            loss: LossKind::Wmse,
+            loss_scale_m: None,
+            pcl_margin_m: 5.0,
+            patience: 10,
+            min_delta: 0.0,
+            restore_best: true,
+            device: "flex".into(),
+            prefetch: 4,
+            start: Start::default(),
+        }
+    }
+}
+
+/// The `[data]` table: where pairs come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Training DEMs: file paths, or `synth:SEED` for synthesized Mars-like terrain.
+    pub train: Vec<String>,
+    /// The validation DEM (thesis: a different DTM than training).
+    pub validation: String,
+    /// Side of synthesized training terrain, cells.
+    pub synth_cells: usize,
+    /// Cell size of synthesized training terrain, metres.
+    pub synth_resolution_m: f64,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            train: vec!["synth:1".into(), "synth:2".into()],
+            validation: "synth:1000".into(),
+            synth_cells: 1024,
+            synth_resolution_m: 1.0,
+        }
+    }
+}
+
+/// A whole training config: the TOML of `marsloc train --config`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Seed of weights and data.
+    pub seed: u64,
+    /// The network.
+    pub model: ModelConfig,
+    /// How pairs are made.
+    pub sim: SimConfig,
+    /// Optimisation and stopping.
+    pub train: TrainSettings,
+    /// Training and validation DEMs.
+    pub data: DataConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            model: ModelConfig::default(),
+            sim: SimConfig::default(),
+            train: TrainSettings::default(),
+            data: DataConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses and validates a training TOML; relative DEM and `train.start`
+    /// paths are taken relative to `base` (the config file's directory).
+    /// The start options of earlier releases are read too
+    /// ([`migrate_legacy_start`]).
+    pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Self> {
+        let mut table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
+        migrate_legacy_start(&mut table)?;
+        let mut cfg: TrainConfig = table
+            .try_into()
+            .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
+        if let Some(base) = base {
+            let fix = |p: &mut String| {
+                if !p.starts_with("synth:") && Path::new(p.as_str()).is_relative() {
+                    *p = base.join(&*p).to_string_lossy().into_owned();
+                }
+            };
+            cfg.data.train.iter_mut().for_each(fix);
+            fix(&mut cfg.data.validation);
+            if let Some(p) = cfg.train.start.path_mut() {
+                fix(p);
+            }
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every field against the others.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::Config(m.to_string()));
+        self.model.validate()?;
+        self.sim.validate()?;
+        self.train.start.validate()?;
+        let (l, g) = (self.sim.local_size(), self.sim.global_size());
+        if l.cells != self.model.local_cells || g.cells != self.model.global_cells {
+            return Err(Error::Config(format!(
+                "the sim makes {} x {} local and {} x {} global patches but model.local_cells = {} \
+                 and model.global_cells = {}",
+                l.cells, l.cells, g.cells, g.cells, self.model.local_cells, self.model.global_cells
+            )));
+        }
+        let t = &self.train;
+        if t.batch_size == 0 || t.epochs == 0 || t.steps_per_epoch == 0 {
+            return bad("train.batch_size, epochs and steps_per_epoch must be at least 1");
+        }
+        if t.validation_pairs == 0 {
+            return bad("train.validation_pairs must be at least 1");
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return bad("train.learning_rate must be positive");
+        }
+        if !(0.0..1.0).contains(&t.momentum) {
+            return bad("train.momentum must be in [0, 1)");
+        }
+        if self.data.train.is_empty() {
+            return bad("data.train must name at least one DEM");
+        }
+        if self.data.train.contains(&self.data.validation) {
+            return bad("data.validation must not be one of the training DEMs");
+        }
+        if self.data.synth_cells < 2 * l.cells.max(g.cells) {
+            return bad("data.synth_cells must be at least twice the patch size");
+        }
+        Ok(())
+    }
+
+    /// The loss with its constants.
+    pub fn loss(&self) -> Loss {
+        Loss::new(
+            self.train.loss,
+            self.train.loss_scale_m.unwrap_or(self.sim.shift_std_m),
+            self.train.pcl_margin_m,
+        )
+    }
+}
+
+/// Reads a DEM by name: a file, `synth:SEED` (the default Mars-like style)
+/// or `synthvar:SEED` (a style drawn from the seed,
+/// [`TerrainConfig::varied`]) synthesized at the configured size.
+pub fn load_dem(name: &str, data: &DataConfig) -> Result<Raster> {
+    if let Some(seed) = name.strip_prefix("synthvar:") {
+        let seed: u64 = seed
+            .parse()
+            .map_err(|_| Error::Config(format!("\"{name}\": synthvar: needs an integer seed")))?;
+        return Ok(synthesize(&TerrainConfig::varied(
+            data.synth_cells,
+            data.synth_cells,
+            data.synth_resolution_m,
+            seed,
+        ))?);
+    }
+    if let Some(seed) = name.strip_prefix("synth:") {
+        let seed: u64 = seed
+            .parse()
+            .map_err(|_| Error::Config(format!("\"{name}\": synth: needs an integer seed")))?;
+        return Ok(synthesize(&TerrainConfig {
+            width: data.synth_cells,
+            height: data.synth_cells,
+            resolution_m: data.synth_resolution_m,
+            seed,
+            ..TerrainConfig::default()
+        })?);
+    }
+    Ok(read_dem(Path::new(name), &ReadOptions::default())?.raster)
+}
+
+pub(crate) fn make_optimizer(t: &TrainSettings) -> ModuleOptimizer {
+    make_optimizer_of(t.optimizer, t.momentum)
+}
+
+/// An optimizer of `kind` (Adam with Keras's epsilon, or SGD with
+/// `momentum`, 0 for none).
+pub(crate) fn make_optimizer_of(kind: OptimizerKind, momentum: f64) -> ModuleOptimizer {
+    match kind {
+        OptimizerKind::Adam => AdamConfig::new().with_epsilon(1e-7).init(),
+        OptimizerKind::Sgd => {
+            let momentum = (momentum > 0.0).then(|| {
+                MomentumConfig::new()
+                    .with_momentum(momentum)
+                    .with_dampening(0.0)
+            });
+            SgdConfig::new().with_momentum(momentum).init()
+        }
+    }
+}
