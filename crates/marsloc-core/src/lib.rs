@@ -22,6 +22,7 @@
 //! - [`localize`]: one fix, with the one acceptance rule;
 //! - [`eval`]: many fixes per matcher, summarized and reported;
 //! - [`model`]: the model directory format and weight files;
+//! - [`config`]: configs checked once ([`config::Valid`]);
 //! - [`netconfig`], [`engine`]: the Siamese network's architecture and the
 //!   onboard engine (the thesis's network and the dense branches);
 //! - `plot`, `render` (feature `pictures`): charts, heatmaps and shaded
@@ -31,6 +32,7 @@
 //! pictures (no plotters, image or embedded font), for flight software.
 #![deny(missing_docs)]
 
+pub mod config;
 pub mod engine;
 pub mod error;
 pub mod eval;

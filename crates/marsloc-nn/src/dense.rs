@@ -38,6 +38,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
+use marsloc_core::config::{Valid, Validate};
 use marsloc_core::engine::dense::{
     DenseCalibration, DenseConfig, DenseModel, DenseModelFile, INPUT_CHANNELS, dense_input,
 };
@@ -263,8 +264,14 @@ impl DenseTrainConfig {
         })
     }
 
-    /// Parses and validates; relative DEM paths are taken relative to `base`.
-    pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Self> {
+    /// Parses and checks: [`DenseTrainConfig::parse`], then [`Valid::new`].
+    pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Valid<Self>> {
+        Valid::new(Self::parse(text, base)?)
+    }
+
+    /// Parses without checking (to apply overrides, then check once);
+    /// relative DEM paths are taken relative to `base`.
+    pub fn parse(text: &str, base: Option<&Path>) -> Result<Self> {
         let mut cfg: DenseTrainConfig =
             toml::from_str(text).map_err(|e| Error::Config(e.message().to_string()))?;
         if let Some(base) = base {
@@ -276,12 +283,30 @@ impl DenseTrainConfig {
             cfg.data.train.iter_mut().for_each(fix);
             fix(&mut cfg.data.validation);
         }
-        cfg.validate()?;
         Ok(cfg)
     }
 
-    /// Checks every field against the others.
-    pub fn validate(&self) -> Result<()> {
+    /// The pair simulation: the local map as `[sim]` says, the window
+    /// `local + 2 radius + 2 margin` cells square, the offset uniform.
+    pub fn pair_sim(&self) -> SimConfig {
+        let res = self.sim.resolution_m;
+        let l = self.sim.local_size().cells;
+        let g = l + 2 * self.train.radius_cells + 2 * self.dense.margin();
+        SimConfig {
+            global_map_length_m: Some(g as f64 * res),
+            global_resolution_m: None,
+            // Aligned-uniform shifts: whole cells for the window, any offset for the truth.
+            shift_mode: ShiftMode::Uniform,
+            shift_std_m: (self.train.radius_cells as f64 - 0.5) * res,
+            ..self.sim.clone()
+        }
+    }
+}
+
+impl Validate for DenseTrainConfig {
+    type Error = Error;
+
+    fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(Error::Config(m.to_string()));
         if self.kind != DENSE_KIND {
             return bad("kind must be \"dense\" in a dense training config");
@@ -342,22 +367,6 @@ impl DenseTrainConfig {
             return bad("train.calibration_dems must not hold training DEMs");
         }
         Ok(())
-    }
-
-    /// The pair simulation: the local map as `[sim]` says, the window
-    /// `local + 2 radius + 2 margin` cells square, the offset uniform.
-    pub fn pair_sim(&self) -> SimConfig {
-        let res = self.sim.resolution_m;
-        let l = self.sim.local_size().cells;
-        let g = l + 2 * self.train.radius_cells + 2 * self.dense.margin();
-        SimConfig {
-            global_map_length_m: Some(g as f64 * res),
-            global_resolution_m: None,
-            // Aligned-uniform shifts: whole cells for the window, any offset for the truth.
-            shift_mode: ShiftMode::Uniform,
-            shift_std_m: (self.train.radius_cells as f64 - 0.5) * res,
-            ..self.sim.clone()
-        }
     }
 }
 
@@ -635,7 +644,7 @@ fn median(v: &mut [f64]) -> f64 {
 /// Trains a dense matcher into the run directory `out`; `--resume`
 /// continues from its checkpoint.
 pub fn train_dense(
-    config: &DenseTrainConfig,
+    config: &Valid<DenseTrainConfig>,
     out: &Path,
     opts: &TrainOptions,
 ) -> Result<DenseOutcome> {
@@ -645,7 +654,6 @@ pub fn train_dense(
         DenseTrainConfig::from_toml(&text, None)
             .map_err(|e| Error::model(&cfg_path, e.to_string()))?
     } else {
-        config.validate()?;
         if out.join("checkpoint.json").exists() {
             return Err(Error::Training(format!(
                 "{} already holds a run; pass --resume to continue it or choose another --out",
@@ -683,7 +691,7 @@ pub fn train_dense(
             relief_augment: 1.0,
             ..t.clone()
         },
-        ..cfg.clone()
+        ..(*cfg).clone()
     };
     let val_batches: Vec<Batch> = val_pairs
         .chunks(t.batch_size)

@@ -22,6 +22,14 @@ pub enum LossKind {
     Msle,
 }
 
+impl std::str::FromStr for LossKind {
+    type Err = String;
+    /// The config spelling, `mae`, `mse`, `wmse`, `pcl` or `msle` (for `--loss`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        marsloc_core::config::variant_from_str(s)
+    }
+}
+
 /// A loss with its constant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Loss {

@@ -29,7 +29,7 @@ use crate::siamese::SiameseNet;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use marsloc_core::io::write_atomic;
-use marsloc_core::model::{CONFIG_FILE, MODEL_FORMAT, ModelFile, WEIGHTS_FILE};
+use marsloc_core::model::{CONFIG_FILE, ModelFile, WEIGHTS_FILE};
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -74,22 +74,10 @@ pub fn save(dir: &Path, net: &SiameseNet, file: &ModelFile) -> Result<()> {
     Ok(())
 }
 
-/// Reads `model.toml` of a model directory.
+/// Reads `model.toml` of a model directory ([`ModelFile::read`], the one
+/// reader of the format).
 pub fn read_model_file(dir: &Path) -> Result<ModelFile> {
-    let path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-    let file: ModelFile =
-        toml::from_str(&text).map_err(|e| Error::model(&path, e.message().to_string()))?;
-    if file.format != MODEL_FORMAT {
-        return Err(Error::model(
-            &path,
-            format!("format is \"{}\", expected \"{MODEL_FORMAT}\"", file.format),
-        ));
-    }
-    file.model
-        .validate()
-        .map_err(|e| Error::model(&path, e.to_string()))?;
-    Ok(file)
+    Ok(ModelFile::read(dir)?)
 }
 
 /// Loads weights into `net`, refusing any tensor that is missing, extra or

@@ -21,6 +21,7 @@
 
 use crate::error::{Error, Result};
 use crate::train::{EpochMetrics, TrainConfig, TrainOptions, train};
+use marsloc_core::config::Valid;
 use marsloc_core::io::write_atomic;
 use marsloc_core::plot::{self, ChartStyle};
 use rand::SeedableRng;
@@ -176,7 +177,7 @@ impl Grid {
     }
 
     /// The training config of one combination.
-    pub fn config_for(&self, combo: &[usize]) -> Result<TrainConfig> {
+    pub fn config_for(&self, combo: &[usize]) -> Result<Valid<TrainConfig>> {
         let mut t = self.base.clone();
         for ((path, values), &i) in self.axes.iter().zip(combo) {
             set_path(&mut t, path, values[i].clone());
@@ -262,8 +263,9 @@ pub fn tune(
                     skipped += 1;
                     continue;
                 }
-                let mut cfg = grid.config_for(combo)?;
+                let mut cfg = grid.config_for(combo)?.into_inner();
                 cfg.seed = cfg.seed.wrapping_add(1000 * repeat as u64);
+                let cfg = Valid::new(cfg)?;
                 let resume = dir.join("checkpoint.json").exists();
                 progress(&format!(
                     "[{n}/{total}] {name}: {}{}",

@@ -3,12 +3,13 @@
 //! engine's descriptors against burn's forward pass.
 
 use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::config::Valid;
 use marsloc_core::engine::dense::{DenseModel, INPUT_CHANNELS, dense_input};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_nn::dense::{DenseTrainConfig, load_net, train_dense};
 use marsloc_nn::train::TrainOptions;
 
-fn tiny() -> DenseTrainConfig {
+fn tiny() -> Valid<DenseTrainConfig> {
     let cfg: DenseTrainConfig = toml::from_str(
         r#"
         kind = "dense"
@@ -35,8 +36,7 @@ fn tiny() -> DenseTrainConfig {
         "#,
     )
     .unwrap();
-    cfg.validate().unwrap();
-    cfg
+    Valid::new(cfg).unwrap()
 }
 
 #[test]

@@ -13,6 +13,10 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "marsloc", version, about, long_about = None, propagate_version = true)]
 struct Cli {
+    /// Worker threads for every verb (default: all cores; `resources`: 1,
+    /// the thesis's one core). Given before or after the verb.
+    #[arg(long, global = true, value_name = "N")]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
@@ -61,7 +65,20 @@ fn main() {
     use clap::{CommandFactory, FromArgMatches};
     let matches = negative_numbers(Cli::command()).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    let threads = cli.threads;
     let result = match cli.command {
+        Command::Resources(args) => commands::tune::run_resources(args, threads),
+        command => commands::set_threads(threads).and_then(|()| run(command)),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {}", commands::one_line(&e));
+        std::process::exit(1);
+    }
+}
+
+/// Runs one verb (all but `resources`, which sets its own thread count).
+fn run(command: Command) -> anyhow::Result<()> {
+    match command {
         Command::Demo(args) => commands::demo::run_demo(args),
         Command::Localize(args) => commands::localize::run_localize(args),
         Command::Evaluate(args) => commands::evaluate::run_evaluate(args),
@@ -74,10 +91,6 @@ fn main() {
         Command::Calibrate(args) => commands::train::run_calibrate(args),
         Command::Export(args) => commands::train::run_export(args),
         Command::Tune(args) => commands::tune::run_tune(args),
-        Command::Resources(args) => commands::tune::run_resources(args),
-    };
-    if let Err(e) = result {
-        eprintln!("error: {}", commands::one_line(&e));
-        std::process::exit(1);
+        Command::Resources(args) => commands::tune::run_resources(args, None),
     }
 }

@@ -56,14 +56,29 @@ fn convert_to_geotiff_and_npy_reads_back_identically() {
     let src = data("gale_hirise_1m.IMG");
     let tif = dir.path().join("gale.tif");
     let npy = dir.path().join("gale.npy");
-    for out in [&tif, &npy] {
-        marsloc()
-            .args(["dem", "convert"])
-            .arg(&src)
-            .arg(out)
-            .assert()
-            .success();
-    }
+    // `-o` is the spelling; the positional OUT is the old one, kept for a release.
+    marsloc()
+        .args(["dem", "convert"])
+        .arg(&src)
+        .arg("-o")
+        .arg(&tif)
+        .assert()
+        .success();
+    marsloc()
+        .args(["dem", "convert"])
+        .arg(&src)
+        .arg(&npy)
+        .assert()
+        .success();
+    marsloc()
+        .args(["dem", "convert"])
+        .arg(&src)
+        .arg(&npy)
+        .arg("-o")
+        .arg(&tif)
+        .assert()
+        .code(2)
+        .stderr(predicates::str::contains("cannot be used with"));
     let a = info_json(&src, &[]);
     for out in [&tif, &npy] {
         let b = info_json(out, &[]);

@@ -63,9 +63,21 @@ fn occlude_hides_cells_of_a_real_dem() {
     marsloc()
         .args(["sim", "occlude"])
         .arg(data("gale_hirise_1m.tif"))
+        .arg("-o")
         .arg(&out)
+        .args(["--threads", "1"])
         .assert()
         .success();
+    // --threads belongs to every verb, and a bad count is named.
+    marsloc()
+        .args(["--threads", "0", "sim", "occlude"])
+        .arg(data("gale_hirise_1m.tif"))
+        .arg("-o")
+        .arg(dir.path().join("never.tif"))
+        .assert()
+        .code(1)
+        .stderr(predicates::str::contains("--threads must be at least 1"));
+    assert!(!dir.path().join("never.tif").exists());
     let hidden = 1.0 - info(&out)["valid_fraction"].as_f64().unwrap();
     assert!(hidden > 0.05 && hidden < 0.99, "hidden {hidden}");
     // A higher mast sees more; a range limit sees less.

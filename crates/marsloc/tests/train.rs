@@ -365,6 +365,23 @@ fn bad_configs_are_named() {
         .assert()
         .failure()
         .stderr(predicates::str::contains("bad.toml").and(predicates::str::contains("alpah")));
+    // A typed flag: an unknown loss is a usage error naming the accepted ones.
+    marsloc()
+        .args(["train", "--loss", "huber", "--output"])
+        .arg(dir.path().join("r"))
+        .assert()
+        .code(2)
+        .stderr(predicates::str::contains("`wmse`").and(predicates::str::contains("huber")));
+    // An override is checked with the config it lands in, once.
+    marsloc()
+        .args(["train", "--learning-rate", "0", "--output"])
+        .arg(dir.path().join("r"))
+        .assert()
+        .code(1)
+        .stderr(predicates::str::contains(
+            "train.learning_rate must be positive",
+        ));
+    assert!(!dir.path().join("r").exists());
     std::fs::write(&cfg, "[sim]\nmap_length_m = 64.0\n").unwrap();
     marsloc()
         .args(["train", "--config"])

@@ -7,6 +7,7 @@ use crate::train::start::{Start, migrate_legacy_start};
 use burn::optim::momentum::MomentumConfig;
 use burn::optim::{AdamConfig, ModuleOptimizer, SgdConfig};
 use marsloc_core::Raster;
+use marsloc_core::config::{Valid, Validate, variant_from_str};
 use marsloc_core::io::{ReadOptions, read_dem};
 use marsloc_core::netconfig::ModelConfig;
 use marsloc_core::sim::pairs::SimConfig;
@@ -22,6 +23,14 @@ pub enum OptimizerKind {
     Sgd,
     /// Adam (Keras's epsilon, 1e-7).
     Adam,
+}
+
+impl std::str::FromStr for OptimizerKind {
+    type Err = String;
+    /// The config spelling, `sgd` or `adam` (for `--optimizer`).
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        variant_from_str(s)
+    }
 }
 
 /// The `[train]` table: optimisation, schedule and stopping.
@@ -139,11 +148,17 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// Parses and validates a training TOML; relative DEM and `train.start`
-    /// paths are taken relative to `base` (the config file's directory).
-    /// The start options of earlier releases are read too
-    /// ([`migrate_legacy_start`]).
-    pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Self> {
+    /// Parses and checks a training TOML: [`TrainConfig::parse`], then
+    /// [`Valid::new`].
+    pub fn from_toml(text: &str, base: Option<&Path>) -> Result<Valid<Self>> {
+        Valid::new(Self::parse(text, base)?)
+    }
+
+    /// Parses a training TOML without checking it (to apply overrides,
+    /// then check once); relative DEM and `train.start` paths are taken
+    /// relative to `base` (the config file's directory). The start options
+    /// of earlier releases are read too ([`migrate_legacy_start`]).
+    pub fn parse(text: &str, base: Option<&Path>) -> Result<Self> {
         let mut table: toml::Table = text
             .parse()
             .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
@@ -163,12 +178,23 @@ impl TrainConfig {
                 fix(p);
             }
         }
-        cfg.validate()?;
         Ok(cfg)
     }
 
-    /// Checks every field against the others.
-    pub fn validate(&self) -> Result<()> {
+    /// The loss with its constants.
+    pub fn loss(&self) -> Loss {
+        Loss::new(
+            self.train.loss,
+            self.train.loss_scale_m.unwrap_or(self.sim.shift_std_m),
+            self.train.pcl_margin_m,
+        )
+    }
+}
+
+impl Validate for TrainConfig {
+    type Error = Error;
+
+    fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(Error::Config(m.to_string()));
         self.model.validate()?;
         self.sim.validate()?;
@@ -204,15 +230,6 @@ impl TrainConfig {
             return bad("data.synth_cells must be at least twice the patch size");
         }
         Ok(())
-    }
-
-    /// The loss with its constants.
-    pub fn loss(&self) -> Loss {
-        Loss::new(
-            self.train.loss,
-            self.train.loss_scale_m.unwrap_or(self.sim.shift_std_m),
-            self.train.pcl_margin_m,
-        )
     }
 }
 

@@ -47,6 +47,7 @@ use burn::optim::GradientsParams;
 use burn::store::ModuleSnapshot;
 use burn::tensor::{Device, Tensor, TensorData};
 use config::make_optimizer;
+use marsloc_core::config::Valid;
 use marsloc_core::io::write_atomic;
 use marsloc_core::model::{MODEL_FORMAT, ModelFile, Provenance, WEIGHTS_FILE};
 use marsloc_core::netconfig::ModelConfig;
@@ -202,7 +203,7 @@ fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val:
 ///
 /// With `opts.resume`, the config is read from `out/train.toml` and the run
 /// continues from `out/checkpoint.json`; `config` is then ignored.
-pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<TrainOutcome> {
+pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Result<TrainOutcome> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let cfg_path = out.join("train.toml");
     let cfg = if opts.resume {
@@ -215,7 +216,6 @@ pub fn train(config: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Tr
                 out.display()
             )));
         }
-        config.validate()?;
         let text = toml::to_string_pretty(config).map_err(|e| Error::Config(e.to_string()))?;
         write_atomic(&cfg_path, text.as_bytes())?;
         config.clone()

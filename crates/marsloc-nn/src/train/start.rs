@@ -354,7 +354,7 @@ mod tests {
     use crate::train::{Shaping, Start, TrainConfig};
 
     fn start_of(text: &str) -> crate::error::Result<Start> {
-        TrainConfig::from_toml(text, None).map(|c| c.train.start)
+        TrainConfig::from_toml(text, None).map(|c| c.into_inner().train.start)
     }
 
     #[test]

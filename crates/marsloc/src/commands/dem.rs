@@ -26,7 +26,7 @@ pub enum DemCommand {
     },
     /// Convert any readable DEM or point cloud to a float32 GeoTIFF or NPY.
     ///
-    /// The output format follows the extension of OUT (.tif, .tiff or .npy;
+    /// The output format follows the extension of --output (.tif, .tiff or .npy;
     /// NPY gets a .geo.json sidecar with the georeferencing). Point clouds are
     /// rasterized at --resolution (mean z per cell); rasters are resampled to
     /// --resolution by area averaging when it is given.
@@ -34,7 +34,8 @@ pub enum DemCommand {
         /// The file to read.
         input: PathBuf,
         /// The file to write (.tif, .tiff or .npy).
-        output: PathBuf,
+        #[command(flatten)]
+        output: super::OutputArg,
         #[command(flatten)]
         points: PointArgs,
         /// For point clouds with red/green/blue: also write the mean colour per cell as PNG.
@@ -223,6 +224,7 @@ pub fn run(cmd: DemCommand) -> Result<()> {
             points,
             color,
         } => {
+            let output = output.path();
             // Check the output name before reading anything.
             io::RasterFormat::from_path(&output)?;
             io::check_not_input(&output, &[input.as_path()])?;

@@ -26,6 +26,49 @@ pub fn one_line(e: &anyhow::Error) -> String {
     out.replace('\n', " ")
 }
 
+/// Sets the worker thread count of the global rayon pool (the matchers,
+/// pair generation and burn-flex) from `--threads`; `None` leaves rayon's
+/// default (all cores, or `RAYON_NUM_THREADS`).
+pub fn set_threads(threads: Option<usize>) -> anyhow::Result<()> {
+    use anyhow::{Context, bail};
+    if let Some(n) = threads {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("cannot set the thread count")?;
+    }
+    Ok(())
+}
+
+/// An output path given as `-o/--output` or, the old spelling kept for one
+/// release, as a second positional argument.
+#[derive(Debug, clap::Args)]
+pub struct OutputArg {
+    /// The file to write.
+    #[arg(
+        short,
+        long = "output",
+        value_name = "OUT",
+        required_unless_present = "output_positional"
+    )]
+    output: Option<std::path::PathBuf>,
+    /// The old spelling: OUT after the input.
+    #[arg(hide = true, value_name = "OUT", conflicts_with = "output")]
+    output_positional: Option<std::path::PathBuf>,
+}
+
+impl OutputArg {
+    /// The path, however it was given (clap requires one).
+    pub fn path(self) -> std::path::PathBuf {
+        self.output
+            .or(self.output_positional)
+            .expect("clap requires -o/--output or OUT")
+    }
+}
+
 /// A config read from a TOML file, or its defaults when no file is given;
 /// errors name the file.
 pub fn read_toml_or_default<T: serde::de::DeserializeOwned + Default>(

@@ -45,7 +45,8 @@ pub enum SimCommand {
         /// Input DEM (any format `dem info` reads).
         input: PathBuf,
         /// Output GeoTIFF or NPY.
-        output: PathBuf,
+        #[command(flatten)]
+        output: super::OutputArg,
         /// Sensor height above the terrain under it, metres.
         #[arg(long, default_value_t = 2.0)]
         mast_height: f64,
@@ -101,6 +102,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             mast_height,
             max_range,
         } => {
+            let output = output.path();
             if let Some(r) = max_range
                 && (r.is_nan() || r <= 0.0)
             {

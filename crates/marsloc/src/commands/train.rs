@@ -6,6 +6,7 @@
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use marsloc_core::Raster;
+use marsloc_core::config::Valid;
 use marsloc_core::engine::Engine;
 use marsloc_core::engine::input::{global_input, local_input};
 use marsloc_core::io::{ReadOptions, read_dem, write_atomic};
@@ -73,79 +74,63 @@ pub struct TrainArgs {
     #[arg(long)]
     pub learning_rate: Option<f64>,
     /// Override train.optimizer (sgd | adam).
-    #[arg(long, value_parser = ["sgd", "adam"])]
-    pub optimizer: Option<String>,
+    #[arg(long)]
+    pub optimizer: Option<OptimizerKind>,
     /// Override train.loss (mae | mse | wmse | pcl | msle).
-    #[arg(long, value_parser = ["mae", "mse", "wmse", "pcl", "msle"])]
-    pub loss: Option<String>,
+    #[arg(long)]
+    pub loss: Option<LossKind>,
     /// Override train.device (flex | cuda | wgpu).
     #[arg(long)]
     pub device: Option<String>,
-    /// Threads for the network and pair generation (default: all cores).
-    #[arg(long)]
-    pub threads: Option<usize>,
     /// No progress bar (one line per epoch still goes to stderr).
     #[arg(long)]
     pub quiet: bool,
 }
 
-fn read_config(args: &TrainArgs) -> Result<TrainConfig> {
+/// Applies the overrides both trainers share to a config's fields.
+fn override_schedule(
+    args: &TrainArgs,
+    seed: &mut u64,
+    epochs: &mut usize,
+    steps_per_epoch: &mut usize,
+    batch_size: &mut usize,
+    learning_rate: &mut f64,
+    device: &mut String,
+) {
+    *seed = args.seed.unwrap_or(*seed);
+    *epochs = args.epochs.unwrap_or(*epochs);
+    *steps_per_epoch = args.steps_per_epoch.unwrap_or(*steps_per_epoch);
+    *batch_size = args.batch_size.unwrap_or(*batch_size);
+    *learning_rate = args.learning_rate.unwrap_or(*learning_rate);
+    if let Some(d) = &args.device {
+        d.clone_into(device);
+    }
+}
+
+/// The thesis network's config: the file (or the defaults) with the
+/// command line's overrides, checked once.
+fn read_config(args: &TrainArgs) -> Result<Valid<TrainConfig>> {
     let mut cfg = match &args.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
-            TrainConfig::from_toml(&text, p.parent()).with_context(|| format!("{}", p.display()))?
+            TrainConfig::parse(&text, p.parent()).with_context(|| format!("{}", p.display()))?
         }
         None => TrainConfig::default(),
     };
-    if let Some(v) = args.seed {
-        cfg.seed = v;
-    }
-    if let Some(v) = args.alpha {
-        cfg.model.alpha = v;
-    }
-    if let Some(v) = args.epochs {
-        cfg.train.epochs = v;
-    }
-    if let Some(v) = args.steps_per_epoch {
-        cfg.train.steps_per_epoch = v;
-    }
-    if let Some(v) = args.batch_size {
-        cfg.train.batch_size = v;
-    }
-    if let Some(v) = args.learning_rate {
-        cfg.train.learning_rate = v;
-    }
-    if let Some(v) = &args.optimizer {
-        cfg.train.optimizer = if v == "adam" {
-            OptimizerKind::Adam
-        } else {
-            OptimizerKind::Sgd
-        };
-    }
-    if let Some(v) = &args.loss {
-        cfg.train.loss = toml::Value::String(v.clone())
-            .try_into::<LossKind>()
-            .context("--loss")?;
-    }
-    if let Some(v) = &args.device {
-        cfg.train.device = v.clone();
-    }
-    cfg.validate()?;
-    Ok(cfg)
-}
-
-/// Sets the worker thread count for rayon (pairs and burn-flex).
-pub fn set_threads(threads: Option<usize>) -> Result<()> {
-    if let Some(n) = threads {
-        if n == 0 {
-            bail!("--threads must be at least 1");
-        }
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build_global()
-            .context("cannot set the thread count")?;
-    }
-    Ok(())
+    let t = &mut cfg.train;
+    override_schedule(
+        args,
+        &mut cfg.seed,
+        &mut t.epochs,
+        &mut t.steps_per_epoch,
+        &mut t.batch_size,
+        &mut t.learning_rate,
+        &mut t.device,
+    );
+    cfg.model.alpha = args.alpha.unwrap_or(cfg.model.alpha);
+    t.optimizer = args.optimizer.unwrap_or(t.optimizer);
+    t.loss = args.loss.unwrap_or(t.loss);
+    Ok(Valid::new(cfg)?)
 }
 
 /// Training options with a Ctrl-C handler: the first interrupt stops
@@ -179,37 +164,28 @@ fn run_train_dense(args: &TrainArgs, out: &Path, text: &str) -> Result<()> {
             "--alpha, --optimizer and --loss belong to the thesis network; a dense config sets [dense] and [train] itself"
         );
     }
-    let mut cfg = if args.resume {
-        DenseTrainConfig::default()
+    let cfg = if args.resume {
+        // Ignored: the run's own train.toml is read.
+        Valid::new(DenseTrainConfig::default())?
     } else {
         let p = args
             .config
             .as_deref()
             .expect("a dense config comes from --config");
-        let mut cfg = DenseTrainConfig::from_toml(text, p.parent())
+        let mut cfg = DenseTrainConfig::parse(text, p.parent())
             .with_context(|| format!("{}", p.display()))?;
-        if let Some(v) = args.seed {
-            cfg.seed = v;
-        }
-        if let Some(v) = args.epochs {
-            cfg.train.epochs = v;
-        }
-        if let Some(v) = args.steps_per_epoch {
-            cfg.train.steps_per_epoch = v;
-        }
-        if let Some(v) = args.batch_size {
-            cfg.train.batch_size = v;
-        }
-        if let Some(v) = args.learning_rate {
-            cfg.train.learning_rate = v;
-        }
-        if let Some(v) = &args.device {
-            cfg.train.device = v.clone();
-        }
-        cfg.validate()?;
-        cfg
+        let t = &mut cfg.train;
+        override_schedule(
+            args,
+            &mut cfg.seed,
+            &mut t.epochs,
+            &mut t.steps_per_epoch,
+            &mut t.batch_size,
+            &mut t.learning_rate,
+            &mut t.device,
+        );
+        Valid::new(cfg).with_context(|| format!("{}", p.display()))?
     };
-    cfg.kind = "dense".into();
     let opts = train_options(args);
     let outcome = train_dense(&cfg, out, &opts)?;
     if outcome.interrupted {
@@ -249,7 +225,6 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         return Ok(());
     }
     let out = args.out.clone().expect("clap requires --output");
-    set_threads(args.threads)?;
     let dense_text = match (&args.config, args.resume) {
         (Some(p), false) => {
             std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?
@@ -266,7 +241,8 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
                 out.display()
             );
         }
-        TrainConfig::default()
+        // Ignored: the run's own train.toml is read.
+        Valid::new(TrainConfig::default())?
     } else {
         read_config(&args)?
     };
@@ -323,7 +299,7 @@ pub struct CalibrateArgs {
 pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("{}", args.config.display()))?;
-    let mut cfg = DenseTrainConfig::from_toml(&text, args.config.parent())
+    let mut cfg = DenseTrainConfig::parse(&text, args.config.parent())
         .with_context(|| format!("{}", args.config.display()))?;
     if let Some(n) = args.fixes {
         if n == 0 {
@@ -331,6 +307,7 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
         }
         cfg.train.calibration_fixes = n;
     }
+    let cfg = Valid::new(cfg).with_context(|| format!("{}", args.config.display()))?;
     let mut names = args.dem.clone();
     if names.is_empty() {
         names = cfg.train.calibration_dems.clone();
@@ -598,6 +575,6 @@ mod tests {
     #[test]
     fn the_documented_defaults_are_the_code_defaults() {
         let parsed = TrainConfig::from_toml(DEFAULT_CONFIG, None).unwrap();
-        assert_eq!(parsed, TrainConfig::default());
+        assert_eq!(parsed.into_inner(), TrainConfig::default());
     }
 }

@@ -32,14 +32,10 @@ pub struct TuneArgs {
     /// Seed of the random sample (with `sample = N`).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Threads (default: all cores).
-    #[arg(long)]
-    pub threads: Option<usize>,
 }
 
 /// `marsloc tune`.
 pub fn run_tune(args: TuneArgs) -> Result<()> {
-    super::train::set_threads(args.threads)?;
     let text =
         std::fs::read_to_string(&args.grid).with_context(|| format!("{}", args.grid.display()))?;
     let grid = Grid::from_toml(&text).with_context(|| format!("{}", args.grid.display()))?;
@@ -80,17 +76,17 @@ pub struct ResourcesArgs {
     /// Timed predictions per model (the median is reported).
     #[arg(long, default_value_t = 100)]
     pub repeats: usize,
-    /// Threads for the latency (thesis: one core).
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
     /// Directory for resources.md, resources.csv and latency.png.
     #[arg(short, long)]
     pub output: Option<PathBuf>,
 }
 
 /// `marsloc resources`.
-pub fn run_resources(args: ResourcesArgs) -> Result<()> {
-    super::train::set_threads(Some(args.threads))?;
+/// The latency is measured on `threads` threads (`--threads`; default 1, the
+/// thesis's one core).
+pub fn run_resources(args: ResourcesArgs, threads: Option<usize>) -> Result<()> {
+    let threads = threads.unwrap_or(1);
+    super::set_threads(Some(threads))?;
     let device = marsloc_nn::device::select("flex")?;
     let bar = ProgressBar::new((args.alphas.len() * args.layer_sizes.len()) as u64);
     bar.set_style(
@@ -109,7 +105,7 @@ pub fn run_resources(args: ResourcesArgs) -> Result<()> {
     let md = format!(
         "Input {0} x {0}, latency on {1} thread(s), burn-flex, median of {2}.\n\n{3}",
         args.input,
-        args.threads,
+        threads,
         args.repeats,
         resources::markdown(&rows, &args.alphas, &args.layer_sizes)
     );
