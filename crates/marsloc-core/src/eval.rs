@@ -10,7 +10,7 @@
 //! version) and pictures. [`simulate_cases`] makes cases on a DEM.
 
 use crate::error::{Error, Result};
-use crate::localize::{Acceptance, Fix, localize};
+use crate::localize::{Acceptance, Fix, Rejection, localize};
 use crate::matching::{Matcher, ScoreMap};
 use crate::model::ModelInfo;
 use crate::raster::Raster;
@@ -148,6 +148,8 @@ pub struct FixRecord {
     pub accepted: bool,
     /// Why it was rejected.
     pub reason: Option<String>,
+    /// The rejection's short name for scripts ([`Rejection::kind`]).
+    pub reject: Option<&'static str>,
     /// Wall time, milliseconds.
     pub ms: f64,
 }
@@ -254,6 +256,7 @@ pub fn evaluate(
                 confidence: fix.confidence,
                 accepted: fix.accepted,
                 reason: fix.reason.as_ref().map(|r| r.to_string()),
+                reject: fix.reason.as_ref().map(Rejection::kind),
                 ms: fix.search_ms,
             });
             errors.push(e);

@@ -169,6 +169,18 @@ impl Serialize for Rejection {
     }
 }
 
+/// A rejection as the two JSON keys of a [`Fix`]: `reason` and `reject`.
+fn reason_and_kind<S: serde::Serializer>(
+    reason: &Option<Rejection>,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    use serde::ser::SerializeMap;
+    let mut m = s.serialize_map(Some(2))?;
+    m.serialize_entry("reason", reason)?;
+    m.serialize_entry("reject", &reason.as_ref().map(Rejection::kind))?;
+    m.end()
+}
+
 impl Acceptance {
     /// Whether the local map has enough relief to try (skipped for
     /// matchers with their own acceptance).
@@ -256,7 +268,10 @@ pub struct Fix {
     pub yaw_deg: Option<f64>,
     /// True when every acceptance rule passed.
     pub accepted: bool,
-    /// Why the fix was rejected, when it was.
+    /// Why the fix was rejected, when it was. In JSON, two keys: `reason`
+    /// (the sentence, or null) and `reject` (its [`Rejection::kind`], or
+    /// null), so scripts need not match the text.
+    #[serde(flatten, serialize_with = "reason_and_kind")]
     pub reason: Option<Rejection>,
     /// Candidates scored (times the yaw hypotheses).
     pub evaluations: usize,
@@ -446,6 +461,9 @@ mod tests {
             assert!(map.is_some());
             assert!(!fix.accepted, "{search:?}");
             assert_eq!(fix.reason.as_ref().map(Rejection::kind), Some("score"));
+            let json = serde_json::to_value(&fix).unwrap();
+            assert_eq!(json["reject"], "score");
+            assert_eq!(json["reason"], fix.reason.as_ref().unwrap().to_string());
             assert_eq!(
                 fix.reason.unwrap().to_string(),
                 "best score 0.600 is under the acceptance threshold 0.700"
@@ -469,6 +487,11 @@ mod tests {
         )
         .unwrap();
         assert!(fix.accepted, "{:?}", fix.reason);
+        let json = serde_json::to_value(&fix).unwrap();
+        assert!(
+            json["reject"].is_null() && json["reason"].is_null(),
+            "{json}"
+        );
     }
 
     #[test]
