@@ -203,7 +203,10 @@ impl Stats {
 }
 
 /// An elevation raster: `width x height` f32 cells, row-major from the north
-/// edge, NaN where there is no data.
+/// edge, NaN where there is no data. Every constructor turns an infinite
+/// value into NaN, so every operation can take "not NaN" for "a real
+/// elevation" (an infinite cell had made `dem render` and `sim traverse`
+/// run without end).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Raster {
     width: usize,
@@ -214,11 +217,12 @@ pub struct Raster {
 }
 
 impl Raster {
-    /// Wraps `data` (row-major, `width * height` cells) as a raster.
+    /// Wraps `data` (row-major, `width * height` cells) as a raster;
+    /// infinite cells become no data (NaN).
     pub fn new(
         width: usize,
         height: usize,
-        data: Vec<f32>,
+        mut data: Vec<f32>,
         transform: GeoTransform,
     ) -> Result<Self> {
         if width == 0 || height == 0 {
@@ -234,6 +238,9 @@ impl Raster {
                 "raster {width} x {height} needs {cells} cells, got {}",
                 data.len()
             )));
+        }
+        for v in data.iter_mut().filter(|v| v.is_infinite()) {
+            *v = f32::NAN;
         }
         Ok(Self {
             width,
@@ -416,6 +423,17 @@ mod tests {
         let t = GeoTransform::with_resolution(1.0).unwrap();
         assert!(Raster::new(0, 3, vec![], t).is_err());
         assert!(Raster::new(2, 2, vec![0.0; 3], t).is_err());
+    }
+
+    #[test]
+    fn infinite_cells_become_no_data() {
+        let t = GeoTransform::with_resolution(1.0).unwrap();
+        let r = Raster::new(2, 2, vec![1.0, f32::INFINITY, f32::NEG_INFINITY, 4.0], t).unwrap();
+        assert!(r.data()[1].is_nan() && r.data()[2].is_nan());
+        let s = r.stats();
+        assert_eq!((s.valid, s.min, s.max), (2, 1.0, 4.0));
+        let again = r.with_data(vec![f32::INFINITY; 4]).unwrap();
+        assert_eq!(again.stats().valid, 0);
     }
 
     #[test]

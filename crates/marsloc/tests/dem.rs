@@ -162,6 +162,41 @@ fn render_writes_a_png() {
     assert_eq!(files_in(dir.path()), ["gale.png"]);
 }
 
+#[test]
+fn infinite_cells_are_no_data_everywhere() {
+    // A DEM with +inf and -inf cells: info counts them as missing, render
+    // and a traverse finish (they had run without end).
+    let dir = tempfile::tempdir().unwrap();
+    let dem = dir.path().join("inf.npy");
+    let n = 96usize;
+    let mut cells: Vec<f32> = (0..n * n)
+        .map(|i| ((i % n) as f32 * 0.21).sin() * 3.0 + ((i / n) as f32 * 0.13).cos() * 4.0)
+        .collect();
+    cells[10] = f32::INFINITY;
+    cells[500] = f32::NEG_INFINITY;
+    marsloc_core::io::npy::write_npy_f32(&dem, &[n as u64, n as u64], &cells).unwrap();
+    let info = info_json(&dem, &[]);
+    assert_eq!(info["missing_cells"], 2, "{info}");
+    assert!(info["max"].as_f64().unwrap() < 10.0, "{info}");
+    marsloc()
+        .args(["dem", "render"])
+        .arg(&dem)
+        .arg("-o")
+        .arg(dir.path().join("inf.png"))
+        .timeout(std::time::Duration::from_secs(120))
+        .assert()
+        .success();
+    marsloc()
+        .args(["sim", "traverse", "--dem"])
+        .arg(&dem)
+        .arg("-o")
+        .arg(dir.path().join("log"))
+        .args(["--traverses", "1", "--poses", "2", "--seed", "3"])
+        .timeout(std::time::Duration::from_secs(120))
+        .assert()
+        .success();
+}
+
 /// Runs `args` expecting a one-line error naming `name` and no file in `dir`
 /// but the inputs.
 fn expect_clean_failure(dir: &Path, args: &[&std::ffi::OsStr], name: &str, what: &str) {
