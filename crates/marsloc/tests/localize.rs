@@ -369,6 +369,25 @@ fn the_embedding_cache_gives_the_same_fix_as_the_network() {
         .assert()
         .failure()
         .stderr(contains("g.emb").and(contains("embedding file")));
+    // A DEM smaller than the global patch has no candidate worth embedding.
+    let tiny = dir.path().join("tiny.tif");
+    marsloc()
+        .args(["sim", "terrain", "--size", "20", "-o"])
+        .arg(&tiny)
+        .assert()
+        .success();
+    let never = dir.path().join("never.emb");
+    marsloc()
+        .args(["embed", "--dem"])
+        .arg(&tiny)
+        .arg("--model")
+        .arg(&model)
+        .arg("-o")
+        .arg(&never)
+        .assert()
+        .code(1)
+        .stderr(contains("20 x 20 cells, smaller than the model's 32 x 32"));
+    assert!(!never.exists());
 }
 
 fn cut_local_n(global: &Path, x: f64, y: f64, out: &Path, n: usize) {

@@ -94,12 +94,12 @@ fn train_writes_a_run_and_predict_uses_its_model() {
         .failure()
         .stderr(predicates::str::contains("--resume"));
 
-    // predict: a 40 x 40 terrain crop against itself and against another one.
+    // predict: a 32 x 32 terrain (the model's size) against itself and another one.
     let a = dir.path().join("a.tif");
     let b = dir.path().join("b.tif");
     for (seed, p) in [("1", &a), ("9", &b)] {
         marsloc()
-            .args(["sim", "terrain", "--size", "40", "--seed", seed, "-o"])
+            .args(["sim", "terrain", "--size", "32", "--seed", seed, "-o"])
             .arg(p)
             .assert()
             .success();
@@ -189,6 +189,64 @@ fn train_writes_a_run_and_predict_uses_its_model() {
         .stderr(predicates::str::contains(
             "small.tif: the map is 20 x 20 cells; the model takes 32 x 32",
         ));
+    // So is a larger one (never silently cropped), and one of another cell size.
+    let large = dir.path().join("large.tif");
+    let fine = dir.path().join("fine.tif");
+    for (p, size, res) in [(&large, "40", "1"), (&fine, "32", "0.1")] {
+        marsloc()
+            .args(["sim", "terrain", "--size", size, "--resolution", res, "-o"])
+            .arg(p)
+            .assert()
+            .success();
+    }
+    for (local, what) in [
+        (
+            &large,
+            "large.tif: the map is 40 x 40 cells; the model takes 32 x 32",
+        ),
+        (&fine, "fine.tif: 0.1 m cells, but"),
+    ] {
+        marsloc()
+            .args(["predict", "--model"])
+            .arg(run.join("model"))
+            .arg("--local")
+            .arg(local)
+            .arg("--global")
+            .arg(&b)
+            .assert()
+            .code(1)
+            .stderr(predicates::str::contains(what));
+    }
+    // A model with a NaN weight is refused by predict (engine and burn) and export.
+    let damaged = dir.path().join("damaged");
+    std::fs::create_dir_all(&damaged).unwrap();
+    std::fs::copy(run.join("model/model.toml"), damaged.join("model.toml")).unwrap();
+    let mut st = std::fs::read(run.join("model/model.safetensors")).unwrap();
+    let header = u64::from_le_bytes(st[..8].try_into().unwrap()) as usize;
+    st[8 + header..12 + header].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(damaged.join("model.safetensors"), &st).unwrap();
+    for extra in [&[][..], &["--device", "flex"][..]] {
+        marsloc()
+            .args(["predict", "--model"])
+            .arg(&damaged)
+            .arg("--local")
+            .arg(&a)
+            .arg("--global")
+            .arg(&b)
+            .args(extra)
+            .assert()
+            .code(1)
+            .stderr(predicates::str::contains("non-finite"));
+    }
+    marsloc()
+        .args(["export", "--weights", "f16", "--model"])
+        .arg(&damaged)
+        .arg("-o")
+        .arg(dir.path().join("damaged-f16"))
+        .assert()
+        .code(1)
+        .stderr(predicates::str::contains("non-finite"));
+    assert!(!dir.path().join("damaged-f16").exists());
 
     // train.start = { model = ... } starts a run from the trained model
     // (path relative to the config or absolute); a model of another

@@ -76,6 +76,14 @@ impl EmbeddingMap {
             return Err(Error::invalid("--stride must be at least 1"));
         }
         let n = engine.cells(Side::Global);
+        if dem.width() < n || dem.height() < n {
+            return Err(Error::invalid(format!(
+                "{dem_name}: the DEM is {} x {} cells, smaller than the model's {n} x {n} global \
+                 patch, so every candidate would lie mostly off the map",
+                dem.width(),
+                dem.height()
+            )));
+        }
         let dim = engine.embedding_len(Side::Global);
         let res = dem.resolution_m();
         let (x0, _, _, y1) = dem.extent();

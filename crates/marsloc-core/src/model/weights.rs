@@ -72,6 +72,20 @@ pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
         out.insert(name, (view.shape().to_vec(), values));
     }
     dequantize_all(&mut out, int8)?;
+    // A model with a NaN or infinite weight answers nonsense with full
+    // confidence ("0.00 m, score 1.000"); no reader of a model accepts one.
+    let mut names: Vec<&String> = out.keys().collect();
+    names.sort();
+    for name in names {
+        let values = &out[name].1;
+        if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
+            let count = values.iter().filter(|v| !v.is_finite()).count();
+            return Err(format!(
+                "tensor {name} holds {count} non-finite value(s) (first: {bad}); the model is damaged \
+                 (retrain, or resume from an earlier checkpoint)"
+            ));
+        }
+    }
     Ok(out)
 }
 
@@ -318,6 +332,23 @@ mod tests {
         // The small channel keeps its resolution: its step is 0.04 / 127.
         let small = &back["b.dw.conv.weight"].1[9..];
         assert!((small[0] + 0.04).abs() < 1e-3, "{small:?}");
+    }
+
+    #[test]
+    fn a_non_finite_weight_is_refused_in_every_format() {
+        let mut t = sample();
+        t.get_mut("b.bn.gamma").unwrap().1[1] = f32::NAN;
+        for format in [WeightFormat::F32, WeightFormat::F16, WeightFormat::Bf16] {
+            let bytes = encode(&t, format).unwrap();
+            let e = parse_safetensors(&bytes).unwrap_err();
+            assert!(
+                e.contains("tensor b.bn.gamma holds 1 non-finite"),
+                "{format:?}: {e}"
+            );
+        }
+        t.get_mut("b.bn.gamma").unwrap().1[1] = f32::INFINITY;
+        let e = parse_safetensors(&encode(&t, WeightFormat::F32).unwrap()).unwrap_err();
+        assert!(e.contains("first: inf"), "{e}");
     }
 
     #[test]

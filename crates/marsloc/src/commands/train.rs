@@ -360,29 +360,21 @@ pub struct PredictArgs {
     pub device: Option<String>,
 }
 
-/// The centre `cells` x `cells` of a map, prepared as the network's local
-/// or global input ([`marsloc_core::engine::input`]), as in training.
+/// A `cells` x `cells` map prepared as the network's local or global input
+/// ([`marsloc_core::engine::input`]), as in training. A map of another size
+/// is refused, not cropped: the caller decides what the network sees.
 fn prepare(raster: &Raster, path: &Path, cells: usize, global: bool) -> Result<Vec<f32>> {
     let (w, h) = (raster.width(), raster.height());
-    if w < cells || h < cells {
+    if w != cells || h != cells {
         bail!(
             "{}: the map is {w} x {h} cells; the model takes {cells} x {cells}",
             path.display()
         );
     }
-    let (x0, y0) = ((w - cells) / 2, (h - cells) / 2);
-    let mut data = Vec::with_capacity(cells * cells);
-    for r in 0..cells {
-        for c in 0..cells {
-            data.push(raster.get(x0 + c, y0 + r));
-        }
-    }
-    let patch = Raster::new(cells, cells, data, *raster.transform())
-        .with_context(|| format!("{}", path.display()))?;
     let prepared = if global {
-        global_input(&patch)
+        global_input(raster)
     } else {
-        local_input(&patch)
+        local_input(raster)
     };
     prepared.with_context(|| format!("{}", path.display()))
 }
@@ -397,8 +389,18 @@ pub fn run_predict(args: PredictArgs) -> Result<()> {
             .with_context(|| format!("{}", p.display()))?
             .raster)
     };
-    let local = prepare(&read(&args.local)?, &args.local, m.local_cells, false)?;
-    let global = prepare(&read(&args.global)?, &args.global, m.global_cells, true)?;
+    let (local_map, global_map) = (read(&args.local)?, read(&args.global)?);
+    let (lr, gr) = (local_map.resolution_m(), global_map.resolution_m());
+    if (lr - gr).abs() > 1e-3 * gr {
+        bail!(
+            "{}: {lr} m cells, but {} has {gr} m cells; the network compares maps of one cell size \
+             (resample one with marsloc dem convert --resolution)",
+            args.local.display(),
+            args.global.display()
+        );
+    }
+    let local = prepare(&local_map, &args.local, m.local_cells, false)?;
+    let global = prepare(&global_map, &args.global, m.global_cells, true)?;
     let (d, runtime) = match &args.device {
         None => (
             Engine::load(&dir)?.predict(&local, &global)?,
