@@ -88,6 +88,19 @@ pub fn simulate_cases(
     Ok(cases)
 }
 
+/// An accepted fix farther off than this many metres is wrong ("confident
+/// and wrong")...
+pub const WRONG_M: f64 = 5.0;
+/// ...or than this many orbital cells, whichever is more, so that a 1-cell
+/// error on a 30 m DEM is not called wrong.
+pub const WRONG_CELLS: f64 = 3.0;
+
+/// The distance beyond which an accepted fix counts as wrong, metres, for
+/// orbital cells of `resolution_m`: [`WRONG_M`] or [`WRONG_CELLS`] cells.
+pub fn wrong_threshold_m(resolution_m: f64) -> f64 {
+    WRONG_M.max(WRONG_CELLS * resolution_m)
+}
+
 /// Per-method summary of an evaluation.
 #[derive(Debug, Clone, Serialize)]
 pub struct MethodSummary {
@@ -109,8 +122,12 @@ pub struct MethodSummary {
     pub within_2_cells: f64,
     /// Rejected fixes.
     pub rejects: usize,
-    /// Accepted fixes more than 5 m off (confident and wrong).
+    /// Accepted fixes more than `wrong_m` off (confident and wrong).
     pub accepted_wrong: usize,
+    /// The distance that makes an accepted fix wrong ([`wrong_threshold_m`]).
+    pub wrong_m: f64,
+    /// Median fraction of the local maps' cells observed.
+    pub median_observed: f64,
     /// Median time per fix, milliseconds.
     pub median_ms: f64,
     /// Median candidates scored per fix.
@@ -146,6 +163,8 @@ pub struct FixRecord {
     pub confidence: Option<f32>,
     /// Whether the fix was accepted.
     pub accepted: bool,
+    /// Fraction of the local map's cells observed.
+    pub observed: f64,
     /// Why it was rejected.
     pub reason: Option<String>,
     /// The rejection's short name for scripts ([`Rejection::kind`]).
@@ -214,6 +233,7 @@ pub fn evaluate(
         return Err(Error::invalid("no case to evaluate"));
     }
     let res = dem.resolution_m();
+    let wrong_m = wrong_threshold_m(res);
     let mut out = Evaluation {
         summaries: Vec::new(),
         fixes: Vec::new(),
@@ -224,6 +244,7 @@ pub fn evaluate(
         let mut errors = Vec::new();
         let mut times = Vec::new();
         let mut evals = Vec::new();
+        let mut observed = Vec::new();
         let (mut rejects, mut wrong) = (0, 0);
         for (k, c) in cases.iter().enumerate() {
             let (fix, map) = localize(
@@ -238,9 +259,11 @@ pub fn evaluate(
             let e = (fix.x - c.truth.0).hypot(fix.y - c.truth.1);
             if !fix.accepted {
                 rejects += 1;
-            } else if e > 5.0 {
+            } else if e > wrong_m {
                 wrong += 1;
             }
+            let seen = c.local.stats().valid_fraction;
+            observed.push(seen);
             out.fixes.push(FixRecord {
                 case: k,
                 method: m.name().to_string(),
@@ -255,6 +278,7 @@ pub fn evaluate(
                 distinctiveness: fix.distinctiveness,
                 confidence: fix.confidence,
                 accepted: fix.accepted,
+                observed: seen,
                 reason: fix.reason.as_ref().map(|r| r.to_string()),
                 reject: fix.reason.as_ref().map(Rejection::kind),
                 ms: fix.search_ms,
@@ -287,6 +311,8 @@ pub fn evaluate(
             within_2_cells: within(2.0 * res),
             rejects,
             accepted_wrong: wrong,
+            wrong_m,
+            median_observed: quantile(&observed, 0.5),
             median_ms: quantile(&times, 0.5),
             evaluations: quantile(&evals, 0.5) as usize,
         });
@@ -323,14 +349,21 @@ impl Evaluation {
     /// The Markdown report: a sentence on the setup and a table per method.
     pub fn markdown(&self, setup: &ReportSetup) -> String {
         let mut md = format!(
-            "# marsloc evaluation on {}\n\n{}; {} m window, {} search, seed {}.\n\n\
-             | method | median error (m) | p90 (m) | within 2 m | within 5 m | median (cells) | within 2 cells | rejected | accepted but > 5 m off | ms per fix | candidates |\n\
+            "# marsloc evaluation on {}\n\n{}; {} m window, {} search, seed {}; the local maps are a \
+             median {:.0} % observed.\n\n\
+             | method | median error (m) | p90 (m) | within 2 m | within 5 m | median (cells) | within 2 cells | rejected | accepted but > {} m off | ms per fix | candidates |\n\
              |---|---|---|---|---|---|---|---|---|---|---|\n",
             setup.dem,
             setup.described,
             setup.window_m,
             setup.search.describe(),
-            setup.seed
+            setup.seed,
+            100.0
+                * self
+                    .summaries
+                    .first()
+                    .map_or(f64::NAN, |s| s.median_observed),
+            self.summaries.first().map_or(WRONG_M, |s| s.wrong_m)
         );
         for s in &self.summaries {
             md += &format!(

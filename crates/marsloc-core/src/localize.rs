@@ -34,10 +34,19 @@ pub struct Acceptance {
     pub min_feature_fraction: f64,
     /// Lowest best score to accept.
     pub min_score: f32,
-    /// Lowest distinctiveness (best minus best beyond `peak_radius_m`) to accept.
+    /// Lowest distinctiveness (best minus best beyond `peak_radius_cells`) to accept.
     pub min_distinctiveness: f32,
-    /// Radius around the best peak ignored when finding the runner-up, metres.
-    pub peak_radius_m: f64,
+    /// Radius around the best peak ignored when finding the runner-up, in
+    /// orbital cells (a correlation peak is a few cells wide whatever the
+    /// cell size; 5 cells is 5 m on HiRISE, 150 m on a 30 m DEM).
+    pub peak_radius_cells: f64,
+    /// Fewest observed (not NaN) cells of the local map, as a fraction of
+    /// its cells, to try at all: a map that is mostly shadow (a low mast
+    /// over coarse cells) matches anything.
+    pub min_observed_fraction: f64,
+    /// Reject a fix whose best candidate lies on the outer ring of the
+    /// search window: the true peak may lie beyond it.
+    pub reject_window_edge: bool,
     /// Lowest fraction of the local map's observed cells that must fall on
     /// orbital data (not past the map's edge, not on no-data) at the fix:
     /// a placement mostly off the map is never accepted, whatever it scores.
@@ -51,7 +60,9 @@ impl Default for Acceptance {
             min_feature_fraction: 0.05,
             min_score: 0.3,
             min_distinctiveness: 0.02,
-            peak_radius_m: 5.0,
+            peak_radius_cells: 5.0,
+            min_observed_fraction: 0.2,
+            reject_window_edge: true,
             min_orbital_coverage: 0.5,
         }
     }
@@ -97,6 +108,22 @@ pub enum Rejection {
         /// The lowest accepted.
         min: f64,
     },
+    /// Too little of the local map was observed to try.
+    TooLittleObserved {
+        /// Fraction of the local map's cells that are observed.
+        observed: f64,
+        /// The fraction needed.
+        needed: f64,
+    },
+    /// The best candidate lies on the outer ring of the search window, so
+    /// the true peak may lie outside it.
+    OnWindowEdge {
+        /// How far the best candidate lies from the prior, metres (the
+        /// larger of the two axes).
+        offset_m: f64,
+        /// The farthest candidate of the window, metres.
+        edge_m: f64,
+    },
     /// The matcher judges fixes on the full score map, which this search
     /// does not make.
     NeedsFullSearch {
@@ -106,8 +133,8 @@ pub enum Rejection {
 }
 
 impl Rejection {
-    /// A stable short name for scripts: `relief`, `score`, `distinctiveness`,
-    /// `confidence`, `coverage` or `search`.
+    /// A stable short name for scripts: `relief`, `observed`, `score`,
+    /// `distinctiveness`, `confidence`, `edge`, `coverage` or `search`.
     pub fn kind(&self) -> &'static str {
         match self {
             Rejection::TooLittleRelief { .. } => "relief",
@@ -115,6 +142,8 @@ impl Rejection {
             Rejection::NotDistinctive { .. } => "distinctiveness",
             Rejection::LowConfidence { .. } => "confidence",
             Rejection::OffMap { .. } => "coverage",
+            Rejection::TooLittleObserved { .. } => "observed",
+            Rejection::OnWindowEdge { .. } => "edge",
             Rejection::NeedsFullSearch { .. } => "search",
         }
     }
@@ -158,6 +187,17 @@ impl fmt::Display for Rejection {
                 f,
                 "{method} judges its fixes on the full score map; use the full search"
             ),
+            Rejection::TooLittleObserved { observed, needed } => write!(
+                f,
+                "only {:.0} % of the local map is observed (needs {:.0} %): too little to match",
+                100.0 * observed,
+                100.0 * needed
+            ),
+            Rejection::OnWindowEdge { offset_m, edge_m } => write!(
+                f,
+                "the best candidate lies on the window's edge ({offset_m:.1} m from the prior, edge \
+                 {edge_m:.1} m): the true place may lie outside; widen --window"
+            ),
         }
     }
 }
@@ -182,9 +222,17 @@ fn reason_and_kind<S: serde::Serializer>(
 }
 
 impl Acceptance {
-    /// Whether the local map has enough relief to try (skipped for
-    /// matchers with their own acceptance).
-    pub fn check_relief(&self, matcher: &dyn Matcher, local: &Raster) -> Result<Option<Rejection>> {
+    /// Whether the local map is worth trying: enough of it observed (every
+    /// matcher), and enough relief (skipped for matchers with their own
+    /// acceptance).
+    pub fn check_local(&self, matcher: &dyn Matcher, local: &Raster) -> Result<Option<Rejection>> {
+        let observed = local.stats().valid_fraction;
+        if observed < self.min_observed_fraction {
+            return Ok(Some(Rejection::TooLittleObserved {
+                observed,
+                needed: self.min_observed_fraction,
+            }));
+        }
         if matcher.has_own_acceptance() {
             return Ok(None);
         }
@@ -255,7 +303,7 @@ pub struct Fix {
     pub row: f64,
     /// Score of the best candidate.
     pub score: f32,
-    /// Best score minus the best score outside `peak_radius_m`, among the
+    /// Best score minus the best score outside the peak radius, among the
     /// candidates the search scored (NaN when it scored none that far).
     pub distinctiveness: f32,
     /// The matcher's own confidence (0..1), for matchers that judge their
@@ -365,12 +413,28 @@ pub fn localize(
             search_ms: started.elapsed().as_secs_f64() * 1e3,
         }
     };
-    if let Some(why) = acceptance.check_relief(matcher, local)? {
+    if let Some(why) = acceptance.check_local(matcher, local)? {
         return Ok((fix(prior, None, None, Some(why)), None));
     }
     let scorer = Scorer::new(matcher, local, global, search.yaw.as_ref())?;
-    let mut found = search::run(search, &scorer, prior, window_m, acceptance.peak_radius_m)?;
+    let res = global.resolution_m();
+    let peak_radius_m = acceptance.peak_radius_cells * res;
+    let mut found = search::run(search, &scorer, prior, window_m, peak_radius_m)?;
     let (confidence, mut reason) = acceptance.judge(matcher, &found);
+    if reason.is_none() && acceptance.reject_window_edge {
+        // The farthest candidate: the full grid's outer ring, or the
+        // window's half side for the other searches.
+        let edge_m = found
+            .map
+            .as_ref()
+            .map_or(window_m / 2.0, |m| (m.size as f64 - 1.0) / 2.0 * m.step_m);
+        let offset_m = (found.at.0 - prior.0)
+            .abs()
+            .max((found.at.1 - prior.1).abs());
+        if edge_m > 0.0 && offset_m > edge_m - 0.5 * res {
+            reason = Some(Rejection::OnWindowEdge { offset_m, edge_m });
+        }
+    }
     if reason.is_none() {
         let coverage = orbital_coverage(local, global, found.at)?;
         if coverage < acceptance.min_orbital_coverage {
@@ -517,7 +581,11 @@ mod tests {
             (3.5, 20.5),
             11.0,
             &Search::FULL,
-            &Acceptance::default(),
+            // The candidate is on the window's edge too; this test is of coverage.
+            &Acceptance {
+                reject_window_edge: false,
+                ..Acceptance::default()
+            },
         )
         .unwrap();
         assert_eq!(fix.x, -1.5);
@@ -552,5 +620,93 @@ mod tests {
         .unwrap();
         assert!(map.is_none() && !fix.accepted && fix.evaluations == 0);
         assert_eq!(fix.reason.map(|r| r.kind()), Some("relief"));
+    }
+
+    #[test]
+    fn a_best_candidate_on_the_windows_edge_is_rejected_unless_allowed() {
+        let (local, global) = maps(|k| (k % 10) as f32);
+        // Best on the east column of the 11 x 11 grid, then one cell inside it.
+        for (best, edge) in [(5 * 11 + 10, true), (5 * 11 + 9, false)] {
+            let mut scores = vec![0.0; 11 * 11];
+            scores[best] = 0.9;
+            let matcher = Fixed {
+                map: ScoreMap {
+                    size: 11,
+                    step_m: 1.0,
+                    prior: (20.0, 20.0),
+                    scores,
+                },
+                floor: 0.0,
+            };
+            for reject in [true, false] {
+                let acceptance = Acceptance {
+                    reject_window_edge: reject,
+                    ..Acceptance::default()
+                };
+                let run = |search: &Search| {
+                    localize(
+                        &matcher,
+                        &local,
+                        &global,
+                        (20.0, 20.0),
+                        11.0,
+                        search,
+                        &acceptance,
+                    )
+                    .unwrap()
+                    .0
+                };
+                let fix = run(&Search::FULL);
+                let rejected = fix.reason.as_ref().map(Rejection::kind) == Some("edge");
+                assert_eq!(
+                    rejected,
+                    edge && reject,
+                    "{best} {reject}: {:?}",
+                    fix.reason
+                );
+                assert_eq!(fix.accepted, !(edge && reject));
+                if rejected {
+                    assert!(fix.reason.unwrap().to_string().contains("widen --window"));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_mostly_unobserved_local_map_is_rejected_for_every_matcher() {
+        // 15 of 100 cells observed: under the default 20 %.
+        let (local, global) = maps(|k| {
+            if k % 20 < 3 {
+                (k % 10) as f32
+            } else {
+                f32::NAN
+            }
+        });
+        let matcher = Fixed {
+            map: ScoreMap {
+                size: 1,
+                step_m: 1.0,
+                prior: (20.0, 20.0),
+                scores: vec![1.0],
+            },
+            floor: 0.0,
+        };
+        let (fix, map) = localize(
+            &matcher,
+            &local,
+            &global,
+            (20.0, 20.0),
+            11.0,
+            &Search::FULL,
+            &Acceptance::default(),
+        )
+        .unwrap();
+        assert!(map.is_none() && !fix.accepted && fix.evaluations == 0);
+        let reason = fix.reason.unwrap();
+        assert_eq!(reason.kind(), "observed");
+        assert_eq!(
+            reason.to_string(),
+            "only 15 % of the local map is observed (needs 20 %): too little to match"
+        );
     }
 }

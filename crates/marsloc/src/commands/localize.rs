@@ -39,6 +39,10 @@ pub struct LocalizeArgs {
     /// Lowest best score to accept.
     #[arg(long, default_value_t = Acceptance::default().min_score)]
     pub min_score: f32,
+    /// Accept a best candidate on the window's outer ring (rejected by
+    /// default: the true place may lie outside the window).
+    #[arg(long)]
+    pub accept_window_edge: bool,
     /// The true position X,Y, when known: marked on the heatmap, error reported.
     #[arg(long, allow_hyphen_values = true)]
     pub truth: Option<String>,
@@ -81,6 +85,7 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
     )?;
     let acceptance = Acceptance {
         min_score: args.min_score,
+        reject_window_edge: !args.accept_window_edge,
         ..Acceptance::default()
     };
     let (fix, map) = localize(
