@@ -25,6 +25,10 @@ use serde::Serialize;
 use std::fmt;
 use std::time::Instant;
 
+/// The widest search window, in orbital cells a side: 16.8 million
+/// candidates, whose score map and transforms take about 2 GB.
+pub const MAX_WINDOW_CELLS: f64 = 4096.0;
+
 /// Acceptance rules (GA SLAM's feature criterion and threshold).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Acceptance {
@@ -383,6 +387,13 @@ pub fn localize(
         // the window means the wrong file or the wrong --window.
         return Err(Error::invalid(format!(
             "the local map ({lw:.0} x {lh:.0} m) is larger than the {window_m:.0} m search window"
+        )));
+    }
+    let side = window_m / global.resolution_m();
+    if !(side.is_finite() && side <= MAX_WINDOW_CELLS) {
+        return Err(Error::invalid(format!(
+            "the {window_m} m search window is {side:.0} orbital cells a side; the most is \
+             {MAX_WINDOW_CELLS} (a wider search means a better prior, not a bigger window)"
         )));
     }
     if local.stats().valid == 0 {

@@ -202,6 +202,29 @@ impl Stats {
     }
 }
 
+/// The most working memory one raster operation may plan to use (4 GiB):
+/// rasterizing a point cloud, resampling, synthesizing terrain. Sizes are
+/// estimated before any allocation, so an absurd `--resolution` is a clear
+/// error instead of an abort or a machine swapping for an hour.
+pub const MAX_WORKING_BYTES: f64 = 4.0 * (1u64 << 30) as f64;
+
+/// Refuses an operation whose estimated working memory, `bytes`, is past
+/// [`MAX_WORKING_BYTES`] (or not finite); `what` names it in the error.
+pub fn check_working_memory(bytes: f64, what: impl FnOnce() -> String) -> Result<()> {
+    if bytes.is_finite() && bytes <= MAX_WORKING_BYTES {
+        return Ok(());
+    }
+    Err(Error::invalid(format!(
+        "{} would need about {} of memory, over the limit of 4 GiB",
+        what(),
+        if bytes.is_finite() {
+            format!("{:.1} GB", bytes / 1e9)
+        } else {
+            "unbounded".to_string()
+        }
+    )))
+}
+
 /// An elevation raster: `width x height` f32 cells, row-major from the north
 /// edge, NaN where there is no data. Every constructor turns an infinite
 /// value into NaN, so every operation can take "not NaN" for "a real

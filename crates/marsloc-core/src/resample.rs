@@ -41,13 +41,14 @@ pub fn resample_area(raster: &Raster, resolution_m: f64) -> Result<Raster> {
     let t = raster.transform();
     let sx = resolution_m / t.pixel_width();
     let sy = resolution_m / t.pixel_height();
-    let out_w = ((raster.width() as f64 / sx).round() as usize).max(1);
-    let out_h = ((raster.height() as f64 / sy).round() as usize).max(1);
-    if out_w.saturating_mul(out_h) > 1 << 31 {
-        return Err(Error::invalid(format!(
-            "resampling to {resolution_m} m would make a {out_w} x {out_h} raster"
-        )));
-    }
+    let (fw, fh) = (
+        (raster.width() as f64 / sx).round().max(1.0),
+        (raster.height() as f64 / sy).round().max(1.0),
+    );
+    crate::raster::check_working_memory(fw * fh * 4.0, || {
+        format!("resampling to {resolution_m} m (a {fw} x {fh} raster)")
+    })?;
+    let (out_w, out_h) = (fw as usize, fh as usize);
     let transform = t.sub_grid(0.0, 0.0, sx, sy)?;
     let data = if sx >= 1.0 && sy >= 1.0 {
         downsample(raster, sx, sy, out_w, out_h)

@@ -281,6 +281,12 @@ pub fn rasterize(
             "a {w} x {h} grid at {resolution_m} m exceeds the limit of {max_cells} cells; use a coarser resolution"
         );
     }
+    // Sums (f64) and counts (u32) per cell while binning, then the raster (f32).
+    if let Err(e) = crate::raster::check_working_memory(w * h * 16.0, || {
+        format!("a {w} x {h} grid at {resolution_m} m")
+    }) {
+        parse_bail!("{e}; use a coarser --resolution");
+    }
     let (w, h) = (w as usize, h as usize);
     let mut sum = vec![0.0f64; w * h];
     let mut count = vec![0u32; w * h];

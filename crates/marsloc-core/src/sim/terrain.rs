@@ -125,11 +125,25 @@ impl TerrainConfig {
         if self.width < 2 || self.height < 2 {
             return bad("width and height must be at least 2");
         }
-        if self.width.saturating_mul(self.height) > 1 << 28 {
-            return bad("at most 2^28 cells");
-        }
         if !(self.resolution_m > 0.0 && self.resolution_m.is_finite()) {
             return bad("resolution_m must be positive");
+        }
+        let cells = self.width as f64 * self.height as f64;
+        // The height field, the fractal's spectrum and scratch: about 16 bytes a cell.
+        crate::raster::check_working_memory(cells * 16.0, || {
+            format!("a {} x {} terrain", self.width, self.height)
+        })?;
+        // Craters and rocks are drawn per square metre, so a huge cell size
+        // asks for astronomically many of them.
+        let area_m2 = cells * self.resolution_m * self.resolution_m;
+        let features = self.crater_density_per_km2.max(0.0) * area_m2 / 1e6
+            + self.rock_density_per_m2.max(0.0) * area_m2;
+        if features.is_nan() || features > MAX_FEATURES {
+            return Err(Error::invalid(format!(
+                "terrain config: {:.1} km2 at these densities holds about {features:.2e} craters \
+                 and rocks, over the limit of {MAX_FEATURES:.0e}; use a smaller resolution_m or size",
+                area_m2 / 1e6
+            )));
         }
         if !(0.0..=1.5).contains(&self.hurst) {
             return bad("hurst must be within 0..1.5");
@@ -155,6 +169,9 @@ impl TerrainConfig {
         Ok(())
     }
 }
+
+/// The most craters and rocks one terrain may expect to hold.
+const MAX_FEATURES: f64 = 1e7;
 
 /// A diameter from a truncated Pareto distribution: `N(>D) ~ D^-slope` between `lo` and `hi`.
 fn power_law(rng: &mut ChaCha8Rng, lo: f64, hi: f64, slope: f64) -> f64 {

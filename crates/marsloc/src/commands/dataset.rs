@@ -54,8 +54,14 @@ pub enum DatasetCommand {
         /// Output directory (created).
         #[arg(short, long)]
         output: PathBuf,
+        /// Write more than the 16 GiB an export may fill without it.
+        #[arg(long)]
+        force: bool,
     },
 }
+
+/// The most bytes `dataset export` writes without `--force`.
+const MAX_EXPORT_BYTES: f64 = 16.0 * (1u64 << 30) as f64;
 
 /// Reads a SimConfig TOML, or the defaults.
 pub fn load_sim_config(path: Option<&Path>) -> Result<SimConfig> {
@@ -160,16 +166,25 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             seed,
             config,
             output,
+            force,
         } => {
             if count == 0 {
                 bail!("--count must be at least 1");
             }
             let cfg = load_sim_config(config.as_deref())?;
+            let (l, g) = (cfg.local_size(), cfg.global_size());
+            let bytes = count as f64 * 4.0 * (l.cells.pow(2) + g.cells.pow(2)) as f64;
+            if bytes > MAX_EXPORT_BYTES && !force {
+                bail!(
+                    "--count {count}: the export would write {:.1} GB, over the 16 GiB limit; \
+                     pass --force to write it anyway",
+                    bytes / 1e9
+                );
+            }
             let d = io::read_dem(&dem, &ReadOptions::default())?;
             let generator = PairGenerator::new(&d.raster, cfg.clone())
                 .with_context(|| format!("{}", dem.display()))?;
             std::fs::create_dir_all(&output).with_context(|| format!("{}", output.display()))?;
-            let (l, g) = (cfg.local_size(), cfg.global_size());
             let mut local = NpyStreamWriter::create(
                 output.join("local.npy"),
                 &[count as u64, l.cells as u64, l.cells as u64],
