@@ -20,7 +20,7 @@
 use super::dense::{DenseModel, dense_input};
 use crate::error::{Error, Result};
 use crate::io::framed;
-use crate::model::{FNV_OFFSET, fnv1a_continue};
+use crate::model::dem_fingerprint;
 use crate::raster::Raster;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -51,27 +51,6 @@ pub struct DescriptorMap {
     pub header: DescriptorHeader,
     /// `descriptor * height * width` values, channel-major.
     data: Vec<half::f16>,
-}
-
-/// A fingerprint of a raster: its size, its geotransform and every cell.
-pub fn dem_fingerprint(dem: &Raster) -> String {
-    // Streamed, so that a large DEM is not copied to be hashed.
-    let t = dem.transform();
-    let mut h = FNV_OFFSET;
-    for v in [
-        dem.width() as f64,
-        dem.height() as f64,
-        t.origin_x(),
-        t.origin_y(),
-        t.pixel_width(),
-        t.pixel_height(),
-    ] {
-        h = fnv1a_continue(h, &v.to_le_bytes());
-    }
-    for v in dem.data() {
-        h = fnv1a_continue(h, &v.to_le_bytes());
-    }
-    format!("{h:016x}")
 }
 
 impl DescriptorMap {

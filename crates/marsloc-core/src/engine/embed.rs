@@ -6,13 +6,16 @@
 //! File format (`.emb`): the bytes `MLEMB1\n`, a little-endian u32 header
 //! length, a JSON header ([`EmbeddingHeader`]), then `rows * cols * dim`
 //! little-endian f32, row-major from the north-west candidate. The header
-//! holds the model's config, so a cache made by another model is refused.
+//! holds the model's config and the fingerprints of its weights and of the
+//! orbital map, so a cache made by another model, or of another map with
+//! the same placement (a flipped copy), is refused.
 
 use super::{Engine, Side};
 use crate::Raster;
 use crate::engine::input::global_input;
 use crate::error::{Error, Result};
 use crate::io::framed;
+use crate::model::dem_fingerprint;
 use crate::netconfig::ModelConfig;
 use crate::window::window_at_world;
 use serde::{Deserialize, Serialize};
@@ -39,6 +42,13 @@ pub struct EmbeddingHeader {
     pub model: ModelConfig,
     /// The orbital map it was made from (file name).
     pub dem: String,
+    /// [`Engine::fingerprint`] of the model that made it, 16 hex digits
+    /// (empty in caches from before fingerprints, which are refused).
+    #[serde(default)]
+    pub model_fingerprint: String,
+    /// [`dem_fingerprint`] of the orbital map (empty likewise).
+    #[serde(default)]
+    pub dem_fingerprint: String,
 }
 
 /// Global embeddings on a regular grid of candidate positions.
@@ -116,6 +126,8 @@ impl EmbeddingMap {
                 dim,
                 model: engine.config().clone(),
                 dem: dem_name.to_string(),
+                model_fingerprint: format!("{:016x}", engine.fingerprint()),
+                dem_fingerprint: dem_fingerprint(dem),
             },
             data,
         })
@@ -136,6 +148,42 @@ impl EmbeddingMap {
         }
         let k = (ri * h.cols + ci) * h.dim;
         Some(&self.data[k..k + h.dim])
+    }
+
+    /// Refuses this cache for `engine` and the orbital map `global` unless
+    /// both made it, and unless it holds a candidate per orbital cell (the
+    /// candidates a search scores); `path` names it in the error.
+    pub fn check(&self, engine: &Engine, global: &Raster, path: &Path) -> Result<()> {
+        let bad = |r: String| Err(Error::format(path, "embedding file", r));
+        let h = &self.header;
+        if h.model != *engine.config()
+            || h.model_fingerprint != format!("{:016x}", engine.fingerprint())
+        {
+            return bad(format!(
+                "made by another model (weights {}), not this one ({:016x}); run marsloc embed again",
+                if h.model_fingerprint.is_empty() {
+                    "unrecorded"
+                } else {
+                    &h.model_fingerprint
+                },
+                engine.fingerprint()
+            ));
+        }
+        if h.dem_fingerprint != dem_fingerprint(global) {
+            return bad(format!(
+                "made from another orbital map ({}), or an earlier version of this one; run marsloc embed again",
+                h.dem
+            ));
+        }
+        let res = global.resolution_m();
+        if (h.stride_m - res).abs() > 1e-6 * res {
+            return bad(format!(
+                "holds a candidate every {} m, but the search scores every {res} m cell, so it would \
+                 save nothing: make it with --stride 1",
+                h.stride_m
+            ));
+        }
+        Ok(())
     }
 
     /// Writes the file (atomically).
@@ -165,5 +213,50 @@ impl EmbeddingMap {
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
         Ok(Self { header, data })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::raster::GeoTransform;
+
+    #[test]
+    fn a_cache_of_another_model_or_map_or_a_sparse_grid_is_refused() {
+        let cfg = ModelConfig {
+            alpha: 0.35,
+            local_cells: 32,
+            global_cells: 32,
+            ..ModelConfig::default()
+        };
+        let mut engine = Engine::random(cfg.clone(), 1).unwrap();
+        let other = Engine::random(cfg, 2).unwrap();
+        let gt = GeoTransform::new(100.0, 200.0, 1.0, 1.0).unwrap();
+        let dem = Raster::from_fn(40, 40, gt, |c, r| ((c * 7 + r * 3) % 11) as f32).unwrap();
+        let mut map = EmbeddingMap::compute(&mut engine, &dem, "d.tif", 8, |_, _| {}).unwrap();
+        let path = Path::new("d.emb");
+        let refused = |map: &EmbeddingMap, e: &Engine, d: &Raster| {
+            map.check(e, d, path).unwrap_err().to_string()
+        };
+        // Every 8 m: it would save nothing for a search at every cell.
+        assert!(refused(&map, &engine, &dem).contains("make it with --stride 1"));
+        map.header.stride_m = 1.0;
+        map.check(&engine, &dem, path).unwrap();
+        assert!(refused(&map, &other, &dem).contains("made by another model"));
+        // The same placement, the terrain flipped.
+        let mut cells = dem.data().to_vec();
+        cells.reverse();
+        let flipped = dem.with_data(cells).unwrap();
+        assert!(refused(&map, &engine, &flipped).contains("another orbital map"));
+        // A cache from before fingerprints.
+        map.header.model_fingerprint.clear();
+        assert!(refused(&map, &engine, &dem).contains("unrecorded"));
+        // Too small a DEM for the patch is refused before any work.
+        let small = Raster::from_fn(20, 20, gt, |_, _| 0.0).unwrap();
+        let e = EmbeddingMap::compute(&mut engine, &small, "s.tif", 1, |_, _| {}).unwrap_err();
+        assert!(
+            e.to_string().contains("smaller than the model's 32 x 32"),
+            "{e}"
+        );
     }
 }

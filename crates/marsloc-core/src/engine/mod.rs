@@ -154,6 +154,8 @@ struct Branch {
 pub struct Engine {
     config: ModelConfig,
     scale_m: f64,
+    /// [`crate::model::tensors_fingerprint`] of the weights.
+    fingerprint: u64,
     local: Branch,
     global: Branch,
     head: Option<(Option<Dense>, Dense)>,
@@ -681,18 +683,31 @@ impl Engine {
     /// Builds an engine from a config and its tensors (names as in
     /// `model.safetensors`); every tensor must be used.
     pub fn from_tensors(config: ModelConfig, scale_m: f64, mut tensors: Tensors) -> Result<Self> {
-        Self::build(config, scale_m, Take::Tensors(&mut tensors))?.check_used(&tensors)
+        let fingerprint = crate::model::tensors_fingerprint(&tensors);
+        let mut engine =
+            Self::build(config, scale_m, Take::Tensors(&mut tensors))?.check_used(&tensors)?;
+        engine.fingerprint = fingerprint;
+        Ok(engine)
+    }
+
+    /// What the weights are ([`crate::model::tensors_fingerprint`]), so a
+    /// cache made by another model is told apart from this one's.
+    pub fn fingerprint(&self) -> u64 {
+        self.fingerprint
     }
 
     /// An engine of `config`'s architecture with random weights, for
     /// benchmarks and resource tables (latency does not depend on the
     /// values).
+    /// Its fingerprint comes from the seed.
     pub fn random(config: ModelConfig, seed: u64) -> Result<Self> {
-        Self::build(
+        let mut engine = Self::build(
             config,
             1.0,
             Take::Random(Box::new(ChaCha8Rng::seed_from_u64(seed))),
-        )
+        )?;
+        engine.fingerprint = crate::model::fnv1a(format!("random:{seed}").as_bytes());
+        Ok(engine)
     }
 
     fn check_used(self, left: &Tensors) -> Result<Self> {
@@ -747,6 +762,7 @@ impl Engine {
         let mut engine = Self {
             config,
             scale_m,
+            fingerprint: 0,
             local,
             global,
             head,

@@ -34,16 +34,16 @@ impl NetMatcher {
         }
     }
 
-    /// Uses precomputed global embeddings (`marsloc embed`) for candidates
-    /// on their grid; refuses a cache made by a model of another config.
-    pub fn with_cache(mut self, cache: EmbeddingMap, path: &std::path::Path) -> Result<Self> {
-        if cache.header.model != *self.lock().config() {
-            return Err(Error::format(
-                path,
-                "embedding file",
-                "the embeddings were made by a model with another config",
-            ));
-        }
+    /// Uses precomputed global embeddings (`marsloc embed`) of the orbital
+    /// map `global`; refuses a cache made by another model or of another
+    /// map ([`EmbeddingMap::check`]).
+    pub fn with_cache(
+        mut self,
+        cache: EmbeddingMap,
+        global: &Raster,
+        path: &std::path::Path,
+    ) -> Result<Self> {
+        cache.check(&self.lock(), global, path)?;
         self.cache = Some(cache);
         Ok(self)
     }

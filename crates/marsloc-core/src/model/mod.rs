@@ -153,6 +153,46 @@ pub(crate) fn fnv1a_continue(h: u64, bytes: &[u8]) -> u64 {
         .fold(h, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
 }
 
+/// A fingerprint of a raster: its size, its geotransform and every cell.
+pub fn dem_fingerprint(dem: &crate::Raster) -> String {
+    // Streamed, so that a large DEM is not copied to be hashed.
+    let t = dem.transform();
+    let mut h = FNV_OFFSET;
+    for v in [
+        dem.width() as f64,
+        dem.height() as f64,
+        t.origin_x(),
+        t.origin_y(),
+        t.pixel_width(),
+        t.pixel_height(),
+    ] {
+        h = fnv1a_continue(h, &v.to_le_bytes());
+    }
+    for v in dem.data() {
+        h = fnv1a_continue(h, &v.to_le_bytes());
+    }
+    format!("{h:016x}")
+}
+
+/// A fingerprint of a set of tensors (names, shapes and values, in name
+/// order): what an engine's weights are, however they were stored.
+pub fn tensors_fingerprint(tensors: &weights::Tensors) -> u64 {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    let mut h = FNV_OFFSET;
+    for name in names {
+        let (shape, values) = &tensors[name];
+        h = fnv1a_continue(h, name.as_bytes());
+        for d in shape {
+            h = fnv1a_continue(h, &(*d as u64).to_le_bytes());
+        }
+        for v in values {
+            h = fnv1a_continue(h, &v.to_le_bytes());
+        }
+    }
+    h
+}
+
 /// The fingerprint of a model: [`fnv1a`] of `model.toml`'s bytes followed
 /// by `model.safetensors`'s, so that a change to either (weights, or the
 /// calibrated threshold) is a different model.

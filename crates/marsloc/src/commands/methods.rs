@@ -106,7 +106,7 @@ pub fn matcher(method: Method, models: &Models, global: &Raster) -> Result<Box<d
             };
             let mut m = NetMatcher::new(Engine::load(m)?);
             if let Some(e) = models.embeddings {
-                m = m.with_cache(EmbeddingMap::load(e)?, e)?;
+                m = m.with_cache(EmbeddingMap::load(e)?, global, e)?;
             }
             Box::new(m)
         }
