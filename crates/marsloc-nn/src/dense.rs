@@ -650,6 +650,7 @@ pub fn train_dense(
 ) -> Result<DenseOutcome> {
     let cfg_path = out.join("train.toml");
     let cfg = if opts.resume {
+        crate::train::check_resumable(out)?;
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
         DenseTrainConfig::from_toml(&text, None)
             .map_err(|e| Error::model(&cfg_path, e.to_string()))?

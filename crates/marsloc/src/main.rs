@@ -11,7 +11,16 @@ use clap::{Parser, Subcommand};
 /// Tells a planetary rover where it is by matching its local elevation map
 /// against an orbital DEM.
 #[derive(Debug, Parser)]
-#[command(name = "marsloc", version, about, long_about = None, propagate_version = true)]
+#[command(
+    name = "marsloc",
+    version,
+    about,
+    long_about = None,
+    propagate_version = true,
+    after_help = "Exit codes: 0 success; 1 error (one line on stderr naming the file or flag); \
+                  2 usage error; 130 interrupted (Ctrl-C or SIGTERM: partial outputs are removed, \
+                  train checkpoints first, and tune resumes from its runs' checkpoints)."
+)]
 struct Cli {
     /// Worker threads for every verb (default: all cores; `resources`: 1,
     /// the thesis's one core). Given before or after the verb.
@@ -65,6 +74,7 @@ fn main() {
     use clap::{CommandFactory, FromArgMatches};
     let matches = negative_numbers(Cli::command()).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    commands::interrupt::install();
     let threads = cli.threads;
     let result = match cli.command {
         Command::Resources(args) => commands::tune::run_resources(args, threads),

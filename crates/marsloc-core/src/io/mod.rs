@@ -145,10 +145,13 @@ pub fn read_dem(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Dem> {
     ))
 }
 
-/// Refuses an output path that names one of the inputs (the same file,
-/// through any spelling or link), so that no verb overwrites what it
-/// reads. Checked before any work; a path that does not exist yet is fine.
-pub fn check_not_input(output: &Path, inputs: &[&Path]) -> Result<()> {
+/// Refuses, before any work, an output file that cannot or must not be
+/// written: its directory does not exist, it is a directory, or it names
+/// one of the inputs (the same file, through any spelling or link), so that
+/// no verb overwrites what it reads. A verb with several outputs checks
+/// them all first, so that a bad second one never leaves the first behind.
+pub fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
+    check_output_file(output)?;
     let Ok(out) = output.canonicalize() else {
         return Ok(());
     };
@@ -164,17 +167,111 @@ pub fn check_not_input(output: &Path, inputs: &[&Path]) -> Result<()> {
     Ok(())
 }
 
+/// The directory of an output file exists and the path is not a directory.
+fn check_output_file(path: &Path) -> Result<()> {
+    if path.is_dir() {
+        return Err(Error::invalid(format!(
+            "{}: is a directory; name a file to write",
+            path.display()
+        )));
+    }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        return Err(Error::invalid(format!(
+            "{}: the directory {} does not exist",
+            path.display(),
+            dir.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses, before any work, an output directory path that is an existing
+/// file (a directory is created when the results are written).
+pub fn check_output_dir(path: &Path) -> Result<()> {
+    if path.exists() && !path.is_dir() {
+        return Err(Error::invalid(format!(
+            "{}: is a file, not a directory; name a directory for the results",
+            path.display()
+        )));
+    }
+    Ok(())
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory,
 /// so that readers never see a partial file and a failure leaves nothing.
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     let path = path.as_ref();
-    let tmp = temporary_path(path)?;
-    let result = std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path));
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
+    let tmp = TempFile::new(path)?;
+    std::fs::write(tmp.path(), bytes)
+        .and_then(|_| std::fs::rename(tmp.path(), path))
+        .map_err(|e| Error::io(path, e))
+}
+
+/// Temporary files being written and output directories this process
+/// created, so that an interrupt handler can leave nothing behind
+/// ([`remove_partial_outputs`]).
+static IN_FLIGHT: std::sync::Mutex<(Vec<PathBuf>, Vec<PathBuf>)> =
+    std::sync::Mutex::new((Vec::new(), Vec::new()));
+
+fn in_flight() -> std::sync::MutexGuard<'static, (Vec<PathBuf>, Vec<PathBuf>)> {
+    // The lists stay consistent whatever panicked while holding the lock.
+    IN_FLIGHT.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A temporary file beside its final path, registered while it exists;
+/// dropped, it is removed (nothing to remove once renamed into place).
+pub(crate) struct TempFile {
+    path: PathBuf,
+}
+
+impl TempFile {
+    /// The temporary path for `final_path`, registered.
+    pub(crate) fn new(final_path: &Path) -> Result<Self> {
+        let path = temporary_path(final_path)?;
+        in_flight().0.push(path.clone());
+        Ok(Self { path })
+    }
+
+    /// Where to write.
+    pub(crate) fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+        in_flight().0.retain(|p| p != &self.path);
+    }
+}
+
+/// Creates an output directory (and its parents), remembering it when it
+/// is new, so that an interrupt removes it again if it is still empty.
+pub fn create_output_dir(path: &Path) -> Result<()> {
+    let new = !path.exists();
+    std::fs::create_dir_all(path).map_err(|e| Error::io(path, e))?;
+    if new {
+        in_flight().1.push(path.to_path_buf());
     }
     Ok(())
+}
+
+/// Removes every temporary file being written and every output directory
+/// this process created that is still empty: what a Ctrl-C or SIGTERM
+/// handler calls before exiting, so that an interrupted verb leaves no
+/// `.NAME.PID.tmp` behind.
+pub fn remove_partial_outputs() {
+    let mut f = in_flight();
+    for p in f.0.drain(..) {
+        let _ = std::fs::remove_file(p);
+    }
+    for d in f.1.drain(..).rev() {
+        let _ = std::fs::remove_dir(d);
+    }
 }
 
 /// The raster output formats.

@@ -5,7 +5,7 @@
 //! sidecar `name.npy.geo.json` records the geotransform; reading uses it when
 //! present and falls back to 1 m cells with the corner at (0, 0).
 
-use super::{Dem, DemFormat, ReadOptions, temporary_path, write_atomic};
+use super::{Dem, DemFormat, ReadOptions, write_atomic};
 use crate::error::Error;
 use crate::error::{ParseError, parse_bail};
 use crate::raster::{Crs, GeoTransform, Raster};
@@ -185,7 +185,7 @@ pub fn write_npy_f32(path: impl AsRef<Path>, shape: &[u64], data: &[f32]) -> cra
 /// temporary file is removed.
 pub struct NpyStreamWriter {
     path: PathBuf,
-    tmp: PathBuf,
+    tmp: super::TempFile,
     writer: Option<npyz::NpyWriter<f32, std::io::BufWriter<std::fs::File>>>,
     remaining: u64,
 }
@@ -195,17 +195,14 @@ impl NpyStreamWriter {
     pub fn create(path: impl AsRef<Path>, shape: &[u64]) -> crate::Result<Self> {
         use npyz::WriterBuilder;
         let path = path.as_ref().to_path_buf();
-        let tmp = temporary_path(&path)?;
-        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&path, e))?;
+        let tmp = super::TempFile::new(&path)?;
+        let file = std::fs::File::create(tmp.path()).map_err(|e| Error::io(&path, e))?;
         let writer = npyz::WriteOptions::new()
             .default_dtype()
             .shape(shape)
             .writer(std::io::BufWriter::new(file))
             .begin_nd()
-            .map_err(|e| {
-                let _ = std::fs::remove_file(&tmp);
-                Error::io(&path, e)
-            })?;
+            .map_err(|e| Error::io(&path, e))?;
         Ok(Self {
             path,
             tmp,
@@ -240,16 +237,15 @@ impl NpyStreamWriter {
         }
         let w = self.writer.take().expect("writer present until finish");
         w.finish().map_err(|e| Error::io(&self.path, e))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))
+        std::fs::rename(self.tmp.path(), &self.path).map_err(|e| Error::io(&self.path, e))
     }
 }
 
 impl Drop for NpyStreamWriter {
     fn drop(&mut self) {
-        if self.writer.is_some() {
-            self.writer = None;
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+        // Close the file first; the temporary file then removes itself
+        // (after `finish` it has been renamed, and nothing is left to remove).
+        self.writer = None;
     }
 }
 

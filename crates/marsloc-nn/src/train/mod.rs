@@ -199,14 +199,27 @@ fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val:
     }
 }
 
+/// Refuses `--resume` where there is no run: nothing is created.
+pub(crate) fn check_resumable(out: &Path) -> Result<()> {
+    if out.join("train.toml").is_file() && out.join("checkpoint.json").is_file() {
+        return Ok(());
+    }
+    Err(Error::Training(format!(
+        "{}: no run to resume here (no train.toml and checkpoint.json); start one without --resume",
+        out.display()
+    )))
+}
+
 /// Trains a network as `config` says into the run directory `out`.
 ///
 /// With `opts.resume`, the config is read from `out/train.toml` and the run
 /// continues from `out/checkpoint.json`; `config` is then ignored.
 pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Result<TrainOutcome> {
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    // Everything is read and checked (config, device, DEMs, the start)
+    // before the run directory is created, so a failure leaves nothing.
     let cfg_path = out.join("train.toml");
     let cfg = if opts.resume {
+        check_resumable(out)?;
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
         TrainConfig::from_toml(&text, None).map_err(|e| Error::model(&cfg_path, e.to_string()))?
     } else {
@@ -216,8 +229,6 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
                 out.display()
             )));
         }
-        let text = toml::to_string_pretty(config).map_err(|e| Error::Config(e.to_string()))?;
-        write_atomic(&cfg_path, text.as_bytes())?;
         config.clone()
     };
     let t = &cfg.train;
@@ -246,6 +257,9 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
         // The checkpoint brings the weights.
     } else {
         t.start.apply(&mut net, &cfg.model, cfg.seed)?;
+        std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+        let text = toml::to_string_pretty(&cfg).map_err(|e| Error::Config(e.to_string()))?;
+        write_atomic(&cfg_path, text.as_bytes())?;
     }
     let mut optim = make_optimizer(t);
     let mut state = TrainerState {

@@ -184,7 +184,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             let d = io::read_dem(&dem, &ReadOptions::default())?;
             let generator = PairGenerator::new(&d.raster, cfg.clone())
                 .with_context(|| format!("{}", dem.display()))?;
-            std::fs::create_dir_all(&output).with_context(|| format!("{}", output.display()))?;
+            io::create_output_dir(&output)?;
             let mut local = NpyStreamWriter::create(
                 output.join("local.npy"),
                 &[count as u64, l.cells as u64, l.cells as u64],

@@ -227,9 +227,9 @@ pub fn run(cmd: DemCommand) -> Result<()> {
             let output = output.path();
             // Check the output name before reading anything.
             io::RasterFormat::from_path(&output)?;
-            io::check_not_input(&output, &[input.as_path()])?;
+            io::check_output(&output, &[input.as_path()])?;
             if let Some(png) = &color {
-                io::check_not_input(png, &[input.as_path(), output.as_path()])?;
+                io::check_output(png, &[input.as_path(), output.as_path()])?;
             }
             let dem = points.read(&input)?;
             if color.is_some() && dem.color.is_none() {
@@ -269,7 +269,7 @@ pub fn run(cmd: DemCommand) -> Result<()> {
             if max_size < 16 {
                 bail!("--max-size must be at least 16 pixels");
             }
-            io::check_not_input(&output, &[input.as_path()])?;
+            io::check_output(&output, &[input.as_path()])?;
             let dem = points.read(&input)?;
             let title = title.unwrap_or_else(|| {
                 input

@@ -12,7 +12,7 @@ use marsloc_core::engine::Engine;
 use marsloc_core::engine::dense::DenseModel;
 use marsloc_core::engine::descriptors::DescriptorMap;
 use marsloc_core::engine::embed::EmbeddingMap;
-use marsloc_core::io::check_not_input;
+use marsloc_core::io::check_output;
 use marsloc_core::model::{DENSE_KIND, model_kind};
 use std::path::PathBuf;
 
@@ -35,7 +35,7 @@ pub struct EmbedArgs {
 
 /// `marsloc embed`.
 pub fn run_embed(args: EmbedArgs) -> Result<()> {
-    check_not_input(&args.output, &[args.dem.as_path()])?;
+    check_output(&args.output, &[args.dem.as_path()])?;
     let dense = model_kind(&args.model)? == DENSE_KIND;
     if dense && args.stride != 1 {
         bail!("--stride: a dense model's descriptors are per cell (stride 1)");

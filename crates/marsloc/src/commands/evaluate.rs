@@ -218,7 +218,9 @@ pub fn evaluate_methods(
         models: models.infos(methods)?,
         version: env!("CARGO_PKG_VERSION").to_string(),
     };
-    std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
+    // The directory is made when the report is written, so a failure
+    // on the way leaves nothing.
+    marsloc_core::io::check_output_dir(out)?;
     let bar = ProgressBar::new((cases.len() * matchers.len()) as u64);
     bar.set_style(
         ProgressStyle::with_template("localizing [{bar:30}] {pos}/{len} {msg} ETA {eta}")

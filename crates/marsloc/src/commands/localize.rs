@@ -4,7 +4,7 @@
 use super::methods::{Method, Models, SearchArgs, matcher, read};
 use anyhow::{Context, Result};
 use clap::Args;
-use marsloc_core::io::check_not_input;
+use marsloc_core::io::check_output;
 use marsloc_core::localize::{Acceptance, localize};
 use marsloc_core::plot::fix_heatmap;
 use std::path::PathBuf;
@@ -74,7 +74,7 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         .context("--truth")?;
     let search = args.search.search(0)?;
     if let Some(h) = &args.heatmap {
-        check_not_input(h, &[args.dem.as_path(), args.local.as_path()])?;
+        check_output(h, &[args.dem.as_path(), args.local.as_path()])?;
     }
     let global = read(&args.dem)?;
     let local = read(&args.local)?;

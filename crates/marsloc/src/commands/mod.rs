@@ -26,6 +26,42 @@ pub fn one_line(e: &anyhow::Error) -> String {
     out.replace('\n', " ")
 }
 
+/// Ctrl-C and SIGTERM, one handler for every verb. A verb that stops
+/// cleanly by itself (`train`, `tune`: a checkpoint after the current step)
+/// asks for [`interrupt::flag`]; the first interrupt then only sets it. In
+/// every other case, and at a second interrupt, the partial outputs are
+/// removed ([`marsloc_core::io::remove_partial_outputs`]) and the process
+/// exits with code 130.
+pub mod interrupt {
+    use std::sync::Arc;
+    use std::sync::LazyLock;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    static FLAG: LazyLock<Arc<AtomicBool>> = LazyLock::new(|| Arc::new(AtomicBool::new(false)));
+    static POLLED: AtomicBool = AtomicBool::new(false);
+
+    /// Installs the handler (once, from `main`).
+    pub fn install() {
+        let _ = ctrlc::set_handler(|| {
+            if POLLED.load(Ordering::SeqCst) && !FLAG.swap(true, Ordering::SeqCst) {
+                eprintln!(
+                    "\ninterrupt: finishing the step and saving a checkpoint (Ctrl-C again to quit now)"
+                );
+                return;
+            }
+            marsloc_core::io::remove_partial_outputs();
+            std::process::exit(130);
+        });
+    }
+
+    /// The flag the first interrupt sets, for a verb that checks it and
+    /// stops cleanly; from this call on, an interrupt no longer exits at once.
+    pub fn flag() -> Arc<AtomicBool> {
+        POLLED.store(true, Ordering::SeqCst);
+        FLAG.clone()
+    }
+}
+
 /// Sets the worker thread count of the global rayon pool (the matchers,
 /// pair generation and burn-flex) from `--threads`; `None` leaves rayon's
 /// default (all cores, or `RAYON_NUM_THREADS`).

@@ -76,6 +76,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             cfg.resolution_m = resolution;
             cfg.seed = seed;
             io::RasterFormat::from_path(&output)?;
+            for p in std::iter::once(&output).chain(preview.as_ref()) {
+                io::check_output(p, &[])?;
+            }
             let raster = synthesize(&cfg)?;
             io::write_raster(&raster, &output)?;
             let s = raster.stats();
@@ -109,7 +112,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 bail!("--max-range must be positive, got {r}");
             }
             io::RasterFormat::from_path(&output)?;
-            io::check_not_input(&output, &[input.as_path()])?;
+            io::check_output(&output, &[input.as_path()])?;
             let dem = io::read_dem(&input, &ReadOptions::default())?;
             let out = occlude(
                 &dem.raster,

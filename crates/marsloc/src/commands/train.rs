@@ -20,8 +20,6 @@ use marsloc_nn::loss::LossKind;
 use marsloc_nn::store;
 use marsloc_nn::train::{OptimizerKind, TrainConfig, TrainOptions, train};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Every option of a training config with the thesis's default; printed by
 /// `marsloc train --help` and `--print-config`, and parsed by a test so it
@@ -133,22 +131,10 @@ fn read_config(args: &TrainArgs) -> Result<Valid<TrainConfig>> {
     Ok(Valid::new(cfg)?)
 }
 
-/// Training options with a Ctrl-C handler: the first interrupt stops
-/// after the current step with a checkpoint, a second one quits at once.
+/// Training options: the first Ctrl-C stops after the current step with a
+/// checkpoint, a second one quits at once ([`super::interrupt`]).
 fn train_options(args: &TrainArgs) -> TrainOptions {
-    let flag = Arc::new(AtomicBool::new(false));
-    {
-        let flag = flag.clone();
-        let _ = ctrlc::set_handler(move || {
-            if flag.swap(true, Ordering::SeqCst) {
-                // A second Ctrl-C: the user wants out now.
-                std::process::exit(130);
-            }
-            eprintln!(
-                "\ninterrupt: finishing the step and saving a checkpoint (Ctrl-C again to quit now)"
-            );
-        });
-    }
+    let flag = super::interrupt::flag();
     TrainOptions {
         resume: args.resume,
         quiet: args.quiet,
