@@ -42,6 +42,7 @@ pub fn simulate_cases(
     seed: u64,
 ) -> Result<Vec<Case>> {
     use rand::{RngExt, SeedableRng};
+    crate::localize::check_window(window_m)?;
     let generator = crate::sim::pairs::PairGenerator::new(dem, sim.clone())?;
     let n = sim.local_size().cells;
     let res = sim.local_size().resolution_m;

@@ -29,6 +29,16 @@ use std::time::Instant;
 /// candidates, whose score map and transforms take about 2 GB.
 pub const MAX_WINDOW_CELLS: f64 = 4096.0;
 
+/// Refuses a search window that is not a positive, finite length.
+pub fn check_window(window_m: f64) -> Result<()> {
+    if window_m.is_finite() && window_m > 0.0 {
+        return Ok(());
+    }
+    Err(Error::invalid(format!(
+        "--window must be a positive number of metres, got {window_m}"
+    )))
+}
+
 /// Acceptance rules (GA SLAM's feature criterion and threshold).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Acceptance {
@@ -389,6 +399,7 @@ pub fn localize(
             "the local map ({lw:.0} x {lh:.0} m) is larger than the {window_m:.0} m search window"
         )));
     }
+    check_window(window_m)?;
     let side = window_m / global.resolution_m();
     if !(side.is_finite() && side <= MAX_WINDOW_CELLS) {
         return Err(Error::invalid(format!(

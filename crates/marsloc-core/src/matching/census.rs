@@ -149,6 +149,9 @@ impl Matcher for CensusMatcher {
     fn name(&self) -> &str {
         "census"
     }
+    fn score_range(&self) -> (f32, f32) {
+        (0.0, 1.0)
+    }
     fn score_map(
         &self,
         local: &Raster,

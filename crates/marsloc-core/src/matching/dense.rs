@@ -97,6 +97,9 @@ impl Matcher for DenseMatcher {
     fn name(&self) -> &str {
         "dense"
     }
+    fn score_range(&self) -> (f32, f32) {
+        (-1.0, 1.0)
+    }
 
     fn score_map(
         &self,

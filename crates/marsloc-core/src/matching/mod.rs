@@ -16,6 +16,8 @@ pub mod correlate;
 pub mod dense;
 pub mod ncc;
 pub mod net;
+#[cfg(test)]
+mod properties;
 
 use crate::error::{Error, Result};
 use crate::gradient::sobel_magnitude;
@@ -53,6 +55,13 @@ pub trait Matcher {
             .iter()
             .map(|&p| Ok(self.score_map(local, global, p, res)?.scores[0]))
             .collect()
+    }
+
+    /// The closed range every finite score of this matcher lies in, as
+    /// documented (a score off the map or on no-data is the low end or NaN,
+    /// never above the range). The default claims none.
+    fn score_range(&self) -> (f32, f32) {
+        (f32::NEG_INFINITY, f32::INFINITY)
     }
 
     /// The lowest best score that can mean a fix with this matcher, whatever

@@ -381,6 +381,9 @@ impl Matcher for NccMatcher {
     fn name(&self) -> &str {
         "ncc"
     }
+    fn score_range(&self) -> (f32, f32) {
+        (-1.0, 1.0)
+    }
     fn score_map(
         &self,
         local: &Raster,

@@ -74,6 +74,9 @@ impl Matcher for NetMatcher {
     fn name(&self) -> &str {
         "nn"
     }
+    fn score_range(&self) -> (f32, f32) {
+        (0.0, 1.0)
+    }
 
     /// `1 - tanh(5 m / scale)`: a network that puts no candidate within
     /// [`MAX_PREDICTED_DISTANCE_M`] of the local map has not recognised the
@@ -120,8 +123,10 @@ impl Matcher for NetMatcher {
         engine.embed(Side::Local, &self.prepared_local(local, l)?, &mut el)?;
         let dim = engine.embedding_len(Side::Global);
         let scale = engine.scale_m();
+        // A learned head can predict a distance under 0; it means "here",
+        // so scores stay in 0..1.
         let score = |engine: &Engine, eg: &[f32]| {
-            1.0 - (f64::from(engine.compare(&el, eg)) / scale).tanh() as f32
+            1.0 - (f64::from(engine.compare(&el, eg)).max(0.0) / scale).tanh() as f32
         };
         // Candidates on the cache's grid are scored straight from it; the
         // rest go through the global branch in batches.
