@@ -447,3 +447,16 @@ fn pictures(out: &Path, eval: &Evaluation, dem: &str) -> Result<()> {
     )?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wrong_fixes_are_counted_in_metres_or_cells() {
+        // 5 m on HiRISE-like cells, 3 cells on coarse ones.
+        assert_eq!(wrong_threshold_m(1.0), 5.0);
+        assert_eq!(wrong_threshold_m(0.1), 5.0);
+        assert_eq!(wrong_threshold_m(30.0), 90.0);
+    }
+}

@@ -731,4 +731,45 @@ mod tests {
             "only 15 % of the local map is observed (needs 20 %): too little to match"
         );
     }
+
+    #[test]
+    fn the_peak_radius_is_in_orbital_cells() {
+        // On 30 m cells, a runner-up two cells (60 m) from the best lies
+        // inside the 5-cell radius, so the peak stands out; a 5 m radius
+        // would have counted it as another place and rejected the fix.
+        use crate::raster::GeoTransform;
+        let local = Raster::from_fn(
+            10,
+            10,
+            GeoTransform::new(450.0, 750.0, 30.0, 30.0).unwrap(),
+            |c, _| c as f32 * 10.0,
+        )
+        .unwrap();
+        let gt = GeoTransform::new(0.0, 1200.0, 30.0, 30.0).unwrap();
+        let global = Raster::new(40, 40, vec![0.0; 1600], gt).unwrap();
+        let mut scores = vec![0.0; 11 * 11];
+        scores[5 * 11 + 5] = 0.9;
+        scores[5 * 11 + 7] = 0.89;
+        let map = ScoreMap {
+            size: 11,
+            step_m: 30.0,
+            prior: (600.0, 600.0),
+            scores,
+        };
+        assert!((map.distinctiveness(5.0) - 0.01).abs() < 1e-6);
+        assert!((map.distinctiveness(150.0) - 0.9).abs() < 1e-6);
+        let matcher = Fixed { map, floor: 0.0 };
+        let (fix, _) = localize(
+            &matcher,
+            &local,
+            &global,
+            (600.0, 600.0),
+            330.0,
+            &Search::FULL,
+            &Acceptance::default(),
+        )
+        .unwrap();
+        assert!(fix.accepted, "{:?}", fix.reason);
+        assert!((fix.distinctiveness - 0.9).abs() < 1e-6);
+    }
 }

@@ -89,9 +89,9 @@ pub fn load_weights(net: &mut SiameseNet, path: &Path) -> Result<()> {
 
 /// [`load_weights`] from bytes in memory; `path` names them in errors.
 pub fn load_weights_bytes(net: &mut SiameseNet, bytes: Vec<u8>, path: &Path) -> Result<()> {
+    let found = safetensors_shapes(&bytes).map_err(|r| Error::model(path, r))?;
     // The core's reader refuses damaged (non-finite) weights, here as onboard.
     marsloc_core::model::weights::parse_safetensors(&bytes).map_err(|r| Error::model(path, r))?;
-    let found = safetensors_shapes(&bytes).map_err(|r| Error::model(path, r))?;
     let expected = tensor_shapes(net);
     check_shapes(&expected, &found).map_err(|r| Error::model(path, r))?;
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).validate(true);

@@ -230,6 +230,16 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_negative_score_scale_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let toml = format!("format = \"{MODEL_FORMAT}\"\nscale_m = -1.0\n[model]\nalpha = 0.35\n");
+        std::fs::write(dir.path().join(CONFIG_FILE), toml).unwrap();
+        let e = ModelFile::read(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("scale_m must be positive, got -1"), "{e}");
+        assert!(e.contains("model.toml"), "{e}");
+    }
+
+    #[test]
     fn the_fingerprint_covers_both_files() {
         let base = fingerprint(b"kind = \"dense\"", b"weights");
         assert_ne!(base, fingerprint(b"kind = \"dense\" ", b"weights"));
