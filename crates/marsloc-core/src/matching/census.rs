@@ -20,6 +20,9 @@ use rayon::prelude::*;
 /// Code of a cell whose window holds no data.
 pub const INVALID: u32 = u32::MAX;
 
+/// The 24 bits a valid code uses.
+const CODE_MASK: u32 = 0x00ff_ffff;
+
 /// The 5 x 5 census transform of a grid (NaN = no data); border cells and
 /// cells with NaN in their window get [`INVALID`].
 pub fn census_transform(g: &Grid) -> Vec<u32> {
@@ -76,37 +79,96 @@ pub fn census_scores(
         )));
     }
     let (ow, oh) = (iw - tw + 1, ih - th + 1);
-    // Only the template's valid cells matter: list them once.
-    let cells: Vec<(usize, u32)> = (0..tw * th)
+    // Only the template's valid cells matter: list them once, by row.
+    let cells: Vec<(usize, usize, u32)> = (0..tw * th)
         .filter(|&k| templ[k] != INVALID)
-        .map(|k| ((k / tw) * iw + k % tw, templ[k]))
+        .map(|k| (k / tw, k % tw, templ[k]))
         .collect();
     let mut out = vec![0.0f32; ow * oh];
     out.par_chunks_mut(ow).enumerate().for_each(|(y, row)| {
-        for (x, v) in row.iter_mut().enumerate() {
-            let base = y * iw + x;
-            let (mut agree, mut n) = (0u32, 0u32);
-            for &(off, code) in &cells {
-                let other = image[base + off];
-                if other != INVALID {
-                    agree += 24 - (code ^ other).count_ones();
-                    n += 1;
-                }
-            }
+        // One output row at a time, one template cell at a time: the image
+        // cells a template cell meets across the row are one contiguous
+        // slice, so the inner loop is branch-free and vectorises. The sums
+        // are the same integers as cell by cell, so the scores are exact.
+        let mut agree = vec![0u32; ow];
+        let mut n = vec![0u32; ow];
+        row_sums(&cells, image, iw, y, &mut agree, &mut n);
+        for ((v, &a), &k) in row.iter_mut().zip(&agree).zip(&n) {
             // Shrunk toward chance (1/2) by the fraction of the template's
             // valid cells that overlap valid image cells: a placement
             // reaching past the orbital map's edge is judged on fewer cells,
             // so without this its agreement is noisier and it wins by
             // chance. With full overlap the score is the plain agreement.
-            *v = if n == 0 {
+            *v = if k == 0 {
                 0.5
             } else {
-                let agreement = agree as f32 / (24 * n) as f32;
-                0.5 + (agreement - 0.5) * (n as f32 / cells.len() as f32)
+                let agreement = a as f32 / (24 * k) as f32;
+                0.5 + (agreement - 0.5) * (k as f32 / cells.len() as f32)
             };
         }
     });
     Ok(out)
+}
+
+/// The sums of output row `y`: for each placement, the agreeing bits of
+/// every template cell whose image code is valid, and how many such cells
+/// there are. This is the hot spot of census matching; on x86-64 CPUs with
+/// AVX2 it runs as a copy compiled for AVX2 (eight lanes, the popcount by
+/// nibble lookup), chosen at run time, elsewhere as the portable code. Both
+/// are the same integer arithmetic, so the scores are identical.
+fn row_sums(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    y: usize,
+    agree: &mut [u32],
+    n: &mut [u32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: `row_sums_avx2` only requires the CPU to support AVX2,
+        // which was just detected; its body is the safe portable loop.
+        unsafe { row_sums_avx2(cells, image, iw, y, agree, n) };
+        return;
+    }
+    row_sums_portable(cells, image, iw, y, agree, n);
+}
+
+#[inline(always)]
+fn row_sums_portable(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    y: usize,
+    agree: &mut [u32],
+    n: &mut [u32],
+) {
+    let ow = agree.len();
+    for &(tr, tc, code) in cells {
+        let start = (y + tr) * iw + tc;
+        let line = &image[start..start + ow];
+        for ((a, k), &other) in agree.iter_mut().zip(n.iter_mut()).zip(line) {
+            let valid = u32::from(other != INVALID);
+            // Codes have 24 bits; the mask keeps an invalid neighbour's
+            // difference in range too (it is then counted zero times).
+            *a += valid * (24 - ((code ^ other) & CODE_MASK).count_ones());
+            *k += valid;
+        }
+    }
+}
+
+/// [`row_sums_portable`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn row_sums_avx2(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    y: usize,
+    agree: &mut [u32],
+    n: &mut [u32],
+) {
+    row_sums_portable(cells, image, iw, y, agree, n);
 }
 
 /// Census-transform score map over the same candidates as [`super::ncc_score_map`]:
@@ -268,5 +330,85 @@ mod tests {
         assert!((s[ty * ow + tx] - 21.0 / 24.0).abs() < 1e-6);
         let edge = s[2 * ow];
         assert!((edge - (0.5 + 0.5 * 13.0 / 195.0)).abs() < 1e-6, "{edge}");
+    }
+
+    /// The scores cell by cell, as they were first written: the reference
+    /// the row-wise loop must equal exactly.
+    fn reference_scores(
+        image: &[u32],
+        iw: usize,
+        templ: &[u32],
+        tw: usize,
+        ow: usize,
+        oh: usize,
+    ) -> Vec<f32> {
+        let cells: Vec<(usize, u32)> = (0..templ.len())
+            .filter(|&k| templ[k] != INVALID)
+            .map(|k| ((k / tw) * iw + k % tw, templ[k]))
+            .collect();
+        let mut out = vec![0.0f32; ow * oh];
+        for y in 0..oh {
+            for x in 0..ow {
+                let (mut agree, mut n) = (0u32, 0u32);
+                for &(off, code) in &cells {
+                    let other = image[y * iw + x + off];
+                    if other != INVALID {
+                        agree += 24 - (code ^ other).count_ones();
+                        n += 1;
+                    }
+                }
+                out[y * ow + x] = if n == 0 {
+                    0.5
+                } else {
+                    let agreement = agree as f32 / (24 * n) as f32;
+                    0.5 + (agreement - 0.5) * (n as f32 / cells.len() as f32)
+                };
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_row_wise_scores_equal_the_cell_by_cell_ones_exactly() {
+        let mut seed = 0x1234_5678u32;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            seed
+        };
+        for (iw, ih, tw, th) in [
+            (40, 36, 15, 13),
+            (31, 29, 31, 29),
+            (50, 20, 7, 19),
+            (9, 9, 1, 1),
+        ] {
+            // Invalid cells in both, about one in five.
+            let image: Vec<u32> = (0..iw * ih)
+                .map(|_| {
+                    if next() % 5 == 0 {
+                        INVALID
+                    } else {
+                        next() & 0x00ff_ffff
+                    }
+                })
+                .collect();
+            let templ: Vec<u32> = (0..tw * th)
+                .map(|_| {
+                    if next() % 5 == 0 {
+                        INVALID
+                    } else {
+                        next() & 0x00ff_ffff
+                    }
+                })
+                .collect();
+            let fast = census_scores(&image, iw, ih, &templ, tw, th).unwrap();
+            let (ow, oh) = (iw - tw + 1, ih - th + 1);
+            assert_eq!(
+                fast,
+                reference_scores(&image, iw, &templ, tw, ow, oh),
+                "{iw}x{ih} {tw}x{th}"
+            );
+        }
     }
 }
