@@ -649,20 +649,9 @@ pub fn train_dense(
     opts: &TrainOptions,
 ) -> Result<DenseOutcome> {
     let cfg_path = out.join("train.toml");
-    let cfg = if opts.resume {
-        crate::train::check_resumable(out)?;
-        let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
-        DenseTrainConfig::from_toml(&text, None)
-            .map_err(|e| Error::model(&cfg_path, e.to_string()))?
-    } else {
-        if out.join("checkpoint.json").exists() {
-            return Err(Error::Training(format!(
-                "{} already holds a run; pass --resume to continue it or choose another --out",
-                out.display()
-            )));
-        }
-        config.clone()
-    };
+    let cfg = crate::train::run_config(config, out, opts.resume, |text| {
+        DenseTrainConfig::from_toml(text, None)
+    })?;
     let t = &cfg.train;
     let device = crate::device::select(&t.device)?;
     // Check and load everything before creating anything.

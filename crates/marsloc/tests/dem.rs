@@ -2,18 +2,9 @@
 
 mod common;
 
-use common::{data, info_json, marsloc};
+use common::{data, files_in, info_json, marsloc};
 use predicates::prelude::*;
 use std::path::Path;
-
-fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .collect();
-    v.sort();
-    v
-}
 
 #[test]
 fn info_json_has_the_documented_fields() {

@@ -4,19 +4,10 @@
 
 mod common;
 
-use common::{data, marsloc};
+use common::{data, files_in, marsloc};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    v.sort();
-    v
-}
 
 /// Runs `args` in `dir`, expecting exit 1, `what` in the one-line error and
 /// `dir` as it was.

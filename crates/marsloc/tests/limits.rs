@@ -4,18 +4,9 @@
 
 mod common;
 
-use common::{data, marsloc};
+use common::{data, files_in, marsloc};
 use predicates::prelude::*;
 use std::path::Path;
-
-fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    v.sort();
-    v
-}
 
 /// Runs `args`, expecting exit 1 with every one of `what` in one line of
 /// stderr, and no new file in `dir`.

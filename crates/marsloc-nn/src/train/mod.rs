@@ -199,15 +199,34 @@ fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val:
     }
 }
 
-/// Refuses `--resume` where there is no run: nothing is created.
-pub(crate) fn check_resumable(out: &Path) -> Result<()> {
-    if out.join("train.toml").is_file() && out.join("checkpoint.json").is_file() {
-        return Ok(());
+/// The config a run goes on with, shared by both trainers: on resume the
+/// run's own `train.toml` (read by `parse`; a directory with no run is
+/// refused), otherwise `config`, refusing a directory that already holds a
+/// run. Nothing is created either way.
+pub(crate) fn run_config<T: Clone>(
+    config: &Valid<T>,
+    out: &Path,
+    resume: bool,
+    parse: impl Fn(&str) -> Result<Valid<T>>,
+) -> Result<Valid<T>> {
+    let cfg_path = out.join("train.toml");
+    if resume {
+        if !(cfg_path.is_file() && out.join("checkpoint.json").is_file()) {
+            return Err(Error::Training(format!(
+                "{}: no run to resume here (no train.toml and checkpoint.json); start one without --resume",
+                out.display()
+            )));
+        }
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
+        return parse(&text).map_err(|e| Error::model(&cfg_path, e.to_string()));
     }
-    Err(Error::Training(format!(
-        "{}: no run to resume here (no train.toml and checkpoint.json); start one without --resume",
-        out.display()
-    )))
+    if out.join("checkpoint.json").exists() {
+        return Err(Error::Training(format!(
+            "{} already holds a run; pass --resume to continue it or choose another --out",
+            out.display()
+        )));
+    }
+    Ok(config.clone())
 }
 
 /// Trains a network as `config` says into the run directory `out`.
@@ -218,19 +237,9 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
     // Everything is read and checked (config, device, DEMs, the start)
     // before the run directory is created, so a failure leaves nothing.
     let cfg_path = out.join("train.toml");
-    let cfg = if opts.resume {
-        check_resumable(out)?;
-        let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
-        TrainConfig::from_toml(&text, None).map_err(|e| Error::model(&cfg_path, e.to_string()))?
-    } else {
-        if out.join("checkpoint.json").exists() {
-            return Err(Error::Training(format!(
-                "{} already holds a run; pass --resume to continue it or choose another --out",
-                out.display()
-            )));
-        }
-        config.clone()
-    };
+    let cfg = run_config(config, out, opts.resume, |text| {
+        TrainConfig::from_toml(text, None)
+    })?;
     let t = &cfg.train;
     let device = crate::device::select(&t.device)?;
     let ad = device.clone().autodiff();
