@@ -81,6 +81,10 @@ fn main() {
         command => commands::set_threads(threads).and_then(|()| run(command)),
     };
     if let Err(e) = result {
+        // What a failed verb had begun goes too: temporary files are
+        // already gone with their writers, a new output directory still
+        // empty is removed.
+        marsloc_core::io::remove_partial_outputs();
         eprintln!("error: {}", commands::one_line(&e));
         std::process::exit(1);
     }

@@ -85,7 +85,36 @@ fn a_failing_verb_creates_nothing() {
         &["train", "--resume", "-o", "r3"],
         "r3: no run to resume here",
     );
-    assert_eq!(files_in(d), ["bad.toml"]);
+    // An export that fails after making its directory (no valid pair on a
+    // map a 1 cm mast barely sees) removes the directory again.
+    marsloc()
+        .current_dir(d)
+        .args([
+            "sim", "terrain", "--size", "300", "--seed", "2", "-o", "t.tif",
+        ])
+        .assert()
+        .success();
+    marsloc()
+        .current_dir(d)
+        .args([
+            "sim",
+            "occlude",
+            "t.tif",
+            "-o",
+            "dark.tif",
+            "--mast-height",
+            "0.01",
+        ])
+        .assert()
+        .success();
+    fails_and_leaves_nothing(
+        d,
+        &[
+            "dataset", "export", "--dem", "dark.tif", "--count", "5", "-o", "pairs",
+        ],
+        "no valid pair",
+    );
+    assert_eq!(files_in(d), ["bad.toml", "dark.tif", "t.tif"]);
 }
 
 #[test]

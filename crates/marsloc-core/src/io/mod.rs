@@ -262,8 +262,9 @@ pub fn create_output_dir(path: &Path) -> Result<()> {
 
 /// Removes every temporary file being written and every output directory
 /// this process created that is still empty: what a Ctrl-C or SIGTERM
-/// handler calls before exiting, so that an interrupted verb leaves no
-/// `.NAME.PID.tmp` behind.
+/// handler calls before exiting, and the CLI on an error, so that an
+/// interrupted or failed verb leaves no `.NAME.PID.tmp` and no empty
+/// directory behind.
 pub fn remove_partial_outputs() {
     let mut f = in_flight();
     for p in f.0.drain(..) {

@@ -33,7 +33,7 @@ pub enum DemCommand {
     Convert {
         /// The file to read.
         input: PathBuf,
-        /// The file to write (.tif, .tiff or .npy).
+        // The file to write (.tif, .tiff or .npy; the format follows the extension).
         #[command(flatten)]
         output: super::OutputArg,
         #[command(flatten)]

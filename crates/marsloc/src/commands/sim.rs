@@ -44,7 +44,7 @@ pub enum SimCommand {
     Occlude {
         /// Input DEM (any format `dem info` reads).
         input: PathBuf,
-        /// Output GeoTIFF or NPY.
+        // The GeoTIFF or NPY to write.
         #[command(flatten)]
         output: super::OutputArg,
         /// Sensor height above the terrain under it, metres.
