@@ -30,6 +30,45 @@ pub struct Case {
     pub prior: (f64, f64),
 }
 
+/// The simulation fields an evaluation uses: the local maps' size, cell
+/// size and distortions, and the orbital map's cell size. The others shape
+/// training pairs (shifts, global patch size, slope filter, retries) and
+/// are refused by [`sim_config_from_toml`].
+pub const SIM_FIELDS: &[&str] = &[
+    "map_length_m",
+    "resolution_m",
+    "global_resolution_m",
+    "max_nan",
+    "noise_m",
+    "noise_feature_m",
+    "perspective_scale",
+    "occlusion",
+    "mast_height_m",
+    "max_range_m",
+];
+
+#[cfg(feature = "sim")]
+/// An evaluation's simulation settings from TOML (the fields at the top
+/// level or under `[sim]`); a field it does not use ([`SIM_FIELDS`]) is
+/// an error naming it.
+pub fn sim_config_from_toml(text: &str) -> Result<crate::sim::pairs::SimConfig> {
+    crate::sim::pairs::SimConfig::from_toml_using(text, SIM_FIELDS, "evaluate")
+}
+
+#[cfg(feature = "sim")]
+/// The orbital map an evaluation localizes on: `dem` itself, or `dem`
+/// resampled once to `sim.global_resolution_m` when that differs (a
+/// coarser orbital map than the DEM at hand, simulated). Make the cases
+/// on the DEM first: local maps take its finer detail.
+pub fn orbital_map(dem: Raster, sim: &crate::sim::pairs::SimConfig) -> Result<Raster> {
+    match sim.global_resolution_m {
+        Some(g) if (g - dem.resolution_m()).abs() > 1e-9 * g => {
+            crate::resample::resample_area(&dem, g)
+        }
+        _ => Ok(dem),
+    }
+}
+
 #[cfg(feature = "sim")]
 /// `count` simulated local maps on `dem` (noise, warp and occlusion as
 /// `sim` says), each with a prior anywhere in a `window_m` square around
@@ -228,7 +267,7 @@ pub fn evaluate(
     seed: u64,
     acceptance: &Acceptance,
     keep_maps: usize,
-    mut progress: impl FnMut(&str),
+    mut progress: impl FnMut(&str) -> Result<()>,
 ) -> Result<Evaluation> {
     if cases.is_empty() {
         return Err(Error::invalid("no case to evaluate"));
@@ -297,7 +336,7 @@ pub fn evaluate(
                     truth: c.truth,
                 });
             }
-            progress(m.name());
+            progress(m.name())?;
         }
         let n = errors.len() as f64;
         let within = |d: f64| errors.iter().filter(|&&e| e <= d).count() as f64 / n;
@@ -346,6 +385,51 @@ pub struct ReportSetup {
     pub version: String,
 }
 
+impl ReportSetup {
+    /// The setup of a run with the default acceptance rules and this
+    /// build's version; `sim` is the cases' simulation settings (a
+    /// `SimConfig`), `models` from [`crate::matching::Models::infos`].
+    pub fn new<S: Serialize>(
+        dem: &str,
+        described: &str,
+        search: Search,
+        window_m: f64,
+        seed: u64,
+        sim: Option<&S>,
+        models: Vec<(String, ModelInfo)>,
+    ) -> Result<Self> {
+        Ok(Self {
+            dem: dem.to_string(),
+            described: described.to_string(),
+            search,
+            acceptance: Acceptance::default(),
+            window_m,
+            seed,
+            sim: sim
+                .map(serde_json::to_value)
+                .transpose()
+                .map_err(|e| Error::invalid(e.to_string()))?,
+            models,
+            version: env!("CARGO_PKG_VERSION").to_string(),
+        })
+    }
+}
+
+#[cfg(feature = "sim")]
+/// What simulated cases are, in a sentence for a report.
+pub fn simulated_description(sim: &crate::sim::pairs::SimConfig, count: usize) -> String {
+    let orbital = sim
+        .global_resolution_m
+        .filter(|g| (g - sim.resolution_m).abs() > 1e-9 * g)
+        .map(|g| format!(" on a {g} m orbital map"))
+        .unwrap_or_default();
+    format!(
+        "{count} simulated local maps ({} m at {} m per cell{orbital}, noise {} m, occlusion {}), \
+         true position within the window around the prior",
+        sim.map_length_m, sim.resolution_m, sim.noise_m, sim.occlusion
+    )
+}
+
 impl Evaluation {
     /// The Markdown report: a sentence on the setup and a table per method.
     pub fn markdown(&self, setup: &ReportSetup) -> String {
@@ -389,7 +473,7 @@ impl Evaluation {
     pub fn json(&self, setup: &ReportSetup) -> serde_json::Value {
         let count = self.summaries.first().map_or(0, |s| s.fixes);
         serde_json::json!({
-            "dem": setup.dem, "count": count, "window_m": setup.window_m,
+            "dem": setup.dem, "described": setup.described, "count": count, "window_m": setup.window_m,
             "search": setup.search.describe(), "search_config": setup.search,
             "acceptance": setup.acceptance, "seed": setup.seed, "sim": setup.sim,
             "models": setup.models.iter().map(|(m, i)| serde_json::json!({"method": m, "model": i})).collect::<Vec<_>>(),

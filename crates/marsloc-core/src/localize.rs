@@ -335,10 +335,58 @@ pub struct Fix {
     /// null), so scripts need not match the text.
     #[serde(flatten, serialize_with = "reason_and_kind")]
     pub reason: Option<Rejection>,
+    /// The local map's cell size when it was not the one the matcher
+    /// needs, and the one it was resampled to (absent when it was used as
+    /// given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub resampled: Option<Resampled>,
     /// Candidates scored (times the yaw hypotheses).
     pub evaluations: usize,
     /// Wall time of the search, milliseconds.
     pub search_ms: f64,
+}
+
+/// A local map resampled before matching: from its own cell size to the
+/// one the matcher needs ([`Matcher::local_resolution_m`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Resampled {
+    /// The local map's own cell size, metres.
+    pub from_m: f64,
+    /// The cell size it was matched at, metres.
+    pub to_m: f64,
+}
+
+impl fmt::Display for Resampled {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "local map resampled from {} m to {} m",
+            self.from_m, self.to_m
+        )
+    }
+}
+
+/// The local map at the cell size `matcher` needs on `global`: itself when
+/// it already is, else a NaN-aware area-averaged (or, to finer cells,
+/// bilinear) copy, with what was done.
+pub fn local_for<'a>(
+    matcher: &dyn Matcher,
+    local: &'a Raster,
+    global: &Raster,
+) -> Result<(std::borrow::Cow<'a, Raster>, Option<Resampled>)> {
+    let want = matcher.local_resolution_m(global.resolution_m())?;
+    let have = local.resolution_m();
+    if (have - want).abs() <= 1e-6 * want {
+        return Ok((std::borrow::Cow::Borrowed(local), None));
+    }
+    let resampled = crate::resample::resample_area(local, want)?;
+    Ok((
+        std::borrow::Cow::Owned(resampled),
+        Some(Resampled {
+            from_m: have,
+            to_m: want,
+        }),
+    ))
 }
 
 /// The fraction of valid cells of a map steeper than `threshold`.
@@ -357,16 +405,25 @@ pub fn feature_fraction(local: &Raster, threshold: f64) -> Result<f64> {
 }
 
 /// The fraction of the local map's observed cells that land on orbital
-/// data when the map is centred at `at`.
+/// data when the map is centred at `at` (each observed cell's centre is
+/// looked up in the orbital map, so the two may have different cells).
 pub fn orbital_coverage(local: &Raster, global: &Raster, at: (f64, f64)) -> Result<f64> {
-    let under = crate::window::window_at_world(global, at.0, at.1, local.width(), local.height())?;
+    let (x0, y0, x1, y1) = local.extent();
+    let (dx, dy) = (at.0 - (x0 + x1) / 2.0, at.1 - (y0 + y1) / 2.0);
+    let (w, h) = (global.width() as f64, global.height() as f64);
     let (mut seen, mut covered) = (0usize, 0usize);
-    for (l, g) in local.data().iter().zip(under.data()) {
-        if l.is_finite() {
-            seen += 1;
-            if g.is_finite() {
-                covered += 1;
-            }
+    for (k, l) in local.data().iter().enumerate() {
+        if !l.is_finite() {
+            continue;
+        }
+        seen += 1;
+        let (x, y) = local
+            .transform()
+            .cell_center(k % local.width(), k / local.width());
+        let (c, r) = global.world_to_pixel(x + dx, y + dy);
+        let on = c >= 0.0 && r >= 0.0 && c < w && r < h;
+        if on && global.get(c as usize, r as usize).is_finite() {
+            covered += 1;
         }
     }
     Ok(if seen == 0 {
@@ -377,8 +434,10 @@ pub fn orbital_coverage(local: &Raster, global: &Raster, at: (f64, f64)) -> Resu
 }
 
 /// Localizes `local` on `global` around `prior` within a `window_m` square.
-/// Returns the fix and, for the full grid, the score map (best over the
-/// rotations, with yaw).
+/// A local map of another cell size than the matcher needs is resampled
+/// first ([`local_for`]; the fix's `resampled` says so). Returns the fix
+/// and, for the full grid, the score map (best over the rotations, with
+/// yaw).
 pub fn localize(
     matcher: &dyn Matcher,
     local: &Raster,
@@ -410,6 +469,8 @@ pub fn localize(
     if local.stats().valid == 0 {
         return Err(Error::invalid("the local map holds no valid cell"));
     }
+    let (local, resampled) = local_for(matcher, local, global)?;
+    let local = local.as_ref();
     if !global.contains_world(prior.0, prior.1) {
         return Err(Error::invalid(format!(
             "prior ({:.1}, {:.1}) lies outside the orbital map",
@@ -431,6 +492,7 @@ pub fn localize(
             yaw_deg: found.and_then(|f| f.yaw_deg),
             accepted: reason.is_none(),
             reason,
+            resampled,
             evaluations: found.map_or(0, |f| f.evaluations),
             search_ms: started.elapsed().as_secs_f64() * 1e3,
         }
@@ -507,6 +569,45 @@ mod tests {
         .unwrap();
         let gt = GeoTransform::new(0.0, 40.0, 1.0, 1.0).unwrap();
         (local, Raster::new(40, 40, vec![0.0; 1600], gt).unwrap())
+    }
+
+    #[test]
+    fn coverage_and_resampling_hold_across_cell_sizes() {
+        use crate::raster::GeoTransform;
+        // A 40 x 40 m orbital map, its west half no-data.
+        let gt = GeoTransform::new(0.0, 40.0, 1.0, 1.0).unwrap();
+        let data = (0..1600)
+            .map(|k| if k % 40 < 20 { f32::NAN } else { 1.0 })
+            .collect();
+        let global = Raster::new(40, 40, data, gt).unwrap();
+        // A 10 x 10 m local map at 0.5 m (its own placement is irrelevant).
+        let fine = Raster::new(
+            20,
+            20,
+            vec![0.0; 400],
+            GeoTransform::new(100.0, 100.0, 0.5, 0.5).unwrap(),
+        )
+        .unwrap();
+        for (at, want) in [((30.0, 20.0), 1.0), ((20.0, 20.0), 0.5), ((5.0, 20.0), 0.0)] {
+            let c = orbital_coverage(&fine, &global, at).unwrap();
+            assert!((c - want).abs() < 1e-9, "{at:?}: {c}");
+        }
+        // Past the map's edge counts as off the map.
+        let c = orbital_coverage(&fine, &global, (38.0, 20.0)).unwrap();
+        assert!((c - 0.7).abs() < 1e-9, "{c}");
+        // The correlation matchers take the orbital cells: 0.5 m maps are
+        // resampled to 10 x 10 cells, 1 m maps used as they are.
+        let (l, r) = local_for(&crate::matching::NccMatcher, &fine, &global).unwrap();
+        assert_eq!((l.width(), l.height(), l.resolution_m()), (10, 10, 1.0));
+        assert_eq!(
+            r,
+            Some(Resampled {
+                from_m: 0.5,
+                to_m: 1.0
+            })
+        );
+        let (l2, r2) = local_for(&crate::matching::NccMatcher, &l, &global).unwrap();
+        assert!(matches!(l2, std::borrow::Cow::Borrowed(_)) && r2.is_none());
     }
 
     #[test]

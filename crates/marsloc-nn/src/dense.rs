@@ -286,18 +286,34 @@ impl DenseTrainConfig {
         Ok(cfg)
     }
 
+    /// The cell size of the descriptor maps, metres: the orbital patch's
+    /// (`sim.global_resolution_m`, default `sim.resolution_m`). A local map
+    /// simulated at another cell size (a rover map finer than the orbital
+    /// one) is resampled to it before the local branch, as
+    /// [`marsloc_core::localize::localize`] does at a fix, since the
+    /// descriptor maps are correlated cell with cell.
+    pub fn grid_m(&self) -> f64 {
+        self.sim
+            .global_resolution_m
+            .unwrap_or(self.sim.resolution_m)
+    }
+
+    /// Cells per side of the local map on the descriptor grid.
+    pub fn local_cells(&self) -> usize {
+        (self.sim.map_length_m / self.grid_m()).round().max(1.0) as usize
+    }
+
     /// The pair simulation: the local map as `[sim]` says, the window
-    /// `local + 2 radius + 2 margin` cells square, the offset uniform.
+    /// `local + 2 radius + 2 margin` grid cells square, the offset uniform.
     pub fn pair_sim(&self) -> SimConfig {
-        let res = self.sim.resolution_m;
-        let l = self.sim.local_size().cells;
-        let g = l + 2 * self.train.radius_cells + 2 * self.dense.margin();
+        let grid = self.grid_m();
+        let g = self.local_cells() + 2 * self.train.radius_cells + 2 * self.dense.margin();
         SimConfig {
-            global_map_length_m: Some(g as f64 * res),
-            global_resolution_m: None,
+            global_map_length_m: Some(g as f64 * grid),
+            global_resolution_m: self.sim.global_resolution_m,
             // Aligned-uniform shifts: whole cells for the window, any offset for the truth.
             shift_mode: ShiftMode::Uniform,
-            shift_std_m: (self.train.radius_cells as f64 - 0.5) * res,
+            shift_std_m: (self.train.radius_cells as f64 - 0.5) * grid,
             ..self.sim.clone()
         }
     }
@@ -338,13 +354,10 @@ impl Validate for DenseTrainConfig {
                 "train.calibration_local_cells must be at least 8 and calibration_window_cells at least 3",
             );
         }
-        if self
-            .sim
-            .global_resolution_m
-            .is_some_and(|g| (g - self.sim.resolution_m).abs() > 1e-9)
-        {
+        let cells = self.sim.map_length_m / self.grid_m();
+        if (cells - cells.round()).abs() > 1e-6 {
             return bad(
-                "the dense matcher trains local and orbital maps at one resolution: leave sim.global_resolution_m out",
+                "sim.map_length_m must be a whole number of orbital cells (sim.global_resolution_m)",
             );
         }
         if t.noise_levels_m
@@ -385,10 +398,11 @@ type PreparedPair = (Vec<f32>, Vec<f32>, (f64, f64), usize);
 
 fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, seed: u64) -> Batch {
     use rand::{RngExt, SeedableRng};
-    let res = cfg.sim.resolution_m;
-    let l = cfg.sim.local_size().cells;
+    let res = cfg.grid_m();
+    let l = cfg.local_cells();
     let g = l + 2 * cfg.train.radius_cells + 2 * cfg.dense.margin();
     let r = cfg.train.radius_cells as f64;
+    let sim_l = cfg.sim.local_size();
     let s = cfg.dense.slope_scale;
     let aug = cfg.train.relief_augment.ln();
     let parts: Vec<PreparedPair> = pairs
@@ -402,7 +416,10 @@ fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, seed: u64) -> Batch {
             } else {
                 1.0
             };
-            let lm: Vec<f32> = p.local.iter().map(|v| v * f).collect();
+            let lm: Vec<f32> = on_grid(&p.local, sim_l.cells, sim_l.resolution_m, res)
+                .iter()
+                .map(|v| v * f)
+                .collect();
             let gm: Vec<f32> = p.global.iter().map(|v| v * f).collect();
             let li = dense_input(&lm, l, l, res, s);
             let gi = dense_input(&gm, g, g, res, s);
@@ -424,6 +441,21 @@ fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, seed: u64) -> Batch {
         batch.observed.push(o);
     }
     batch
+}
+
+/// A simulated local map (`n` x `n` cells of `from_m`) on the descriptor
+/// grid of `to_m` cells: itself, or resampled as a fix resamples it
+/// ([`marsloc_core::localize::local_for`]).
+fn on_grid(local: &[f32], n: usize, from_m: f64, to_m: f64) -> std::borrow::Cow<'_, [f32]> {
+    if (from_m - to_m).abs() <= 1e-9 * to_m {
+        return std::borrow::Cow::Borrowed(local);
+    }
+    let gt = marsloc_core::raster::GeoTransform::with_resolution(from_m)
+        .expect("a validated resolution");
+    let raster = marsloc_core::Raster::new(n, n, local.to_vec(), gt).expect("n x n cells");
+    let resampled = marsloc_core::resample::resample_area(&raster, to_m)
+        .expect("a validated resolution and a small map");
+    std::borrow::Cow::Owned(resampled.into_data())
 }
 
 /// What one pass gives per pair: the score map's loss, argmax error and peak mass.
@@ -513,7 +545,7 @@ fn pass(
     device: &Device,
     train: bool,
 ) -> Result<(Vec<PairResult>, Option<Tensor<1>>)> {
-    let l = cfg.sim.local_size().cells;
+    let l = cfg.local_cells();
     let m = cfg.dense.margin();
     let g = l + 2 * cfg.train.radius_cells + 2 * m;
     let gc = g - 2 * m;
@@ -718,7 +750,9 @@ pub fn train_dense(
     };
     if opts.resume {
         (state, optim) = load_checkpoint_state(out, &mut net, optim)?;
-        if state.finished {
+        // A run stopped after its last epoch but before its model was
+        // written (calibration interrupted or failed) resumes at that step.
+        if state.finished && out.join("model").join(CONFIG_FILE).exists() {
             return Err(Error::Training(format!(
                 "the run in {} has already finished ({} epochs); its model is in {}",
                 out.display(),
@@ -734,7 +768,7 @@ pub fn train_dense(
             .as_ref()
             .is_some_and(|f| f.load(Ordering::SeqCst))
     };
-    while state.epoch < t.epochs {
+    while !state.finished && state.epoch < t.epochs {
         let epoch = state.epoch + 1;
         bar.set_prefix(format!("epoch {epoch}/{}", t.epochs));
         bar.set_position(0);
@@ -945,11 +979,12 @@ fn save_model(
     );
     training.insert("train_seconds".into(), state.train_seconds.into());
     training.insert("command".into(), opts.command.clone().into());
+    training.insert("local_resolution_m".into(), cfg.sim.resolution_m.into());
     let file = DenseModelFile {
         format: MODEL_FORMAT.into(),
         kind: DENSE_KIND.into(),
         dense: cfg.dense.clone(),
-        resolution_m: cfg.sim.resolution_m,
+        resolution_m: cfg.grid_m(),
         temperature: net.temperature(),
         calibration,
         training,
@@ -1044,10 +1079,15 @@ fn calibration_fixes(
     bar: &ProgressBar,
 ) -> Result<Vec<(f32, f64)>> {
     let t = &cfg.train;
-    let res = dem.resolution_m();
+    // The orbital map at the model's grid, or at the DEM's own cells where
+    // those are coarser (a 10 m DEM stays 10 m); the local maps at the
+    // training's ratio of local to orbital cell size.
+    let res = dem.resolution_m().max(cfg.grid_m());
+    let local_res = res * cfg.sim.resolution_m / cfg.grid_m();
     let sim = SimConfig {
         map_length_m: t.calibration_local_cells as f64 * res,
-        resolution_m: res,
+        resolution_m: local_res,
+        global_resolution_m: Some(res),
         global_map_length_m: None,
         ..cfg.sim.clone()
     };
@@ -1069,22 +1109,28 @@ fn calibration_fixes(
     if half > 0 {
         cases.extend(simulate_cases(dem, &hard, half, window, seed ^ 1)?);
     }
+    let orbital = marsloc_core::eval::orbital_map(dem.clone(), &sim)?;
     let matcher = DenseMatcher::new(model.clone());
     let mut seen = Vec::new();
     for c in &cases {
         let (fix, map) = localize(
             &matcher,
             &c.local,
-            dem,
+            &orbital,
             c.prior,
             window,
             &Search::FULL,
             &Acceptance::default(),
         )?;
-        let map = map.expect("the full search returns its map");
+        bar.inc(1);
+        // A local map refused before the search (too little of it
+        // observed) is never accepted, whatever the threshold: it does not
+        // bear on where the threshold lies.
+        let Some(map) = map else {
+            continue;
+        };
         let conf = confidence(&map, model.file.temperature, CONFIDENCE_RADIUS_CELLS);
         seen.push((conf, (fix.x - c.truth.0).hypot(fix.y - c.truth.1) / res));
-        bar.inc(1);
     }
     Ok(seen)
 }

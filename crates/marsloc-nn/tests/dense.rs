@@ -87,6 +87,22 @@ fn a_tiny_dense_run_trains_calibrates_and_runs_onboard() {
         },
     );
     assert!(again.unwrap_err().to_string().contains("already finished"));
+    // A run that stopped after its last epoch but before writing its model
+    // (a calibration that failed) resumes at that step, training no more.
+    std::fs::remove_dir_all(out.join("model")).unwrap();
+    let resumed = train_dense(
+        &tiny(),
+        &out,
+        &TrainOptions {
+            resume: true,
+            quiet: true,
+            ..TrainOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(resumed.history.len(), 2);
+    assert_eq!(resumed.calibration, Some(cal));
+    assert!(out.join("model/model.toml").exists());
 
     // The onboard engine gives burn's descriptors.
     let model = DenseModel::load(&out.join("model")).unwrap();
@@ -128,4 +144,34 @@ fn a_tiny_dense_run_trains_calibrates_and_runs_onboard() {
             "descriptors are not all zero"
         );
     }
+}
+
+#[test]
+fn a_dense_run_on_finer_local_maps_trains_and_records_both_resolutions() {
+    // Rover maps at 0.5 m against 1 m orbital patches (the thesis's future
+    // work): the local map is resampled to the descriptor grid.
+    let text = toml::to_string(&*tiny()).unwrap();
+    let mut cfg: DenseTrainConfig = toml::from_str(&text).unwrap();
+    cfg.sim.resolution_m = 0.5;
+    cfg.sim.global_resolution_m = Some(1.0);
+    cfg.train.epochs = 1;
+    assert_eq!(cfg.local_cells(), 20);
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let opts = TrainOptions {
+        quiet: true,
+        ..TrainOptions::default()
+    };
+    let outcome = train_dense(&Valid::new(cfg.clone()).unwrap(), &out, &opts).unwrap();
+    assert!(outcome.history[0].val_loss.is_finite());
+    let model = DenseModel::load(&out.join("model")).unwrap();
+    assert_eq!(model.file.resolution_m, 1.0);
+    assert_eq!(
+        model.file.training["local_resolution_m"].as_float(),
+        Some(0.5)
+    );
+    // A length that is not whole orbital cells is refused by name.
+    cfg.sim.map_length_m = 20.5;
+    let err = Valid::new(cfg).unwrap_err().to_string();
+    assert!(err.contains("sim.map_length_m"), "{err}");
 }

@@ -158,6 +158,7 @@ fn saved(net: &SiameseNet, cfg: &ModelConfig) -> tempfile::TempDir {
         format: MODEL_FORMAT.into(),
         model: cfg.clone(),
         scale_m: 15.0,
+        resolution: None,
         training: Default::default(),
     };
     store::save(dir.path(), net, &file).unwrap();

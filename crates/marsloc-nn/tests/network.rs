@@ -293,6 +293,12 @@ fn partial_convolution_gradients_match_finite_differences() {
             .try_to_vec::<f32>()
             .unwrap();
         let gscale = gx.iter().fold(1e-3f32, |m, v| m.max(v.abs())) as f64;
+        // The layers are linear in a valid cell's value (or nearly, for
+        // symconv's rectified differences between cells 1/64 m apart), so a
+        // wider step loses nothing, and it keeps the f32 rounding of the
+        // summed loss (whose order burn's threads choose) under the
+        // tolerance.
+        let eps = 0.05f32;
         for i in (0..n * n).filter(|&i| x[i].is_finite()).step_by(7) {
             let eval = |delta: f32| {
                 let mut v = x.clone();
@@ -360,6 +366,7 @@ fn models_round_trip_and_refuse_a_foreign_config() {
         format: marsloc_core::model::MODEL_FORMAT.into(),
         model: cfg.clone(),
         scale_m: 15.0,
+        resolution: None,
         training: Default::default(),
     };
     store::save(dir.path(), &net, &file).unwrap();
@@ -412,6 +419,7 @@ fn a_backbone_from_a_file_seeds_both_branches() {
         format: marsloc_core::model::MODEL_FORMAT.into(),
         model: cfg.clone(),
         scale_m: 15.0,
+        resolution: None,
         training: Default::default(),
     };
     store::save(dir.path(), &donor, &file).unwrap();

@@ -314,7 +314,8 @@ pub struct DenseCalibration {
     pub local_cells: usize,
     /// Search window the calibration used, cells.
     pub window_cells: usize,
-    /// Validation fixes the threshold was chosen on.
+    /// Validation fixes the threshold was chosen on (local maps refused
+    /// before the search, as too little observed, are left out).
     pub fixes: usize,
     /// Of those, accepted at the threshold.
     pub accepted: usize,

@@ -85,6 +85,10 @@ impl EmbeddingMap {
         if stride == 0 {
             return Err(Error::invalid("--stride must be at least 1"));
         }
+        if let Some(r) = engine.resolution() {
+            r.local_on(dem.resolution_m())
+                .map_err(|e| Error::invalid(format!("{dem_name}: {e}")))?;
+        }
         let n = engine.cells(Side::Global);
         if dem.width() < n || dem.height() < n {
             return Err(Error::invalid(format!(

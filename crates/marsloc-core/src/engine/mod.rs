@@ -154,6 +154,8 @@ struct Branch {
 pub struct Engine {
     config: ModelConfig,
     scale_m: f64,
+    /// The cell sizes it was trained at, when `model.toml` says.
+    resolution: Option<crate::model::TrainedResolution>,
     /// [`crate::model::tensors_fingerprint`] of the weights.
     fingerprint: u64,
     local: Branch,
@@ -670,14 +672,27 @@ impl Engine {
         let file = ModelFile::read(dir)?;
         let (config, scale_m) = (file.model, file.scale_m);
         let tensors = read_safetensors(&st_path)?;
-        Self::from_tensors(config, scale_m, tensors).map_err(|e| match e {
+        let engine = Self::from_tensors(config, scale_m, tensors).map_err(|e| match e {
             Error::Invalid(reason) => Error::Format {
                 path: st_path.clone(),
                 format: "safetensors",
                 reason,
             },
             e => e,
-        })
+        })?;
+        Ok(engine.with_resolution(file.resolution))
+    }
+
+    /// Records the cell sizes the model was trained at (what
+    /// [`crate::matching::net::NetMatcher`] resamples local maps to).
+    pub fn with_resolution(mut self, resolution: Option<crate::model::TrainedResolution>) -> Self {
+        self.resolution = resolution;
+        self
+    }
+
+    /// The cell sizes the model was trained at, when known.
+    pub fn resolution(&self) -> Option<crate::model::TrainedResolution> {
+        self.resolution
     }
 
     /// Builds an engine from a config and its tensors (names as in
@@ -762,6 +777,7 @@ impl Engine {
         let mut engine = Self {
             config,
             scale_m,
+            resolution: None,
             fingerprint: 0,
             local,
             global,

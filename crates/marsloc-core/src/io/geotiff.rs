@@ -203,6 +203,30 @@ fn geokey_entries(keys: &GeoKeys) -> impl Iterator<Item = &[u16]> {
         .take(n)
 }
 
+/// The CRS of an EPSG code, as GeoTIFF keys would name it (for sources
+/// such as a PLY header that give only the code): a projected CRS, or a
+/// geographic one for codes 4001..=4999, where EPSG keeps its geographic
+/// 2D systems.
+pub(crate) fn epsg_crs(code: u16) -> Crs {
+    let (model, key) = if (4001..=4999).contains(&code) {
+        (2, KEY_GEOGRAPHIC_TYPE)
+    } else {
+        (1, KEY_PROJECTED_CS_TYPE)
+    };
+    let mut directory = vec![1, 1, 0, 3];
+    directory.extend_from_slice(&[KEY_GT_MODEL_TYPE, 0, 1, model]);
+    directory.extend_from_slice(&[KEY_GT_RASTER_TYPE, 0, 1, 1]); // PixelIsArea
+    directory.extend_from_slice(&[key, 0, 1, code]);
+    Crs {
+        text: format!("EPSG:{code}"),
+        geokeys: Some(GeoKeys {
+            directory,
+            doubles: Vec::new(),
+            ascii: String::new(),
+        }),
+    }
+}
+
 fn describe_crs(keys: &GeoKeys) -> String {
     let mut parts = Vec::new();
     if let Some(code) = geokey_short(keys, KEY_PROJECTED_CS_TYPE).filter(|&c| c != USER_DEFINED) {

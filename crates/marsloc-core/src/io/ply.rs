@@ -24,6 +24,8 @@ pub struct PointCloud {
     names: Vec<String>,
     columns: Vec<Vec<f64>>,
     len: usize,
+    /// The header's `comment` and `obj_info` lines.
+    comments: Vec<String>,
 }
 
 impl PointCloud {
@@ -48,6 +50,17 @@ impl PointCloud {
             .iter()
             .position(|n| n == name)
             .map(|i| self.columns[i].as_slice())
+    }
+
+    /// The CRS the header names, as the first `EPSG:CODE` of its
+    /// `comment` or `obj_info` lines (PLY has no CRS field; this is how
+    /// converters such as the Quebec file's record one), or `None`.
+    pub fn crs(&self) -> Option<crate::raster::Crs> {
+        self.comments.iter().find_map(|c| {
+            let at = c.find("EPSG:")? + 5;
+            let digits: String = c[at..].chars().take_while(char::is_ascii_digit).collect();
+            digits.parse().ok().map(super::geotiff::epsg_crs)
+        })
     }
 
     fn xyz(&self) -> Result<Xyz<'_>, ParseError> {
@@ -208,6 +221,12 @@ pub fn read_points(bytes: &[u8]) -> Result<PointCloud, ParseError> {
             names,
             columns,
             len: elements.len(),
+            comments: header
+                .comments
+                .iter()
+                .chain(&header.obj_infos)
+                .cloned()
+                .collect(),
         };
         cloud.xyz()?;
         return Ok(cloud);
@@ -364,7 +383,7 @@ pub(crate) fn read(
     )
     .map_err(|e| e.at(path, "PLY"))?;
     Ok(super::Dem {
-        raster: r.raster,
+        raster: r.raster.with_crs(cloud.crs()),
         format: super::DemFormat::Ply,
         georeferenced: true,
         nodata: None,
@@ -400,6 +419,28 @@ mod tests {
         assert_eq!(g.points_used, 3);
         assert_eq!(g.raster.stats().valid, 2);
         assert!(r.color.is_none());
+    }
+
+    #[test]
+    fn a_crs_named_in_the_header_is_kept_through_a_geotiff() {
+        let named = ASCII.replace(
+            "format ascii 1.0\n",
+            "format ascii 1.0\ncomment lidar (NAD83(CSRS) / MTM zone 7, EPSG:2949), intensity\n",
+        );
+        let cloud = read_points(named.as_bytes()).unwrap();
+        assert_eq!(cloud.crs().unwrap().text, "EPSG:2949");
+        assert!(read_points(ASCII.as_bytes()).unwrap().crs().is_none());
+        let dir = tempfile::tempdir().unwrap();
+        let (ply, tif) = (dir.path().join("c.ply"), dir.path().join("c.tif"));
+        std::fs::write(&ply, &named).unwrap();
+        let dem = crate::io::read_dem(&ply, &crate::io::ReadOptions::default()).unwrap();
+        assert_eq!(dem.raster.crs().unwrap().text, "EPSG:2949");
+        crate::io::write_raster(&dem.raster, &tif).unwrap();
+        let back = crate::io::read_dem(&tif, &crate::io::ReadOptions::default()).unwrap();
+        assert_eq!(back.raster.crs().unwrap().text, "EPSG:2949");
+        // A geographic code is written as one.
+        let geo = super::super::geotiff::epsg_crs(4326);
+        assert_eq!(geo.geokeys.unwrap().directory[4..8], [1024, 0, 1, 2]);
     }
 
     #[test]

@@ -14,7 +14,8 @@
 //! ```
 //!
 //! Poses are in the rover's frame: map coordinates are `x + offset_x_m`,
-//! `y + offset_y_m`. `time` is seconds from the start of the traverse,
+//! `y + offset_y_m` ([`RoverLog::map_position`], [`RoverLog::truth_position`];
+//! `marsloc localize --log LOGDIR --pose ID` does this for the user). `time` is seconds from the start of the traverse,
 //! `heading` degrees clockwise from north. Each local map is a rover-centred
 //! GeoTIFF (NaN where nothing was seen) placed in the pose frame. Logs from
 //! a real rover need only `x, y` (its GPS or best estimate); simulated logs
@@ -156,11 +157,31 @@ impl RoverLog {
         )
     }
 
+    /// The map-frame true position of a pose, when the log knows it
+    /// (simulated logs).
+    pub fn truth_position(&self, pose: &Pose) -> Option<(f64, f64)> {
+        pose.truth
+            .map(|(x, y)| (x + self.manifest.offset_x_m, y + self.manifest.offset_y_m))
+    }
+
+    /// The index of the pose with row id `id`; the error names the log.
+    pub fn pose_index(&self, id: u64, dir: &Path) -> Result<usize> {
+        self.poses.iter().position(|p| p.id == id).ok_or_else(|| {
+            Error::invalid(format!(
+                "{}: no pose {id} in poses.csv (ids {}..{})",
+                dir.display(),
+                self.poses.first().map_or(0, |p| p.id),
+                self.poses.last().map_or(0, |p| p.id)
+            ))
+        })
+    }
+
     /// Indices of the poses that pass the thesis's filters: the local map at
-    /// most `max_local_nan` NaN (0.65), the global patch around the pose at
-    /// most `max_global_nan` NaN (0.05).
+    /// most `max_local_nan` NaN (0.65), the global patch around the pose
+    /// (the local map's extent) at most `max_global_nan` NaN (0.05).
     pub fn filtered(&self, max_local_nan: f64, max_global_nan: f64) -> Result<Vec<usize>> {
-        let n = self.manifest.local_cells;
+        let side_m = self.manifest.local_cells as f64 * self.manifest.local_resolution_m;
+        let n = ((side_m / self.global.resolution_m()).round() as usize).max(1);
         let mut keep = Vec::new();
         for (i, (p, m)) in self.poses.iter().zip(&self.local_maps).enumerate() {
             if m.nan_fraction() > max_local_nan {

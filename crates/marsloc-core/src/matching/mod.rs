@@ -14,6 +14,7 @@
 pub mod census;
 pub mod correlate;
 pub mod dense;
+pub mod method;
 pub mod ncc;
 pub mod net;
 #[cfg(test)]
@@ -24,6 +25,7 @@ use crate::gradient::sobel_magnitude;
 use crate::raster::Raster;
 use crate::window::window_at_world;
 pub use census::{CensusMatcher, census_score_map};
+pub use method::{Method, Models, load_matcher, matcher};
 pub use ncc::{NccMatcher, ncc_score_map};
 
 /// Scores a local map against the orbital map at candidate centres
@@ -55,6 +57,17 @@ pub trait Matcher {
             .iter()
             .map(|&p| Ok(self.score_map(local, global, p, res)?.scores[0]))
             .collect()
+    }
+
+    /// The cell size, metres, this matcher needs the local map at when it
+    /// localizes on an orbital map of `global_resolution_m`:
+    /// [`crate::localize::localize`] resamples a local map of any other
+    /// cell size to it (NaN-aware area averaging) and says so in the fix.
+    /// An error means the matcher cannot use an orbital map of that
+    /// resolution at all. The default is the orbital map's own cell size,
+    /// as correlation compares cell with cell.
+    fn local_resolution_m(&self, global_resolution_m: f64) -> Result<f64> {
+        Ok(global_resolution_m)
     }
 
     /// The closed range every finite score of this matcher lies in, as
@@ -176,7 +189,8 @@ pub(crate) fn search_region(
     let res = global.resolution_m();
     if (local.resolution_m() - res).abs() > 1e-6 * res {
         return Err(Error::invalid(format!(
-            "local map at {} m and global map at {res} m: resample the local map first",
+            "local map at {} m and orbital map at {res} m: localize resamples it, a direct \
+             score map needs one grid",
             local.resolution_m()
         )));
     }

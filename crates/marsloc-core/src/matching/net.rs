@@ -78,6 +78,17 @@ impl Matcher for NetMatcher {
         (0.0, 1.0)
     }
 
+    /// The local cell size the model was trained at (`model.toml`'s
+    /// `[resolution]`), on an orbital map at the trained orbital cell size
+    /// (an error otherwise); a model that records none takes the orbital
+    /// map's.
+    fn local_resolution_m(&self, global_resolution_m: f64) -> Result<f64> {
+        match self.lock().resolution() {
+            Some(r) => r.local_on(global_resolution_m),
+            None => Ok(global_resolution_m),
+        }
+    }
+
     /// `1 - tanh(5 m / scale)`: a network that puts no candidate within
     /// [`MAX_PREDICTED_DISTANCE_M`] of the local map has not recognised the
     /// place, however its scores rank (0.68 at the thesis's 15 m scale).

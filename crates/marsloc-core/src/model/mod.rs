@@ -63,9 +63,43 @@ pub struct ModelFile {
     /// The shift standard deviation the model was trained with, metres: the
     /// localizer's score scale.
     pub scale_m: f64,
+    /// The cell sizes of the maps it was trained on; absent in models from
+    /// before they were recorded, which then take both at the orbital
+    /// map's own cell size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resolution: Option<TrainedResolution>,
     /// Training provenance.
     #[serde(default)]
     pub training: Provenance,
+}
+
+/// The cell sizes a network was trained at (`[resolution]` in
+/// `model.toml`): a rover map finer than the orbital one is the thesis's
+/// future work.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainedResolution {
+    /// The local map's cell size, metres.
+    pub local_m: f64,
+    /// The orbital patch's cell size, metres.
+    pub global_m: f64,
+}
+
+impl TrainedResolution {
+    /// The local map's cell size on an orbital map of `global_m`: the
+    /// trained one, or an error when the orbital map's cells are not the
+    /// ones the model was trained on (a whole-map resample per fix would be
+    /// wasted work; the user resamples the DEM once).
+    pub fn local_on(&self, global_m: f64) -> Result<f64> {
+        if (global_m - self.global_m).abs() > 1e-6 * self.global_m {
+            return Err(Error::invalid(format!(
+                "the model takes orbital patches at {} m per cell and this orbital map is {global_m} m: \
+                 resample the DEM once with marsloc dem convert --resolution {}",
+                self.global_m, self.global_m
+            )));
+        }
+        Ok(self.local_m)
+    }
 }
 
 impl ModelFile {

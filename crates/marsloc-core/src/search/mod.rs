@@ -44,6 +44,35 @@ pub enum Strategy {
     },
 }
 
+/// The coarse grid's step of the coarse-to-fine search by default, cells.
+pub const DEFAULT_COARSE_STEP: usize = 4;
+/// The particle filter's candidates per round by default.
+pub const DEFAULT_PARTICLES: usize = 200;
+/// The particle filter's rounds by default.
+pub const DEFAULT_ROUNDS: usize = 6;
+
+impl Strategy {
+    /// A strategy by the name the CLI and the Python package use (`full`,
+    /// `coarse`, `particles`), with the default settings; `seed` seeds the
+    /// particle filter.
+    pub fn named(name: &str, seed: u64) -> Result<Self> {
+        match name {
+            "full" => Ok(Strategy::Full),
+            "coarse" => Ok(Strategy::CoarseToFine {
+                step_cells: DEFAULT_COARSE_STEP,
+            }),
+            "particles" => Ok(Strategy::Particles {
+                particles: DEFAULT_PARTICLES,
+                iterations: DEFAULT_ROUNDS,
+                seed,
+            }),
+            other => Err(crate::error::Error::invalid(format!(
+                "unknown search {other:?}: use full, coarse or particles"
+            ))),
+        }
+    }
+}
+
 /// A search: the strategy and, optionally, the yaw hypotheses.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Search {

@@ -119,18 +119,63 @@ impl SimConfig {
     /// Reads a config from TOML text: either the fields at the top level or
     /// under a `[sim]` table (so one training TOML can hold it).
     pub fn from_toml(text: &str) -> Result<Self> {
+        Self::from_table(Self::table_of(text)?)
+    }
+
+    /// Reads a config like [`SimConfig::from_toml`] for a verb that uses
+    /// only the fields `used` (`verb` names it in the error): any other
+    /// field, or any table beside `[sim]`, is refused by name rather than
+    /// silently ignored.
+    pub fn from_toml_using(text: &str, used: &[&str], verb: &str) -> Result<Self> {
         let value: toml::Table = text
             .parse()
             .map_err(|e: toml::de::Error| Error::invalid(e.to_string()))?;
-        let table = match value.get("sim") {
+        if value.contains_key("sim")
+            && let Some(other) = value.keys().find(|k| k.as_str() != "sim")
+        {
+            return Err(Error::invalid(format!(
+                "{other} is not used by {verb}: give it a sim config (the fields at the top level \
+                 or under [sim] alone)"
+            )));
+        }
+        let table = Self::table_of(text)?;
+        if let Some(unused) = table.keys().find(|k| !used.contains(&k.as_str())) {
+            return Err(Error::invalid(format!(
+                "sim.{unused} is not used by {verb} (it uses {}): remove it",
+                used.join(", ")
+            )));
+        }
+        Self::from_table(table)
+    }
+
+    /// The `[sim]` table of a TOML text, or its top level when it has none.
+    fn table_of(text: &str) -> Result<toml::Table> {
+        let value: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| Error::invalid(e.to_string()))?;
+        Ok(match value.get("sim") {
             Some(toml::Value::Table(t)) => t.clone(),
             _ => value,
-        };
+        })
+    }
+
+    fn from_table(table: toml::Table) -> Result<Self> {
         let cfg: SimConfig = table
             .try_into()
             .map_err(|e: toml::de::Error| Error::invalid(e.message().to_string()))?;
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// The thesis's settings at a DEM's own cell size: 80 x 80-cell local
+    /// maps (what `evaluate` simulates without a config).
+    pub fn for_dem(dem: &Raster) -> Self {
+        let res = dem.resolution_m();
+        Self {
+            resolution_m: res,
+            map_length_m: 80.0 * res,
+            ..Self::default()
+        }
     }
 
     /// The local map's size.
@@ -541,6 +586,28 @@ impl PairGenerator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_verb_refuses_the_sim_fields_it_does_not_use() {
+        let used = ["map_length_m", "resolution_m"];
+        let ok = SimConfig::from_toml_using("[sim]\nresolution_m = 0.5\n", &used, "evaluate");
+        assert_eq!(ok.unwrap().resolution_m, 0.5);
+        let err = SimConfig::from_toml_using("noise_m = 1.0\n", &used, "evaluate").unwrap_err();
+        assert!(
+            err.to_string().contains(
+                "sim.noise_m is not used by evaluate (it uses map_length_m, resolution_m)"
+            ),
+            "{err}"
+        );
+        let err = SimConfig::from_toml_using("[sim]\n[model]\nalpha = 1.0\n", &used, "evaluate")
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("model is not used by evaluate"),
+            "{err}"
+        );
+        // Misspelt fields are still refused as unknown.
+        assert!(SimConfig::from_toml_using("resolution = 2\n", &used, "x").is_err());
+    }
     use crate::sim::terrain::{TerrainConfig, synthesize};
 
     fn dem() -> Raster {

@@ -186,6 +186,10 @@ fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val:
         format: MODEL_FORMAT.into(),
         model: cfg.model.clone(),
         scale_m: cfg.sim.shift_std_m,
+        resolution: Some(marsloc_core::model::TrainedResolution {
+            local_m: cfg.sim.local_size().resolution_m,
+            global_m: cfg.sim.global_size().resolution_m,
+        }),
         training: Provenance {
             train_dems: cfg.data.train.clone(),
             validation_dem: cfg.data.validation.clone(),

@@ -2,11 +2,12 @@
 //! simulate a rover, localize it with every method (the shipped networks
 //! are built into the binary), picture the score maps and evaluate.
 
-use super::evaluate::{evaluate_methods, simulated_description};
+use super::evaluate::evaluate_methods;
 use super::methods::{Method, Models, matcher};
 use anyhow::{Context, Result};
 use clap::Args;
 use marsloc_core::eval::simulate_cases;
+use marsloc_core::eval::simulated_description;
 use marsloc_core::io::write_atomic;
 use marsloc_core::localize::{Acceptance, localize};
 use marsloc_core::model::{CONFIG_FILE, WEIGHTS_FILE};

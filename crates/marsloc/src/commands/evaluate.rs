@@ -3,13 +3,14 @@
 //! ([`marsloc_core::eval`] does the work; this verb reads the flags, makes
 //! the cases and shows progress).
 
-use super::methods::{Method, Models, SearchArgs, matcher, read};
+use super::methods::{Method, Models, SearchArgs, matcher, method_parser, read};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
-use marsloc_core::eval::{Case, ReportSetup, evaluate, simulate_cases, write_report};
-use marsloc_core::localize::Acceptance;
+use marsloc_core::eval::{
+    Case, ReportSetup, evaluate, orbital_map, sim_config_from_toml, simulate_cases, write_report,
+};
 use marsloc_core::matching::Matcher;
 use marsloc_core::search::Search;
 use marsloc_core::sim::pairs::SimConfig;
@@ -41,7 +42,7 @@ pub struct EvaluateArgs {
     #[arg(long, default_value_t = 100)]
     pub count: usize,
     /// Methods, comma-separated (dense and nn need --model).
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "ncc,census")]
+    #[arg(long, value_parser = method_parser(), value_delimiter = ',', default_value = "ncc,census")]
     pub methods: Vec<Method>,
     #[command(flatten)]
     pub search: SearchArgs,
@@ -51,8 +52,14 @@ pub struct EvaluateArgs {
     /// Seed of poses and local maps.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Simulation settings (SimConfig TOML) for the local maps (default: the
-    /// thesis's, 80 x 80 cells at the DEM's own resolution).
+    /// Simulation settings for the local maps: a TOML of the fields at the
+    /// top level or under [sim] (map_length_m, resolution_m,
+    /// global_resolution_m, max_nan, noise_m, noise_feature_m,
+    /// perspective_scale, occlusion, mast_height_m, max_range_m; any other
+    /// is an error). Local maps are simulated at resolution_m and the DEM
+    /// is resampled once to global_resolution_m when that differs; each
+    /// method resamples the local map to the cells it needs. Default: the
+    /// thesis's, 80 x 80 cells at the DEM's own resolution.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Report directory (report.md, report.json, plots).
@@ -83,21 +90,16 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         let dem_path = args.dem.as_deref().context("--dem or --log is needed")?;
         let dem = read(dem_path)?;
         let sim: SimConfig = match &args.config {
-            Some(p) => SimConfig::from_toml(
+            Some(p) => sim_config_from_toml(
                 &std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?,
             )
             .with_context(|| format!("{}", p.display()))?,
-            None => {
-                let res = dem.resolution_m();
-                SimConfig {
-                    resolution_m: res,
-                    map_length_m: 80.0 * res,
-                    ..SimConfig::default()
-                }
-            }
+            None => SimConfig::for_dem(&dem),
         };
-        let window = args.window.unwrap_or(100.0 * sim.resolution_m);
+        let orbital_res = sim.global_resolution_m.unwrap_or(dem.resolution_m());
+        let window = args.window.unwrap_or(100.0 * orbital_res);
         let cases = simulate_cases(&dem, &sim, args.count, window, args.seed)?;
+        let dem = orbital_map(dem, &sim)?;
         let name = dem_path
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
@@ -106,7 +108,7 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
             dem,
             name,
             cases,
-            simulated_description(&sim, args.count),
+            marsloc_core::eval::simulated_description(&sim, args.count),
             window,
             Some(sim),
         )
@@ -132,15 +134,6 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
     Ok(())
 }
 
-/// What simulated cases are, in a sentence for the report.
-pub fn simulated_description(sim: &SimConfig, count: usize) -> String {
-    format!(
-        "{count} simulated local maps ({} m, noise {} m, occlusion {}), true position within \
-         the window around the prior",
-        sim.map_length_m, sim.noise_m, sim.occlusion
-    )
-}
-
 /// The poses of a rover log that pass the thesis's filters and have a true
 /// position, as cases: recorded local map, truth and prior in map frame.
 fn log_cases(
@@ -148,25 +141,15 @@ fn log_cases(
     dir: &Path,
     count: usize,
 ) -> Result<Vec<Case>> {
-    let res = log.global.resolution_m();
-    if (res - log.manifest.local_resolution_m).abs() > 1e-9 {
-        bail!(
-            "{}: the local maps are {} m per cell and global.tif {res} m; evaluate needs one resolution \
-             (resample global.tif with marsloc dem convert --resolution)",
-            dir.display(),
-            log.manifest.local_resolution_m
-        );
-    }
     let mut cases = Vec::new();
     for i in log.filtered(0.65, 0.05)? {
         let pose = &log.poses[i];
-        let Some((tx, ty)) = pose.truth else {
+        let Some(truth) = log.truth_position(pose) else {
             continue;
         };
-        let (ox, oy) = (log.manifest.offset_x_m, log.manifest.offset_y_m);
         cases.push(Case {
             local: log.local_maps[i].clone(),
-            truth: (tx + ox, ty + oy),
+            truth,
             prior: log.map_position(pose),
         });
         if cases.len() == count {
@@ -206,18 +189,16 @@ pub fn evaluate_methods(
     let matchers: Vec<Box<dyn Matcher>> = methods
         .iter()
         .map(|&m| matcher(m, models, dem))
-        .collect::<Result<_>>()?;
-    let setup = ReportSetup {
-        dem: dem_name.to_string(),
-        described: described.to_string(),
-        search: *search,
-        acceptance: Acceptance::default(),
-        window_m: window,
+        .collect::<marsloc_core::Result<_>>()?;
+    let setup = ReportSetup::new(
+        dem_name,
+        described,
+        *search,
+        window,
         seed,
-        sim: sim.map(serde_json::to_value).transpose()?,
-        models: models.infos(methods)?,
-        version: env!("CARGO_PKG_VERSION").to_string(),
-    };
+        sim,
+        models.infos(methods)?,
+    )?;
     // The directory is made when the report is written, so a failure
     // on the way leaves nothing.
     marsloc_core::io::check_output_dir(out)?;
@@ -239,6 +220,7 @@ pub fn evaluate_methods(
         |name| {
             bar.set_message(name.to_string());
             bar.inc(1);
+            Ok(())
         },
     )?;
     bar.finish_and_clear();

@@ -1,7 +1,13 @@
 //! `marsloc localize`: find the rover on the orbital map from its local map
 //! and a prior position, with any method and search.
+//!
+//! Positions are in the orbital map's world frame. A pose of a rover log
+//! (`--log LOGDIR --pose ID`) gives the local map, the prior (its recorded
+//! position) and, in simulated logs, the truth, moved from the log's pose
+//! frame into the map frame by the manifest's offset, so no hand
+//! arithmetic is needed.
 
-use super::methods::{Method, Models, SearchArgs, matcher, read};
+use super::methods::{Method, Models, SearchArgs, matcher, method_parser, read};
 use anyhow::{Context, Result};
 use clap::Args;
 use marsloc_core::io::check_output;
@@ -12,20 +18,33 @@ use std::path::PathBuf;
 /// Arguments of `marsloc localize`.
 #[derive(Debug, Args)]
 pub struct LocalizeArgs {
-    /// The orbital DEM (`--global` is the old spelling).
-    #[arg(long, alias = "global")]
-    pub dem: PathBuf,
-    /// The rover's local map (any DEM format; NaN or no-data where unseen), at the orbital resolution.
-    #[arg(long)]
-    pub local: PathBuf,
-    /// Prior position X,Y in the orbital map's world coordinates (metres).
-    #[arg(long, allow_hyphen_values = true)]
-    pub prior: String,
+    /// The orbital DEM (`--global` is the old spelling; with --log, default
+    /// the log's global.tif).
+    #[arg(long, alias = "global", required_unless_present = "log")]
+    pub dem: Option<PathBuf>,
+    /// The rover's local map (any DEM format; NaN or no-data where unseen),
+    /// at any cell size: it is resampled to the cells the method needs, and
+    /// the fix says so.
+    #[arg(long, required_unless_present = "log", conflicts_with = "log")]
+    pub local: Option<PathBuf>,
+    /// A rover-log directory (`marsloc sim traverse`): localize its pose
+    /// --pose, with that pose's local map, its recorded position as the
+    /// prior and its true position (when logged) as --truth, all in the
+    /// map frame.
+    #[arg(long, requires = "pose")]
+    pub log: Option<PathBuf>,
+    /// The pose id (poses.csv's id column) to localize, with --log.
+    #[arg(long, requires = "log")]
+    pub pose: Option<u64>,
+    /// Prior position X,Y in the orbital map's world coordinates (metres;
+    /// with --log, default the pose's recorded position).
+    #[arg(long, allow_hyphen_values = true, required_unless_present = "log")]
+    pub prior: Option<String>,
     /// Side of the square search window around the prior, metres.
     #[arg(long, default_value_t = 100.0)]
     pub window: f64,
     /// Matcher: dense and nn need --model.
-    #[arg(long, value_enum, default_value_t = Method::Ncc)]
+    #[arg(long, value_parser = method_parser(), default_value_t = Method::Ncc)]
     pub method: Method,
     /// Model directory for --method nn or dense.
     #[arg(long)]
@@ -63,21 +82,79 @@ fn parse_xy(s: &str) -> Result<(f64, f64)> {
     ))
 }
 
-/// `marsloc localize`.
-pub fn run_localize(args: LocalizeArgs) -> Result<()> {
-    let prior = parse_xy(&args.prior).context("--prior")?;
-    let truth = args
+/// What to localize: the orbital map, the local map, the prior and the
+/// truth, from the flags or from a rover log's pose.
+struct Inputs {
+    dem: marsloc_core::Raster,
+    local: marsloc_core::Raster,
+    /// Names the local map in errors.
+    local_name: String,
+    prior: (f64, f64),
+    truth: Option<(f64, f64)>,
+}
+
+fn inputs(args: &LocalizeArgs) -> Result<Inputs> {
+    let flag_prior = args
+        .prior
+        .as_deref()
+        .map(parse_xy)
+        .transpose()
+        .context("--prior")?;
+    let flag_truth = args
         .truth
         .as_deref()
         .map(parse_xy)
         .transpose()
         .context("--truth")?;
+    let Some(dir) = &args.log else {
+        let (dem, local) = (
+            args.dem.as_deref().context("--dem is needed")?,
+            args.local.as_deref().context("--local is needed")?,
+        );
+        return Ok(Inputs {
+            dem: read(dem)?,
+            local: read(local)?,
+            local_name: local.display().to_string(),
+            prior: flag_prior.context("--prior is needed")?,
+            truth: flag_truth,
+        });
+    };
+    let log = marsloc_core::io::rover_log::RoverLog::load(dir)?;
+    let id = args.pose.context("--pose is needed with --log")?;
+    let i = log.pose_index(id, dir)?;
+    let prior = flag_prior.unwrap_or(log.map_position(&log.poses[i]));
+    let truth = flag_truth.or(log.truth_position(&log.poses[i]));
+    let mut local_maps = log.local_maps;
+    Ok(Inputs {
+        dem: match &args.dem {
+            Some(p) => read(p)?,
+            None => log.global,
+        },
+        local: local_maps.swap_remove(i),
+        local_name: format!("{} pose {id}", dir.display()),
+        prior,
+        truth,
+    })
+}
+
+/// `marsloc localize`.
+pub fn run_localize(args: LocalizeArgs) -> Result<()> {
     let search = args.search.search(0)?;
     if let Some(h) = &args.heatmap {
-        check_output(h, &[args.dem.as_path(), args.local.as_path()])?;
+        let inputs: Vec<&std::path::Path> = [&args.dem, &args.local, &args.log]
+            .into_iter()
+            .flatten()
+            .map(|p| p.as_path())
+            .collect();
+        check_output(h, &inputs)?;
     }
-    let global = read(&args.dem)?;
-    let local = read(&args.local)?;
+    let Inputs {
+        dem: global,
+        local,
+        local_name,
+        prior,
+        truth,
+    } = inputs(&args)?;
     let m = matcher(
         args.method,
         &Models::of(args.model.as_deref(), None, args.embeddings.as_deref()),
@@ -97,7 +174,7 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         &search,
         &acceptance,
     )
-    .with_context(|| format!("{}", args.local.display()))?;
+    .with_context(|| local_name.clone())?;
     if let (Some(p), Some(map)) = (&args.heatmap, &map) {
         fix_heatmap(map, &fix, truth, &format!("{} score map", fix.method))?.save_png(p)?;
     }
@@ -110,7 +187,7 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!(
-            "{}: ({:.2}, {:.2}), score {:.3}, distinctiveness {:.3}{}{}, {} ({} candidates, {:.1} ms){}",
+            "{}: ({:.2}, {:.2}), score {:.3}, distinctiveness {:.3}{}{}, {} ({} candidates, {:.1} ms{}){}",
             fix.method,
             fix.x,
             fix.y,
@@ -128,6 +205,7 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
             },
             fix.evaluations,
             fix.search_ms,
+            fix.resampled.map(|r| format!(", {r}")).unwrap_or_default(),
             error
                 .map(|e| format!(", error {e:.2} m"))
                 .unwrap_or_default()

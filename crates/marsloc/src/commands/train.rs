@@ -377,7 +377,18 @@ pub fn run_predict(args: PredictArgs) -> Result<()> {
     };
     let (local_map, global_map) = (read(&args.local)?, read(&args.global)?);
     let (lr, gr) = (local_map.resolution_m(), global_map.resolution_m());
-    if (lr - gr).abs() > 1e-3 * gr {
+    if let Some(r) = file.resolution {
+        // A model trained on two cell sizes takes each map at its own.
+        for (have, want, path) in [(lr, r.local_m, &args.local), (gr, r.global_m, &args.global)] {
+            if (have - want).abs() > 1e-3 * want {
+                bail!(
+                    "{}: {have} m cells, but the model was trained on {want} m cells for it \
+                     (resample it with marsloc dem convert --resolution {want})",
+                    path.display()
+                );
+            }
+        }
+    } else if (lr - gr).abs() > 1e-3 * gr {
         bail!(
             "{}: {lr} m cells, but {} has {gr} m cells; the network compares maps of one cell size \
              (resample one with marsloc dem convert --resolution)",
