@@ -156,3 +156,27 @@ def test_torch_dataset_yields_tensor_batches(data):
     assert len(items) == 2
     local, global_, distance = items[0]
     assert local.shape == (3, 1, 32, 32) and distance.dtype == torch.float64
+
+
+def test_ctrl_c_stops_a_long_evaluation(data):
+    import signal
+    import sys
+    import time
+
+    script = (
+        "import signal, marsloc\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+        "print('started', flush=True)\n"
+        "try:\n"
+        f"    marsloc.evaluate({str(data / GALE)!r}, methods=['census'], count=5000, seed=1)\n"
+        "    print('finished')\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted')\n"
+    )
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "started"
+    time.sleep(2.0)
+    child.send_signal(signal.SIGINT)
+    # 5,000 census fixes take minutes; the interrupt ends it at the next fix.
+    out, _ = child.communicate(timeout=60)
+    assert out.strip() == "interrupted"
