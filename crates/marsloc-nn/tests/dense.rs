@@ -77,29 +77,17 @@ fn a_tiny_dense_run_trains_calibrates_and_runs_onboard() {
         3
     );
     // A finished run is not trained again.
-    let again = train_dense(
-        &tiny(),
-        &out,
-        &TrainOptions {
-            resume: true,
-            quiet: true,
-            ..TrainOptions::default()
-        },
-    );
+    let resume = TrainOptions {
+        resume: true,
+        quiet: true,
+        ..TrainOptions::default()
+    };
+    let again = train_dense(&tiny(), &out, &resume);
     assert!(again.unwrap_err().to_string().contains("already finished"));
     // A run that stopped after its last epoch but before writing its model
     // (a calibration that failed) resumes at that step, training no more.
     std::fs::remove_dir_all(out.join("model")).unwrap();
-    let resumed = train_dense(
-        &tiny(),
-        &out,
-        &TrainOptions {
-            resume: true,
-            quiet: true,
-            ..TrainOptions::default()
-        },
-    )
-    .unwrap();
+    let resumed = train_dense(&tiny(), &out, &resume).unwrap();
     assert_eq!(resumed.history.len(), 2);
     assert_eq!(resumed.calibration, Some(cal));
     assert!(out.join("model/model.toml").exists());
