@@ -62,10 +62,14 @@ pub fn sim_config_from_toml(text: &str) -> Result<crate::sim::pairs::SimConfig> 
 /// on the DEM first: local maps take its finer detail.
 pub fn orbital_map(dem: Raster, sim: &crate::sim::pairs::SimConfig) -> Result<Raster> {
     match sim.global_resolution_m {
-        Some(g) if (g - dem.resolution_m()).abs() > 1e-9 * g => {
-            crate::resample::resample_area(&dem, g)
+        Some(g) => {
+            let resampled = match crate::resample::at_resolution(&dem, g)? {
+                std::borrow::Cow::Owned(r) => Some(r),
+                std::borrow::Cow::Borrowed(_) => None,
+            };
+            Ok(resampled.unwrap_or(dem))
         }
-        _ => Ok(dem),
+        None => Ok(dem),
     }
 }
 

@@ -376,17 +376,12 @@ pub fn local_for<'a>(
 ) -> Result<(std::borrow::Cow<'a, Raster>, Option<Resampled>)> {
     let want = matcher.local_resolution_m(global.resolution_m())?;
     let have = local.resolution_m();
-    if (have - want).abs() <= 1e-6 * want {
-        return Ok((std::borrow::Cow::Borrowed(local), None));
-    }
-    let resampled = crate::resample::resample_area(local, want)?;
-    Ok((
-        std::borrow::Cow::Owned(resampled),
-        Some(Resampled {
-            from_m: have,
-            to_m: want,
-        }),
-    ))
+    let local = crate::resample::at_resolution(local, want)?;
+    let resampled = matches!(local, std::borrow::Cow::Owned(_)).then_some(Resampled {
+        from_m: have,
+        to_m: want,
+    });
+    Ok((local, resampled))
 }
 
 /// The fraction of valid cells of a map steeper than `threshold`.

@@ -58,6 +58,18 @@ pub fn resample_area(raster: &Raster, resolution_m: f64) -> Result<Raster> {
     Ok(Raster::new(out_w, out_h, data, transform)?.with_crs(raster.crs().cloned()))
 }
 
+/// `raster` at square cells of `resolution_m`: itself (borrowed) when it
+/// already has them, else [`resample_area`]'s copy. Whoever needs a map at
+/// given cells (a matcher's local map, an evaluation's orbital map, a pair
+/// generator's DEMs) asks here.
+pub fn at_resolution(raster: &Raster, resolution_m: f64) -> Result<std::borrow::Cow<'_, Raster>> {
+    if (raster.resolution_m() - resolution_m).abs() <= 1e-6 * resolution_m {
+        Ok(std::borrow::Cow::Borrowed(raster))
+    } else {
+        resample_area(raster, resolution_m).map(std::borrow::Cow::Owned)
+    }
+}
+
 /// Bilinear upsampling; the column taps are shared by every row, and cells
 /// whose four neighbours are valid skip the NaN-aware sampler.
 fn upsample(raster: &Raster, sx: f64, sy: f64, out_w: usize, out_h: usize) -> Vec<f32> {

@@ -447,7 +447,7 @@ fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, seed: u64) -> Batch {
 /// grid of `to_m` cells: itself, or resampled as a fix resamples it
 /// ([`marsloc_core::localize::local_for`]).
 fn on_grid(local: &[f32], n: usize, from_m: f64, to_m: f64) -> std::borrow::Cow<'_, [f32]> {
-    if (from_m - to_m).abs() <= 1e-9 * to_m {
+    if (from_m - to_m).abs() <= 1e-6 * to_m {
         return std::borrow::Cow::Borrowed(local);
     }
     let gt = marsloc_core::raster::GeoTransform::with_resolution(from_m)

@@ -255,22 +255,23 @@ impl PairGenerator {
     fn make(&self, start: u64, count: usize) -> marsloc_core::Result<FlatBatch> {
         make_batch(&self.source, &self.pool, self.seed, start, count)
     }
+}
 
-    fn to_numpy<'py>(
-        &self,
-        py: Python<'py>,
-        (local, global, distance): FlatBatch,
-    ) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
-        let n = distance.len();
-        let (l, g) = (self.local_cells, self.global_cells);
-        let local = PyArray1::from_vec(py, local).reshape([n, l, l])?;
-        let global = PyArray1::from_vec(py, global).reshape([n, g, g])?;
-        let distance = PyArray1::from_vec(py, distance);
-        pyo3::types::PyTuple::new(
-            py,
-            [local.into_any(), global.into_any(), distance.into_any()],
-        )
-    }
+/// A batch as numpy: (count x L x L, count x G x G, count), no copies.
+fn batch_to_numpy<'py>(
+    py: Python<'py>,
+    (local, global, distance): FlatBatch,
+    l: usize,
+    g: usize,
+) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
+    let n = distance.len();
+    let local = PyArray1::from_vec(py, local).reshape([n, l, l])?;
+    let global = PyArray1::from_vec(py, global).reshape([n, g, g])?;
+    let distance = PyArray1::from_vec(py, distance);
+    pyo3::types::PyTuple::new(
+        py,
+        [local.into_any(), global.into_any(), distance.into_any()],
+    )
 }
 
 fn make_batch(
@@ -353,7 +354,7 @@ impl PairGenerator {
         count: usize,
     ) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
         let flat = py.detach(|| self.make(start, count)).map_err(py_err)?;
-        self.to_numpy(py, flat)
+        batch_to_numpy(py, flat, self.local_cells, self.global_cells)
     }
 
     /// Consecutive batches of `batch_size` pairs from pair `start`
@@ -441,15 +442,7 @@ impl Batches {
                 Ok(batch) => {
                     *slot = Some(rx);
                     let flat = batch.map_err(py_err)?;
-                    let n = flat.2.len();
-                    let (l, g) = (self.local_cells, self.global_cells);
-                    let local = PyArray1::from_vec(py, flat.0).reshape([n, l, l])?;
-                    let global = PyArray1::from_vec(py, flat.1).reshape([n, g, g])?;
-                    let distance = PyArray1::from_vec(py, flat.2);
-                    return Ok(Some(pyo3::types::PyTuple::new(
-                        py,
-                        [local.into_any(), global.into_any(), distance.into_any()],
-                    )?));
+                    return batch_to_numpy(py, flat, self.local_cells, self.global_cells).map(Some);
                 }
                 Err(RecvTimeoutError::Timeout) => {
                     if let Err(e) = py.check_signals() {
@@ -748,21 +741,12 @@ impl Model {
         let all = maps.as_array();
         let mut data = Vec::with_capacity(shape[0] * c * c);
         for k in 0..shape[0] {
-            let one: Vec<f32> = all
+            let one = all
                 .index_axis(numpy::ndarray::Axis(0), k)
                 .iter()
                 .copied()
                 .collect();
-            let gt = GeoTransform::with_resolution(1.0).map_err(py_err)?;
-            let r = Raster::new(c, c, one, gt).map_err(py_err)?;
-            data.extend(
-                if is_global {
-                    global_input(&r)
-                } else {
-                    local_input(&r)
-                }
-                .map_err(py_err)?,
-            );
+            data.extend(prepare_map(one, c, is_global)?);
         }
         let mut out = vec![0.0; shape[0] * dim];
         py.detach(|| self.lock().embed(side, &data, &mut out))
@@ -808,8 +792,14 @@ fn prepared(
             "{name}: the map is {w} x {h} cells; the model takes {cells} x {cells}"
         )));
     }
+    prepare_map(map.as_array().iter().copied().collect(), cells, global)
+}
+
+/// One `cells` x `cells` map as a branch takes it: a local map's mean
+/// removed, or an orbital patch inpainted and its mean removed.
+fn prepare_map(values: Vec<f32>, cells: usize, global: bool) -> PyResult<Vec<f32>> {
     let gt = GeoTransform::with_resolution(1.0).map_err(py_err)?;
-    let r = Raster::new(w, h, map.as_array().iter().copied().collect(), gt).map_err(py_err)?;
+    let r = Raster::new(cells, cells, values, gt).map_err(py_err)?;
     if global {
         global_input(&r)
     } else {

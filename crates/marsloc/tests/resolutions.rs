@@ -165,6 +165,18 @@ fn a_traverse_pose_localizes_in_the_map_frame_with_no_hand_arithmetic() {
         }
     }
     assert!(accepted >= 4, "{accepted} of 7 poses accepted");
+    // The log's files are inputs: a heatmap over its orbital map is refused.
+    let global = std::fs::read(log.join("global.tif")).unwrap();
+    marsloc()
+        .arg("localize")
+        .arg("--log")
+        .arg(&log)
+        .args(["--pose", "3", "--heatmap"])
+        .arg(log.join("global.tif"))
+        .assert()
+        .failure()
+        .stderr(contains("is the input"));
+    assert_eq!(std::fs::read(log.join("global.tif")).unwrap(), global);
     marsloc()
         .arg("localize")
         .arg("--log")

@@ -209,7 +209,8 @@ impl RoverLog {
     }
 }
 
-fn local_path(dir: &Path, id: u64) -> PathBuf {
+/// The local map file of pose `id` in the log directory `dir`.
+pub fn local_path(dir: &Path, id: u64) -> PathBuf {
     dir.join("local").join(format!("{id:06}.tif"))
 }
 

@@ -384,24 +384,19 @@ mod tests {
             (9, 9, 1, 1),
         ] {
             // Invalid cells in both, about one in five.
-            let image: Vec<u32> = (0..iw * ih)
-                .map(|_| {
-                    if next() % 5 == 0 {
-                        INVALID
-                    } else {
-                        next() & 0x00ff_ffff
-                    }
-                })
-                .collect();
-            let templ: Vec<u32> = (0..tw * th)
-                .map(|_| {
-                    if next() % 5 == 0 {
-                        INVALID
-                    } else {
-                        next() & 0x00ff_ffff
-                    }
-                })
-                .collect();
+            let mut codes = |n: usize| -> Vec<u32> {
+                (0..n)
+                    .map(|_| {
+                        if next() % 5 == 0 {
+                            INVALID
+                        } else {
+                            next() & 0x00ff_ffff
+                        }
+                    })
+                    .collect()
+            };
+            let image = codes(iw * ih);
+            let templ = codes(tw * th);
             let fast = census_scores(&image, iw, ih, &templ, tw, th).unwrap();
             let (ow, oh) = (iw - tw + 1, ih - th + 1);
             assert_eq!(

@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 use crate::gradient::slope;
 use crate::inpaint::inpaint;
 use crate::raster::Raster;
-use crate::resample::resample_area;
+use crate::resample::at_resolution;
 use crate::sim::distort::{NoiseTexture, random_perspective, warp};
 use crate::sim::occlusion::OcclusionPlan;
 use crate::window::window_at_world;
@@ -351,13 +351,7 @@ impl PairGenerator {
                 y1 - y0
             )));
         }
-        let at = |res: f64| -> Result<Raster> {
-            if (res - dem.resolution_m()).abs() < 1e-9 * res {
-                Ok(dem.clone())
-            } else {
-                resample_area(dem, res)
-            }
-        };
+        let at = |res: f64| -> Result<Raster> { Ok(at_resolution(dem, res)?.into_owned()) };
         // The CRS is not needed for patches; dropping it spares a clone per window.
         let local_dem = at(l.resolution_m)?.with_crs(None);
         let global_dem = if (g.resolution_m - l.resolution_m).abs() < 1e-12 {

@@ -91,6 +91,8 @@ struct Inputs {
     local_name: String,
     prior: (f64, f64),
     truth: Option<(f64, f64)>,
+    /// The files read, which no output may replace.
+    files: Vec<PathBuf>,
 }
 
 fn inputs(args: &LocalizeArgs) -> Result<Inputs> {
@@ -117,6 +119,7 @@ fn inputs(args: &LocalizeArgs) -> Result<Inputs> {
             local_name: local.display().to_string(),
             prior: flag_prior.context("--prior is needed")?,
             truth: flag_truth,
+            files: vec![dem.to_path_buf(), local.to_path_buf()],
         });
     };
     let log = marsloc_core::io::rover_log::RoverLog::load(dir)?;
@@ -124,6 +127,11 @@ fn inputs(args: &LocalizeArgs) -> Result<Inputs> {
     let i = log.pose_index(id, dir)?;
     let prior = flag_prior.unwrap_or(log.map_position(&log.poses[i]));
     let truth = flag_truth.or(log.truth_position(&log.poses[i]));
+    let mut files = vec![
+        dir.join(&log.manifest.global_dem),
+        marsloc_core::io::rover_log::local_path(dir, id),
+    ];
+    files.extend(args.dem.clone());
     let mut local_maps = log.local_maps;
     Ok(Inputs {
         dem: match &args.dem {
@@ -134,27 +142,25 @@ fn inputs(args: &LocalizeArgs) -> Result<Inputs> {
         local_name: format!("{} pose {id}", dir.display()),
         prior,
         truth,
+        files,
     })
 }
 
 /// `marsloc localize`.
 pub fn run_localize(args: LocalizeArgs) -> Result<()> {
     let search = args.search.search(0)?;
-    if let Some(h) = &args.heatmap {
-        let inputs: Vec<&std::path::Path> = [&args.dem, &args.local, &args.log]
-            .into_iter()
-            .flatten()
-            .map(|p| p.as_path())
-            .collect();
-        check_output(h, &inputs)?;
-    }
     let Inputs {
         dem: global,
         local,
         local_name,
         prior,
         truth,
+        files,
     } = inputs(&args)?;
+    if let Some(h) = &args.heatmap {
+        let files: Vec<&std::path::Path> = files.iter().map(|p| p.as_path()).collect();
+        check_output(h, &files)?;
+    }
     let m = matcher(
         args.method,
         &Models::of(args.model.as_deref(), None, args.embeddings.as_deref()),
