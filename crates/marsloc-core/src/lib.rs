@@ -32,6 +32,8 @@
 //! pictures (no plotters, image or embedded font), for flight software.
 #![deny(missing_docs)]
 
+#[cfg(feature = "pictures")]
+pub mod canvas;
 pub mod config;
 pub mod engine;
 pub mod error;

@@ -7,6 +7,7 @@
 //! there is more than one series) and are drawn with `plotters` into a
 //! buffer that is written atomically, so a chart is never half a file.
 
+use crate::canvas::Canvas;
 use crate::error::{Error, Result};
 use crate::localize::Fix;
 use crate::matching::ScoreMap;
@@ -84,13 +85,13 @@ fn range_of(values: impl Iterator<Item = f64>) -> (f64, f64) {
 
 fn draw(
     style: &ChartStyle,
-    f: impl FnOnce(DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<()>,
+    f: impl FnOnce(DrawingArea<Canvas, plotters::coord::Shift>) -> Result<()>,
 ) -> Result<RgbImage> {
     ensure_font();
     let (w, h) = style.size_px;
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let root = Canvas::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         f(root.clone())?;
         root.present().map_err(err)?;
@@ -104,13 +105,13 @@ fn draw(
 
 type Chart<'a, 'b> = ChartContext<
     'a,
-    BitMapBackend<'b>,
+    Canvas<'b>,
     Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
 >;
 
 /// The titled, labelled axes every x-y chart shares.
 fn frame<'a, 'b>(
-    root: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    root: &'a DrawingArea<Canvas<'b>, plotters::coord::Shift>,
     style: &ChartStyle,
     x: std::ops::Range<f64>,
     y: std::ops::Range<f64>,
@@ -343,7 +344,7 @@ pub fn render_heatmap(map: &ScoreMap, marks: &[Mark], title: &str) -> Result<Rgb
     let span = if hi > lo { hi - lo } else { 1.0 };
     let half = map.size as f64 * map.step_m / 2.0;
     {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let root = Canvas::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let (plot, bar) = root.split_horizontally(w - 110);
         let mut chart = ChartBuilder::on(&plot)

@@ -6,6 +6,7 @@
 //! text and bars are drawn with `plotters` using the DejaVu Sans Mono font
 //! embedded in the crate, so rendering needs no system fonts.
 
+use crate::canvas::Canvas;
 use crate::error::{Error, Result};
 use crate::gradient::sobel;
 use crate::io::write_atomic;
@@ -16,7 +17,8 @@ use plotters::style::FontStyle;
 use std::path::Path;
 use std::sync::OnceLock;
 
-static FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSansMono.ttf");
+/// The embedded font (DejaVu Sans Mono), for plotters and [`crate::canvas`].
+pub(crate) static FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSansMono.ttf");
 
 /// The font family name registered with plotters.
 pub const FONT_FAMILY: &str = "marsloc-mono";
@@ -197,7 +199,7 @@ pub fn draw_overlays(
     overlays: &[Overlay],
 ) -> Result<()> {
     let (w, h) = (img.width as u32, img.height as u32);
-    let area = BitMapBackend::with_buffer(&mut img.pixels, (w, h)).into_drawing_area();
+    let area = Canvas::with_buffer(&mut img.pixels, (w, h)).into_drawing_area();
     for o in overlays {
         let mut pts: Vec<(i32, i32)> = o
             .points
@@ -294,8 +296,8 @@ pub fn render_dem_placed(
         }
     }
     {
-        let area = BitMapBackend::with_buffer(&mut pixels, (width as u32, height as u32))
-            .into_drawing_area();
+        let area =
+            Canvas::with_buffer(&mut pixels, (width as u32, height as u32)).into_drawing_area();
         let font = (FONT_FAMILY, 13).into_font();
         let draw_err =
             |e: DrawingAreaErrorKind<_>| Error::invalid(format!("drawing failed: {e:?}"));
@@ -449,8 +451,8 @@ pub fn render_panels(
         }
     }
     {
-        let area = BitMapBackend::with_buffer(&mut pixels, (width as u32, height as u32))
-            .into_drawing_area();
+        let area =
+            Canvas::with_buffer(&mut pixels, (width as u32, height as u32)).into_drawing_area();
         let draw_err =
             |e: DrawingAreaErrorKind<_>| Error::invalid(format!("drawing failed: {e:?}"));
         if !title.is_empty() {
