@@ -26,8 +26,8 @@
 
 use crate::error::{Error, Result};
 use crate::train::{
-    CheckpointState, DataConfig, OptimizerKind, TrainOptions, epoch_bar, load_checkpoint_state,
-    load_dem, make_optimizer_of, save_checkpoint_state,
+    CheckpointState, DataConfig, OptimizerKind, Shaping, Start, TrainOptions, epoch_bar,
+    load_checkpoint_state, load_dem, make_optimizer_of, resolve_path, save_checkpoint_state,
 };
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -180,6 +180,10 @@ pub struct DenseTrainSettings {
     pub patience: usize,
     /// `flex` (CPU), `cuda` or `wgpu`.
     pub device: String,
+    /// How the weights start (ignored on resume): fresh, or every tensor
+    /// of a trained dense model with the same `[dense]` table
+    /// (`start = { model = "DIR" }`), to train in stages or fine-tune.
+    pub start: Start,
     /// Validation fixes (localize at the evaluation's sizes) the acceptance
     /// threshold is calibrated on; 0 skips calibration.
     pub calibration_fixes: usize,
@@ -212,6 +216,7 @@ impl Default for DenseTrainSettings {
             mast_heights_m: Vec::new(),
             patience: 0,
             device: "flex".into(),
+            start: Start::default(),
             calibration_fixes: 200,
             calibration_dems: Vec::new(),
             calibration_local_cells: 80,
@@ -275,13 +280,13 @@ impl DenseTrainConfig {
         let mut cfg: DenseTrainConfig =
             toml::from_str(text).map_err(|e| Error::Config(e.message().to_string()))?;
         if let Some(base) = base {
-            let fix = |p: &mut String| {
-                if !p.starts_with("synth") && Path::new(p.as_str()).is_relative() {
-                    *p = base.join(&*p).to_string_lossy().into_owned();
-                }
-            };
-            cfg.data.train.iter_mut().for_each(fix);
-            fix(&mut cfg.data.validation);
+            cfg.data.resolve_paths(base);
+            if let Some(p) = cfg.train.start.path_mut() {
+                resolve_path(base, p);
+            }
+            for p in &mut cfg.train.calibration_dems {
+                resolve_path(base, p);
+            }
         }
         Ok(cfg)
     }
@@ -337,6 +342,20 @@ impl Validate for DenseTrainConfig {
         }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate must be positive");
+        }
+        t.start.validate()?;
+        match &t.start {
+            Start::Backbone(_) => {
+                return bad(
+                    "train.start: a dense run starts fresh or from a dense model ({ model = \"DIR\" }); backbone is for the thesis network",
+                );
+            }
+            Start::Fresh(shaping) if *shaping != Shaping::default() => {
+                return bad(
+                    "train.start: identity_residuals, blur_depthwise and mirror_global shape the thesis network; a dense run starts fresh or from { model = \"DIR\" }",
+                );
+            }
+            _ => {}
         }
         if t.radius_cells == 0 || t.radius_cells > 64 {
             return bad("train.radius_cells must be within 1..64");
@@ -686,6 +705,8 @@ pub fn train_dense(
     })?;
     let t = &cfg.train;
     let device = crate::device::select(&t.device)?;
+    let ad = device.clone().autodiff();
+    ad.seed(cfg.seed);
     // Check and load everything before creating anything.
     let sim = cfg.pair_sim();
     let mut generators = Vec::new();
@@ -729,14 +750,16 @@ pub fn train_dense(
     if calibration_dems.is_empty() {
         calibration_dems.push(val_dem);
     }
+    let start = match (&t.start, opts.resume) {
+        (Start::Model(dir), false) => Some(start_net(Path::new(dir), &cfg.dense, &ad)?),
+        _ => None,
+    };
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     if !opts.resume {
         let text = toml::to_string_pretty(&cfg).map_err(|e| Error::Config(e.to_string()))?;
         write_atomic(&cfg_path, text.as_bytes())?;
     }
-    let ad = device.clone().autodiff();
-    ad.seed(cfg.seed);
-    let mut net = DenseNet::new(&cfg.dense, &ad);
+    let mut net = start.unwrap_or_else(|| DenseNet::new(&cfg.dense, &ad));
     let mut optim = make_optimizer_of(t.optimizer, 0.0);
     let mut state = DenseState {
         epoch: 0,
@@ -980,6 +1003,7 @@ fn save_model(
     training.insert("train_seconds".into(), state.train_seconds.into());
     training.insert("command".into(), opts.command.clone().into());
     training.insert("local_resolution_m".into(), cfg.sim.resolution_m.into());
+    training.insert("start".into(), cfg.train.start.describe().into());
     let file = DenseModelFile {
         format: MODEL_FORMAT.into(),
         kind: DENSE_KIND.into(),
@@ -1006,6 +1030,23 @@ pub fn load_net(dir: &Path, device: &Device) -> Result<(DenseNet, DenseModelFile
     net.load_from(&mut store)
         .map_err(|e| Error::model(&path, format!("cannot apply the weights: {e}")))?;
     Ok((net, model.file))
+}
+
+/// The weights of the dense model in `dir` (its directory or its
+/// `model.safetensors`) as the start of a run whose branches are `dense`;
+/// refused, naming the model, when its `[dense]` table differs.
+fn start_net(dir: &Path, dense: &DenseConfig, device: &Device) -> Result<DenseNet> {
+    let dir = crate::store::model_dir(dir);
+    let (net, file) = load_net(&dir, device)?;
+    if file.dense != *dense {
+        return Err(Error::Config(format!(
+            "train.start: {} has [dense] {:?} but this config has {:?}: a run continues a model of the same architecture",
+            dir.display(),
+            file.dense,
+            dense
+        )));
+    }
+    Ok(net)
 }
 
 /// The rival peak is sought farther than this from the best candidate, cells.

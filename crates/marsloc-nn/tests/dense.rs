@@ -7,7 +7,7 @@ use marsloc_core::config::Valid;
 use marsloc_core::engine::dense::{DenseModel, INPUT_CHANNELS, dense_input};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_nn::dense::{DenseTrainConfig, load_net, train_dense};
-use marsloc_nn::train::TrainOptions;
+use marsloc_nn::train::{Start, TrainOptions};
 
 fn tiny() -> Valid<DenseTrainConfig> {
     let cfg: DenseTrainConfig = toml::from_str(
@@ -91,6 +91,46 @@ fn a_tiny_dense_run_trains_calibrates_and_runs_onboard() {
     assert_eq!(resumed.history.len(), 2);
     assert_eq!(resumed.calibration, Some(cal));
     assert!(out.join("model/model.toml").exists());
+
+    // A run can start from the finished model: with a learning rate too
+    // small to move the weights, its first validation is the model's own.
+    let model_dir = out.join("model").to_string_lossy().into_owned();
+    let staged = |channels: Vec<usize>| {
+        let mut cfg = (*tiny()).clone();
+        cfg.train.start = Start::Model(model_dir.clone());
+        cfg.train.learning_rate = 1e-12;
+        cfg.train.epochs = 1;
+        cfg.train.calibration_fixes = 0;
+        cfg.dense.channels = channels;
+        Valid::new(cfg).unwrap()
+    };
+    let stage = train_dense(&staged(vec![6, 6]), &dir.path().join("stage2"), &opts).unwrap();
+    // The model holds the best epoch's weights.
+    let best = outcome
+        .history
+        .iter()
+        .map(|m| m.val_loss)
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        (stage.history[0].val_loss - best).abs() < 1e-4,
+        "started at {} but the model's validation loss is {best}",
+        stage.history[0].val_loss
+    );
+    let written = DenseModel::load(&dir.path().join("stage2/model")).unwrap();
+    assert_eq!(
+        written.file.training["start"].as_str(),
+        Some(format!("model:{model_dir}").as_str())
+    );
+    // A model of another architecture is refused before the run exists.
+    let other = dir.path().join("other");
+    let err = train_dense(&staged(vec![8, 6]), &other, &opts).unwrap_err();
+    assert!(err.to_string().contains("train.start"), "{err}");
+    assert!(!other.exists());
+    // The thesis network's start options are refused for a dense run.
+    let mut cfg = (*tiny()).clone();
+    cfg.train.start = Start::Backbone(model_dir.clone());
+    let err = Valid::new(cfg).unwrap_err();
+    assert!(err.to_string().contains("train.start"), "{err}");
 
     // The onboard engine gives burn's descriptors.
     let model = DenseModel::load(&out.join("model")).unwrap();

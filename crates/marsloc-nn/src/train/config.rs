@@ -167,15 +167,9 @@ impl TrainConfig {
             .try_into()
             .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
         if let Some(base) = base {
-            let fix = |p: &mut String| {
-                if !p.starts_with("synth:") && Path::new(p.as_str()).is_relative() {
-                    *p = base.join(&*p).to_string_lossy().into_owned();
-                }
-            };
-            cfg.data.train.iter_mut().for_each(fix);
-            fix(&mut cfg.data.validation);
+            cfg.data.resolve_paths(base);
             if let Some(p) = cfg.train.start.path_mut() {
-                fix(p);
+                resolve_path(base, p);
             }
         }
         Ok(cfg)
@@ -233,6 +227,29 @@ impl Validate for TrainConfig {
     }
 }
 
+/// Takes a relative file path in a training config relative to `base`
+/// (the config file's directory); `synth:`/`synthvar:` names and absolute
+/// paths are left as they are.
+pub(crate) fn resolve_path(base: &Path, p: &mut String) {
+    if !is_synthesized(p) && Path::new(p.as_str()).is_relative() {
+        *p = base.join(&*p).to_string_lossy().into_owned();
+    }
+}
+
+/// True for a DEM name [`load_dem`] synthesizes (`synth:SEED`, `synthvar:SEED`).
+fn is_synthesized(name: &str) -> bool {
+    name.starts_with("synth:") || name.starts_with("synthvar:")
+}
+
+impl DataConfig {
+    /// Takes the training and validation DEM paths relative to `base`
+    /// ([`resolve_path`]).
+    pub(crate) fn resolve_paths(&mut self, base: &Path) {
+        self.train.iter_mut().for_each(|p| resolve_path(base, p));
+        resolve_path(base, &mut self.validation);
+    }
+}
+
 /// Reads a DEM by name: a file, `synth:SEED` (the default Mars-like style)
 /// or `synthvar:SEED` (a style drawn from the seed,
 /// [`TerrainConfig::varied`]) synthesized at the configured size.
@@ -280,5 +297,28 @@ pub(crate) fn make_optimizer_of(kind: OptimizerKind, momentum: f64) -> ModuleOpt
             });
             SgdConfig::new().with_momentum(momentum).init()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn relative_paths_follow_the_config_file_and_synthesized_names_stay() {
+        let text = r#"
+            [train]
+            start = { model = "stage1" }
+            [data]
+            train = ["synthvar:1", "synth:2", "dems/a.tif", "/abs/b.tif"]
+            validation = "synthvar:3"
+        "#;
+        let cfg = TrainConfig::parse(text, Some(Path::new("/cfg"))).unwrap();
+        assert_eq!(
+            cfg.data.train,
+            ["synthvar:1", "synth:2", "/cfg/dems/a.tif", "/abs/b.tif"]
+        );
+        assert_eq!(cfg.data.validation, "synthvar:3");
+        assert_eq!(cfg.train.start, Start::Model("/cfg/stage1".into()));
     }
 }

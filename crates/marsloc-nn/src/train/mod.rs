@@ -32,6 +32,7 @@ mod start;
 
 pub(crate) use checkpoint::{CheckpointState, load_checkpoint_state, save_checkpoint_state};
 pub(crate) use config::make_optimizer_of;
+pub(crate) use config::resolve_path;
 pub use config::{DataConfig, OptimizerKind, TrainConfig, TrainSettings, load_dem};
 pub(crate) use report::epoch_bar;
 pub use report::{EpochMetrics, correlation};
