@@ -218,6 +218,71 @@ pub fn draw_overlays(
     Ok(())
 }
 
+/// A labelled point drawn over a map: a ring, and its label in the legend.
+#[derive(Debug, Clone)]
+pub struct Mark {
+    /// World position.
+    pub x: f64,
+    /// World position.
+    pub y: f64,
+    /// Ring radius, pixels; marks at one place stay apart by their radii.
+    pub radius: u32,
+    /// RGB colour.
+    pub color: [u8; 3],
+    /// The legend's words for it.
+    pub label: String,
+}
+
+/// Draws rings at world positions over a picture made by
+/// [`render_dem_placed`], with a legend of their labels in the map's
+/// top-left corner.
+pub fn draw_marks(img: &mut RgbImage, placement: &MapPlacement, marks: &[Mark]) -> Result<()> {
+    ensure_font();
+    let (w, h) = (img.width as u32, img.height as u32);
+    let area = Canvas::with_buffer(&mut img.pixels, (w, h)).into_drawing_area();
+    let fail = |e: DrawingAreaErrorKind<_>| Error::invalid(format!("drawing failed: {e:?}"));
+    for m in marks {
+        let colour = RGBColor(m.color[0], m.color[1], m.color[2]);
+        let at = placement.to_px(m.x, m.y);
+        // A dark rim under the colour keeps light rings visible on light terrain.
+        area.draw(&Circle::new(at, m.radius as i32, BLACK.stroke_width(4)))
+            .map_err(fail)?;
+        area.draw(&Circle::new(at, m.radius as i32, colour.stroke_width(2)))
+            .map_err(fail)?;
+    }
+    if !marks.is_empty() {
+        let (x0, y0) = (placement.left as i32 + 6, placement.top as i32 + 6);
+        let row = 18;
+        let width = 28
+            + 8 * marks
+                .iter()
+                .map(|m| m.label.chars().count())
+                .max()
+                .unwrap_or(0) as i32;
+        area.draw(&Rectangle::new(
+            [(x0, y0), (x0 + width, y0 + row * marks.len() as i32 + 6)],
+            WHITE.mix(0.85).filled(),
+        ))
+        .map_err(fail)?;
+        for (k, m) in marks.iter().enumerate() {
+            let y = y0 + 12 + row * k as i32;
+            let colour = RGBColor(m.color[0], m.color[1], m.color[2]);
+            area.draw(&Circle::new((x0 + 11, y), 5, BLACK.stroke_width(3)))
+                .map_err(fail)?;
+            area.draw(&Circle::new((x0 + 11, y), 5, colour.stroke_width(2)))
+                .map_err(fail)?;
+            area.draw(&Text::new(
+                m.label.clone(),
+                (x0 + 22, y - 6),
+                (FONT_FAMILY, 13).into_font().color(&BLACK),
+            ))
+            .map_err(fail)?;
+        }
+    }
+    area.present().map_err(fail)?;
+    Ok(())
+}
+
 /// Renders `raster` as a shaded relief map with colour bar and scale bar.
 pub fn render_dem(raster: &Raster, opts: &RenderOptions) -> Result<RgbImage> {
     render_dem_placed(raster, opts).map(|(img, _)| img)
@@ -489,6 +554,35 @@ pub fn render_panels(
 mod tests {
     use super::*;
     use crate::raster::GeoTransform;
+
+    #[test]
+    fn a_mark_rings_its_world_position_and_is_listed() {
+        let t = GeoTransform::new(100.0, 200.0, 1.0, 1.0).unwrap();
+        let r = Raster::from_fn(60, 60, t, |c, r| (c + r) as f32 * 0.1).unwrap();
+        let (mut img, place) = render_dem_placed(&r, &RenderOptions::default()).unwrap();
+        let before = img.pixels.clone();
+        let mark = Mark {
+            x: 130.0,
+            y: 170.0,
+            radius: 10,
+            color: [255, 0, 255],
+            label: "fix".into(),
+        };
+        draw_marks(&mut img, &place, &[mark]).unwrap();
+        let px = |x: i32, y: i32| {
+            let at = (y as usize * img.width + x as usize) * 3;
+            [img.pixels[at], img.pixels[at + 1], img.pixels[at + 2]]
+        };
+        let (cx, cy) = place.to_px(130.0, 170.0);
+        // The ring passes 10 px east of the point, in the mark's colour;
+        // the point itself is left as it was.
+        assert!(
+            (8..=12).any(|d| px(cx + d, cy) == [255, 0, 255]),
+            "no ring east of the mark"
+        );
+        let at = (cy as usize * img.width + cx as usize) * 3;
+        assert_eq!(&img.pixels[at..at + 3], &before[at..at + 3]);
+    }
 
     #[test]
     fn flat_terrain_is_lit_by_the_sun_elevation() {

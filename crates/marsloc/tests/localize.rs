@@ -273,21 +273,39 @@ fn evaluate_reports_every_method_and_demo_runs_without_files() {
         );
     let v: serde_json::Value =
         serde_json::from_slice(&std::fs::read(demo.join("report.json")).unwrap()).unwrap();
+    // The evaluation runs dense, ncc and census; the thesis network has
+    // its one (coarse) fix, reported in report.md.
     let models = v["models"].as_array().unwrap();
-    assert_eq!(models.len(), 2, "{}", v["models"]);
-    for m in models {
-        assert_eq!(m["model"]["fingerprint"].as_str().unwrap().len(), 16, "{m}");
-    }
+    assert_eq!(models.len(), 1, "{}", v["models"]);
+    assert_eq!(models[0]["method"], "dense");
+    assert_eq!(
+        models[0]["model"]["fingerprint"].as_str().unwrap().len(),
+        16
+    );
     for f in [
         "terrain.png",
+        "window.png",
+        "heatmap_dense.png",
         "heatmap_ncc.png",
         "heatmap_census.png",
-        "heatmap_nn.png",
         "model/model.toml",
         "model/model.safetensors",
+        "dense-model/model.toml",
         "report.md",
     ] {
         assert!(demo.join(f).is_file(), "{f}");
+    }
+    let report = std::fs::read_to_string(demo.join("report.md")).unwrap();
+    for part in [
+        "## One fix",
+        "](terrain.png)",
+        "](window.png)",
+        "[heatmap_census.png](heatmap_census.png)",
+        "| nn | coarse",
+        "## marsloc evaluation on synthesized terrain",
+        "| census |",
+    ] {
+        assert!(report.contains(part), "{part} not in report.md:\n{report}");
     }
 }
 
