@@ -15,7 +15,7 @@ use crate::matching::{Matcher, ScoreMap};
 use crate::model::ModelInfo;
 use crate::raster::Raster;
 use crate::search::Search;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// One test case: a local map, where it truly is and where the rover
@@ -179,7 +179,7 @@ pub struct MethodSummary {
 }
 
 /// One fix of an evaluation, for `report.json`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FixRecord {
     /// Index of the case.
     pub case: usize,
@@ -212,7 +212,9 @@ pub struct FixRecord {
     /// Why it was rejected.
     pub reason: Option<String>,
     /// The rejection's short name for scripts ([`Rejection::kind`]).
-    pub reject: Option<&'static str>,
+    pub reject: Option<String>,
+    /// Candidates scored.
+    pub evaluations: usize,
     /// Wall time, milliseconds.
     pub ms: f64,
 }
@@ -277,7 +279,6 @@ pub fn evaluate(
         return Err(Error::invalid("no case to evaluate"));
     }
     let res = dem.resolution_m();
-    let wrong_m = wrong_threshold_m(res);
     let mut out = Evaluation {
         summaries: Vec::new(),
         fixes: Vec::new(),
@@ -285,11 +286,6 @@ pub fn evaluate(
         errors: Vec::new(),
     };
     for m in matchers {
-        let mut errors = Vec::new();
-        let mut times = Vec::new();
-        let mut evals = Vec::new();
-        let mut observed = Vec::new();
-        let (mut rejects, mut wrong) = (0, 0);
         for (k, c) in cases.iter().enumerate() {
             let (fix, map) = localize(
                 *m,
@@ -300,14 +296,6 @@ pub fn evaluate(
                 &search.reseeded(seed + k as u64),
                 acceptance,
             )?;
-            let e = (fix.x - c.truth.0).hypot(fix.y - c.truth.1);
-            if !fix.accepted {
-                rejects += 1;
-            } else if e > wrong_m {
-                wrong += 1;
-            }
-            let seen = c.local.stats().valid_fraction;
-            observed.push(seen);
             out.fixes.push(FixRecord {
                 case: k,
                 method: m.name().to_string(),
@@ -317,19 +305,17 @@ pub fn evaluate(
                 prior_y: c.prior.1,
                 x: fix.x,
                 y: fix.y,
-                error_m: e,
+                error_m: (fix.x - c.truth.0).hypot(fix.y - c.truth.1),
                 score: fix.score,
                 distinctiveness: fix.distinctiveness,
                 confidence: fix.confidence,
                 accepted: fix.accepted,
-                observed: seen,
+                observed: c.local.stats().valid_fraction,
                 reason: fix.reason.as_ref().map(|r| r.to_string()),
-                reject: fix.reason.as_ref().map(Rejection::kind),
+                reject: fix.reason.as_ref().map(|r| Rejection::kind(r).to_string()),
+                evaluations: fix.evaluations,
                 ms: fix.search_ms,
             });
-            errors.push(e);
-            times.push(fix.search_ms);
-            evals.push(fix.evaluations as f64);
             if k < keep_maps
                 && let Some(map) = map
             {
@@ -342,32 +328,14 @@ pub fn evaluate(
             }
             progress(m.name())?;
         }
-        let n = errors.len() as f64;
-        let within = |d: f64| errors.iter().filter(|&&e| e <= d).count() as f64 / n;
-        out.summaries.push(MethodSummary {
-            method: m.name().to_string(),
-            fixes: errors.len(),
-            median_m: quantile(&errors, 0.5),
-            p90_m: quantile(&errors, 0.9),
-            within_2m: within(2.0),
-            within_5m: within(5.0),
-            median_cells: quantile(&errors, 0.5) / res,
-            within_2_cells: within(2.0 * res),
-            rejects,
-            accepted_wrong: wrong,
-            wrong_m,
-            median_observed: quantile(&observed, 0.5),
-            median_ms: quantile(&times, 0.5),
-            evaluations: quantile(&evals, 0.5) as usize,
-        });
-        out.errors.push((m.name().to_string(), errors));
     }
+    out.summarize(res);
     Ok(out)
 }
 
 /// What a report records besides the results, so that a run can be
 /// compared with another months later.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ReportSetup {
     /// The orbital map's name.
     pub dem: String,
@@ -435,6 +403,51 @@ pub fn simulated_description(sim: &crate::sim::pairs::SimConfig, count: usize) -
 }
 
 impl Evaluation {
+    /// Fills `summaries` and `errors` from `fixes`, per method in the order
+    /// the methods first appear, for orbital cells of `resolution_m`: the
+    /// one place an evaluation's figures are computed, for a run and for
+    /// merged shards alike.
+    pub fn summarize(&mut self, resolution_m: f64) {
+        let wrong_m = wrong_threshold_m(resolution_m);
+        let mut methods: Vec<&str> = Vec::new();
+        for f in &self.fixes {
+            if !methods.contains(&f.method.as_str()) {
+                methods.push(&f.method);
+            }
+        }
+        let mut summaries = Vec::new();
+        let mut all_errors = Vec::new();
+        for m in methods {
+            let fixes: Vec<&FixRecord> = self.fixes.iter().filter(|f| f.method == m).collect();
+            let of = |g: &dyn Fn(&FixRecord) -> f64| fixes.iter().map(|f| g(f)).collect::<Vec<_>>();
+            let errors = of(&|f| f.error_m);
+            let n = errors.len() as f64;
+            let within = |d: f64| errors.iter().filter(|&&e| e <= d).count() as f64 / n;
+            summaries.push(MethodSummary {
+                method: m.to_string(),
+                fixes: fixes.len(),
+                median_m: quantile(&errors, 0.5),
+                p90_m: quantile(&errors, 0.9),
+                within_2m: within(2.0),
+                within_5m: within(5.0),
+                median_cells: quantile(&errors, 0.5) / resolution_m,
+                within_2_cells: within(2.0 * resolution_m),
+                rejects: fixes.iter().filter(|f| !f.accepted).count(),
+                accepted_wrong: fixes
+                    .iter()
+                    .filter(|f| f.accepted && f.error_m > wrong_m)
+                    .count(),
+                wrong_m,
+                median_observed: quantile(&of(&|f| f.observed), 0.5),
+                median_ms: quantile(&of(&|f| f.ms), 0.5),
+                evaluations: quantile(&of(&|f| f.evaluations as f64), 0.5) as usize,
+            });
+            all_errors.push((m.to_string(), errors));
+        }
+        self.summaries = summaries;
+        self.errors = all_errors;
+    }
+
     /// The Markdown report: a sentence on the setup and a table per method.
     pub fn markdown(&self, setup: &ReportSetup) -> String {
         let mut md = format!(
@@ -501,18 +514,177 @@ pub fn write_report(out: &Path, eval: &Evaluation, setup: &ReportSetup) -> Resul
     Ok(md)
 }
 
+/// The format of an evaluation shard's part file.
+pub const PART_FORMAT: &str = "marsloc-evaluation-part/1";
+/// The stem of part files: `evaluation-part-I-of-N.json`.
+pub const PART_STEM: &str = "evaluation-part";
+
+/// What one shard of an evaluation writes ([`write_part`]) and
+/// [`merge_parts`] assembles.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvaluationPart {
+    /// [`PART_FORMAT`].
+    pub format: String,
+    /// This shard's index, from 0.
+    pub shard: usize,
+    /// How many shards the evaluation was split into.
+    pub shards: usize,
+    /// Cases of the whole evaluation.
+    pub cases: usize,
+    /// The orbital map's cell size, metres (for the summaries in cells).
+    pub resolution_m: f64,
+    /// The run's setup, identical in every part of one evaluation.
+    pub setup: ReportSetup,
+    /// This shard's fixes, with their cases numbered in the whole evaluation.
+    pub fixes: Vec<FixRecord>,
+}
+
+/// Writes one shard's share of an evaluation into `out`: its kept
+/// heatmaps (the whole run's first cases fall in the first shards) and
+/// `evaluation-part-I-of-N.json`. `eval` holds the shard's fixes with
+/// their cases already numbered in the whole evaluation of `cases` cases.
+pub fn write_part(
+    out: &Path,
+    shard: crate::shard::Shard,
+    cases: usize,
+    resolution_m: f64,
+    eval: &Evaluation,
+    setup: &ReportSetup,
+) -> Result<std::path::PathBuf> {
+    crate::io::create_output_dir(out)?;
+    #[cfg(feature = "pictures")]
+    heatmaps(out, eval, &setup.dem)?;
+    let part = EvaluationPart {
+        format: PART_FORMAT.into(),
+        shard: shard.index,
+        shards: shard.count,
+        cases,
+        resolution_m,
+        setup: setup.clone(),
+        fixes: eval.fixes.clone(),
+    };
+    let path = out.join(shard.part_name(PART_STEM));
+    let json = serde_json::to_vec_pretty(&part)
+        .map_err(|e| Error::invalid(format!("{}: {e}", path.display())))?;
+    crate::io::write_atomic(&path, &json)?;
+    Ok(path)
+}
+
+/// Assembles the part files in `out` into the report one unsharded run
+/// writes (`report.md`, `report.json`, the error plots; the heatmaps are
+/// already there) and returns its Markdown. Refused, naming the file,
+/// when a part is unreadable, of another evaluation (setup, shard count
+/// or case count), missing or doubled, or when a case lacks a fix.
+pub fn merge_parts(out: &Path) -> Result<String> {
+    let entries = std::fs::read_dir(out).map_err(|e| Error::io(out, e))?;
+    let mut paths: Vec<std::path::PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(PART_STEM) && n.ends_with(".json"))
+        })
+        .collect();
+    paths.sort();
+    if paths.is_empty() {
+        return Err(Error::invalid(format!(
+            "{}: no {PART_STEM}-I-of-N.json to merge (run evaluate with --shard I/N first)",
+            out.display()
+        )));
+    }
+    let mut parts: Vec<EvaluationPart> = Vec::new();
+    for p in &paths {
+        let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+        let part: EvaluationPart = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::invalid(format!("{}: not an evaluation part: {e}", p.display())))?;
+        if part.format != PART_FORMAT {
+            return Err(Error::invalid(format!(
+                "{}: format {:?}, this marsloc reads {PART_FORMAT:?}",
+                p.display(),
+                part.format
+            )));
+        }
+        if let Some(first) = parts.first()
+            && (part.setup != first.setup
+                || part.shards != first.shards
+                || part.cases != first.cases
+                || part.resolution_m != first.resolution_m)
+        {
+            return Err(Error::invalid(format!(
+                "{}: from another evaluation than {} (setup, shard count or case count differ)",
+                p.display(),
+                paths[0].display()
+            )));
+        }
+        if parts.iter().any(|q| q.shard == part.shard) {
+            return Err(Error::invalid(format!(
+                "{}: shard {} appears twice",
+                p.display(),
+                part.shard
+            )));
+        }
+        parts.push(part);
+    }
+    let first = &parts[0];
+    let missing: Vec<usize> = (0..first.shards)
+        .filter(|i| !parts.iter().any(|p| p.shard == *i))
+        .collect();
+    if !missing.is_empty() {
+        return Err(Error::invalid(format!(
+            "{}: shards {missing:?} of {} have not written their part yet",
+            out.display(),
+            first.shards
+        )));
+    }
+    let (setup, cases, res) = (first.setup.clone(), first.cases, first.resolution_m);
+    parts.sort_by_key(|p| p.shard);
+    let mut methods: Vec<String> = Vec::new();
+    for f in parts.iter().flat_map(|p| &p.fixes) {
+        if !methods.contains(&f.method) {
+            methods.push(f.method.clone());
+        }
+    }
+    let mut fixes: Vec<FixRecord> = parts.into_iter().flat_map(|p| p.fixes).collect();
+    fixes.sort_by_key(|f| (methods.iter().position(|m| *m == f.method), f.case));
+    for m in &methods {
+        let got: Vec<usize> = fixes
+            .iter()
+            .filter(|f| f.method == *m)
+            .map(|f| f.case)
+            .collect();
+        if got != (0..cases).collect::<Vec<_>>() {
+            return Err(Error::invalid(format!(
+                "{}: the parts do not hold exactly one {m} fix for each of the {cases} cases",
+                out.display()
+            )));
+        }
+    }
+    let mut eval = Evaluation {
+        summaries: Vec::new(),
+        fixes,
+        maps: Vec::new(),
+        errors: Vec::new(),
+    };
+    eval.summarize(res);
+    write_report(out, &eval, &setup)
+}
+
+/// The kept heatmaps of an evaluation.
+#[cfg(feature = "pictures")]
+fn heatmaps(out: &Path, eval: &Evaluation, dem: &str) -> Result<()> {
+    for k in &eval.maps {
+        let title = format!("{} on {dem}, case {}", k.fix.method, k.case + 1);
+        crate::plot::fix_heatmap(&k.map, &k.fix, Some(k.truth), &title)?
+            .save_png(out.join(format!("heatmap_{}_{}.png", k.fix.method, k.case + 1)))?;
+    }
+    Ok(())
+}
+
 /// The error CDF, the box plot and the kept heatmaps.
 #[cfg(feature = "pictures")]
 fn pictures(out: &Path, eval: &Evaluation, dem: &str) -> Result<()> {
     use crate::plot::{self, ChartStyle, Series, cdf_points};
-    for k in &eval.maps {
-        let title = format!("{} on {dem}, case {}", k.fix.method, k.case + 1);
-        plot::fix_heatmap(&k.map, &k.fix, Some(k.truth), &title)?.save_png(out.join(format!(
-            "heatmap_{}_{}.png",
-            k.fix.method,
-            k.case + 1
-        )))?;
-    }
+    heatmaps(out, eval, dem)?;
     let cdf: Vec<Series> = eval
         .errors
         .iter()

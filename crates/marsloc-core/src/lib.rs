@@ -52,6 +52,7 @@ pub mod raster;
 pub mod render;
 pub mod resample;
 pub mod search;
+pub mod shard;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod window;

@@ -40,7 +40,7 @@ pub fn check_window(window_m: f64) -> Result<()> {
 }
 
 /// Acceptance rules (GA SLAM's feature criterion and threshold).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct Acceptance {
     /// Slope (rise over run) above which a cell counts as a feature.
     pub feature_slope: f64,

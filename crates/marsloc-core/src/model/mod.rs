@@ -235,7 +235,7 @@ pub fn fingerprint(config: &[u8], weights: &[u8]) -> u64 {
 }
 
 /// What a report says about the model behind a matcher.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct ModelInfo {
     /// `kind` from `model.toml`.
     pub kind: String,

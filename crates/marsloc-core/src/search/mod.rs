@@ -21,7 +21,7 @@ use crate::raster::Raster;
 use serde::Serialize;
 
 /// How candidates are chosen.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Strategy {
     /// Every cell of the window (the thesis's and GA SLAM's way).
@@ -74,7 +74,7 @@ impl Strategy {
 }
 
 /// A search: the strategy and, optionally, the yaw hypotheses.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct Search {
     /// Which candidates are scored.
     pub strategy: Strategy,

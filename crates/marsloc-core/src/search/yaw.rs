@@ -8,7 +8,7 @@ use serde::Serialize;
 
 /// Rotations of the local map tried at each candidate: every `step_deg`
 /// within plus or minus `range_deg`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct YawSearch {
     /// Largest rotation tried either way, degrees.
     pub range_deg: f64,

@@ -254,6 +254,7 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
         &Search::FULL,
         WINDOW_M,
         args.seed + 1,
+        marsloc_core::shard::Shard::WHOLE,
         out,
     )?;
     let report = demo_report(

@@ -9,10 +9,12 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
 use marsloc_core::eval::{
-    Case, ReportSetup, evaluate, orbital_map, sim_config_from_toml, simulate_cases, write_report,
+    Case, ReportSetup, evaluate, merge_parts, orbital_map, sim_config_from_toml, simulate_cases,
+    write_part, write_report,
 };
 use marsloc_core::matching::Matcher;
 use marsloc_core::search::Search;
+use marsloc_core::shard::Shard;
 use marsloc_core::sim::pairs::SimConfig;
 use std::path::{Path, PathBuf};
 
@@ -20,7 +22,7 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
     /// The orbital DEM to simulate rover local maps on.
-    #[arg(long, required_unless_present = "log", conflicts_with = "log")]
+    #[arg(long, required_unless_present_any = ["log", "merge"], conflicts_with = "log")]
     pub dem: Option<PathBuf>,
     /// A rover-log directory (`marsloc sim traverse`, format
     /// marsloc-rover-log/1) instead: each pose's recorded local map is
@@ -62,6 +64,21 @@ pub struct EvaluateArgs {
     /// thesis's, 80 x 80 cells at the DEM's own resolution.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Do the I-th (from 0) of N equal parts of the cases and write
+    /// OUTPUT/evaluation-part-I-of-N.json (and the heatmaps of the cases
+    /// it holds); `--merge` then writes the report. Without it, a Slurm
+    /// array task (SLURM_ARRAY_TASK_ID, _MIN, _COUNT) or a Kubernetes
+    /// indexed job (JOB_COMPLETION_INDEX with --shards) picks the shard;
+    /// `--shard 0/1` runs the whole evaluation inside such a job.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<String>,
+    /// The number of shards, for a Kubernetes indexed job (its completions).
+    #[arg(long, value_name = "N")]
+    pub shards: Option<usize>,
+    /// Assemble the part files in OUTPUT, written by every shard of one
+    /// evaluation, into the report one unsharded run writes.
+    #[arg(long, conflicts_with_all = ["dem", "log", "shard", "shards", "model", "dense_model", "embeddings", "config"])]
+    pub merge: bool,
     /// Report directory (report.md, report.json, plots).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -69,8 +86,17 @@ pub struct EvaluateArgs {
 
 /// `marsloc evaluate`.
 pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
+    if args.merge {
+        let md = merge_parts(&args.output)?;
+        print!("{md}");
+        return Ok(());
+    }
     if args.count == 0 {
         bail!("--count must be at least 1");
+    }
+    let (shard, from) = Shard::resolve(args.shard.as_deref(), args.shards)?;
+    if let Some(from) = from {
+        eprintln!("{from}; --shard 0/1 runs the whole evaluation");
     }
     let search = args.search.search(args.seed)?;
     // The orbital map, its name in the report, the cases, what they are and
@@ -128,6 +154,7 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         &search,
         window,
         args.seed,
+        shard,
         &args.output,
     )?;
     print!("{report}");
@@ -169,9 +196,10 @@ fn log_cases(
 /// How many cases per method keep their score map for a heatmap.
 const HEATMAPS_PER_METHOD: usize = 3;
 
-/// Localizes every case with every method (a progress bar on stderr),
-/// writes the report into `out` and returns its Markdown; `described` says
-/// in a sentence what the cases are, `sim` what simulated them.
+/// Localizes every case of `shard` with every method (a progress bar on
+/// stderr), writes the report into `out` (a part file when `shard` is not
+/// the whole) and returns its Markdown (a line for a part); `described`
+/// says in a sentence what the cases are, `sim` what simulated them.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_methods(
     dem: &Raster,
@@ -184,6 +212,7 @@ pub fn evaluate_methods(
     search: &Search,
     window: f64,
     seed: u64,
+    shard: Shard,
     out: &Path,
 ) -> Result<String> {
     let matchers: Vec<Box<dyn Matcher>> = methods
@@ -202,21 +231,34 @@ pub fn evaluate_methods(
     // The directory is made when the report is written, so a failure
     // on the way leaves nothing.
     marsloc_core::io::check_output_dir(out)?;
-    let bar = ProgressBar::new((cases.len() * matchers.len()) as u64);
+    let range = shard.range(cases.len());
+    let mine = &cases[range.clone()];
+    if mine.is_empty() {
+        bail!(
+            "shard {}/{} holds none of the {} cases: use at most {} shards",
+            shard.index,
+            shard.count,
+            cases.len(),
+            cases.len()
+        );
+    }
+    let bar = ProgressBar::new((mine.len() * matchers.len()) as u64);
     bar.set_style(
         ProgressStyle::with_template("localizing [{bar:30}] {pos}/{len} {msg} ETA {eta}")
             .expect("template"),
     );
     let refs: Vec<&dyn Matcher> = matchers.iter().map(|m| m.as_ref()).collect();
-    let result = evaluate(
+    // Each case's search is seeded by its number in the whole evaluation,
+    // so a shard's fixes are the unsharded run's.
+    let mut result = evaluate(
         dem,
-        cases,
+        mine,
         &refs,
         search,
         window,
-        seed,
+        seed + range.start as u64,
         &setup.acceptance,
-        HEATMAPS_PER_METHOD,
+        HEATMAPS_PER_METHOD.saturating_sub(range.start),
         |name| {
             bar.set_message(name.to_string());
             bar.inc(1);
@@ -224,5 +266,26 @@ pub fn evaluate_methods(
         },
     )?;
     bar.finish_and_clear();
-    Ok(write_report(out, &result, &setup)?)
+    if shard.is_whole() {
+        return Ok(write_report(out, &result, &setup)?);
+    }
+    for f in &mut result.fixes {
+        f.case += range.start;
+    }
+    for k in &mut result.maps {
+        k.case += range.start;
+    }
+    let part = write_part(out, shard, cases.len(), dem.resolution_m(), &result, &setup)?;
+    Ok(format!(
+        "shard {}/{}: cases {}..{} of {}, {} fixes in {}; when every shard has run, \
+         `marsloc evaluate --merge -o {}` writes the report\n",
+        shard.index,
+        shard.count,
+        range.start,
+        range.end,
+        cases.len(),
+        result.fixes.len(),
+        part.display(),
+        out.display()
+    ))
 }
