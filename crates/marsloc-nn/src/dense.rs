@@ -198,6 +198,11 @@ pub struct DenseTrainSettings {
     /// A fix more than this many cells off is wrong; the threshold is set
     /// so that no wrong calibration fix is accepted.
     pub calibration_wrong_cells: f64,
+    /// The confidence's rival is the best candidate farther than this from
+    /// the peak, cells (stored in `model.toml` with the threshold). The
+    /// default is the acceptance rules' peak radius, so that a broad peak
+    /// on smooth terrain is not its own rival, as for every other matcher.
+    pub confidence_radius_cells: f64,
 }
 
 impl Default for DenseTrainSettings {
@@ -222,6 +227,7 @@ impl Default for DenseTrainSettings {
             calibration_local_cells: 80,
             calibration_window_cells: 100,
             calibration_wrong_cells: 5.0,
+            confidence_radius_cells: Acceptance::default().peak_radius_cells,
         }
     }
 }
@@ -359,6 +365,9 @@ impl Validate for DenseTrainConfig {
         }
         if t.radius_cells == 0 || t.radius_cells > 64 {
             return bad("train.radius_cells must be within 1..64");
+        }
+        if !(t.confidence_radius_cells >= 1.0 && t.confidence_radius_cells <= 32.0) {
+            return bad("train.confidence_radius_cells must be within 1..32");
         }
         if !(t.sigma_cells > 0.0 && t.sigma_cells.is_finite()) {
             return bad("train.sigma_cells must be positive");
@@ -1049,8 +1058,6 @@ fn start_net(dir: &Path, dense: &DenseConfig, device: &Device) -> Result<DenseNe
     Ok(net)
 }
 
-/// The rival peak is sought farther than this from the best candidate, cells.
-pub const CONFIDENCE_RADIUS_CELLS: f64 = 3.0;
 /// Added to the highest confidence of a wrong calibration fix.
 pub const CALIBRATION_MARGIN: f32 = 0.05;
 /// The lowest threshold calibration may choose (a peak whose log-odds
@@ -1102,7 +1109,7 @@ pub fn calibrate(
     let accepted = seen.iter().filter(|(c, _)| *c >= min_confidence).count();
     Ok(DenseCalibration {
         min_confidence,
-        radius_cells: CONFIDENCE_RADIUS_CELLS,
+        radius_cells: t.confidence_radius_cells,
         local_cells: t.calibration_local_cells,
         window_cells: t.calibration_window_cells,
         fixes: seen.len(),
@@ -1170,7 +1177,11 @@ fn calibration_fixes(
         let Some(map) = map else {
             continue;
         };
-        let conf = confidence(&map, model.file.temperature, CONFIDENCE_RADIUS_CELLS);
+        let conf = confidence(
+            &map,
+            model.file.temperature,
+            cfg.train.confidence_radius_cells,
+        );
         seen.push((conf, (fix.x - c.truth.0).hypot(fix.y - c.truth.1) / res));
     }
     Ok(seen)
