@@ -40,14 +40,6 @@ fn three_shards_merged_give_the_unsharded_report() {
             .args(extra)
             .arg("-o")
             .arg(out);
-        for v in [
-            "SLURM_ARRAY_TASK_ID",
-            "SLURM_ARRAY_TASK_MIN",
-            "SLURM_ARRAY_TASK_COUNT",
-            "JOB_COMPLETION_INDEX",
-        ] {
-            cmd.env_remove(v);
-        }
         for (k, v) in env {
             cmd.env(k, v);
         }

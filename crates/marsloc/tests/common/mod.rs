@@ -12,9 +12,20 @@ pub fn data(name: &str) -> PathBuf {
     root.join(name)
 }
 
-/// The `marsloc` binary under test.
+/// The `marsloc` binary under test, without the scheduler variables that
+/// would make `evaluate` run as one shard when the tests themselves run
+/// inside a Slurm array or a Kubernetes indexed job.
 pub fn marsloc() -> Command {
-    Command::cargo_bin("marsloc").unwrap()
+    let mut cmd = Command::cargo_bin("marsloc").unwrap();
+    for v in [
+        "SLURM_ARRAY_TASK_ID",
+        "SLURM_ARRAY_TASK_MIN",
+        "SLURM_ARRAY_TASK_COUNT",
+        "JOB_COMPLETION_INDEX",
+    ] {
+        cmd.env_remove(v);
+    }
+    cmd
 }
 
 /// `marsloc dem info --json PATH EXTRA...`, parsed.
