@@ -192,6 +192,25 @@ pub struct Overlay {
     pub width: u32,
 }
 
+impl Overlay {
+    /// The outline of the square of side `2 * half` centred on `centre`
+    /// (a local map's footprint, a search window).
+    pub fn square(centre: (f64, f64), half: f64, color: [u8; 3], width: u32) -> Self {
+        let (x, y) = centre;
+        Self {
+            points: vec![
+                (x - half, y - half),
+                (x + half, y - half),
+                (x + half, y + half),
+                (x - half, y + half),
+            ],
+            closed: true,
+            color,
+            width,
+        }
+    }
+}
+
 /// Draws world-placed lines over a picture made by [`render_dem_placed`].
 pub fn draw_overlays(
     img: &mut RgbImage,

@@ -326,22 +326,10 @@ fn fix_picture(
             ..Default::default()
         },
     )?;
-    let h = WINDOW_M / 2.0;
-    let (px, py) = *prior;
     draw_overlays(
         &mut img,
         &place,
-        &[Overlay {
-            points: vec![
-                (px - h, py - h),
-                (px + h, py - h),
-                (px + h, py + h),
-                (px - h, py + h),
-            ],
-            closed: true,
-            color: [255, 165, 0],
-            width: 1,
-        }],
+        &[Overlay::square(*prior, WINDOW_M / 2.0, [255, 165, 0], 1)],
     )?;
     draw_marks(&mut img, &place, marks)?;
     img.save_png(path)?;

@@ -215,6 +215,17 @@ pub fn evaluate_methods(
     shard: Shard,
     out: &Path,
 ) -> Result<String> {
+    let range = shard.range(cases.len());
+    let mine = &cases[range.clone()];
+    if mine.is_empty() {
+        bail!(
+            "shard {}/{} holds none of the {} cases: use at most {} shards",
+            shard.index,
+            shard.count,
+            cases.len(),
+            cases.len()
+        );
+    }
     let matchers: Vec<Box<dyn Matcher>> = methods
         .iter()
         .map(|&m| matcher(m, models, dem))
@@ -231,17 +242,6 @@ pub fn evaluate_methods(
     // The directory is made when the report is written, so a failure
     // on the way leaves nothing.
     marsloc_core::io::check_output_dir(out)?;
-    let range = shard.range(cases.len());
-    let mine = &cases[range.clone()];
-    if mine.is_empty() {
-        bail!(
-            "shard {}/{} holds none of the {} cases: use at most {} shards",
-            shard.index,
-            shard.count,
-            cases.len(),
-            cases.len()
-        );
-    }
     let bar = ProgressBar::new((mine.len() * matchers.len()) as u64);
     bar.set_style(
         ProgressStyle::with_template("localizing [{bar:30}] {pos}/{len} {msg} ETA {eta}")

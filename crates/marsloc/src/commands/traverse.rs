@@ -103,18 +103,12 @@ pub fn overview(log: &RoverLog) -> Result<marsloc_core::render::RgbImage> {
         let poses: Vec<_> = log.poses.iter().filter(|p| p.traverse == t).collect();
         for (k, p) in poses.iter().enumerate() {
             if k % 10 == 0 {
-                let (x, y) = (p.x + ox, p.y + oy);
-                overlays.push(Overlay {
-                    points: vec![
-                        (x - half, y - half),
-                        (x + half, y - half),
-                        (x + half, y + half),
-                        (x - half, y + half),
-                    ],
-                    closed: true,
-                    color: [255, 200, 0],
-                    width: 1,
-                });
+                overlays.push(Overlay::square(
+                    (p.x + ox, p.y + oy),
+                    half,
+                    [255, 200, 0],
+                    1,
+                ));
             }
         }
         if poses.iter().all(|p| p.truth.is_some()) {
