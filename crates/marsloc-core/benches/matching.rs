@@ -50,7 +50,7 @@ fn main() {
     let direct_ms = time(&|| ccorr_normed_direct(&image, &templ).unwrap(), 5);
     let ci = census_transform(&image);
     let ct = census_transform(&templ);
-    let census_ms = time(&|| census_scores(&ci, 179, 179, &ct, 80, 80).unwrap(), 5);
+    let census_ms = time(&|| census_scores(&ci, 179, 179, &ct, 80, 80).unwrap(), 40);
     println!(
         "| NCC (TM_CCORR_NORMED), 100 x 100 grid, 80 x 80 template, 1 thread | ms per full grid |"
     );

@@ -9,6 +9,11 @@
 //! Hamming distance of their codes; a placement's score is the mean fraction
 //! of agreeing bits over the cells valid in both (a window holding no data
 //! gives no code).
+//!
+//! The Hamming sums are written here by hand, as SIMD kernels chosen at run
+//! time: no crate correlates bit codes over a window, and a per-cell
+//! popcount library call would cost more than the sums themselves. Every
+//! kernel gives the same integers as the cell-by-cell definition (tested).
 
 use super::ncc::Grid;
 use super::{Matcher, ScoreMap, search_region};
@@ -84,6 +89,7 @@ pub fn census_scores(
         .filter(|&k| templ[k] != INVALID)
         .map(|k| (k / tw, k % tw, templ[k]))
         .collect();
+    let clean = CleanRows::new(image, iw, ih, &cells, ow);
     let mut out = vec![0.0f32; ow * oh];
     out.par_chunks_mut(ow).enumerate().for_each(|(y, row)| {
         // One output row at a time, one template cell at a time: the image
@@ -92,7 +98,17 @@ pub fn census_scores(
         // are the same integers as cell by cell, so the scores are exact.
         let mut agree = vec![0u32; ow];
         let mut n = vec![0u32; ow];
-        row_sums(&cells, image, iw, y, &mut agree, &mut n);
+        if clean.row(y) {
+            // Every image code this row meets is valid: only the
+            // disagreeing bits need counting, and every placement overlaps
+            // all of the template's valid cells.
+            row_disagreements(&cells, image, iw, y, &mut agree);
+            let bits = 24 * cells.len() as u32;
+            agree.iter_mut().for_each(|a| *a = bits - *a);
+            n.fill(cells.len() as u32);
+        } else {
+            row_sums(&cells, image, iw, y, &mut agree, &mut n);
+        }
         for ((v, &a), &k) in row.iter_mut().zip(&agree).zip(&n) {
             // Shrunk toward chance (1/2) by the fraction of the template's
             // valid cells that overlap valid image cells: a placement
@@ -108,6 +124,298 @@ pub fn census_scores(
         }
     });
     Ok(out)
+}
+
+/// Which output rows meet only valid image codes: those whose placements
+/// read no [`INVALID`] code in the rectangle the template's valid cells
+/// sweep. Answered from a summed-area table of invalid codes, so each row
+/// costs four lookups.
+struct CleanRows {
+    /// Invalid codes above and left of each corner, `(ih + 1) x (iw + 1)`.
+    table: Vec<u32>,
+    iw: usize,
+    /// The template's valid cells' rows and columns, as half-open ranges
+    /// (empty when it has none).
+    rows: (usize, usize),
+    cols: (usize, usize),
+    ow: usize,
+}
+
+impl CleanRows {
+    fn new(image: &[u32], iw: usize, ih: usize, cells: &[(usize, usize, u32)], ow: usize) -> Self {
+        let mut table = vec![0u32; (iw + 1) * (ih + 1)];
+        for r in 0..ih {
+            let mut line = 0u32;
+            for c in 0..iw {
+                line += u32::from(image[r * iw + c] == INVALID);
+                table[(r + 1) * (iw + 1) + c + 1] = table[r * (iw + 1) + c + 1] + line;
+            }
+        }
+        let span = |key: fn(&(usize, usize, u32)) -> usize| {
+            let lo = cells.iter().map(key).min().unwrap_or(0);
+            let hi = cells.iter().map(key).max().map_or(0, |m| m + 1);
+            (lo, hi)
+        };
+        Self {
+            table,
+            iw,
+            rows: span(|c| c.0),
+            cols: span(|c| c.1),
+            ow,
+        }
+    }
+
+    /// Whether output row `y` meets no invalid image code.
+    fn row(&self, y: usize) -> bool {
+        if self.rows.0 >= self.rows.1 {
+            return false;
+        }
+        let (r0, r1) = (y + self.rows.0, y + self.rows.1);
+        let (c0, c1) = (self.cols.0, self.cols.1 + self.ow - 1);
+        let at = |r: usize, c: usize| self.table[r * (self.iw + 1) + c];
+        at(r1, c1) + at(r0, c0) == at(r0, c1) + at(r1, c0)
+    }
+}
+
+/// Template cells summed in one pass of byte counters: a code's byte holds
+/// at most 8 disagreeing bits, and 31 x 8 fits in a byte.
+const CELLS_PER_BLOCK: usize = 31;
+
+/// The disagreeing bits of output row `y`, added to `dis` per placement,
+/// where every image code the row meets is valid. The fast path of census
+/// matching: per-byte popcounts (nibble-table lookups, `vpshufb`) summed in
+/// byte counters, as a kernel chosen at run time for AVX-512BW (16
+/// placements at a time, 16 cells added in carry-save form) or AVX2 (32), elsewhere, or on rows too short for
+/// a kernel, as the same counting in portable code. All give the same
+/// integers.
+fn row_disagreements(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    y: usize,
+    dis: &mut [u32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if dis.len() >= 16 && std::arch::is_x86_feature_detected!("avx512bw") {
+            // SAFETY: `row_disagreements_avx512` requires only that the CPU
+            // supports AVX-512F and BW (BW implies F), just detected.
+            unsafe { row_disagreements_avx512(cells, image, iw, y, dis) };
+            return;
+        }
+        if dis.len() >= 32 && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: `row_disagreements_avx2` requires only that the CPU
+            // supports AVX2, which was just detected.
+            unsafe { row_disagreements_avx2(cells, image, iw, y, dis) };
+            return;
+        }
+    }
+    row_disagreements_portable(cells, image, iw, y, 0, dis);
+}
+
+/// The chunks of `lanes` placements that cover a row of `width >= lanes`:
+/// `(start, keep)`, where the chunk's sums go to placements
+/// `start + keep .. start + lanes`. The last chunk is moved back to end at
+/// the row's end, and keeps only the placements not summed before, so no
+/// placement is left to slower code or counted twice.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+fn chunks_covering(width: usize, lanes: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..width.div_ceil(lanes)).map(move |k| {
+        let start = (k * lanes).min(width - lanes);
+        (start, k * lanes - start)
+    })
+}
+
+/// [`row_disagreements`] for placements `x0 .. x0 + dis.len()`, portably:
+/// per-byte popcounts (SWAR) gathered in byte counters, a block of
+/// [`CELLS_PER_BLOCK`] cells at a time.
+fn row_disagreements_portable(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    y: usize,
+    x0: usize,
+    dis: &mut [u32],
+) {
+    let w = dis.len();
+    let mut bytes = vec![0u32; w];
+    for block in cells.chunks(CELLS_PER_BLOCK) {
+        bytes.fill(0);
+        for &(tr, tc, code) in block {
+            let start = (y + tr) * iw + tc + x0;
+            for (b, &other) in bytes.iter_mut().zip(&image[start..start + w]) {
+                let x = code ^ other;
+                let x = x - ((x >> 1) & 0x5555_5555);
+                let x = (x & 0x3333_3333) + ((x >> 2) & 0x3333_3333);
+                *b += (x + (x >> 4)) & 0x0f0f_0f0f;
+            }
+        }
+        for (d, &b) in dis.iter_mut().zip(&bytes) {
+            *d += (b & 0xff) + ((b >> 8) & 0xff) + ((b >> 16) & 0xff) + (b >> 24);
+        }
+    }
+}
+
+/// [`row_disagreements`] with AVX2: 32 placements at a time in four
+/// registers of byte counters; the popcount of each byte is two lookups in
+/// a 16-entry nibble table. Needs `dis.len() >= 32`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn row_disagreements_avx2(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    y: usize,
+    dis: &mut [u32],
+) {
+    use std::arch::x86_64::*;
+    const LANES: usize = 32;
+    let nibble_counts = _mm256_setr_epi8(
+        0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4, 0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3,
+        3, 4,
+    );
+    let low = _mm256_set1_epi8(0x0f);
+    let ones8 = _mm256_set1_epi8(1);
+    let ones16 = _mm256_set1_epi16(1);
+    for (x0, keep) in chunks_covering(dis.len(), LANES) {
+        let mut total = [_mm256_setzero_si256(); 4];
+        for block in cells.chunks(CELLS_PER_BLOCK) {
+            let mut bytes = [_mm256_setzero_si256(); 4];
+            for &(tr, tc, code) in block {
+                let start = (y + tr) * iw + tc + x0;
+                let line = &image[start..start + LANES];
+                let code = _mm256_set1_epi32(code as i32);
+                for (j, b) in bytes.iter_mut().enumerate() {
+                    // SAFETY: `line` holds 32 codes, so the 8 read at
+                    // `8 * j` (j < 4) are inside it; `loadu` allows any
+                    // alignment.
+                    let v = unsafe { _mm256_loadu_si256(line.as_ptr().add(8 * j).cast()) };
+                    let x = _mm256_xor_si256(v, code);
+                    let lo = _mm256_and_si256(x, low);
+                    let hi = _mm256_and_si256(_mm256_srli_epi16::<4>(x), low);
+                    let counts = _mm256_add_epi8(
+                        _mm256_shuffle_epi8(nibble_counts, lo),
+                        _mm256_shuffle_epi8(nibble_counts, hi),
+                    );
+                    *b = _mm256_add_epi8(*b, counts);
+                }
+            }
+            for (t, &b) in total.iter_mut().zip(&bytes) {
+                // Bytes summed in pairs, then pairs of pairs: one count per code.
+                let sums = _mm256_madd_epi16(_mm256_maddubs_epi16(b, ones8), ones16);
+                *t = _mm256_add_epi32(*t, sums);
+            }
+        }
+        let mut sums = [0u32; LANES];
+        for (j, t) in total.iter().enumerate() {
+            // SAFETY: `sums` holds 32 u32, so the 8 written at `8 * j`
+            // (j < 4) are inside it.
+            unsafe { _mm256_storeu_si256(sums.as_mut_ptr().add(8 * j).cast(), *t) };
+        }
+        for (d, s) in dis[x0 + keep..x0 + LANES].iter_mut().zip(&sums[keep..]) {
+            *d += s;
+        }
+    }
+}
+
+/// [`row_disagreements`] with AVX-512BW: 16 placements at a time in one
+/// 512-bit register, every template cell in turn. The differing bits of 16
+/// cells are first added bit by bit in carry-save form (the Harley-Seal
+/// scheme: each full adder is two `vpternlogd`), so only one word in 16
+/// needs a popcount; the carry-save words left at the end are counted with
+/// their weights. Needs `dis.len() >= 16`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn row_disagreements_avx512(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    y: usize,
+    dis: &mut [u32],
+) {
+    use std::arch::x86_64::*;
+    const LANES: usize = 16;
+    const GROUP: usize = 16;
+    let nibble_counts = _mm512_broadcast_i32x4(_mm_setr_epi8(
+        0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4,
+    ));
+    let low = _mm512_set1_epi8(0x0f);
+    let ones8 = _mm512_set1_epi8(1);
+    let ones16 = _mm512_set1_epi16(1);
+    // The set bits of each 32-bit lane.
+    let popcount = |x: __m512i| {
+        let lo = _mm512_and_si512(x, low);
+        let hi = _mm512_and_si512(_mm512_srli_epi16::<4>(x), low);
+        let bytes = _mm512_add_epi8(
+            _mm512_shuffle_epi8(nibble_counts, lo),
+            _mm512_shuffle_epi8(nibble_counts, hi),
+        );
+        _mm512_madd_epi16(_mm512_maddubs_epi16(bytes, ones8), ones16)
+    };
+    // A full adder on every bit: (carry, sum) of a + b + c.
+    let csa = |a: __m512i, b: __m512i, c: __m512i| {
+        (
+            _mm512_ternarylogic_epi32::<0xe8>(a, b, c),
+            _mm512_ternarylogic_epi32::<0x96>(a, b, c),
+        )
+    };
+    // Each cell as its offset from the row's first image code, and its code.
+    let offsets: Vec<usize> = cells.iter().map(|&(tr, tc, _)| tr * iw + tc).collect();
+    let codes: Vec<i32> = cells.iter().map(|c| c.2 as i32).collect();
+    let reach = offsets.iter().max().map_or(0, |m| m + y * iw + dis.len());
+    assert!(
+        reach <= image.len(),
+        "census row {y} reaches past the image"
+    );
+    for (x0, keep) in chunks_covering(dis.len(), LANES) {
+        let base = image[y * iw + x0..].as_ptr();
+        // The 16 codes at `offset` XOR a template code.
+        let differ = |offset: usize, code: i32| {
+            // SAFETY: `base + offset + 16` is at most
+            // `y * iw + x0 + offset + 16 <= reach <= image.len()`
+            // (`x0 + 16 <= dis.len()`), so the 16 codes read are inside
+            // `image`; `loadu` allows any alignment.
+            let v = unsafe { _mm512_loadu_si512(base.add(offset).cast()) };
+            _mm512_xor_si512(v, _mm512_set1_epi32(code))
+        };
+        let zero = _mm512_setzero_si512();
+        let (mut total, mut ones, mut twos, mut fours, mut eights) = (zero, zero, zero, zero, zero);
+        let groups = offsets.chunks_exact(GROUP).zip(codes.chunks_exact(GROUP));
+        for (off, code) in groups {
+            let d = |i: usize| differ(off[i], code[i]);
+            let (twos_a, o) = csa(ones, d(0), d(1));
+            let (twos_b, o) = csa(o, d(2), d(3));
+            let (fours_a, t) = csa(twos, twos_a, twos_b);
+            let (twos_a, o) = csa(o, d(4), d(5));
+            let (twos_b, o) = csa(o, d(6), d(7));
+            let (fours_b, t) = csa(t, twos_a, twos_b);
+            let (eights_a, f) = csa(fours, fours_a, fours_b);
+            let (twos_a, o) = csa(o, d(8), d(9));
+            let (twos_b, o) = csa(o, d(10), d(11));
+            let (fours_a, t) = csa(t, twos_a, twos_b);
+            let (twos_a, o) = csa(o, d(12), d(13));
+            let (twos_b, o) = csa(o, d(14), d(15));
+            let (fours_b, t) = csa(t, twos_a, twos_b);
+            let (eights_b, f) = csa(f, fours_a, fours_b);
+            let (sixteens, e) = csa(eights, eights_a, eights_b);
+            (ones, twos, fours, eights) = (o, t, f, e);
+            total = _mm512_add_epi32(total, _mm512_slli_epi32::<4>(popcount(sixteens)));
+        }
+        total = _mm512_add_epi32(total, _mm512_slli_epi32::<3>(popcount(eights)));
+        total = _mm512_add_epi32(total, _mm512_slli_epi32::<2>(popcount(fours)));
+        total = _mm512_add_epi32(total, _mm512_slli_epi32::<1>(popcount(twos)));
+        total = _mm512_add_epi32(total, popcount(ones));
+        let rest = offsets.chunks_exact(GROUP).remainder().iter();
+        for (&off, &code) in rest.zip(codes.chunks_exact(GROUP).remainder()) {
+            total = _mm512_add_epi32(total, popcount(differ(off, code)));
+        }
+        let mut sums = [0u32; LANES];
+        // SAFETY: `sums` holds the 16 u32 written.
+        unsafe { _mm512_storeu_si512(sums.as_mut_ptr().cast(), total) };
+        for (d, s) in dis[x0 + keep..x0 + LANES].iter_mut().zip(&sums[keep..]) {
+            *d += s;
+        }
+    }
 }
 
 /// The sums of output row `y`: for each placement, the agreeing bits of
@@ -332,6 +640,16 @@ mod tests {
         assert!((edge - (0.5 + 0.5 * 13.0 / 195.0)).abs() < 1e-6, "{edge}");
     }
 
+    /// A xorshift32 stream: test codes from a seed.
+    fn xorshift(mut seed: u32) -> impl FnMut() -> u32 {
+        move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            seed
+        }
+    }
+
     /// The scores cell by cell, as they were first written: the reference
     /// the row-wise loop must equal exactly.
     fn reference_scores(
@@ -370,13 +688,7 @@ mod tests {
 
     #[test]
     fn the_row_wise_scores_equal_the_cell_by_cell_ones_exactly() {
-        let mut seed = 0x1234_5678u32;
-        let mut next = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 17;
-            seed ^= seed << 5;
-            seed
-        };
+        let mut next = xorshift(0x1234_5678u32);
         for (iw, ih, tw, th) in [
             (40, 36, 15, 13),
             (31, 29, 31, 29),
@@ -387,7 +699,7 @@ mod tests {
             let mut codes = |n: usize| -> Vec<u32> {
                 (0..n)
                     .map(|_| {
-                        if next() % 5 == 0 {
+                        if next().is_multiple_of(5) {
                             INVALID
                         } else {
                             next() & 0x00ff_ffff
@@ -404,6 +716,78 @@ mod tests {
                 reference_scores(&image, iw, &templ, tw, ow, oh),
                 "{iw}x{ih} {tw}x{th}"
             );
+        }
+    }
+
+    #[test]
+    fn rows_meeting_only_valid_codes_score_as_cell_by_cell() {
+        let mut next = xorshift(0x0bad_cafeu32);
+        // Row widths around the 32-placement kernel (1, 31, 32, 33, 64,
+        // 100), templates with holes, and census's invalid 2-cell border
+        // on the image, so that rows take the fast path.
+        for (iw, ih, tw, th) in [
+            (45, 50, 45, 40),
+            (70, 50, 40, 30),
+            (76, 44, 44, 30),
+            (77, 44, 45, 30),
+            (100, 36, 37, 20),
+            (179, 120, 80, 80),
+        ] {
+            let mut image: Vec<u32> = (0..iw * ih).map(|_| next() & 0x00ff_ffff).collect();
+            for r in 0..ih {
+                for c in 0..iw {
+                    if r < 2 || c < 2 || r + 2 >= ih || c + 2 >= iw {
+                        image[r * iw + c] = INVALID;
+                    }
+                }
+            }
+            let templ: Vec<u32> = (0..tw * th)
+                .map(|k| {
+                    let (r, c) = (k / tw, k % tw);
+                    if r < 2 || c < 2 || r + 2 >= th || c + 2 >= tw || next().is_multiple_of(7) {
+                        INVALID
+                    } else {
+                        next() & 0x00ff_ffff
+                    }
+                })
+                .collect();
+            let (ow, oh) = (iw - tw + 1, ih - th + 1);
+            let cells: Vec<(usize, usize, u32)> = (0..tw * th)
+                .filter(|&k| templ[k] != INVALID)
+                .map(|k| (k / tw, k % tw, templ[k]))
+                .collect();
+            let clean = CleanRows::new(&image, iw, ih, &cells, ow);
+            assert!((0..oh).all(|y| clean.row(y)), "{iw}x{ih} {tw}x{th}");
+            let want = reference_scores(&image, iw, &templ, tw, ow, oh);
+            assert_eq!(census_scores(&image, iw, ih, &templ, tw, th).unwrap(), want);
+            // One invalid code inside: the rows that meet it take the
+            // general path, the others stay fast, and all still agree.
+            image[(ih / 2) * iw + iw / 2] = INVALID;
+            let clean = CleanRows::new(&image, iw, ih, &cells, ow);
+            assert!((0..oh).any(|y| !clean.row(y)));
+            let want = reference_scores(&image, iw, &templ, tw, ow, oh);
+            assert_eq!(census_scores(&image, iw, ih, &templ, tw, th).unwrap(), want);
+            // Each kernel this CPU has counts as the portable code does.
+            let mut want = vec![0u32; ow];
+            row_disagreements_portable(&cells, &image, iw, 1, 0, &mut want);
+            let mut got = vec![0u32; ow];
+            row_disagreements(&cells, &image, iw, 1, &mut got);
+            assert_eq!(got, want);
+            #[cfg(target_arch = "x86_64")]
+            {
+                if ow >= 32 && std::arch::is_x86_feature_detected!("avx2") {
+                    let mut got = vec![0u32; ow];
+                    // SAFETY: AVX2 was just detected.
+                    unsafe { row_disagreements_avx2(&cells, &image, iw, 1, &mut got) };
+                    assert_eq!(got, want, "AVX2, {ow} placements");
+                }
+                if ow >= 16 && std::arch::is_x86_feature_detected!("avx512bw") {
+                    let mut got = vec![0u32; ow];
+                    // SAFETY: AVX-512BW (and so F) was just detected.
+                    unsafe { row_disagreements_avx512(&cells, &image, iw, 1, &mut got) };
+                    assert_eq!(got, want, "AVX-512, {ow} placements");
+                }
+            }
         }
     }
 }
