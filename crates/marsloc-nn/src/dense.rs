@@ -991,12 +991,7 @@ fn save_model(
     calibration: Option<DenseCalibration>,
 ) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let mut store = SafetensorsStore::from_bytes(None);
-    net.save_into(&mut store)
-        .map_err(|e| Error::Training(format!("cannot serialise the weights: {e}")))?;
-    let bytes = store
-        .get_bytes()
-        .map_err(|e| Error::Training(format!("cannot serialise the weights: {e}")))?;
+    let bytes = crate::store::module_bytes(net)?;
     let mut training = toml::Table::new();
     training.insert(
         "train_dems".into(),

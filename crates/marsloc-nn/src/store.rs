@@ -53,8 +53,22 @@ pub fn value_count(net: &SiameseNet) -> usize {
 
 /// The safetensors bytes of a network's weights.
 pub fn weights_bytes(net: &SiameseNet) -> Result<Vec<u8>> {
-    let mut store = SafetensorsStore::from_bytes(None);
-    net.save_into(&mut store)
+    module_bytes(net)
+}
+
+/// The safetensors bytes of any module's parameters (the thesis network's
+/// and the dense matcher's). The same weights give the same bytes: burn's
+/// default header metadata is a hash map of three keys, written in a
+/// different order by every process, so it is replaced by one key.
+pub fn module_bytes<M: ModuleSnapshot>(module: &M) -> Result<Vec<u8>> {
+    let mut store = SafetensorsStore::from_bytes(None)
+        .clear_metadata()
+        .metadata(
+            "producer",
+            concat!("marsloc ", env!("CARGO_PKG_VERSION"), " (burn)"),
+        );
+    module
+        .save_into(&mut store)
         .map_err(|e| Error::Training(format!("cannot serialise the weights: {e}")))?;
     store
         .get_bytes()

@@ -263,13 +263,7 @@ fn train_writes_a_run_and_predict_uses_its_model() {
     )
     .unwrap();
     let staged_run = dir.path().join("staged");
-    marsloc()
-        .args(["train", "--quiet", "--config"])
-        .arg(&staged)
-        .arg("--out")
-        .arg(&staged_run)
-        .assert()
-        .success();
+    train_ok(&[], &staged, &staged_run, &[]);
     let wider = dir.path().join("wider.toml");
     std::fs::write(
         &wider,
@@ -346,9 +340,13 @@ fn resume(run: &Path) -> std::process::Output {
 }
 
 #[test]
-fn a_killed_run_resumes_without_losing_finished_epochs() {
+fn a_killed_run_resumes_to_the_weights_of_an_unbroken_one() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_config(dir.path(), 3, 4);
+    let cfg = tiny_start_config(dir.path(), 3, 4);
+    // The unbroken run, at the default thread count as spawn_train and
+    // resume run.
+    let whole = dir.path().join("whole");
+    train_ok(&[], &cfg, &whole, &[]);
     let run = dir.path().join("run");
     let mut child = spawn_train(&cfg, &run);
     // kill -9 as soon as the first epoch's checkpoint is on disk.
@@ -368,13 +366,129 @@ fn a_killed_run_resumes_without_losing_finished_epochs() {
     );
     let after = metrics_rows(&run);
     assert_eq!(after.len(), 3, "{after:?}");
-    // The epochs finished before the kill are kept as they were.
+    // The epochs finished before the kill are kept as they were, and the
+    // run ends as the unbroken one did, bit for bit.
     assert_eq!(after[..before.len().min(3)], before[..before.len().min(3)]);
-    assert!(run.join("model/model.safetensors").is_file());
+    assert_eq!(learned_metrics(&run), learned_metrics(&whole));
+    assert!(weights(&run) == weights(&whole), "resumed weights differ");
     // A finished run cannot be resumed again.
     let out = resume(&run);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("already finished"));
+}
+
+/// The tiny run with the shipped model's start (blurred depthwise kernels
+/// drawn from the seed, mirrored branches, identity residuals) and dropout,
+/// so that every random draw of a run is exercised.
+fn tiny_start_config(dir: &Path, epochs: usize, steps: usize) -> std::path::PathBuf {
+    let p = tiny_config(dir, epochs, steps);
+    let mut text = std::fs::read_to_string(&p).unwrap();
+    text = text.replace("[model]\n", "[model]\ndropout = 0.5\n");
+    text.push_str(
+        "[train.start.fresh]\nidentity_residuals = true\nblur_depthwise = true\nmirror_global = true\n",
+    );
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// A run's metrics without its timing columns (pairs_per_s, seconds),
+/// which a machine's load changes.
+fn learned_metrics(run: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !matches!(header[i], "pairs_per_s" | "seconds"))
+        .collect();
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| f[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect()
+}
+
+fn weights(run: &Path) -> Vec<u8> {
+    std::fs::read(run.join("model/model.safetensors")).unwrap()
+}
+
+/// `marsloc [global] train --quiet --config CFG --out RUN [extra]`, which
+/// must succeed.
+fn train_ok(global: &[&str], cfg: &Path, run: &Path, extra: &[&str]) {
+    marsloc()
+        .args(global)
+        .args(["train", "--quiet", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(run)
+        .args(extra)
+        .assert()
+        .success();
+}
+
+fn train_at_one_thread(cfg: &Path, run: &Path, extra: &[&str]) {
+    train_ok(&["--threads", "1"], cfg, run, extra);
+}
+
+#[test]
+fn one_config_seed_and_thread_count_give_bit_identical_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_start_config(dir.path(), 2, 3);
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    train_at_one_thread(&cfg, &a, &[]);
+    train_at_one_thread(&cfg, &b, &[]);
+    assert_eq!(learned_metrics(&a), learned_metrics(&b));
+    assert_eq!(learned_metrics(&a).len(), 2);
+    assert!(weights(&a) == weights(&b), "the two runs' weights differ");
+    // Another seed is another run.
+    let c = dir.path().join("c");
+    train_at_one_thread(&cfg, &c, &["--seed", "6"]);
+    assert!(weights(&a) != weights(&c));
+}
+
+#[test]
+fn a_finished_run_extends_to_the_run_it_would_have_been() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_start_config(dir.path(), 1, 3);
+    let run = dir.path().join("run");
+    train_at_one_thread(&cfg, &run, &[]);
+    let extend = |epochs: &str| {
+        marsloc()
+            .args([
+                "--threads",
+                "1",
+                "train",
+                "--quiet",
+                "--resume",
+                "--epochs",
+                epochs,
+                "--out",
+            ])
+            .arg(&run)
+            .output()
+            .unwrap()
+    };
+    let out = extend("3");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let whole = dir.path().join("whole");
+    train_at_one_thread(&cfg, &whole, &["--epochs", "3"]);
+    assert_eq!(learned_metrics(&run).len(), 3);
+    assert_eq!(learned_metrics(&run), learned_metrics(&whole));
+    assert!(weights(&run) == weights(&whole), "extended weights differ");
+    // Not fewer epochs than it has, and no other override.
+    let out = extend("2");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already has 3 epochs"));
+    marsloc()
+        .args(["train", "--resume", "--seed", "9", "--out"])
+        .arg(&run)
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("--seed cannot change it"));
 }
 
 #[cfg(unix)]

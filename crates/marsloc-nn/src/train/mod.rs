@@ -16,7 +16,11 @@
 //! Design decisions:
 //! - Data is deterministic: batch `b` of a run is pairs `b * batch_size ..`
 //!   of the seed, so a resumed run sees exactly the batches it would have
-//!   seen. Only dropout masks differ after a resume.
+//!   seen. The backend's random numbers (dropout masks) are reseeded at
+//!   every step from the seed and the step's number, so one config, seed
+//!   and thread count give the same metrics and weights, bit for bit,
+//!   whether or not the run was killed and resumed or extended with more
+//!   epochs (`TrainOptions::extend_to`).
 //! - A checkpoint is a new directory, and `checkpoint.json` (written last,
 //!   atomically) points at it, so a `kill -9` at any moment leaves the
 //!   previous checkpoint intact. Ctrl-C stops after the current step and
@@ -104,6 +108,9 @@ impl CheckpointState for TrainerState {
 pub struct TrainOptions {
     /// Continue the run in the output directory.
     pub resume: bool,
+    /// With `resume`: train until this many epochs in all, also when the run
+    /// had finished (it is reopened; patience counts afresh).
+    pub extend_to: Option<usize>,
     /// No progress bar.
     pub quiet: bool,
     /// Set to stop after the current step with a checkpoint (Ctrl-C).
@@ -234,6 +241,19 @@ pub(crate) fn run_config<T: Clone>(
     Ok(config.clone())
 }
 
+/// The backend seed of global step `step`: a mix of the run's seed and the
+/// step's number (SplitMix64's finaliser), so that every step's dropout
+/// masks are fixed whatever came before in this process.
+fn step_seed(seed: u64, step: usize) -> u64 {
+    let mut z = seed
+        ^ (step as u64)
+            .wrapping_add(1)
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
 /// Trains a network as `config` says into the run directory `out`.
 ///
 /// With `opts.resume`, the config is read from `out/train.toml` and the run
@@ -242,9 +262,15 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
     // Everything is read and checked (config, device, DEMs, the start)
     // before the run directory is created, so a failure leaves nothing.
     let cfg_path = out.join("train.toml");
-    let cfg = run_config(config, out, opts.resume, |text| {
+    let mut cfg = run_config(config, out, opts.resume, |text| {
         TrainConfig::from_toml(text, None)
     })?;
+    if let (true, Some(epochs)) = (opts.resume, opts.extend_to) {
+        // Checked against the epochs done once the checkpoint is read.
+        let mut extended = cfg.into_inner();
+        extended.train.epochs = epochs;
+        cfg = Valid::new(extended)?;
+    }
     let t = &cfg.train;
     let device = crate::device::select(&t.device)?;
     let ad = device.clone().autodiff();
@@ -291,6 +317,19 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
     };
     if opts.resume {
         (state, optim) = load_checkpoint_state(out, &mut net, optim)?;
+        if let Some(epochs) = opts.extend_to {
+            if epochs <= state.history.len() {
+                return Err(Error::Config(format!(
+                    "--epochs {epochs}: the run in {} already has {} epochs; ask for more to extend it",
+                    out.display(),
+                    state.history.len()
+                )));
+            }
+            let text = toml::to_string_pretty(&cfg).map_err(|e| Error::Config(e.to_string()))?;
+            write_atomic(&cfg_path, text.as_bytes())?;
+            state.finished = false;
+            state.wait = 0;
+        }
         if state.finished {
             return Err(Error::Training(format!(
                 "the run in {} has already finished ({} epochs); its model is in {}",
@@ -336,6 +375,10 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
                 });
             }
             let pairs = stream.next_batch()?;
+            ad.seed(step_seed(
+                cfg.seed,
+                state.epoch * t.steps_per_epoch + state.step,
+            ));
             let (l, g, truth) = batch_tensors(&pairs, &cfg.model, &ad);
             let pred = net.forward(l, g);
             if let Ok(values) = pred.clone().into_data().try_to_vec::<f32>() {

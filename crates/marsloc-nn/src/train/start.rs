@@ -204,7 +204,10 @@ pub fn load_backbone(net: &mut SiameseNet, path: &Path) -> Result<()> {
         .map_err(|e| Error::model(path, format!("not a safetensors file: {e}")))?;
     let ours = store::tensor_shapes(net);
     let mut renamed: Vec<(String, safetensors::tensor::TensorView)> = Vec::new();
-    for (name, view) in st.tensors() {
+    // By name, so that the first mismatch reported is the same every run.
+    let mut tensors = st.tensors();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, view) in tensors {
         let Some(rest) = name.strip_prefix("local.backbone.") else {
             continue;
         };
@@ -250,7 +253,12 @@ fn edit_tensors(
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| Error::Training(format!("cannot re-read the weights: {e}")))?;
     let mut edited: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (name, view) in st.tensors() {
+    // By name: safetensors lists its tensors in hash order, which differs
+    // from process to process, and an edit that draws random numbers
+    // (`blur_depthwise`) must draw them in the same order every run.
+    let mut tensors = st.tensors();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, view) in tensors {
         let values: Vec<f32> = view
             .data()
             .chunks_exact(4)

@@ -59,7 +59,8 @@ pub struct TrainArgs {
     /// Override model.alpha.
     #[arg(long)]
     pub alpha: Option<f64>,
-    /// Override train.epochs.
+    /// Override train.epochs. With --resume, train until this many epochs in
+    /// all: a finished run is reopened and extended (the thesis network).
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Override train.steps_per_epoch.
@@ -131,12 +132,48 @@ fn read_config(args: &TrainArgs) -> Result<Valid<TrainConfig>> {
     Ok(Valid::new(cfg)?)
 }
 
+/// Refuses, with --resume, the overrides a resumed run cannot take: it goes
+/// on with its own train.toml, and only the thesis network's epochs may grow.
+fn check_resume_flags(args: &TrainArgs, dense: bool) -> Result<()> {
+    if !args.resume {
+        return Ok(());
+    }
+    let given: Vec<&str> = [
+        ("--config", args.config.is_some()),
+        ("--seed", args.seed.is_some()),
+        ("--alpha", args.alpha.is_some()),
+        ("--steps-per-epoch", args.steps_per_epoch.is_some()),
+        ("--batch-size", args.batch_size.is_some()),
+        ("--learning-rate", args.learning_rate.is_some()),
+        ("--optimizer", args.optimizer.is_some()),
+        ("--loss", args.loss.is_some()),
+        ("--device", args.device.is_some()),
+        ("--epochs", dense && args.epochs.is_some()),
+    ]
+    .into_iter()
+    .filter_map(|(flag, set)| set.then_some(flag))
+    .collect();
+    if !given.is_empty() {
+        bail!(
+            "--resume continues with the run's own train.toml, so {} cannot change it{}",
+            given.join(", "),
+            if dense {
+                " (a dense run cannot be extended with more epochs)"
+            } else {
+                " (only --epochs may, to extend the run)"
+            }
+        );
+    }
+    Ok(())
+}
+
 /// Training options: the first Ctrl-C stops after the current step with a
 /// checkpoint, a second one quits at once ([`super::interrupt`]).
 fn train_options(args: &TrainArgs) -> TrainOptions {
     let flag = super::interrupt::flag();
     TrainOptions {
         resume: args.resume,
+        extend_to: args.epochs.filter(|_| args.resume),
         quiet: args.quiet,
         interrupt: Some(flag),
         command: std::env::args().collect::<Vec<_>>().join(" "),
@@ -217,16 +254,12 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         }
         _ => std::fs::read_to_string(out.join("train.toml")).unwrap_or_default(),
     };
-    if DenseTrainConfig::is_dense(&dense_text) {
+    let dense = DenseTrainConfig::is_dense(&dense_text);
+    check_resume_flags(&args, dense)?;
+    if dense {
         return run_train_dense(&args, &out, &dense_text);
     }
     let cfg = if args.resume {
-        if args.config.is_some() {
-            bail!(
-                "--resume continues with {}/train.toml; drop --config",
-                out.display()
-            );
-        }
         // Ignored: the run's own train.toml is read.
         Valid::new(TrainConfig::default())?
     } else {
