@@ -359,30 +359,34 @@ fn row_disagreements_avx512(
             _mm512_ternarylogic_epi32::<0x96>(a, b, c),
         )
     };
-    // Each cell as its offset from the row's first image code, and its code.
-    let offsets: Vec<usize> = cells.iter().map(|&(tr, tc, _)| tr * iw + tc).collect();
-    let codes: Vec<i32> = cells.iter().map(|c| c.2 as i32).collect();
-    let reach = offsets.iter().max().map_or(0, |m| m + y * iw + dis.len());
+    // A cell's offset from the row's first image code.
+    let offset = |&(tr, tc, _): &(usize, usize, u32)| tr * iw + tc;
+    let reach = cells
+        .iter()
+        .map(offset)
+        .max()
+        .map_or(0, |m| m + y * iw + dis.len());
     assert!(
         reach <= image.len(),
         "census row {y} reaches past the image"
     );
     for (x0, keep) in chunks_covering(dis.len(), LANES) {
         let base = image[y * iw + x0..].as_ptr();
-        // The 16 codes at `offset` XOR a template code.
-        let differ = |offset: usize, code: i32| {
-            // SAFETY: `base + offset + 16` is at most
-            // `y * iw + x0 + offset + 16 <= reach <= image.len()`
+        // The 16 image codes a cell meets, XOR its code.
+        let differ = |cell: &(usize, usize, u32)| {
+            // SAFETY: `base + offset(cell) + 16` is at most
+            // `y * iw + x0 + offset(cell) + 16 <= reach <= image.len()`
             // (`x0 + 16 <= dis.len()`), so the 16 codes read are inside
             // `image`; `loadu` allows any alignment.
-            let v = unsafe { _mm512_loadu_si512(base.add(offset).cast()) };
-            _mm512_xor_si512(v, _mm512_set1_epi32(code))
+            let v = unsafe { _mm512_loadu_si512(base.add(offset(cell)).cast()) };
+            _mm512_xor_si512(v, _mm512_set1_epi32(cell.2 as i32))
         };
         let zero = _mm512_setzero_si512();
         let (mut total, mut ones, mut twos, mut fours, mut eights) = (zero, zero, zero, zero, zero);
-        let groups = offsets.chunks_exact(GROUP).zip(codes.chunks_exact(GROUP));
-        for (off, code) in groups {
-            let d = |i: usize| differ(off[i], code[i]);
+        let groups = cells.chunks_exact(GROUP);
+        let rest = groups.remainder();
+        for group in groups {
+            let d = |i: usize| differ(&group[i]);
             let (twos_a, o) = csa(ones, d(0), d(1));
             let (twos_b, o) = csa(o, d(2), d(3));
             let (fours_a, t) = csa(twos, twos_a, twos_b);
@@ -405,9 +409,8 @@ fn row_disagreements_avx512(
         total = _mm512_add_epi32(total, _mm512_slli_epi32::<2>(popcount(fours)));
         total = _mm512_add_epi32(total, _mm512_slli_epi32::<1>(popcount(twos)));
         total = _mm512_add_epi32(total, popcount(ones));
-        let rest = offsets.chunks_exact(GROUP).remainder().iter();
-        for (&off, &code) in rest.zip(codes.chunks_exact(GROUP).remainder()) {
-            total = _mm512_add_epi32(total, popcount(differ(off, code)));
+        for cell in rest {
+            total = _mm512_add_epi32(total, popcount(differ(cell)));
         }
         let mut sums = [0u32; LANES];
         // SAFETY: `sums` holds the 16 u32 written.
