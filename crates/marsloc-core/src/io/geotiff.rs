@@ -46,12 +46,20 @@ fn tiff_err(e: tiff::TiffError) -> ParseError {
 
 /// Decodes a GeoTIFF from memory; `max_cells` bounds the allocation.
 pub fn decode(bytes: &[u8], max_cells: usize) -> Result<(Raster, GeoTiffMeta), ParseError> {
+    decode_from(Cursor::new(bytes), max_cells)
+}
+
+/// Decodes a GeoTIFF from a reader (a file, memory); `max_cells` bounds
+/// the allocation. A float32 single-band raster keeps the decoder's buffer
+/// as its cells, so decoding needs one copy of them, not two.
+pub fn decode_from<R: std::io::Read + std::io::Seek>(
+    reader: R,
+    max_cells: usize,
+) -> Result<(Raster, GeoTiffMeta), ParseError> {
     let mut limits = Limits::default();
     limits.decoding_buffer_size = max_cells.saturating_mul(8);
     limits.intermediate_buffer_size = max_cells.saturating_mul(8);
-    let mut dec = Decoder::new(Cursor::new(bytes))
-        .map_err(tiff_err)?
-        .with_limits(limits);
+    let mut dec = Decoder::new(reader).map_err(tiff_err)?.with_limits(limits);
     let (w, h) = dec.dimensions().map_err(tiff_err)?;
     let (w, h) = (w as usize, h as usize);
     if w == 0 || h == 0 {
@@ -90,16 +98,27 @@ pub fn decode(bytes: &[u8], max_cells: usize) -> Result<(Raster, GeoTiffMeta), P
         Some(nd) => v == nd || (v as f32) == (nd as f32),
         None => false,
     };
-    let (data, sample_type): (Vec<f32>, &'static str) = match &image {
-        DecodingResult::U8(v) => (first_band(v, cells, stride, &is_nodata)?, "uint8"),
-        DecodingResult::I8(v) => (first_band(v, cells, stride, &is_nodata)?, "int8"),
-        DecodingResult::U16(v) => (first_band(v, cells, stride, &is_nodata)?, "uint16"),
-        DecodingResult::I16(v) => (first_band(v, cells, stride, &is_nodata)?, "int16"),
-        DecodingResult::U32(v) => (first_band(v, cells, stride, &is_nodata)?, "uint32"),
-        DecodingResult::I32(v) => (first_band(v, cells, stride, &is_nodata)?, "int32"),
-        DecodingResult::F32(v) => (first_band(v, cells, stride, &is_nodata)?, "float32"),
-        DecodingResult::F64(v) => (first_band(v, cells, stride, &is_nodata)?, "float64"),
-        other => parse_bail!("unsupported sample type {}", result_name(other)),
+    let (data, sample_type): (Vec<f32>, &'static str) = match image {
+        DecodingResult::F32(mut v) if stride == 1 && v.len() >= cells => {
+            v.truncate(cells);
+            if nodata.is_some() {
+                for x in &mut v {
+                    if is_nodata(*x as f64) {
+                        *x = f32::NAN;
+                    }
+                }
+            }
+            (v, "float32")
+        }
+        DecodingResult::U8(v) => (first_band(&v, cells, stride, &is_nodata)?, "uint8"),
+        DecodingResult::I8(v) => (first_band(&v, cells, stride, &is_nodata)?, "int8"),
+        DecodingResult::U16(v) => (first_band(&v, cells, stride, &is_nodata)?, "uint16"),
+        DecodingResult::I16(v) => (first_band(&v, cells, stride, &is_nodata)?, "int16"),
+        DecodingResult::U32(v) => (first_band(&v, cells, stride, &is_nodata)?, "uint32"),
+        DecodingResult::I32(v) => (first_band(&v, cells, stride, &is_nodata)?, "int32"),
+        DecodingResult::F32(v) => (first_band(&v, cells, stride, &is_nodata)?, "float32"),
+        DecodingResult::F64(v) => (first_band(&v, cells, stride, &is_nodata)?, "float64"),
+        other => parse_bail!("unsupported sample type {}", result_name(&other)),
     };
     let georeferenced = transform.is_some();
     let transform = match transform {
@@ -411,9 +430,14 @@ pub(crate) fn sniff(bytes: &[u8], _ext: &str) -> bool {
         || bytes.starts_with(b"MM\0+")
 }
 
-/// Reads a (Geo)TIFF DEM.
-pub(crate) fn read(path: &Path, bytes: &[u8], opts: &ReadOptions) -> crate::error::Result<Dem> {
-    let (raster, meta) = decode(bytes, opts.max_cells).map_err(|e| e.at(path, "GeoTIFF"))?;
+/// Reads a (Geo)TIFF DEM, streaming it from the file.
+pub(crate) fn read(path: &Path, opts: &ReadOptions) -> crate::error::Result<Dem> {
+    let file = std::fs::File::open(path).map_err(|e| crate::Error::io(path, e))?;
+    let (raster, meta) = decode_from(
+        std::io::BufReader::with_capacity(1 << 20, file),
+        opts.max_cells,
+    )
+    .map_err(|e| e.at(path, "GeoTIFF"))?;
     Ok(Dem {
         raster,
         format: DemFormat::GeoTiff,

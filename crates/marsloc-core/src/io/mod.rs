@@ -95,47 +95,68 @@ pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }
 
-/// A reader of one format: whether a file is in it (from its first bytes
-/// and its lower-case extension), and how to read it. To add a format: a
-/// module with these two functions, and a row in [`READERS`].
+/// How a reader takes its file.
+enum ReadFn {
+    /// From the whole file in memory.
+    Bytes(fn(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<Dem>),
+    /// From the file itself, as a stream: a full-size DTM is then never
+    /// held twice (file bytes and cells) while it is decoded.
+    File(fn(path: &Path, opts: &ReadOptions) -> Result<Dem>),
+}
+
+/// A reader of one format: whether a file is in it (from its first
+/// [`SNIFF_BYTES`] bytes and its lower-case extension), and how to read it.
+/// To add a format: a module with these two functions, and a row in
+/// [`READERS`].
 struct Reader {
     sniff: fn(bytes: &[u8], ext: &str) -> bool,
-    read: fn(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<Dem>,
+    read: ReadFn,
 }
+
+/// How much of a file the sniffers see: every format names itself in its
+/// first bytes.
+const SNIFF_BYTES: u64 = 4096;
 
 /// Every reader, tried in order; the first that recognises a file reads it.
 const READERS: &[Reader] = &[
     Reader {
         sniff: geotiff::sniff,
-        read: geotiff::read,
+        read: ReadFn::File(geotiff::read),
     },
     Reader {
         sniff: ply::sniff,
-        read: ply::read,
+        read: ReadFn::Bytes(ply::read),
     },
     Reader {
         sniff: npy::sniff,
-        read: npy::read,
+        read: ReadFn::Bytes(npy::read),
     },
     Reader {
         sniff: pds3::sniff,
-        read: pds3::read,
+        read: ReadFn::Bytes(pds3::read),
     },
 ];
 
 /// Reads a DEM, a PDS3 image or a point cloud (rasterized) from `path`.
 pub fn read_dem(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Dem> {
+    use std::io::Read;
     let path = path.as_ref();
-    let bytes = read_bytes(path)?;
+    let mut head = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(SNIFF_BYTES).read_to_end(&mut head))
+        .map_err(|e| Error::io(path, e))?;
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
-    if let Some(r) = READERS.iter().find(|r| (r.sniff)(&bytes, &ext)) {
-        return (r.read)(path, &bytes, opts);
+    if let Some(r) = READERS.iter().find(|r| (r.sniff)(&head, &ext)) {
+        return match r.read {
+            ReadFn::Bytes(read) => read(path, &read_bytes(path)?, opts),
+            ReadFn::File(read) => read(path, opts),
+        };
     }
-    if bytes.is_empty() {
+    if head.is_empty() {
         return Err(Error::format(path, "DEM", "the file is empty"));
     }
     Err(Error::format(
