@@ -160,6 +160,14 @@ impl Shard {
     pub fn part_name(&self, stem: &str) -> String {
         format!("{stem}-{}-of-{}.json", self.index, self.count)
     }
+
+    /// The part file of a binary output `file` (a cache): beside it, named
+    /// `{file name}.part-I-of-N`.
+    pub fn part_path(&self, file: &std::path::Path) -> std::path::PathBuf {
+        let mut name = file.file_name().unwrap_or_default().to_os_string();
+        name.push(format!(".part-{}-of-{}", self.index, self.count));
+        file.with_file_name(name)
+    }
 }
 
 #[cfg(test)]

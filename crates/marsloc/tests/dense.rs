@@ -199,3 +199,117 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
         .code(1)
         .stderr(contains("--stride"));
 }
+
+#[test]
+fn an_int8_cache_built_in_shards_merges_into_the_whole_one_and_gives_the_same_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = dir.path().join("g.tif");
+    marsloc()
+        .args(["sim", "terrain", "--size", "200", "--seed", "5", "-o"])
+        .arg(&g)
+        .assert()
+        .success();
+    let dem = read_dem(&g, &ReadOptions::default()).unwrap().raster;
+    let local = dir.path().join("local.tif");
+    write_raster(&window_at_world(&dem, 93.0, 108.0, 60, 60).unwrap(), &local).unwrap();
+    let embed = |out: &PathBuf| {
+        let mut cmd = marsloc();
+        cmd.args(["embed", "--precision", "i8", "--dem"])
+            .arg(&g)
+            .arg("--model")
+            .arg(models("dense"))
+            .arg("-o")
+            .arg(out)
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .env_remove("JOB_COMPLETION_INDEX");
+        cmd
+    };
+    let whole = dir.path().join("whole.desc");
+    embed(&whole)
+        .assert()
+        .success()
+        .stdout(contains("200 x 200 cells, 16 channels as i8"));
+    // Four rows of tiles over three shards, each told its shard another way.
+    let cache = dir.path().join("g.desc");
+    embed(&cache)
+        .args(["--shard", "0/3"])
+        .assert()
+        .success()
+        .stdout(contains("g.desc.part-0-of-3").and(contains("--merge")));
+    embed(&cache)
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .env("SLURM_ARRAY_TASK_MIN", "1")
+        .env("SLURM_ARRAY_TASK_COUNT", "3")
+        .assert()
+        .success()
+        .stderr(contains("shard 1/3 from the Slurm array"));
+    let merge = || {
+        let mut cmd = marsloc();
+        cmd.args(["embed", "--merge", "-o"]).arg(&cache);
+        cmd
+    };
+    merge()
+        .assert()
+        .code(1)
+        .stderr(contains("g.desc").and(contains("have not written")));
+    assert!(!cache.exists());
+    embed(&cache)
+        .env("JOB_COMPLETION_INDEX", "2")
+        .args(["--shards", "3"])
+        .assert()
+        .success();
+    merge().assert().success().stdout(contains("from 3 parts"));
+    assert_eq!(
+        std::fs::read(&cache).unwrap(),
+        std::fs::read(&whole).unwrap()
+    );
+    let fix = |embeddings: Option<&PathBuf>| {
+        let mut cmd = marsloc();
+        cmd.args(["localize", "--method", "dense", "--json"])
+            .args(["--prior", "100,100", "--window", "70"])
+            .arg("--dem")
+            .arg(&g)
+            .arg("--local")
+            .arg(&local)
+            .arg("--model")
+            .arg(models("dense"));
+        if let Some(e) = embeddings {
+            cmd.arg("--embeddings").arg(e);
+        }
+        json_of(&mut cmd)
+    };
+    let (plain, cached) = (fix(None), fix(Some(&cache)));
+    assert_eq!((&plain["x"], &plain["y"]), (&cached["x"], &cached["y"]));
+    assert_eq!(plain["accepted"], cached["accepted"]);
+    // int8's stated bound for 16 channels.
+    let (a, b) = (
+        plain["score"].as_f64().unwrap(),
+        cached["score"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() <= 4.0 / 254.0, "{a} {b}");
+    // A shard's part is not a cache.
+    let mut part = marsloc();
+    part.args(["localize", "--method", "dense", "--prior", "100,100"])
+        .arg("--dem")
+        .arg(&g)
+        .arg("--local")
+        .arg(&local)
+        .arg("--model")
+        .arg(models("dense"))
+        .arg("--embeddings")
+        .arg(dir.path().join("g.desc.part-1-of-3"));
+    part.assert()
+        .code(1)
+        .stderr(contains("part-1-of-3").and(contains("not a whole one")));
+    // The thesis network's cache is built whole.
+    marsloc()
+        .args(["embed", "--shard", "0/2", "--dem"])
+        .arg(&g)
+        .arg("--model")
+        .arg(models("shipped"))
+        .arg("-o")
+        .arg(dir.path().join("g.emb"))
+        .assert()
+        .code(1)
+        .stderr(contains("--shard"));
+}

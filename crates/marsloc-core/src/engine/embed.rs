@@ -105,8 +105,7 @@ impl EmbeddingMap {
         // Every `stride`-th cell centre: the candidates the localizer scores.
         let first_x = x0 + res / 2.0;
         let first_y = y1 - res / 2.0;
-        let cols = (dem.width() - 1) / stride + 1;
-        let rows = (dem.height() - 1) / stride + 1;
+        let (cols, rows) = Self::grid(dem, stride);
         let mut data = vec![0.0; rows * cols * dim];
         for (r, out) in data.chunks_mut(cols * dim).enumerate() {
             let mut batch = Vec::with_capacity(cols * n * n);
@@ -135,6 +134,16 @@ impl EmbeddingMap {
             },
             data,
         })
+    }
+
+    /// Candidates per row and rows of candidates of a cache of `dem` every
+    /// `stride` cells (at least 1): what [`EmbeddingMap::compute`] makes.
+    pub fn grid(dem: &Raster, stride: usize) -> (usize, usize) {
+        let stride = stride.max(1);
+        (
+            (dem.width().max(1) - 1) / stride + 1,
+            (dem.height().max(1) - 1) / stride + 1,
+        )
     }
 
     /// The embedding at a world position when it is a candidate of the grid.

@@ -51,7 +51,7 @@ impl DenseMatcher {
     }
 
     /// Takes the orbital map's descriptors from `cache` (made by
-    /// [`DescriptorMap::compute`] for `global` with this model; refused
+    /// [`DescriptorMap::build`] for `global` with this model; refused
     /// otherwise, naming `path`) instead of running the global branch per
     /// fix. The matcher then localizes on `global` only.
     pub fn with_cache(

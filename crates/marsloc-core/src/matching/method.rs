@@ -99,7 +99,7 @@ pub fn load_matcher(
             let dir = model.ok_or_else(|| needs("a dense model"))?;
             let mut m = DenseMatcher::new(DenseModel::load(dir)?);
             if let Some(d) = cache {
-                m = m.with_cache(DescriptorMap::load(d)?, global, d)?;
+                m = m.with_cache(DescriptorMap::open(d)?, global, d)?;
             }
             Box::new(m)
         }
