@@ -24,6 +24,7 @@ use crate::train::{EpochMetrics, TrainConfig, TrainOptions, train};
 use marsloc_core::config::Valid;
 use marsloc_core::io::write_atomic;
 use marsloc_core::plot::{self, ChartStyle};
+use marsloc_core::shard::Shard;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -222,10 +223,23 @@ fn read_metrics(run: &Path) -> Vec<EpochMetrics> {
         .collect()
 }
 
+/// What a call of [`tune`] does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TuneMode {
+    /// Trains this shard's runs (every run for [`Shard::WHOLE`]). A shard
+    /// of several leaves `results.*` to the merge, so that shards running at
+    /// once never write the same file.
+    Train(Shard),
+    /// Trains nothing: every run of the grid must have finished (written by
+    /// the shards of one search); writes the results one unsharded search
+    /// writes.
+    Merge,
+}
+
 /// How a search ended.
 #[derive(Debug, Clone)]
 pub struct TuneOutcome {
-    /// Finished runs, in grid order.
+    /// Finished runs of this call's share, in grid order.
     pub runs: Vec<TuneRun>,
     /// Runs not started because the budget ran out.
     pub skipped: usize,
@@ -233,26 +247,59 @@ pub struct TuneOutcome {
     pub reused: usize,
 }
 
-/// Runs a search into `out` (resumable); `progress` is told of each run.
+/// Runs a search into `out` (resumable), or this shard's share of it, or
+/// merges the shards' runs ([`TuneMode`]); `progress` is told of each run.
+///
+/// A shard's share is a contiguous range of the grid's runs (combinations
+/// in order, each repeated), each trained into its own `runs/NNN-rR`, so
+/// shards never touch each other's files.
 pub fn tune(
     grid: &Grid,
     out: &Path,
     seed: u64,
     opts: &TrainOptions,
+    mode: TuneMode,
     mut progress: impl FnMut(&str),
 ) -> Result<TuneOutcome> {
     let runs_dir = out.join("runs");
-    std::fs::create_dir_all(&runs_dir).map_err(|e| Error::io(&runs_dir, e))?;
     let started = Instant::now();
     let combos = grid.combinations(seed);
     let total = combos.len() * grid.repeats;
+    let share = match mode {
+        TuneMode::Train(shard) => shard.range(total),
+        TuneMode::Merge => 0..total,
+    };
+    if share.is_empty() {
+        return Err(Error::Core(marsloc_core::Error::invalid(format!(
+            "the grid has {total} runs, so this shard would train none: use at most {total} shards"
+        ))));
+    }
+    let name_of = |n: usize| format!("{:03}-r{}", n / grid.repeats + 1, n % grid.repeats + 1);
+    if mode == TuneMode::Merge {
+        let unfinished: Vec<String> = (0..total)
+            .map(name_of)
+            .filter(|name| !runs_dir.join(name).join("model/model.toml").exists())
+            .collect();
+        if !unfinished.is_empty() {
+            return Err(Error::Core(marsloc_core::Error::invalid(format!(
+                "{}: runs {} of {total} have not finished (their shards have not run, or failed); \
+                 run those shards again, then merge",
+                out.display(),
+                unfinished.join(", ")
+            ))));
+        }
+    }
+    std::fs::create_dir_all(&runs_dir).map_err(|e| Error::io(&runs_dir, e))?;
     let mut runs = Vec::new();
     let (mut skipped, mut reused) = (0, 0);
     let mut n = 0;
-    for (ci, combo) in combos.iter().enumerate() {
+    for combo in combos.iter() {
         for repeat in 1..=grid.repeats {
             n += 1;
-            let name = format!("{:03}-r{repeat}", ci + 1);
+            if !share.contains(&(n - 1)) {
+                continue;
+            }
+            let name = name_of(n - 1);
             let dir: PathBuf = runs_dir.join(&name);
             let labels = grid.labels(combo);
             let finished = dir.join("model").join("model.toml").exists();
@@ -306,7 +353,9 @@ pub fn tune(
             });
         }
     }
-    write_results(grid, out, &runs)?;
+    if !matches!(mode, TuneMode::Train(s) if !s.is_whole()) {
+        write_results(grid, out, &runs)?;
+    }
     Ok(TuneOutcome {
         runs,
         skipped,

@@ -4,18 +4,24 @@
 mod common;
 
 use common::{data, marsloc};
+use predicates::prelude::PredicateBooleanExt;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn grid(dir: &std::path::Path) -> std::path::PathBuf {
+    grid_with(dir, 2, r#"["symconv", "conv"]"#)
+}
+
+/// The test grid with `repeats` and the model inputs `inputs` (a TOML list).
+fn grid_with(dir: &std::path::Path, repeats: usize, inputs: &str) -> std::path::PathBuf {
     let text = format!(
-        r#"repeats = 2
+        r#"repeats = {repeats}
 seed = 5
 [model]
 alpha = 0.35
 local_cells = 32
 global_cells = 32
-input = ["symconv", "conv"]
+input = {inputs}
 [sim]
 map_length_m = 32.0
 shift_std_m = 6.0
@@ -33,7 +39,7 @@ synth_cells = 128
 "#,
         data("gale_hirise_1m.tif").display()
     );
-    let p = dir.join("grid.toml");
+    let p = dir.join(format!("grid-{repeats}.toml"));
     std::fs::write(&p, text).unwrap();
     p
 }
@@ -103,6 +109,84 @@ fn a_killed_search_resumes_without_redoing_finished_runs() {
     ] {
         assert!(out.join(f).is_file(), "{f}");
     }
+}
+
+#[test]
+fn a_search_in_shards_merges_into_the_results_of_an_unsharded_one() {
+    let dir = tempfile::tempdir().unwrap();
+    // Two inputs x two learning rates, once each: four runs.
+    let g = grid_with(dir.path(), 1, r#"["symconv", "conv"]"#);
+    let tune = |out: &std::path::Path| {
+        let mut cmd = marsloc();
+        cmd.args(["--threads", "1", "tune", "--grid"])
+            .arg(&g)
+            .arg("-o")
+            .arg(out)
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .env_remove("JOB_COMPLETION_INDEX");
+        cmd
+    };
+    let whole = dir.path().join("whole");
+    tune(&whole).assert().success();
+    let sharded = dir.path().join("sharded");
+    // Three shards as separate processes: by flag, by Slurm's variables, by Kubernetes's.
+    tune(&sharded)
+        .args(["--shard", "0/3"])
+        .assert()
+        .success()
+        .stdout(
+            predicates::str::contains("shard 0/3: 2 runs")
+                .and(predicates::str::contains("tune --merge")),
+        );
+    assert!(!sharded.join("results.csv").exists());
+    tune(&sharded)
+        .env("SLURM_ARRAY_TASK_ID", "1")
+        .env("SLURM_ARRAY_TASK_COUNT", "3")
+        .assert()
+        .success()
+        .stderr(predicates::str::contains("shard 1/3 from the Slurm array"));
+    let merge = || {
+        let mut cmd = marsloc();
+        cmd.args(["tune", "--merge", "--grid"])
+            .arg(&g)
+            .arg("-o")
+            .arg(&sharded);
+        cmd
+    };
+    merge().assert().code(1).stderr(predicates::str::contains(
+        "runs 004-r1 of 4 have not finished",
+    ));
+    tune(&sharded)
+        .env("JOB_COMPLETION_INDEX", "2")
+        .args(["--shards", "3"])
+        .assert()
+        .success();
+    merge()
+        .assert()
+        .success()
+        .stdout(predicates::str::contains("4 runs (4 read back"));
+    // The same results but for the wall times (training is bit-reproducible at one thread).
+    let table = |out: &std::path::Path| -> Vec<Vec<String>> {
+        let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+        let mut rows = csv
+            .lines()
+            .map(|l| l.split(',').map(String::from).collect::<Vec<_>>());
+        let head = rows.next().unwrap();
+        let seconds = head.iter().position(|h| h == "seconds").unwrap();
+        rows.map(|mut r| {
+            r.remove(seconds);
+            r
+        })
+        .collect()
+    };
+    assert_eq!(table(&sharded), table(&whole));
+    assert_eq!(table(&whole).len(), 4);
+    // More shards than runs leave one with nothing to do.
+    tune(&sharded)
+        .args(["--shard", "4/5"])
+        .assert()
+        .code(1)
+        .stderr(predicates::str::contains("use at most 4 shards"));
 }
 
 #[test]

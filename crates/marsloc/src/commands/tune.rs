@@ -6,9 +6,10 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::io::write_atomic;
 use marsloc_core::plot::{self, ChartStyle, Series};
+use marsloc_core::shard::Shard;
 use marsloc_nn::resources;
 use marsloc_nn::train::TrainOptions;
-use marsloc_nn::tune::{Grid, tune};
+use marsloc_nn::tune::{Grid, TuneMode, tune};
 use std::path::PathBuf;
 
 /// Arguments of `marsloc tune`.
@@ -20,7 +21,11 @@ any field may be a list of values; top-level `repeats` (runs per combination, de
 0: no limit) steer the search. Example:\n\n  repeats = 2\n  [model]\n  input = [\"symconv\", \"conv\"]\n  \
 [train]\n  learning_rate = [1e-3, 1e-4]\n\nThe output directory gets runs/NNN-rR (ordinary run \
 directories), results.csv, results.md and boxplot_<field>.png per varied field (thesis figure 4.5). \
-Running the same command again resumes: finished runs are kept, an interrupted one resumes."
+Running the same command again resumes: finished runs are kept, an interrupted one resumes.\n\n\
+On a cluster, `--shard I/N` (or a Slurm array task, or a Kubernetes indexed job with --shards) \
+trains the I-th of N contiguous shares of the runs into the shared OUT/runs, and `tune --merge` \
+with the same --grid and -o writes the results once all have finished \
+(examples/slurm/tune.sbatch)."
 )]
 pub struct TuneArgs {
     /// The grid (TOML).
@@ -32,6 +37,22 @@ pub struct TuneArgs {
     /// Seed of the random sample (with `sample = N`).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Train only the I-th (from 0) of N equal, contiguous shares of the
+    /// grid's runs (into the same OUT/runs, which every shard must see);
+    /// `--merge` then writes the results. Without it, a Slurm job array
+    /// (SLURM_ARRAY_TASK_ID) or a Kubernetes indexed job
+    /// (JOB_COMPLETION_INDEX with --shards) picks the shard; `--shard 0/1`
+    /// runs the whole search inside such a job.
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// The number of shards, for a Kubernetes indexed job (its completions).
+    #[arg(long)]
+    pub shards: Option<usize>,
+    /// Train nothing: once every shard's runs have finished, write
+    /// results.csv, results.md and the box plots one unsharded search
+    /// writes (refused, naming the unfinished runs, before that).
+    #[arg(long, conflicts_with_all = ["shard", "shards"])]
+    pub merge: bool,
 }
 
 /// `marsloc tune`.
@@ -44,9 +65,35 @@ pub fn run_tune(args: TuneArgs) -> Result<()> {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         ..TrainOptions::default()
     };
-    let outcome = tune(&grid, &args.out, args.seed, &opts, |line| {
+    let mode = if args.merge {
+        TuneMode::Merge
+    } else {
+        let (shard, from) = Shard::resolve(args.shard.as_deref(), args.shards)?;
+        if let Some(from) = from {
+            eprintln!("{from}; --shard 0/1 runs the whole search");
+        }
+        TuneMode::Train(shard)
+    };
+    let outcome = tune(&grid, &args.out, args.seed, &opts, mode, |line| {
         eprintln!("{line}")
     })?;
+    if let TuneMode::Train(shard) = mode
+        && !shard.is_whole()
+    {
+        println!(
+            "shard {}/{}: {} runs ({} read back from earlier, {} skipped by the budget) in {}; \
+             when every shard has run, `marsloc tune --merge --grid {} -o {}` writes the results",
+            shard.index,
+            shard.count,
+            outcome.runs.len(),
+            outcome.reused,
+            outcome.skipped,
+            args.out.join("runs").display(),
+            args.grid.display(),
+            args.out.display()
+        );
+        return Ok(());
+    }
     print!(
         "{}",
         std::fs::read_to_string(args.out.join("results.md")).unwrap_or_default()
