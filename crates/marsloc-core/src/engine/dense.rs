@@ -23,13 +23,14 @@
 //!   window's, divided by the local map's observed cells, so it lies in
 //!   -1..1 (1: every observed cell's descriptor equals the orbital one).
 //!
-//! Convolutions run as im2col + one GEMM per layer (`gemm` crate, through
-//! [`super::kernels::matmul`]) on channels-last buffers; a map larger than
-//! a strip is processed in strips of rows with a halo as deep as the
-//! receptive field, so the result is exactly that of one pass and memory
-//! stays bounded for a whole orbital DTM.
+//! Each convolution is nine accumulated GEMMs (`gemm` crate, through
+//! [`super::kernels::matmul`]), one per tap, on shifted views of a
+//! channels-last map kept with a zero border, so no im2col copy is made; a
+//! map larger than a strip is processed in strips of rows with a halo as
+//! deep as the receptive field, so the result is exactly that of one pass
+//! and memory stays bounded for a whole orbital DTM.
 
-use super::kernels::{Geometry, im2col3x3, matmul, relu};
+use super::kernels::{matmul, relu};
 use crate::error::{Error, Result};
 use crate::model::weights::{Tensors, parse_safetensors};
 use crate::model::{DENSE_KIND, fnv1a, model_files, model_kind};
@@ -279,26 +280,63 @@ impl DenseBranch {
     }
 
     /// The convolutions on a channels-last map (zero padding).
+    ///
+    /// No im2col: each map is kept with a border of zero cells (one row
+    /// above and below, one column each side) and two cells of slack, so
+    /// that for a tap `(dy, dx)` the input cells of every output cell,
+    /// taken in order over the bordered grid, are one contiguous run
+    /// starting `dy` rows and `dx` cells in. A layer is then nine
+    /// accumulated GEMMs on views of the map itself; the outputs that fall
+    /// on border columns are reset to zero, which is the next layer's
+    /// padding.
     fn forward_hwc(&self, x: &[f32], width: usize, height: usize) -> Vec<f32> {
-        let g = Geometry::same(height, width, 1);
-        let hw = width * height;
-        let mut x = x.to_vec();
-        let last = self.convs.len().saturating_sub(1);
-        let mut cols = Vec::new();
-        for (k, conv) in self.convs.iter().enumerate() {
-            cols.resize(hw * 9 * conv.cin, 0.0);
-            im2col3x3(&g, conv.cin, &x, &mut cols);
-            let mut y = vec![0.0f32; hw * conv.cout];
-            for row in y.chunks_exact_mut(conv.cout) {
-                row.copy_from_slice(&conv.b);
-            }
-            matmul(hw, conv.cout, 9 * conv.cin, &cols, &conv.w, &mut y, true);
-            if k < last {
-                relu(&mut y);
-            }
-            x = y;
+        let pw = width + 2;
+        // Bordered cells, plus the slack the last tap's run reaches into.
+        let cells = (height + 2) * pw + 2;
+        let Some(first) = self.convs.first() else {
+            return x.to_vec();
+        };
+        let mut cur = vec![0.0f32; cells * first.cin];
+        for r in 0..height {
+            cur[((r + 1) * pw + 1) * first.cin..][..width * first.cin]
+                .copy_from_slice(&x[r * width * first.cin..][..width * first.cin]);
         }
-        x
+        // Output cell (r, c) of the bordered grid is cell o = r * pw + c;
+        // it is written at bordered cell (r + 1, c + 1) = o + pw + 1.
+        let m = height * pw;
+        let last = self.convs.len() - 1;
+        for (k, conv) in self.convs.iter().enumerate() {
+            let (cin, cout) = (conv.cin, conv.cout);
+            let mut y = vec![0.0f32; cells * cout];
+            let out = &mut y[(pw + 1) * cout..][..m * cout];
+            for cell in out.chunks_exact_mut(cout) {
+                cell.copy_from_slice(&conv.b);
+            }
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    let tap = dy * 3 + dx;
+                    let a = &cur[(dy * pw + dx) * cin..][..m * cin];
+                    let b = &conv.w[tap * cin * cout..][..cin * cout];
+                    matmul(m, cout, cin, a, b, out, true);
+                }
+            }
+            if k < last {
+                relu(out);
+            }
+            // The border columns (and the last row's wrap into the bottom
+            // border) held outputs of no cell: zero, as padding.
+            for r in 0..height + 2 {
+                y[r * pw * cout..][..cout].fill(0.0);
+                y[(r * pw + pw - 1) * cout..][..cout].fill(0.0);
+            }
+            cur = y;
+        }
+        let d = self.convs[last].cout;
+        let mut out = Vec::with_capacity(width * height * d);
+        for r in 0..height {
+            out.extend_from_slice(&cur[((r + 1) * pw + 1) * d..][..width * d]);
+        }
+        out
     }
 }
 
