@@ -12,6 +12,28 @@ use predicates::prelude::PredicateBooleanExt;
 use predicates::str::contains;
 use std::path::PathBuf;
 
+/// `localize --json` of `local` on `dem` with the shipped dense model, a
+/// 70 m window around (100, 100), and the descriptor cache `embeddings`.
+fn fix_near_100_100(
+    dem: &PathBuf,
+    local: &PathBuf,
+    embeddings: Option<&PathBuf>,
+) -> assert_cmd::Command {
+    let mut cmd = marsloc();
+    cmd.args(["localize", "--method", "dense", "--json"])
+        .args(["--prior", "100,100", "--window", "70"])
+        .arg("--dem")
+        .arg(dem)
+        .arg("--local")
+        .arg(local)
+        .arg("--model")
+        .arg(models("dense"));
+    if let Some(e) = embeddings {
+        cmd.arg("--embeddings").arg(e);
+    }
+    cmd
+}
+
 fn models(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../models")
@@ -158,21 +180,8 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
         .assert()
         .success()
         .stdout(contains("200 x 200 cells").and(contains("f16")));
-    let fix = |dem: &PathBuf, embeddings: Option<&PathBuf>| {
-        let mut cmd = marsloc();
-        cmd.args(["localize", "--method", "dense", "--json"])
-            .args(["--prior", "100,100", "--window", "70"])
-            .arg("--dem")
-            .arg(dem)
-            .arg("--local")
-            .arg(&local)
-            .arg("--model")
-            .arg(models("dense"));
-        if let Some(e) = embeddings {
-            cmd.arg("--embeddings").arg(e);
-        }
-        cmd
-    };
+    let fix =
+        |dem: &PathBuf, embeddings: Option<&PathBuf>| fix_near_100_100(dem, &local, embeddings);
     let plain = json_of(&mut fix(&g, None));
     let cached = json_of(&mut fix(&g, Some(&cache)));
     assert_eq!((&plain["x"], &plain["y"]), (&cached["x"], &cached["y"]));
@@ -219,9 +228,7 @@ fn an_int8_cache_built_in_shards_merges_into_the_whole_one_and_gives_the_same_fi
             .arg("--model")
             .arg(models("dense"))
             .arg("-o")
-            .arg(out)
-            .env_remove("SLURM_ARRAY_TASK_ID")
-            .env_remove("JOB_COMPLETION_INDEX");
+            .arg(out);
         cmd
     };
     let whole = dir.path().join("whole.desc");
@@ -263,21 +270,7 @@ fn an_int8_cache_built_in_shards_merges_into_the_whole_one_and_gives_the_same_fi
         std::fs::read(&cache).unwrap(),
         std::fs::read(&whole).unwrap()
     );
-    let fix = |embeddings: Option<&PathBuf>| {
-        let mut cmd = marsloc();
-        cmd.args(["localize", "--method", "dense", "--json"])
-            .args(["--prior", "100,100", "--window", "70"])
-            .arg("--dem")
-            .arg(&g)
-            .arg("--local")
-            .arg(&local)
-            .arg("--model")
-            .arg(models("dense"));
-        if let Some(e) = embeddings {
-            cmd.arg("--embeddings").arg(e);
-        }
-        json_of(&mut cmd)
-    };
+    let fix = |embeddings: Option<&PathBuf>| json_of(&mut fix_near_100_100(&g, &local, embeddings));
     let (plain, cached) = (fix(None), fix(Some(&cache)));
     assert_eq!((&plain["x"], &plain["y"]), (&cached["x"], &cached["y"]));
     assert_eq!(plain["accepted"], cached["accepted"]);

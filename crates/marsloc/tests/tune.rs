@@ -121,9 +121,7 @@ fn a_search_in_shards_merges_into_the_results_of_an_unsharded_one() {
         cmd.args(["--threads", "1", "tune", "--grid"])
             .arg(&g)
             .arg("-o")
-            .arg(out)
-            .env_remove("SLURM_ARRAY_TASK_ID")
-            .env_remove("JOB_COMPLETION_INDEX");
+            .arg(out);
         cmd
     };
     let whole = dir.path().join("whole");
