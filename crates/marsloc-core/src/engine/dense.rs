@@ -23,14 +23,15 @@
 //!   window's, divided by the local map's observed cells, so it lies in
 //!   -1..1 (1: every observed cell's descriptor equals the orbital one).
 //!
-//! Each convolution is nine accumulated GEMMs (`gemm` crate, through
-//! [`super::kernels::matmul`]), one per tap, on shifted views of a
-//! channels-last map kept with a zero border, so no im2col copy is made; a
+//! Each convolution is three accumulated GEMMs (`gemm` crate, through
+//! [`super::kernels::matmul_rows`]), one per kernel row, on shifted,
+//! overlapping-row views of a channels-last map kept with a zero border,
+//! so no im2col copy is made; a
 //! map larger than a strip is processed in strips of rows with a halo as
 //! deep as the receptive field, so the result is exactly that of one pass
 //! and memory stays bounded for a whole orbital DTM.
 
-use super::kernels::{matmul, relu};
+use super::kernels::{matmul_rows, relu};
 use crate::error::{Error, Result};
 use crate::model::weights::{Tensors, parse_safetensors};
 use crate::model::{DENSE_KIND, fnv1a, model_files, model_kind};
@@ -283,11 +284,12 @@ impl DenseBranch {
     ///
     /// No im2col: each map is kept with a border of zero cells (one row
     /// above and below, one column each side) and two cells of slack, so
-    /// that for a tap `(dy, dx)` the input cells of every output cell,
-    /// taken in order over the bordered grid, are one contiguous run
-    /// starting `dy` rows and `dx` cells in. A layer is then nine
-    /// accumulated GEMMs on views of the map itself; the outputs that fall
-    /// on border columns are reset to zero, which is the next layer's
+    /// that for a kernel row `dy` the three input cells of every output
+    /// cell, taken in order over the bordered grid, are one contiguous run
+    /// of `3 * cin` values starting `dy` rows in, each output's run `cin`
+    /// values after the last one's. A layer is then three accumulated
+    /// GEMMs on overlapping-row views of the map itself; the outputs that
+    /// fall on border columns are reset to zero, which is the next layer's
     /// padding.
     fn forward_hwc(&self, x: &[f32], width: usize, height: usize) -> Vec<f32> {
         let pw = width + 2;
@@ -312,13 +314,12 @@ impl DenseBranch {
             for cell in out.chunks_exact_mut(cout) {
                 cell.copy_from_slice(&conv.b);
             }
+            // The three taps of a kernel row read three neighbouring
+            // cells: one run of 3 * cin values, rows `cin` apart.
             for dy in 0..3 {
-                for dx in 0..3 {
-                    let tap = dy * 3 + dx;
-                    let a = &cur[(dy * pw + dx) * cin..][..m * cin];
-                    let b = &conv.w[tap * cin * cout..][..cin * cout];
-                    matmul(m, cout, cin, a, b, out, true);
-                }
+                let a = &cur[dy * pw * cin..][..(m - 1) * cin + 3 * cin];
+                let b = &conv.w[dy * 3 * cin * cout..][..3 * cin * cout];
+                matmul_rows(m, cout, 3 * cin, a, cin, b, out, true);
             }
             if k < last {
                 relu(out);

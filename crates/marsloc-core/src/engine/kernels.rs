@@ -22,10 +22,27 @@ pub fn relu(x: &mut [f32]) {
 /// `c[m x n] (+)= a[m x k] * b[k x n]`, all row-major and contiguous; with
 /// `accumulate` the product is added to what `c` holds.
 pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32], accumulate: bool) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    matmul_rows(m, n, k, a, k, b, c, accumulate);
+}
+
+/// [`matmul`] with `a`'s rows `a_stride` values apart (row `i` is
+/// `a[i * a_stride..][..k]`); rows may overlap (`a_stride < k`), which is
+/// how a 3 x 3 convolution reads three neighbouring cells as one row.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_rows(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    a_stride: usize,
+    b: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
+    assert!(a.len() >= (m - 1) * a_stride + k && b.len() >= k * n && c.len() >= m * n);
     if k == 0 {
         if !accumulate {
             c[..m * n].fill(0.0);
@@ -34,10 +51,12 @@ pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32],
     }
     // SAFETY: `a`, `b` and `c` are distinct slices (`c` is borrowed mutably,
     // so it cannot alias the shared `a` and `b`), each at least as long as
-    // the row-major extent the strides address: element (i, j) of an
-    // `r x s` matrix with row stride `s` and column stride 1 is at
-    // `i * s + j < r * s`, checked by the assertion above. gemm reads `a`
-    // and `b`, and writes only inside `c`'s first `m * n` elements.
+    // the extent the strides address: element (i, j) of `a` is at
+    // `i * a_stride + j <= (m - 1) * a_stride + k - 1`, and element (i, j)
+    // of an `r x s` matrix with row stride `s` (`b`, `c`) is at
+    // `i * s + j < r * s`, checked by the assertion above. gemm only reads
+    // `a` and `b` (overlapping rows of `a` are fine), and writes only
+    // inside `c`'s first `m * n` elements.
     unsafe {
         gemm::gemm(
             m,
@@ -49,7 +68,7 @@ pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32],
             accumulate,
             a.as_ptr(),
             1,
-            k as isize,
+            a_stride as isize,
             b.as_ptr(),
             1,
             n as isize,
@@ -454,6 +473,28 @@ pub fn pool(hw: usize, c: usize, x: &[f32], max: bool, out: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn overlapping_rows_multiply_as_their_copies_do() {
+        // Rows 3 values apart, 7 long: each overlaps the next by 4.
+        let (m, n, k, stride) = (11, 5, 7, 3);
+        let a: Vec<f32> = (0..(m - 1) * stride + k)
+            .map(|i| ((i * 37) % 23) as f32 - 11.0)
+            .collect();
+        let b: Vec<f32> = (0..k * n).map(|i| ((i * 13) % 17) as f32 * 0.25).collect();
+        let copies: Vec<f32> = (0..m)
+            .flat_map(|i| a[i * stride..i * stride + k].to_vec())
+            .collect();
+        let mut want = vec![1.0f32; m * n];
+        matmul(m, n, k, &copies, &b, &mut want, true);
+        let mut got = vec![1.0f32; m * n];
+        matmul_rows(m, n, k, &a, stride, &b, &mut got, true);
+        assert_eq!(got, want);
+        // Without accumulation the old contents go.
+        matmul_rows(m, n, k, &a, stride, &b, &mut got, false);
+        matmul(m, n, k, &copies, &b, &mut want, false);
+        assert_eq!(got, want);
+    }
 
     #[test]
     fn same_padding_matches_tensorflow() {
