@@ -452,6 +452,16 @@ impl DescriptorMap {
         let (ca, cb, ra, rb) = (ca as usize, cb as usize, ra as usize, rb as usize);
         let tiles_x = hd.tiles().0;
         let tb = hd.tile_bytes();
+        // Ask for every tile the crop covers at once: each is one request
+        // to the disk, not one per page as the random-access advice would
+        // make it for a cache that is not in the page cache yet.
+        #[cfg(unix)]
+        for ty in ra / t..rb.div_ceil(t) {
+            for tx in ca / t..cb.div_ceil(t) {
+                let at = self.body + (ty * tiles_x + tx) * tb;
+                let _ = self.map.advise_range(memmap2::Advice::WillNeed, at, tb);
+            }
+        }
         for ty in ra / t..rb.div_ceil(t) {
             for tx in ca / t..cb.div_ceil(t) {
                 let tile = &self.map[self.body + (ty * tiles_x + tx) * tb..][..tb];
