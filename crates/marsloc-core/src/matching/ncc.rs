@@ -103,6 +103,17 @@ fn normalise(num: f64, energy: f64, templ_energy: f64, floor: f64) -> f32 {
     }
 }
 
+/// The buffers of [`CcorrPlan::spectrum_transposed`], reused across the
+/// channels of one correlation.
+struct SpectrumBuffers {
+    /// Row transforms, `h x cw`.
+    spec: Vec<Complex<f32>>,
+    /// One zero-padded source row.
+    row: Vec<f32>,
+    row_scratch: Vec<Complex<f32>>,
+    col_scratch: Vec<Complex<f32>>,
+}
+
 /// FFT plans and buffers for correlating templates over images of one size:
 /// build once per search-window size, reuse for every fix.
 pub struct CcorrPlan {
@@ -207,6 +218,14 @@ impl CcorrPlan {
     fn inverse(&self, mut spec: Vec<Complex<f32>>, oh: usize) -> Vec<f32> {
         let cw = self.w / 2 + 1;
         self.columns(&mut spec, cw, self.col_inv.as_ref());
+        self.inverse_rows(&mut spec, oh)
+    }
+
+    /// The inverse row transforms of the first `oh` rows of a spectrum
+    /// whose columns are already transformed back: each row `w` real
+    /// values, unscaled.
+    fn inverse_rows(&self, spec: &mut [Complex<f32>], oh: usize) -> Vec<f32> {
+        let cw = self.w / 2 + 1;
         let mut corr = vec![0.0f32; self.w * oh];
         let mut scratch = self.row_inv.make_scratch_vec();
         for r in 0..oh {
@@ -224,6 +243,34 @@ impl CcorrPlan {
             );
         }
         corr
+    }
+
+    /// The 2-D spectrum of `src` zero-padded to the plan size, left
+    /// transposed (`cw` rows of `h`) in `out`: spectra that are only
+    /// multiplied and summed need not be transposed back. `spec`, `row`
+    /// and the scratch buffers are the caller's, reused across calls.
+    fn spectrum_transposed(
+        &self,
+        src: &Grid,
+        out: &mut [Complex<f32>],
+        bufs: &mut SpectrumBuffers,
+    ) {
+        let cw = self.w / 2 + 1;
+        for r in 0..src.height {
+            bufs.row[..src.width].copy_from_slice(&src.data[r * src.width..(r + 1) * src.width]);
+            bufs.row[src.width..].iter_mut().for_each(|v| *v = 0.0);
+            // Lengths match the plan, so the transform cannot fail.
+            let _ = self.row_fwd.process_with_scratch(
+                &mut bufs.row,
+                &mut bufs.spec[r * cw..(r + 1) * cw],
+                &mut bufs.row_scratch,
+            );
+        }
+        // Rows past the source are zero (padding).
+        bufs.spec[src.height * cw..].fill(Complex::new(0.0, 0.0));
+        transpose::transpose(&bufs.spec, out, cw, self.h);
+        self.col_fwd
+            .process_with_scratch(out, &mut bufs.col_scratch);
     }
 
     /// The plain (unnormalised) valid cross-correlation of a channel-major
@@ -261,23 +308,38 @@ impl CcorrPlan {
             },
         )?;
         let cw = self.w / 2 + 1;
-        let mut acc = vec![Complex::new(0.0f32, 0.0); self.h * cw];
+        let zero = Complex::new(0.0f32, 0.0);
+        // Spectra stay transposed (columns as rows) from the forward column
+        // transforms to the inverse ones: products and sums need no order.
+        let mut acc = vec![zero; self.h * cw];
+        let (mut fi, mut ft) = (vec![zero; self.h * cw], vec![zero; self.h * cw]);
+        let mut bufs = SpectrumBuffers {
+            spec: vec![zero; self.h * cw],
+            row: vec![0.0; self.w],
+            row_scratch: self.row_fwd.make_scratch_vec(),
+            col_scratch: vec![zero; self.col_fwd.get_inplace_scratch_len()],
+        };
         for c in 0..t.channels {
-            let fi = self.spectrum(&Grid {
+            let image_c = Grid {
                 data: &image[c * iw * ih..(c + 1) * iw * ih],
                 width: iw,
                 height: ih,
-            });
-            let ft = self.spectrum(&Grid {
+            };
+            self.spectrum_transposed(&image_c, &mut fi, &mut bufs);
+            let templ_c = Grid {
                 data: &templ[c * t.width * t.height..(c + 1) * t.width * t.height],
                 width: t.width,
                 height: t.height,
-            });
+            };
+            self.spectrum_transposed(&templ_c, &mut ft, &mut bufs);
             for ((a, x), y) in acc.iter_mut().zip(&fi).zip(&ft) {
                 *a += x * y.conj();
             }
         }
-        let corr = self.inverse(acc, oh);
+        let mut scratch = vec![zero; self.col_inv.get_inplace_scratch_len()];
+        self.col_inv.process_with_scratch(&mut acc, &mut scratch);
+        transpose::transpose(&acc, &mut bufs.spec, self.h, cw);
+        let corr = self.inverse_rows(&mut bufs.spec, oh);
         let scale = 1.0 / (self.w * self.h) as f32;
         let mut out = Vec::with_capacity(ow * oh);
         for y in 0..oh {
