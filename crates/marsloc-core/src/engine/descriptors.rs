@@ -322,7 +322,8 @@ impl DescriptorMap {
         for entry in std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))? {
             let p = entry.map_err(|e| Error::io(&dir, e))?.path();
             let name = p.file_name().unwrap_or_default().to_string_lossy();
-            if name.starts_with(&stem) && !name.contains(".tmp") {
+            // A shard's temporary file starts with a dot, so never matches.
+            if name.starts_with(&stem) {
                 parts.push(p);
             }
         }
@@ -505,14 +506,19 @@ impl DescriptorMap {
     fn head_of(path: &Path) -> Result<(DescriptorHeader, usize, u64)> {
         let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
         let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
-        if Self::sniff(path) && !framed::sniff(path, MAGIC) {
-            return Err(Error::format(
-                path,
-                WHAT,
-                "an untiled cache from an earlier marsloc: run marsloc embed again",
-            ));
-        }
-        let (h, body): (DescriptorHeader, u64) = framed::read_head(path, &mut f, MAGIC, WHAT)?;
+        let (h, body): (DescriptorHeader, u64) = match framed::read_head(path, &mut f, MAGIC, WHAT)
+        {
+            Ok(head) => head,
+            // Another version of the format: say so, not just "no header".
+            Err(_) if Self::sniff(path) => {
+                return Err(Error::format(
+                    path,
+                    WHAT,
+                    "an untiled cache from an earlier marsloc: run marsloc embed again",
+                ));
+            }
+            Err(e) => return Err(e),
+        };
         let bad = |r: &str| Error::format(path, WHAT, r);
         if h.tile == 0 || h.tile > 4096 || h.descriptor == 0 || h.descriptor > 4096 {
             return Err(bad("implausible tile or descriptor size in the header"));

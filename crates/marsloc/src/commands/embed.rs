@@ -49,7 +49,7 @@ pub struct EmbedArgs {
     pub shards: Option<usize>,
     /// Join the part files OUTPUT.part-I-of-N, written by every shard of
     /// one build, into OUTPUT: the file one unsharded run writes.
-    #[arg(long, conflicts_with_all = ["dem", "model", "shard", "shards"])]
+    #[arg(long, conflicts_with_all = ["dem", "model", "shard", "shards", "precision", "stride"])]
     pub merge: bool,
     /// Output file (.emb for a Siamese model, .desc for a dense one).
     #[arg(short, long)]
