@@ -156,38 +156,26 @@ impl CcorrPlan {
         }
     }
 
-    /// The 2-D spectrum (rows real-to-complex, then columns) of `src`
-    /// zero-padded to the plan size: `h x (w / 2 + 1)`.
-    fn spectrum(&self, src: &Grid) -> Vec<Complex<f32>> {
-        let cw = self.w / 2 + 1;
-        let mut spec = vec![Complex::new(0.0f32, 0.0); self.h * cw];
-        let mut row = vec![0.0f32; self.w];
-        let mut scratch = self.row_fwd.make_scratch_vec();
-        for r in 0..src.height {
-            row[..src.width].copy_from_slice(&src.data[r * src.width..(r + 1) * src.width]);
-            row[src.width..].iter_mut().for_each(|v| *v = 0.0);
-            // Lengths match the plan, so the transform cannot fail.
-            let _ = self.row_fwd.process_with_scratch(
-                &mut row,
-                &mut spec[r * cw..(r + 1) * cw],
-                &mut scratch,
-            );
+    /// Buffers for [`CcorrPlan::spectrum_transposed`] and
+    /// [`CcorrPlan::inverse_transposed`], for one correlation.
+    fn buffers(&self) -> SpectrumBuffers {
+        let zero = Complex::new(0.0f32, 0.0);
+        SpectrumBuffers {
+            spec: vec![zero; self.h * (self.w / 2 + 1)],
+            row: vec![0.0; self.w],
+            row_scratch: self.row_fwd.make_scratch_vec(),
+            col_scratch: vec![
+                zero;
+                self.col_fwd
+                    .get_inplace_scratch_len()
+                    .max(self.col_inv.get_inplace_scratch_len())
+            ],
         }
-        self.columns(&mut spec, cw, self.col_fwd.as_ref());
-        spec
     }
 
-    /// Transforms every column: transposed into one buffer, so that one
-    /// call runs all `cw` transforms with one scratch buffer.
-    fn columns(&self, spec: &mut [Complex<f32>], cw: usize, fft: &dyn rustfft::Fft<f32>) {
-        let h = self.h;
-        let mut cols = vec![Complex::new(0.0f32, 0.0); cw * h];
-        // Cache-blocked transposes (the `transpose` crate, which rustfft
-        // itself uses): the naive loops were a tenth of a dense fix.
-        transpose::transpose(spec, &mut cols, cw, h);
-        let mut scratch = vec![Complex::new(0.0f32, 0.0); fft.get_inplace_scratch_len()];
-        fft.process_with_scratch(&mut cols, &mut scratch);
-        transpose::transpose(&cols, spec, h, cw);
+    /// An empty transposed spectrum (`cw` rows of `h`).
+    fn transposed_zeros(&self) -> Vec<Complex<f32>> {
+        vec![Complex::new(0.0f32, 0.0); self.h * (self.w / 2 + 1)]
     }
 
     /// `TM_CCORR_NORMED` of `templ` over `image` (which must be of the
@@ -200,12 +188,14 @@ impl CcorrPlan {
                 self.image.0, self.image.1, image.width, image.height
             )));
         }
-        let mut fi = self.spectrum(image);
-        let ft = self.spectrum(templ);
+        let mut bufs = self.buffers();
+        let (mut fi, mut ft) = (self.transposed_zeros(), self.transposed_zeros());
+        self.spectrum_transposed(image, &mut fi, &mut bufs);
+        self.spectrum_transposed(templ, &mut ft, &mut bufs);
         for (a, b) in fi.iter_mut().zip(&ft) {
             *a *= b.conj();
         }
-        let corr = self.inverse(fi, oh);
+        let corr = self.inverse_transposed(&mut fi, &mut bufs, oh);
         let scale = 1.0 / (self.w * self.h) as f64;
         let w = self.w;
         Ok(normalised_scores(image, templ, ow, oh, |x, y| {
@@ -214,11 +204,20 @@ impl CcorrPlan {
     }
 
     /// The first `oh` rows (each `w` long, unscaled) of the inverse
-    /// transform of a product spectrum.
-    fn inverse(&self, mut spec: Vec<Complex<f32>>, oh: usize) -> Vec<f32> {
+    /// transform of a product spectrum held transposed (`cw` rows of `h`,
+    /// as [`CcorrPlan::spectrum_transposed`] leaves it); `spec_t` is
+    /// overwritten.
+    fn inverse_transposed(
+        &self,
+        spec_t: &mut [Complex<f32>],
+        bufs: &mut SpectrumBuffers,
+        oh: usize,
+    ) -> Vec<f32> {
         let cw = self.w / 2 + 1;
-        self.columns(&mut spec, cw, self.col_inv.as_ref());
-        self.inverse_rows(&mut spec, oh)
+        self.col_inv
+            .process_with_scratch(spec_t, &mut bufs.col_scratch);
+        transpose::transpose(spec_t, &mut bufs.spec, self.h, cw);
+        self.inverse_rows(&mut bufs.spec, oh)
     }
 
     /// The inverse row transforms of the first `oh` rows of a spectrum
@@ -268,6 +267,8 @@ impl CcorrPlan {
         }
         // Rows past the source are zero (padding).
         bufs.spec[src.height * cw..].fill(Complex::new(0.0, 0.0));
+        // Columns as rows, so one call runs all `cw` column transforms;
+        // cache-blocked (the `transpose` crate, which rustfft uses).
         transpose::transpose(&bufs.spec, out, cw, self.h);
         self.col_fwd
             .process_with_scratch(out, &mut bufs.col_scratch);
@@ -307,18 +308,9 @@ impl CcorrPlan {
                 height: t.height,
             },
         )?;
-        let cw = self.w / 2 + 1;
-        let zero = Complex::new(0.0f32, 0.0);
-        // Spectra stay transposed (columns as rows) from the forward column
-        // transforms to the inverse ones: products and sums need no order.
-        let mut acc = vec![zero; self.h * cw];
-        let (mut fi, mut ft) = (vec![zero; self.h * cw], vec![zero; self.h * cw]);
-        let mut bufs = SpectrumBuffers {
-            spec: vec![zero; self.h * cw],
-            row: vec![0.0; self.w],
-            row_scratch: self.row_fwd.make_scratch_vec(),
-            col_scratch: vec![zero; self.col_fwd.get_inplace_scratch_len()],
-        };
+        let mut acc = self.transposed_zeros();
+        let (mut fi, mut ft) = (self.transposed_zeros(), self.transposed_zeros());
+        let mut bufs = self.buffers();
         for c in 0..t.channels {
             let image_c = Grid {
                 data: &image[c * iw * ih..(c + 1) * iw * ih],
@@ -336,10 +328,7 @@ impl CcorrPlan {
                 *a += x * y.conj();
             }
         }
-        let mut scratch = vec![zero; self.col_inv.get_inplace_scratch_len()];
-        self.col_inv.process_with_scratch(&mut acc, &mut scratch);
-        transpose::transpose(&acc, &mut bufs.spec, self.h, cw);
-        let corr = self.inverse_rows(&mut bufs.spec, oh);
+        let corr = self.inverse_transposed(&mut acc, &mut bufs, oh);
         let scale = 1.0 / (self.w * self.h) as f32;
         let mut out = Vec::with_capacity(ow * oh);
         for y in 0..oh {
