@@ -164,6 +164,12 @@ pub struct DenseTrainSettings {
     /// The true offset lies anywhere within this many cells of the
     /// window's centre, on each axis; the score map is `2r + 1` square.
     pub radius_cells: usize,
+    /// The window radius of each training step in turn: step `k` uses
+    /// entry `k mod n` (empty: `radius_cells` for every step). Mixing
+    /// narrow and wide windows keeps the fine peak's supervision while the
+    /// wide ones teach the far placements a fix also searches; validation
+    /// uses `radius_cells`.
+    pub radius_cycle_cells: Vec<usize>,
     /// Standard deviation of the Gaussian target around the true offset, cells.
     pub sigma_cells: f64,
     /// Each pair's elevations are scaled by a factor drawn log-uniformly
@@ -215,6 +221,7 @@ impl Default for DenseTrainSettings {
             steps_per_epoch: 50,
             validation_pairs: 200,
             radius_cells: 16,
+            radius_cycle_cells: Vec::new(),
             sigma_cells: 0.8,
             relief_augment: 3.0,
             noise_levels_m: Vec::new(),
@@ -314,17 +321,38 @@ impl DenseTrainConfig {
         (self.sim.map_length_m / self.grid_m()).round().max(1.0) as usize
     }
 
-    /// The pair simulation: the local map as `[sim]` says, the window
-    /// `local + 2 radius + 2 margin` grid cells square, the offset uniform.
+    /// Cells per side of the orbital input of a training window of
+    /// `radius` cells: `local + 2 radius + 2 margin`.
+    pub fn window_cells(&self, radius: usize) -> usize {
+        self.local_cells() + 2 * radius + 2 * self.dense.margin()
+    }
+
+    /// The window radius of each training step in turn
+    /// (`train.radius_cycle_cells`, or `train.radius_cells` alone).
+    pub fn radius_cycle(&self) -> Vec<usize> {
+        if self.train.radius_cycle_cells.is_empty() {
+            vec![self.train.radius_cells]
+        } else {
+            self.train.radius_cycle_cells.clone()
+        }
+    }
+
+    /// The pair simulation of the validation window (`train.radius_cells`).
     pub fn pair_sim(&self) -> SimConfig {
+        self.pair_sim_at(self.train.radius_cells)
+    }
+
+    /// The pair simulation of a window of `radius` cells: the local map as
+    /// `[sim]` says, the window [`Self::window_cells`] square, the offset
+    /// uniform.
+    pub fn pair_sim_at(&self, radius: usize) -> SimConfig {
         let grid = self.grid_m();
-        let g = self.local_cells() + 2 * self.train.radius_cells + 2 * self.dense.margin();
         SimConfig {
-            global_map_length_m: Some(g as f64 * grid),
+            global_map_length_m: Some(self.window_cells(radius) as f64 * grid),
             global_resolution_m: self.sim.global_resolution_m,
             // Aligned-uniform shifts: whole cells for the window, any offset for the truth.
             shift_mode: ShiftMode::Uniform,
-            shift_std_m: (self.train.radius_cells as f64 - 0.5) * grid,
+            shift_std_m: (radius as f64 - 0.5) * grid,
             ..self.sim.clone()
         }
     }
@@ -365,6 +393,9 @@ impl Validate for DenseTrainConfig {
         }
         if t.radius_cells == 0 || t.radius_cells > 64 {
             return bad("train.radius_cells must be within 1..64");
+        }
+        if t.radius_cycle_cells.iter().any(|&r| r == 0 || r > 64) {
+            return bad("train.radius_cycle_cells must hold radii within 1..64");
         }
         if !(t.confidence_radius_cells >= 1.0 && t.confidence_radius_cells <= 32.0) {
             return bad("train.confidence_radius_cells must be within 1..32");
@@ -419,17 +450,19 @@ struct Batch {
     truth: Vec<(f64, f64)>,
     observed: Vec<usize>,
     b: usize,
+    /// The window radius, cells.
+    radius: usize,
 }
 
 /// One pair's local and global inputs, true placement and observed cells.
 type PreparedPair = (Vec<f32>, Vec<f32>, (f64, f64), usize);
 
-fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, seed: u64) -> Batch {
+fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, radius: usize, seed: u64) -> Batch {
     use rand::{RngExt, SeedableRng};
     let res = cfg.grid_m();
     let l = cfg.local_cells();
-    let g = l + 2 * cfg.train.radius_cells + 2 * cfg.dense.margin();
-    let r = cfg.train.radius_cells as f64;
+    let g = cfg.window_cells(radius);
+    let r = radius as f64;
     let sim_l = cfg.sim.local_size();
     let s = cfg.dense.slope_scale;
     let aug = cfg.train.relief_augment.ln();
@@ -461,6 +494,7 @@ fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, seed: u64) -> Batch {
         truth: Vec::new(),
         observed: Vec::new(),
         b: pairs.len(),
+        radius,
     };
     for (li, gi, t, o) in parts {
         batch.local.extend(li);
@@ -575,7 +609,7 @@ fn pass(
 ) -> Result<(Vec<PairResult>, Option<Tensor<1>>)> {
     let l = cfg.local_cells();
     let m = cfg.dense.margin();
-    let g = l + 2 * cfg.train.radius_cells + 2 * m;
+    let g = cfg.window_cells(batch.radius);
     let gc = g - 2 * m;
     let d = cfg.dense.descriptor;
     let b = batch.b;
@@ -718,21 +752,32 @@ pub fn train_dense(
     ad.seed(cfg.seed);
     // Check and load everything before creating anything.
     let sim = cfg.pair_sim();
-    let mut generators = Vec::new();
-    for (k, name) in cfg.data.train.iter().enumerate() {
-        let dem = load_dem(name, &cfg.data)?;
-        let mut sim_k = sim.clone();
-        if !t.noise_levels_m.is_empty() {
-            sim_k.noise_m = t.noise_levels_m[k % t.noise_levels_m.len()];
-        }
-        if !t.mast_heights_m.is_empty() {
-            sim_k.mast_height_m = t.mast_heights_m[k % t.mast_heights_m.len()];
-        }
-        generators.push(
-            PairGenerator::new(&dem, sim_k).map_err(|e| Error::Config(format!("{name}: {e}")))?,
-        );
+    let cycle = cfg.radius_cycle();
+    let mut train_dems = Vec::new();
+    for name in &cfg.data.train {
+        train_dems.push(load_dem(name, &cfg.data)?);
     }
-    let source = PairMix::new(generators)?;
+    // One pair source per window radius of the cycle, over the same DEMs.
+    let mut sources = Vec::new();
+    for &radius in &cycle {
+        let sim_r = cfg.pair_sim_at(radius);
+        let mut generators = Vec::new();
+        for (k, (name, dem)) in cfg.data.train.iter().zip(&train_dems).enumerate() {
+            let mut sim_k = sim_r.clone();
+            if !t.noise_levels_m.is_empty() {
+                sim_k.noise_m = t.noise_levels_m[k % t.noise_levels_m.len()];
+            }
+            if !t.mast_heights_m.is_empty() {
+                sim_k.mast_height_m = t.mast_heights_m[k % t.mast_heights_m.len()];
+            }
+            generators.push(
+                PairGenerator::new(dem, sim_k)
+                    .map_err(|e| Error::Config(format!("{name}: {e}")))?,
+            );
+        }
+        sources.push(PairMix::new(generators)?);
+    }
+    drop(train_dems);
     let val_dem = load_dem(&cfg.data.validation, &cfg.data)?;
     let val_gen = PairGenerator::new(&val_dem, sim.clone())
         .map_err(|e| Error::Config(format!("{}: {e}", cfg.data.validation)))?;
@@ -748,7 +793,7 @@ pub fn train_dense(
     let val_batches: Vec<Batch> = val_pairs
         .chunks(t.batch_size)
         .enumerate()
-        .map(|(k, c)| prepare(c, &plain_cfg, k as u64))
+        .map(|(k, c)| prepare(c, &plain_cfg, t.radius_cells, k as u64))
         .collect();
     // The calibration DEMs are read now, so a bad name fails before training.
     let mut calibration_dems = Vec::new();
@@ -817,8 +862,14 @@ pub fn train_dense(
                 });
             }
             let index = (state.epoch * t.steps_per_epoch + step) as u64;
-            let pairs = source.batch(cfg.seed, index * t.batch_size as u64, t.batch_size)?;
-            let batch = prepare(&pairs, &cfg, cfg.seed ^ index.wrapping_mul(0x5851_f42d));
+            let turn = index as usize % cycle.len();
+            let pairs = sources[turn].batch(cfg.seed, index * t.batch_size as u64, t.batch_size)?;
+            let batch = prepare(
+                &pairs,
+                &cfg,
+                cycle[turn],
+                cfg.seed ^ index.wrapping_mul(0x5851_f42d),
+            );
             let (results, surrogate) = pass(&net, &batch, &cfg, &ad, true)?;
             let loss = results.iter().map(|r| r.loss).sum::<f64>() / results.len() as f64;
             if !loss.is_finite() {

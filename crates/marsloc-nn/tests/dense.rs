@@ -203,3 +203,39 @@ fn a_dense_run_on_finer_local_maps_trains_and_records_both_resolutions() {
     let err = Valid::new(cfg).unwrap_err().to_string();
     assert!(err.contains("sim.map_length_m"), "{err}");
 }
+
+#[test]
+fn a_dense_run_cycling_window_radii_trains_and_differs_from_one_radius() {
+    // Narrow and wide windows in turn: each batch's window follows its
+    // step's radius, validation keeps `radius_cells`.
+    let text = toml::to_string(&*tiny()).unwrap();
+    let mut cfg: DenseTrainConfig = toml::from_str(&text).unwrap();
+    cfg.train.epochs = 1;
+    cfg.train.calibration_fixes = 0;
+    let opts = TrainOptions {
+        quiet: true,
+        ..TrainOptions::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let plain = train_dense(
+        &Valid::new(cfg.clone()).unwrap(),
+        &dir.path().join("a"),
+        &opts,
+    )
+    .unwrap();
+    cfg.train.radius_cycle_cells = vec![3, 8];
+    assert_eq!(cfg.window_cells(8), cfg.window_cells(3) + 10);
+    let cycled = train_dense(
+        &Valid::new(cfg.clone()).unwrap(),
+        &dir.path().join("b"),
+        &opts,
+    )
+    .unwrap();
+    let (a, b) = (&plain.history[0], &cycled.history[0]);
+    assert!(b.train_loss.is_finite() && b.val_loss.is_finite());
+    assert_ne!(a.train_loss, b.train_loss, "the cycle changed no batch");
+    // A radius outside 1..64 is refused by name.
+    cfg.train.radius_cycle_cells = vec![16, 0];
+    let err = Valid::new(cfg).unwrap_err().to_string();
+    assert!(err.contains("train.radius_cycle_cells"), "{err}");
+}

@@ -108,3 +108,67 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Resources(args) => commands::tune::run_resources(args, None),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// The marsloc command lines of `examples/`: each Kubernetes job's
+    /// `command:` list, and every `marsloc ...` a comment tells the user to
+    /// run (the merge steps, inside `--wrap "..."` or alone).
+    fn example_commands() -> Vec<(String, Vec<String>)> {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples");
+        let mut out = Vec::new();
+        for sub in ["kubernetes", "slurm"] {
+            let mut files: Vec<_> = std::fs::read_dir(root.join(sub))
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .collect();
+            files.sort();
+            for path in files {
+                let text = std::fs::read_to_string(&path).unwrap();
+                let name = path.file_name().unwrap().to_string_lossy().to_string();
+                let mut list: Option<Vec<String>> = None;
+                for line in text.lines() {
+                    let t = line.trim();
+                    if let Some(items) = list.as_mut() {
+                        match t.strip_prefix("- ") {
+                            Some(item) => items.push(item.to_string()),
+                            None => out.push((name.clone(), list.take().unwrap())),
+                        }
+                    } else if t == "command:" {
+                        list = Some(Vec::new());
+                    }
+                    if let Some(c) = t.strip_prefix('#') {
+                        let c = c.split("--wrap \"").nth(1).unwrap_or(c).trim();
+                        if c.starts_with("marsloc ") {
+                            let c = c.split("  #").next().unwrap().trim_end_matches('"');
+                            out.push((
+                                name.clone(),
+                                c.split_whitespace().map(String::from).collect(),
+                            ));
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_example_command_line_parses() {
+        let commands = example_commands();
+        for job in ["embed-job.yaml", "tune-job.yaml", "evaluate-job.yaml"] {
+            assert!(
+                commands.iter().filter(|(f, _)| f == job).count() >= 2,
+                "{job}: its job and its merge step"
+            );
+        }
+        for (file, args) in commands {
+            negative_numbers(Cli::command())
+                .try_get_matches_from(&args)
+                .unwrap_or_else(|e| panic!("{file}: {args:?}: {e}"));
+        }
+    }
+}
