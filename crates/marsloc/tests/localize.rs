@@ -379,7 +379,37 @@ fn the_embedding_cache_gives_the_same_fix_as_the_network() {
         plain["score"].as_f64().unwrap(),
         cached["score"].as_f64().unwrap(),
     );
-    assert!((a - b).abs() < 1e-4, "{a} {b}");
+    // The cache holds f16 values: scores move by a few 1e-4 at most.
+    assert!((a - b).abs() < 2e-3, "{a} {b}");
+    // Projected onto 8 principal directions: a fix from 9 values a candidate.
+    let small = dir.path().join("g8.emb");
+    marsloc()
+        .args(["embed", "--dims", "8", "--dem"])
+        .arg(&g)
+        .arg("--model")
+        .arg(&model)
+        .arg("-o")
+        .arg(&small)
+        .assert()
+        .success()
+        .stdout(contains("9 values each").and(contains("projected from")));
+    assert!(std::fs::metadata(&small).unwrap().len() < std::fs::metadata(&emb).unwrap().len() / 10);
+    let mut projected: Vec<&str> = base.to_vec();
+    projected.extend(["--embeddings", small.to_str().unwrap()]);
+    let fix = fix_json(&projected);
+    assert!(fix["score"].as_f64().unwrap() > 0.0, "{fix}");
+    for (dims, why) in [("0", "within 1.."), ("100000", "within 1..")] {
+        marsloc()
+            .args(["embed", "--dims", dims, "--dem"])
+            .arg(&g)
+            .arg("--model")
+            .arg(&model)
+            .arg("-o")
+            .arg(dir.path().join("never.emb"))
+            .assert()
+            .code(1)
+            .stderr(contains("--dims").and(contains(why)));
+    }
     // A damaged cache is refused, naming the file.
     std::fs::write(&emb, b"MLEMB1\n\x05\x00\x00\x00{oops").unwrap();
     marsloc()

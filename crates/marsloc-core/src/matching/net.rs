@@ -10,7 +10,7 @@
 
 use super::{Matcher, ScoreMap};
 use crate::Raster;
-use crate::engine::embed::{EmbeddingMap, global_patch};
+use crate::engine::embed::{EmbeddingMap, Projection, global_patch};
 use crate::engine::input::local_input;
 use crate::engine::{Engine, Side};
 use crate::{Error, Result};
@@ -134,10 +134,33 @@ impl Matcher for NetMatcher {
         engine.embed(Side::Local, &self.prepared_local(local, l)?, &mut el)?;
         let dim = engine.embedding_len(Side::Global);
         let scale = engine.scale_m();
+        // A projected cache scores every candidate, cached or not, by the
+        // projection's distance estimate, so that one map holds one kind of score.
+        let projection = self.cache.as_ref().and_then(|c| c.projection.as_ref());
+        let local_z = projection.map(|p| {
+            let mut z = vec![0.0; p.dims];
+            let r = p.project(&el, &mut z);
+            z.push(r);
+            z
+        });
+        let width = self.cache.as_ref().map_or(dim, |c| c.width());
+        let to_score = |d: f32| 1.0 - (f64::from(d).max(0.0) / scale).tanh() as f32;
         // A learned head can predict a distance under 0; it means "here",
-        // so scores stay in 0..1.
-        let score = |engine: &Engine, eg: &[f32]| {
-            1.0 - (f64::from(engine.compare(&el, eg)).max(0.0) / scale).tanh() as f32
+        // so scores stay in 0..1. `stored` is a cache entry (projected or not).
+        let stored = |engine: &Engine, e: &[f32]| match &local_z {
+            Some(z) => {
+                let d = z.len() - 1;
+                to_score(Projection::distance(&z[..d], z[d], &e[..d], e[d]))
+            }
+            None => to_score(engine.compare(&el, e)),
+        };
+        let computed = |engine: &Engine, eg: &[f32]| match projection {
+            Some(p) => {
+                let mut z = vec![0.0; p.dims + 1];
+                z[p.dims] = p.project(eg, &mut z[..p.dims]);
+                stored(engine, &z)
+            }
+            None => to_score(engine.compare(&el, eg)),
         };
         // Candidates on the cache's grid are scored straight from it; the
         // rest go through the global branch in batches.
@@ -145,7 +168,7 @@ impl Matcher for NetMatcher {
         let mut missing = Vec::new();
         for (k, &(x, y)) in points.iter().enumerate() {
             match self.cache.as_ref().and_then(|c| c.at(x, y)) {
-                Some(e) if e.len() == dim => scores[k] = score(&engine, e),
+                Some(e) if e.len() == width => scores[k] = stored(&engine, e),
                 _ => missing.push(k),
             }
         }
@@ -159,7 +182,7 @@ impl Matcher for NetMatcher {
             let out = &mut out[..chunk.len() * dim];
             engine.embed(Side::Global, &data, out)?;
             for (eg, &k) in out.chunks_exact(dim).zip(chunk) {
-                scores[k] = score(&engine, eg);
+                scores[k] = computed(&engine, eg);
             }
         }
         Ok(scores)

@@ -16,6 +16,7 @@ use marsloc_core::engine::embed::EmbeddingMap;
 use marsloc_core::engine::{Engine, Side};
 use marsloc_core::io::check_output;
 use marsloc_core::model::{DENSE_KIND, model_kind};
+use marsloc_core::netconfig::Comparison;
 use marsloc_core::shard::Shard;
 use std::path::PathBuf;
 
@@ -31,11 +32,17 @@ pub struct EmbedArgs {
     /// Candidates every this many cells (Siamese models only).
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
-    /// How a dense model's descriptors are stored: f16 (2 bytes a value)
-    /// or i8 (1 byte, with a scale per channel and 64-cell tile; a score
+    /// How values are stored: f16 (2 bytes a value), or for a dense model
+    /// i8 (1 byte, with a scale per channel and 64-cell tile; a score
     /// moves by at most sqrt(channels)/254, 0.016 for 16 channels).
     #[arg(long, default_value = "f16")]
     pub precision: String,
+    /// A Siamese model's embeddings projected onto the N-dimensional
+    /// principal subspace of the map's own embeddings, N + 1 values a
+    /// candidate instead of the branch's 1,280 or more (Euclidean models
+    /// only; the distance is estimated, see the README for its cost).
+    #[arg(long, value_name = "N")]
+    pub dims: Option<usize>,
     /// Build only the I-th (from 0) of N shares of a dense model's cache
     /// (contiguous rows of tiles), into OUTPUT.part-I-of-N; `--merge` then
     /// joins the parts. Without it, a Slurm job array
@@ -49,7 +56,7 @@ pub struct EmbedArgs {
     pub shards: Option<usize>,
     /// Join the part files OUTPUT.part-I-of-N, written by every shard of
     /// one build, into OUTPUT: the file one unsharded run writes.
-    #[arg(long, conflicts_with_all = ["dem", "model", "shard", "shards", "precision", "stride"])]
+    #[arg(long, conflicts_with_all = ["dem", "model", "shard", "shards", "precision", "stride", "dims"])]
     pub merge: bool,
     /// Output file (.emb for a Siamese model, .desc for a dense one).
     #[arg(short, long)]
@@ -114,7 +121,14 @@ pub fn run_embed(args: EmbedArgs) -> Result<()> {
         bail!("--stride: a dense model's descriptors are per cell (stride 1)");
     }
     if !dense && precision != Precision::F16 {
-        bail!("--precision: a Siamese model's embedding cache is stored as f32 only");
+        bail!(
+            "--precision: a Siamese model's embedding cache is stored as f16 (i8 is for dense models)"
+        );
+    }
+    if dense && args.dims.is_some() {
+        bail!(
+            "--dims: a dense model's descriptors are already short; it projects Siamese embeddings only"
+        );
     }
     if !dense && !shard.is_whole() {
         bail!(
@@ -131,6 +145,23 @@ pub fn run_embed(args: EmbedArgs) -> Result<()> {
     if let Some(from) = from {
         eprintln!("{from}; --shard 0/1 builds the whole cache");
     }
+    // A Siamese model and its --dims are checked before the DEM is read.
+    let engine = if dense {
+        None
+    } else {
+        let engine = Engine::load(model_dir)?;
+        let dim = engine.embedding_len(Side::Global);
+        match args.dims {
+            Some(d) if d == 0 || d >= dim => {
+                bail!("--dims {d}: must be within 1..{dim} (the model's embedding length)")
+            }
+            Some(_) if engine.config().comparison != Comparison::Euclidean => bail!(
+                "--dims: {} compares embeddings with a learned head; a projection keeps Euclidean distances only",
+                model_dir.display()
+            ),
+            _ => Some(engine),
+        }
+    };
     let dem = read(dem_path)?;
     let name = dem_path
         .file_name()
@@ -179,13 +210,15 @@ pub fn run_embed(args: EmbedArgs) -> Result<()> {
         }
         return Ok(());
     }
-    let mut engine = Engine::load(model_dir)?;
+    let mut engine = engine.expect("loaded above for a Siamese model");
     let (cols, rows) = EmbeddingMap::grid(&dem, args.stride);
     let dim = engine.embedding_len(Side::Global);
+    let width = args.dims.map_or(dim, |d| d + 1);
+    let lead = args.dims.map_or(0, |d| 4 * dim * (d + 1));
     eprintln!(
-        "building {}: {cols} x {rows} candidates, {dim} f32 values each, {} on {}",
+        "building {}: {cols} x {rows} candidates, {width} f16 values each, {} on {}",
         args.output.display(),
-        megabytes((cols * rows * dim * 4) as u64),
+        megabytes((cols * rows * width * 2 + lead) as u64),
         threads()
     );
     let bar = progress_bar("embedding rows");
@@ -194,15 +227,23 @@ pub fn run_embed(args: EmbedArgs) -> Result<()> {
         bar.set_position(d as u64);
     })?;
     bar.finish_and_clear();
+    if args.dims.is_some() {
+        eprintln!("fitting the projection");
+    }
+    let map = map.compacted(precision, args.dims, engine.config())?;
     map.save(&args.output)?;
     let h = &map.header;
     println!(
-        "wrote {} ({} x {} candidates every {} m, {} values each, {:.1} s)",
+        "wrote {} ({} x {} candidates every {} m, {} values each as f16{}, {}, {:.1} s)",
         args.output.display(),
         h.cols,
         h.rows,
         h.stride_m,
-        h.dim,
+        map.width(),
+        h.dims
+            .map(|d| format!(", projected from {dim} to {d} + 1"))
+            .unwrap_or_default(),
+        megabytes(std::fs::metadata(&args.output)?.len()),
         started.elapsed().as_secs_f64()
     );
     Ok(())
