@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# One Siamese branch (symconv + MobileNetV2 + avg pooling, 80 x 80) on 1 CPU
-# thread: marsloc's onboard engine beside TensorFlow Lite (XNNPACK) on the
-# same simulated local maps, batch 1 (latency) and 256 (throughput), in one
-# run. Makes a venv in target/bench-venv-tf with TensorFlow from PyPI.
+# One Siamese branch (MobileNetV2 + avg pooling, 80 x 80) on 1 CPU thread:
+# marsloc's onboard engine beside TensorFlow Lite (XNNPACK) on the same
+# simulated local maps, batch 1 (latency) and 256 (throughput), in one run,
+# with two inputs: the thesis's symconv and the plain raw elevation. For
+# symconv TFLite runs two graphs of the same function (the layer as marsloc
+# computes it, and one masked 3 x 3 convolution) and the ratio takes its
+# faster one. Makes a venv in target/bench-venv-tf with TensorFlow from PyPI.
 # Usage: bench/engine.sh [REPEATS]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,13 +18,21 @@ fi
 ours=$(RAYON_NUM_THREADS=1 cargo bench -q -p marsloc-core --bench engine -- "$repeats")
 echo "$ours"
 input=target/engine-bench-input.f32
-for alpha in 0.35 1.0; do
-  for batch in 1 256; do
-    n=$repeats; [ "$batch" = 256 ] && n=$(( repeats / 40 > 3 ? repeats / 40 : 3 ))
-    theirs=$("$venv/bin/python" bench/tflite_branch.py "$alpha" "$input" "$n" "$batch" | grep '^|')
-    echo "$theirs"
-    mine=$(echo "$ours" | awk -F'|' -v a="$alpha" -v b="$batch" '$3+0==a+0 && $4+0==b+0 {print $5+0}')
-    tfl=$(echo "$theirs" | awk -F'|' '{print $5+0}')
-    echo "ratio alpha $alpha batch $batch: marsloc / TFLite = $(python3 -c "print(f'{$mine/$tfl:.2f}')")"
+for kind in symconv plain; do
+  graphs=$kind; [ "$kind" = symconv ] && graphs="symconv symconv-conv"
+  for alpha in 0.35 1.0; do
+    for batch in 1 256; do
+      n=$repeats; [ "$batch" = 256 ] && n=$(( repeats / 40 > 3 ? repeats / 40 : 3 ))
+      best=
+      for graph in $graphs; do
+        theirs=$("$venv/bin/python" bench/tflite_branch.py "$alpha" "$graph" "$input" "$n" "$batch" | grep '^|')
+        echo "$theirs"
+        tfl=$(echo "$theirs" | awk -F'|' '{print $6+0}')
+        best=$(python3 -c "print(min(float(x) for x in '$best $tfl'.split()))")
+      done
+      mine=$(echo "$ours" | awk -F'|' -v k="$kind" -v a="$alpha" -v b="$batch" \
+        '$3 ~ k && $4+0==a+0 && $5+0==b+0 {print $6+0}')
+      echo "ratio $kind alpha $alpha batch $batch: marsloc / best TFLite = $(python3 -c "print(f'{$mine/$best:.2f}')")"
+    done
   done
 done

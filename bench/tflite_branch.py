@@ -1,16 +1,22 @@
 """Latency and throughput of one Siamese branch in TensorFlow Lite (XNNPACK),
 for comparison with marsloc's onboard engine on the same CPU and input.
 
-The branch is the thesis's: symconv input layer (skew-centrosymmetric
-partial convolution), MobileNetV2 (include_top=False, avg pooling) at
-width alpha, 80 x 80. It is converted through a SavedModel
+The branch is MobileNetV2 (include_top=False, avg pooling) at width
+alpha, 80 x 80, behind one of three input layers (KIND):
+- symconv: the thesis's skew-centrosymmetric partial convolution, as
+  marsloc computes it (four neighbour differences, then a 4 x 3 product);
+- symconv-conv: the same function as the fastest graph TFLite runs, one
+  3 x 3 convolution with the kernels [[a,b,c],[d,0,-d],[-c,-b,-a]] on the
+  map with NaN as 0, times the mask of windows without a NaN (the outputs
+  are checked equal to symconv's);
+- plain: the raw elevation, NaN as 0, in three channels (marsloc's `raw`). It is converted through a SavedModel
 (model.export, then TFLiteConverter.from_saved_model): with Keras 3 the
 concrete-function path silently drops the weights. The input is read from
 INPUT (raw little-endian f32, 80 x 80 per map, NaN where unseen), the same
 file the marsloc bench times.
 
-Usage: tflite_branch.py ALPHA INPUT REPEATS BATCH
-Prints Markdown rows: | TFLite ... | alpha | batch | median ms | per s |.
+Usage: tflite_branch.py ALPHA KIND INPUT REPEATS BATCH
+Prints Markdown rows: | TFLite ... | kind | alpha | batch | median ms | per s |.
 """
 import os
 import sys
@@ -18,20 +24,47 @@ import tempfile
 import time
 
 alpha = float(sys.argv[1])
-path = sys.argv[2]
-repeats = int(sys.argv[3])
-batch = int(sys.argv[4])
+kind = sys.argv[2]
+path = sys.argv[3]
+repeats = int(sys.argv[4])
+batch = int(sys.argv[5])
+assert kind in ("symconv", "symconv-conv", "plain"), f"unknown input kind {kind}"
 os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
 import numpy as np
 import tensorflow as tf
 
 keras = tf.keras
-from symconv_keras import SymConv  # noqa: E402
+from symconv_keras import SOBEL, SymConv  # noqa: E402
+
+
+class SymConvAsConv(keras.layers.Layer):
+    """symconv as one 3 x 3 convolution with fixed kernels, masked."""
+
+    def build(self, shape):
+        a, b, c, d = (SOBEL[:, k] for k in range(4))
+        z = np.zeros(3, dtype="float32")
+        k = np.array([[a, b, c], [d, z, -d], [-c, -b, -a]], dtype="float32")  # [ky][kx][out]
+        self.kernel = tf.constant(k[:, :, None, :])
+
+    def call(self, x):
+        nan = tf.math.is_nan(x)
+        x0 = tf.where(nan, tf.zeros_like(x), x)
+        m = tf.pad(tf.cast(nan, x.dtype), [[0, 0], [1, 1], [1, 1], [0, 0]], constant_values=1.0)
+        keep = 1.0 - tf.nn.max_pool2d(m, 3, 1, "VALID")
+        return tf.nn.conv2d(x0, self.kernel, 1, "SAME") * keep
+
+
+class Plain(keras.layers.Layer):
+    """The raw elevation, NaN as 0, in three channels."""
+
+    def call(self, x):
+        x0 = tf.where(tf.math.is_nan(x), tf.zeros_like(x), x)
+        return tf.concat([x0, x0, x0], -1)
 
 
 def branch(alpha, n):
     inp = keras.Input((80, 80, 1), batch_size=n)
-    x = SymConv()(inp)
+    x = {"symconv": SymConv, "symconv-conv": SymConvAsConv, "plain": Plain}[kind]()(inp)
     x = keras.applications.MobileNetV2(input_shape=(80, 80, 3), alpha=alpha, include_top=False,
                                         weights=None, pooling="avg")(x)
     return keras.Model(inp, x)
@@ -40,6 +73,9 @@ def branch(alpha, n):
 maps = np.fromfile(path, dtype="<f4").reshape(-1, 80, 80, 1)
 x = np.resize(maps, (batch, 80, 80, 1)).astype("float32")
 model = branch(alpha, batch)
+if kind == "symconv-conv":
+    fast, slow = SymConvAsConv(), SymConv()
+    assert np.allclose(fast(x).numpy(), slow(x).numpy(), atol=1e-4), "symconv-conv is not symconv"
 with tempfile.TemporaryDirectory() as d:
     model.export(d)
     tfl = tf.lite.TFLiteConverter.from_saved_model(d).convert()
@@ -60,4 +96,4 @@ for _ in range(repeats):
     interp.invoke()
     times.append(time.perf_counter() - t0)
 ms = float(np.median(times)) * 1e3
-print(f"| TFLite {tf.__version__} XNNPACK, 1 thread | {alpha} | {batch} | {ms:.3f} | {batch / ms * 1e3:.0f} |")
+print(f"| TFLite {tf.__version__} XNNPACK, 1 thread | {kind} | {alpha} | {batch} | {ms:.3f} | {batch / ms * 1e3:.0f} |")

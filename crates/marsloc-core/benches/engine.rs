@@ -1,5 +1,7 @@
 //! Latency and throughput of the onboard engine on one Siamese branch
-//! (symconv input, MobileNetV2, avg pooling; 80 x 80), 1 thread.
+//! (MobileNetV2, avg pooling; 80 x 80), 1 thread, with the thesis's symconv
+//! input and with the plain input (the raw elevation, NaN as 0, in three
+//! channels).
 //!
 //! `cargo bench -p marsloc-core --bench engine [-- REPEATS]` prints a
 //! Markdown table and writes the simulated local maps it timed to
@@ -7,7 +9,7 @@
 //! TensorFlow Lite so that both run on the same input.
 
 use marsloc_core::engine::{Engine, Side};
-use marsloc_core::netconfig::ModelConfig;
+use marsloc_core::netconfig::{InputMode, ModelConfig};
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use std::time::Instant;
@@ -37,47 +39,50 @@ fn main() {
     let bytes: Vec<u8> = one.iter().flat_map(|v| v.to_le_bytes()).collect();
     std::fs::write(&path, bytes).expect("bench input");
     let hw = 80 * 80;
-    println!("| path | alpha | batch | median ms | embeddings/s |");
-    println!("|---|---|---|---|---|");
-    for alpha in [0.35, 1.0] {
-        let cfg = ModelConfig {
-            alpha,
-            ..ModelConfig::default()
-        };
-        for batch in [1usize, 256] {
-            // ENGINE_BENCH_ONLY=ALPHA:BATCH times one row (for profiling).
-            if let Ok(only) = std::env::var("ENGINE_BENCH_ONLY")
-                && only != format!("{alpha}:{batch}")
-            {
-                continue;
-            }
-            let mut engine = Engine::random(cfg.clone(), 1).expect("engine");
-            if let Some(c) = std::env::var("ENGINE_BENCH_CHUNK")
-                .ok()
-                .and_then(|c| c.parse().ok())
-            {
-                engine = engine.with_chunk(c);
-            }
-            let maps: Vec<f32> = one.iter().copied().cycle().take(batch * hw).collect();
-            let mut out = vec![0.0; batch * engine.embedding_len(Side::Local)];
-            engine.embed(Side::Local, &maps, &mut out).expect("embed");
-            let n = if batch == 1 {
-                repeats
-            } else {
-                (repeats / 40).max(3)
+    println!("| path | input | alpha | batch | median ms | embeddings/s |");
+    println!("|---|---|---|---|---|---|");
+    for (input, name) in [(InputMode::Symconv, "symconv"), (InputMode::Raw, "plain")] {
+        for alpha in [0.35, 1.0] {
+            let cfg = ModelConfig {
+                alpha,
+                input,
+                ..ModelConfig::default()
             };
-            let times: Vec<f64> = (0..n)
-                .map(|_| {
-                    let t0 = Instant::now();
-                    engine.embed(Side::Local, &maps, &mut out).expect("embed");
-                    t0.elapsed().as_secs_f64()
-                })
-                .collect();
-            let ms = median(times) * 1e3;
-            println!(
-                "| marsloc engine, 1 thread | {alpha} | {batch} | {ms:.3} | {:.0} |",
-                batch as f64 / ms * 1e3
-            );
+            for batch in [1usize, 256] {
+                // ENGINE_BENCH_ONLY=INPUT:ALPHA:BATCH times one row (for profiling).
+                if let Ok(only) = std::env::var("ENGINE_BENCH_ONLY")
+                    && only != format!("{name}:{alpha}:{batch}")
+                {
+                    continue;
+                }
+                let mut engine = Engine::random(cfg.clone(), 1).expect("engine");
+                if let Some(c) = std::env::var("ENGINE_BENCH_CHUNK")
+                    .ok()
+                    .and_then(|c| c.parse().ok())
+                {
+                    engine = engine.with_chunk(c);
+                }
+                let maps: Vec<f32> = one.iter().copied().cycle().take(batch * hw).collect();
+                let mut out = vec![0.0; batch * engine.embedding_len(Side::Local)];
+                engine.embed(Side::Local, &maps, &mut out).expect("embed");
+                let n = if batch == 1 {
+                    repeats
+                } else {
+                    (repeats / 40).max(3)
+                };
+                let times: Vec<f64> = (0..n)
+                    .map(|_| {
+                        let t0 = Instant::now();
+                        engine.embed(Side::Local, &maps, &mut out).expect("embed");
+                        t0.elapsed().as_secs_f64()
+                    })
+                    .collect();
+                let ms = median(times) * 1e3;
+                println!(
+                    "| marsloc engine, 1 thread | {name} | {alpha} | {batch} | {ms:.3} | {:.0} |",
+                    batch as f64 / ms * 1e3
+                );
+            }
         }
     }
 }
