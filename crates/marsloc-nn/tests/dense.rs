@@ -239,3 +239,22 @@ fn a_dense_run_cycling_window_radii_trains_and_differs_from_one_radius() {
     let err = Valid::new(cfg).unwrap_err().to_string();
     assert!(err.contains("train.radius_cycle_cells"), "{err}");
 }
+
+#[test]
+fn the_shipped_dense_configs_parse_and_the_second_stage_starts_from_the_first() {
+    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let read = |name: &str| {
+        let text = std::fs::read_to_string(models.join(name)).unwrap();
+        DenseTrainConfig::from_toml(&text, Some(&models)).unwrap_or_else(|e| panic!("{name}: {e}"))
+    };
+    let stage1 = read("dense_stage1.toml");
+    let stage2 = read("dense.toml");
+    assert_eq!(stage1.dense, stage2.dense);
+    assert_eq!(stage2.radius_cycle(), vec![16, 40]);
+    let Start::Model(dir) = &stage2.train.start else {
+        panic!("stage 2 starts from a model");
+    };
+    let start = DenseModel::load(std::path::Path::new(dir)).unwrap();
+    let first = DenseModel::load(&models.join("dense_stage1")).unwrap();
+    assert_eq!(start.fingerprint(), first.fingerprint());
+}
