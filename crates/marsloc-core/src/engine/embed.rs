@@ -514,18 +514,25 @@ mod tests {
     use super::*;
     use crate::raster::GeoTransform;
 
-    #[test]
-    fn a_cache_of_another_model_or_map_or_a_sparse_grid_is_refused() {
+    /// A small random network (32-cell patches) and a 40 x 40-cell map.
+    fn small() -> (ModelConfig, Engine, Raster) {
         let cfg = ModelConfig {
             alpha: 0.35,
             local_cells: 32,
             global_cells: 32,
             ..ModelConfig::default()
         };
-        let mut engine = Engine::random(cfg.clone(), 1).unwrap();
-        let other = Engine::random(cfg, 2).unwrap();
+        let engine = Engine::random(cfg.clone(), 1).unwrap();
         let gt = GeoTransform::new(100.0, 200.0, 1.0, 1.0).unwrap();
         let dem = Raster::from_fn(40, 40, gt, |c, r| ((c * 7 + r * 3) % 11) as f32).unwrap();
+        (cfg, engine, dem)
+    }
+
+    #[test]
+    fn a_cache_of_another_model_or_map_or_a_sparse_grid_is_refused() {
+        let (cfg, mut engine, dem) = small();
+        let gt = *dem.transform();
+        let other = Engine::random(cfg, 2).unwrap();
         let mut map = EmbeddingMap::compute(&mut engine, &dem, "d.tif", 8, |_, _| {}).unwrap();
         let path = Path::new("d.emb");
         let refused = |map: &EmbeddingMap, e: &Engine, d: &Raster| {
@@ -612,15 +619,7 @@ mod tests {
 
     #[test]
     fn a_compact_cache_is_written_and_read_back_as_it_scores() {
-        let cfg = ModelConfig {
-            alpha: 0.35,
-            local_cells: 32,
-            global_cells: 32,
-            ..ModelConfig::default()
-        };
-        let mut engine = Engine::random(cfg.clone(), 1).unwrap();
-        let gt = GeoTransform::new(100.0, 200.0, 1.0, 1.0).unwrap();
-        let dem = Raster::from_fn(40, 40, gt, |c, r| ((c * 7 + r * 3) % 11) as f32).unwrap();
+        let (cfg, mut engine, dem) = small();
         let full = EmbeddingMap::compute(&mut engine, &dem, "d.tif", 4, |_, _| {}).unwrap();
         let dir = tempfile::tempdir().unwrap();
         for dims in [None, Some(8)] {
