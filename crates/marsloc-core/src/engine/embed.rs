@@ -174,7 +174,7 @@ impl Projection {
         (super::squared_distance(a, b) + ra + rb).max(1e-7).sqrt()
     }
 
-    /// Projects `count` embeddings (`rows`, each `dim` values) into `dims + 1`
+    /// Projects embeddings (`rows`, each `dim` values) into `dims + 1`
     /// values each: the projection and the dropped squared norm.
     fn project_all(&self, rows: &[f32]) -> Vec<f32> {
         let dim = self.mean.len();
@@ -203,30 +203,40 @@ impl Projection {
 }
 
 /// Modified Gram-Schmidt on the `cols` columns of a row-major `rows x cols`
-/// matrix, in f64; a column that vanishes is replaced by a unit vector.
+/// matrix, in f64; a column that vanishes (data of lower rank) is replaced
+/// by a unit vector, made orthogonal to the columns before it.
 fn orthonormalise_columns(q: &mut [f32], rows: usize, cols: usize) {
     let mut c: Vec<Vec<f64>> = (0..cols)
         .map(|k| (0..rows).map(|j| f64::from(q[j * cols + k])).collect())
         .collect();
     for k in 0..cols {
-        for i in 0..k {
-            let d: f64 = c[k].iter().zip(&c[i]).map(|(a, b)| a * b).sum();
-            let ci = c[i].clone();
-            c[k].iter_mut().zip(&ci).for_each(|(a, b)| *a -= d * b);
+        let (done, rest) = c.split_at_mut(k);
+        let col = &mut rest[0];
+        let mut norm = orthogonalise(col, done);
+        let mut axis = k;
+        while norm <= 1e-20 && axis < k + rows {
+            col.iter_mut().for_each(|v| *v = 0.0);
+            col[axis % rows] = 1.0;
+            norm = orthogonalise(col, done);
+            axis += 1;
         }
-        let norm = c[k].iter().map(|v| v * v).sum::<f64>().sqrt();
-        if norm > 1e-20 {
-            c[k].iter_mut().for_each(|v| *v /= norm);
-        } else {
-            c[k].iter_mut().for_each(|v| *v = 0.0);
-            c[k][k % rows] = 1.0;
-        }
+        col.iter_mut().for_each(|v| *v /= norm.max(1e-300));
     }
     for (k, col) in c.iter().enumerate() {
         for (j, v) in col.iter().enumerate() {
             q[j * cols + k] = *v as f32;
         }
     }
+}
+
+/// Removes from `col` its components along the orthonormal `basis`, and
+/// returns the norm of what is left.
+fn orthogonalise(col: &mut [f64], basis: &[Vec<f64>]) -> f64 {
+    for b in basis {
+        let d: f64 = col.iter().zip(b).map(|(a, b)| a * b).sum();
+        col.iter_mut().zip(b).for_each(|(a, b)| *a -= d * b);
+    }
+    col.iter().map(|v| v * v).sum::<f64>().sqrt()
 }
 
 /// Global embeddings on a regular grid of candidate positions.
@@ -615,6 +625,23 @@ mod tests {
         );
         assert!(Projection::fit(&rows, dim, 24).is_err());
         assert!(Projection::fit(&rows, dim, 0).is_err());
+        // Embeddings on one line ask for more directions than they have:
+        // the basis stays orthonormal.
+        let line: Vec<f32> = (0..50)
+            .flat_map(|i| (0..dim).map(move |j| i as f32 * (j as f32 + 1.0) / dim as f32))
+            .collect();
+        let p3 = Projection::fit(&line, dim, 3).unwrap();
+        for a in 0..3 {
+            for b in 0..3 {
+                let d: f32 = (0..dim)
+                    .map(|j| p3.basis[a * dim + j] * p3.basis[b * dim + j])
+                    .sum();
+                assert!(
+                    (d - f32::from(u8::from(a == b))).abs() < 1e-4,
+                    "line basis {a}.{b}: {d}"
+                );
+            }
+        }
     }
 
     #[test]
