@@ -173,6 +173,19 @@ impl SiameseNet {
         }
     }
 
+    /// Predicted distance between every local map and every global patch
+    /// of each group of `size` consecutive embeddings: `[b * size]`, entry
+    /// `g * size^2 + i * size + j` for local `i` and global `j` of group `g`
+    /// (the order of [`marsloc_core::sim::pairs::group_distances`]). The
+    /// branches run once per map; only the comparison runs `size` times.
+    pub fn compare_groups(&self, el: Tensor<2>, eg: Tensor<2>, size: usize) -> Tensor<1> {
+        let [b, d] = el.dims();
+        let (g, k) = (b / size.max(1), size.max(1));
+        let rows = el.reshape([g, k, 1, d]).expand([g, k, k, d]);
+        let cols = eg.reshape([g, 1, k, d]).expand([g, k, k, d]);
+        self.compare(rows.reshape([g * k * k, d]), cols.reshape([g * k * k, d]))
+    }
+
     /// Predicted distance, metres, between each local map and global patch.
     pub fn forward(&self, local: Tensor<4>, global: Tensor<4>) -> Tensor<1> {
         let el = self.embed_local(local);

@@ -351,6 +351,54 @@ fn a_tiny_model_learns_a_fixed_batch() {
 }
 
 #[test]
+fn group_comparison_scores_every_local_against_every_global_of_its_group() {
+    let d = device();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for comparison in [Comparison::Euclidean, Comparison::Learned] {
+        let cfg = ModelConfig {
+            comparison,
+            learn_size: 4,
+            ..small(InputMode::Symconv)
+        };
+        let net = SiameseNet::new(&cfg, &d);
+        let (groups, k) = (2, 3);
+        let b = groups * k;
+        let local: Vec<f32> = (0..b).flat_map(|_| map(&mut rng, 32, true)).collect();
+        let global: Vec<f32> = (0..b).flat_map(|_| map(&mut rng, 32, false)).collect();
+        let el = net.embed_local(tensor4(local.clone(), [b, 1, 32, 32], &d));
+        let eg = net.embed_global(tensor4(global.clone(), [b, 1, 32, 32], &d));
+        let all = net
+            .compare_groups(el, eg, k)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert_eq!(all.len(), groups * k * k);
+        let one = |i: usize, j: usize| -> f32 {
+            let n = 32 * 32;
+            net.forward(
+                tensor4(local[i * n..(i + 1) * n].to_vec(), [1, 1, 32, 32], &d),
+                tensor4(global[j * n..(j + 1) * n].to_vec(), [1, 1, 32, 32], &d),
+            )
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()[0]
+        };
+        for g in 0..groups {
+            for i in 0..k {
+                for j in 0..k {
+                    let want = one(g * k + i, g * k + j);
+                    let got = all[g * k * k + i * k + j];
+                    assert!(
+                        (got - want).abs() <= 1e-4 * want.abs().max(1.0),
+                        "{comparison:?} group {g} local {i} global {j}: {got} against {want}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn models_round_trip_and_refuse_a_foreign_config() {
     let d = device();
     let dir = tempfile::tempdir().unwrap();

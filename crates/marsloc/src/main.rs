@@ -53,6 +53,8 @@ enum Command {
     Train(commands::train::TrainArgs),
     /// Predict the distance between a local map and a global patch with a trained model.
     Predict(commands::train::PredictArgs),
+    /// How often a Siamese model predicts a shifted orbital patch farther than the aligned one, on a DEM.
+    Rank(commands::train::RankArgs),
     /// Re-choose a dense model's acceptance threshold on simulated fixes of a validation DEM.
     Calibrate(commands::train::CalibrateArgs),
     /// Re-encode a trained model's weights (f16, bf16, int8 with per-channel scales) for a rover.
@@ -102,6 +104,7 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Dataset(cmd) => commands::dataset::run(cmd),
         Command::Train(args) => commands::train::run_train(args),
         Command::Predict(args) => commands::train::run_predict(args),
+        Command::Rank(args) => commands::train::run_rank(args),
         Command::Calibrate(args) => commands::train::run_calibrate(args),
         Command::Export(args) => commands::train::run_export(args),
         Command::Tune(args) => commands::tune::run_tune(args),

@@ -130,6 +130,41 @@ fn train_writes_a_run_and_predict_uses_its_model() {
         "burn {burn} against engine {d}"
     );
 
+    // rank: the shift-ranking test on the real gale DTM, with its plot;
+    // the counts add up and the JSON carries every map's two distances.
+    let plot = dir.path().join("rank.png");
+    let v = json_of(
+        marsloc()
+            .args([
+                "rank",
+                "--json",
+                "--count",
+                "5",
+                "--shift-cells",
+                "8",
+                "--model",
+            ])
+            .arg(run.join("model"))
+            .arg("--dem")
+            .arg(data("gale_hirise_1m.tif"))
+            .arg("--plot")
+            .arg(&plot),
+    );
+    let r = &v["ranking"];
+    assert_eq!(r["count"], 5);
+    assert_eq!(r["aligned_m"].as_array().unwrap().len(), 5);
+    let ranked = r["ranked"].as_u64().unwrap();
+    assert!(ranked <= 5 && (r["fraction"].as_f64().unwrap() - ranked as f64 / 5.0).abs() < 1e-9);
+    assert!(plot.is_file());
+    marsloc()
+        .args(["rank", "--count", "0", "--model"])
+        .arg(run.join("model"))
+        .arg("--dem")
+        .arg(&a)
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("--count must be at least 1"));
+
     // export: int8 weights, a third of the file. (How close its answers are
     // is measured on the shipped model, crates/marsloc-core/tests/weights.rs:
     // this barely trained network is still chaotic enough to amplify the
@@ -447,6 +482,51 @@ fn one_config_seed_and_thread_count_give_bit_identical_runs() {
 }
 
 #[test]
+fn grouped_pairs_train_reproducibly_and_differ_from_independent_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_start_config(dir.path(), 1, 3);
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text = text.replace(
+        "[train]\n",
+        "[train]\ngroup_size = 2\ngroup_radius_m = 5.0\n",
+    );
+    let grouped = dir.path().join("grouped.toml");
+    std::fs::write(&grouped, &text).unwrap();
+    let (a, b, c) = (
+        dir.path().join("a"),
+        dir.path().join("b"),
+        dir.path().join("c"),
+    );
+    train_at_one_thread(&grouped, &a, &[]);
+    train_at_one_thread(&grouped, &b, &[]);
+    train_at_one_thread(&cfg, &c, &[]);
+    assert_eq!(learned_metrics(&a), learned_metrics(&b));
+    assert!(
+        weights(&a) == weights(&b),
+        "two grouped runs' weights differ"
+    );
+    assert!(weights(&a) != weights(&c), "groups changed nothing");
+    let train_toml = std::fs::read_to_string(a.join("train.toml")).unwrap();
+    assert!(train_toml.contains("group_size = 2"), "{train_toml}");
+
+    // A group size that does not divide the batch is refused before any work.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, text.replace("group_size = 2", "group_size = 3")).unwrap();
+    let run = dir.path().join("never");
+    marsloc()
+        .args(["train", "--quiet", "--config"])
+        .arg(&bad)
+        .arg("--out")
+        .arg(&run)
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains(
+            "train.group_size = 3 must be at least 1 and divide train.batch_size = 4",
+        ));
+    assert!(!run.exists());
+}
+
+#[test]
 fn a_finished_run_extends_to_the_run_it_would_have_been() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_start_config(dir.path(), 1, 3);
@@ -586,5 +666,21 @@ fn bad_configs_are_named() {
         .stdout(
             predicates::str::contains("input = \"symconv\"")
                 .and(predicates::str::contains("loss = \"wmse\"")),
+        );
+}
+
+#[test]
+fn rank_refuses_a_dense_model_by_name() {
+    let dense = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/dense");
+    marsloc()
+        .args(["rank", "--model"])
+        .arg(&dense)
+        .arg("--dem")
+        .arg(data("gale_hirise_1m.tif"))
+        .assert()
+        .failure()
+        .stderr(
+            predicates::str::contains("a dense model scores whole windows")
+                .and(predicates::str::contains("models/dense")),
         );
 }

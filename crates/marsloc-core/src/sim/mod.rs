@@ -4,6 +4,7 @@
 pub mod distort;
 pub mod occlusion;
 pub mod pairs;
+pub mod ranking;
 pub mod stream;
 pub mod terrain;
 pub mod traverse;

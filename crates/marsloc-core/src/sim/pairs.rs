@@ -255,12 +255,46 @@ pub struct Pair {
     pub distance_m: f64,
 }
 
+/// Pairs drawn in groups: `size` pairs whose local maps lie within
+/// `radius_m` of one anchor on one DEM, so that every local map of a group
+/// can be compared with every global patch of it, the true distance known
+/// from the positions ([`group_distances`]). One pass through the branches
+/// then supervises `size^2` distances instead of `size`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Grouping {
+    /// Pairs per group (1 = independent pairs).
+    pub size: usize,
+    /// Local map centres lie within this distance of the group's anchor, metres.
+    pub radius_m: f64,
+}
+
+/// The true distance between every local map and every global patch of each
+/// group of `size` consecutive pairs: entry `(g, i, j)` at
+/// `g * size^2 + i * size + j` is the distance from local map `i`'s centre
+/// to global patch `j`'s. The diagonal holds the pairs' own labels.
+pub fn group_distances(pairs: &[Pair], size: usize) -> Vec<f32> {
+    let size = size.max(1);
+    let mut out = Vec::with_capacity(pairs.len() * size);
+    for group in pairs.chunks(size) {
+        for l in group {
+            for g in group {
+                out.push((g.x + g.dx - l.x).hypot(g.y + g.dy - l.y) as f32);
+            }
+        }
+    }
+    out
+}
+
 /// Anything that makes numbered, reproducible pairs: one DEM's
 /// [`PairGenerator`] or a [`PairMix`] of several. The trainer's
 /// [`PairStream`](crate::sim::stream::PairStream) takes any of them.
 pub trait PairSource: Send + Sync {
     /// Pair `index` of `seed`; the same arguments always give the same pair.
     fn pair(&self, seed: u64, index: u64) -> Result<Pair>;
+
+    /// Group `index` of `seed` (see [`Grouping`]); the same arguments always
+    /// give the same pairs.
+    fn group(&self, seed: u64, index: u64, grouping: Grouping) -> Result<Vec<Pair>>;
 
     /// Pairs `start..start + count` of `seed`, made in parallel.
     fn batch(&self, seed: u64, start: u64, count: usize) -> Result<Vec<Pair>> {
@@ -269,11 +303,24 @@ pub trait PairSource: Send + Sync {
             .map(|i| self.pair(seed, start + i))
             .collect()
     }
+
+    /// Groups `start..start + count` of `seed`, made in parallel, their
+    /// pairs in order (group by group).
+    fn groups(&self, seed: u64, start: u64, count: usize, grouping: Grouping) -> Result<Vec<Pair>> {
+        let groups: Vec<Vec<Pair>> = (0..count as u64)
+            .into_par_iter()
+            .map(|i| self.group(seed, start + i, grouping))
+            .collect::<Result<_>>()?;
+        Ok(groups.into_iter().flatten().collect())
+    }
 }
 
 impl PairSource for PairGenerator {
     fn pair(&self, seed: u64, index: u64) -> Result<Pair> {
         PairGenerator::pair(self, seed, index)
+    }
+    fn group(&self, seed: u64, index: u64, grouping: Grouping) -> Result<Vec<Pair>> {
+        PairGenerator::group(self, seed, index, grouping)
     }
 }
 
@@ -302,6 +349,10 @@ impl PairSource for PairMix {
     fn pair(&self, seed: u64, index: u64) -> Result<Pair> {
         let n = self.generators.len() as u64;
         self.generators[(index % n) as usize].pair(seed, index / n)
+    }
+    fn group(&self, seed: u64, index: u64, grouping: Grouping) -> Result<Vec<Pair>> {
+        let n = self.generators.len() as u64;
+        self.generators[(index % n) as usize].group(seed, index / n, grouping)
     }
 }
 
@@ -391,16 +442,73 @@ impl PairGenerator {
         for _ in 0..self.config.max_tries {
             let x = rng.random_range(self.bounds.0..=self.bounds.2);
             let y = rng.random_range(self.bounds.1..=self.bounds.3);
-            let (mut dx, mut dy) = self.draw_shift(&mut rng);
-            if self.config.shift_mode == ShiftMode::Uniform {
-                (dx, dy) = self.aligned(x, y, dx, dy);
-            }
-            match self.try_pair(&mut rng, x, y, dx, dy, &mut rej)? {
-                Some(p) => return Ok(p),
-                None => continue,
+            if let Some(p) = self.shifted_pair(&mut rng, x, y, &mut rej)? {
+                return Ok(p);
             }
         }
-        Err(Error::invalid(format!(
+        Err(self.no_pair(&rej))
+    }
+
+    /// Group `index` of `seed`: `grouping.size` pairs whose local map
+    /// centres are drawn uniformly within `grouping.radius_m` of one anchor
+    /// (and inside the DEM), each with its own shift. An anchor where a
+    /// member finds no valid pair in `max_tries` is replaced by another.
+    pub fn group(&self, seed: u64, index: u64, grouping: Grouping) -> Result<Vec<Pair>> {
+        if grouping.size == 0 || !(grouping.radius_m.is_finite() && grouping.radius_m >= 0.0) {
+            return Err(Error::invalid(
+                "a pair group needs at least one pair and a radius of 0 m or more",
+            ));
+        }
+        // Another key than `pair`'s, so group k is not pair k's draws.
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6772_6f75_7073_0000);
+        rng.set_stream(index);
+        let mut rej = Rejections::default();
+        let (x0, y0, x1, y1) = self.bounds;
+        'anchor: for _ in 0..self.config.max_tries {
+            let ax = rng.random_range(x0..=x1);
+            let ay = rng.random_range(y0..=y1);
+            let mut group = Vec::with_capacity(grouping.size);
+            while group.len() < grouping.size {
+                let mut found = None;
+                for _ in 0..self.config.max_tries {
+                    let r = grouping.radius_m * rng.random_range(0.0f64..=1.0).sqrt();
+                    let a = rng.random_range(0.0..std::f64::consts::TAU);
+                    let x = (ax + r * a.cos()).clamp(x0, x1);
+                    let y = (ay + r * a.sin()).clamp(y0, y1);
+                    found = self.shifted_pair(&mut rng, x, y, &mut rej)?;
+                    if found.is_some() {
+                        break;
+                    }
+                }
+                match found {
+                    Some(p) => group.push(p),
+                    None => continue 'anchor,
+                }
+            }
+            return Ok(group);
+        }
+        Err(self.no_pair(&rej))
+    }
+
+    /// A pair whose local map is centred at (`x`, `y`), with a shift drawn
+    /// from the config; `None` when the patches there are refused.
+    fn shifted_pair(
+        &self,
+        rng: &mut ChaCha8Rng,
+        x: f64,
+        y: f64,
+        rej: &mut Rejections,
+    ) -> Result<Option<Pair>> {
+        let (mut dx, mut dy) = self.draw_shift(rng);
+        if self.config.shift_mode == ShiftMode::Uniform {
+            (dx, dy) = self.aligned(x, y, dx, dy);
+        }
+        self.try_pair(rng, x, y, dx, dy, rej)
+    }
+
+    /// The error when sampling gave up, with the reasons counted.
+    fn no_pair(&self, rej: &Rejections) -> Error {
+        Error::invalid(format!(
             "no valid pair in {} tries: {} local patches over max_nan {}, {} global patches over max_nan, \
              {} outside the slope filter; the DEM may hold too little valid data for {} m patches",
             self.config.max_tries,
@@ -409,7 +517,38 @@ impl PairGenerator {
             rej.global_nan,
             rej.slope,
             self.config.map_length_m
-        )))
+        ))
+    }
+
+    /// One simulated local map at a random place and one global patch per
+    /// entry of `shifts_m`, each that far from the local map's centre in a
+    /// direction drawn at random (0 gives the aligned patch): pairs that
+    /// share their `local`, for testing whether a network ranks a shifted
+    /// patch farther than a nearer one. Reproducible like [`Self::pair`].
+    pub fn shift_set(&self, seed: u64, index: u64, shifts_m: &[f64]) -> Result<Vec<Pair>> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7368_6966_7473_0000);
+        rng.set_stream(index);
+        let mut rej = Rejections::default();
+        'place: for _ in 0..self.config.max_tries {
+            let x = rng.random_range(self.bounds.0..=self.bounds.2);
+            let y = rng.random_range(self.bounds.1..=self.bounds.3);
+            let mut set: Vec<Pair> = Vec::with_capacity(shifts_m.len());
+            for &s in shifts_m {
+                let a = rng.random_range(0.0..std::f64::consts::TAU);
+                let (dx, dy) = (s * a.cos(), s * a.sin());
+                match self.try_pair(&mut rng, x, y, dx, dy, &mut rej)? {
+                    Some(mut p) => {
+                        if let Some(first) = set.first() {
+                            p.local.clone_from(&first.local);
+                        }
+                        set.push(p);
+                    }
+                    None => continue 'place,
+                }
+            }
+            return Ok(set);
+        }
+        Err(self.no_pair(&rej))
     }
 
     /// Pairs `start..start + count` of `seed`, made in parallel.
@@ -638,6 +777,61 @@ mod tests {
         assert!(a.global.iter().all(|v| v.is_finite()));
         let batch = g.batch(9, 2, 3).unwrap();
         assert!(same(&batch[1], &a));
+    }
+
+    #[test]
+    fn groups_lie_around_one_anchor_and_know_every_cross_distance() {
+        let g = PairGenerator::new(&dem(), SimConfig::default()).unwrap();
+        let grouping = Grouping {
+            size: 4,
+            radius_m: 6.0,
+        };
+        let a = g.group(9, 3, grouping).unwrap();
+        let b = g.group(9, 3, grouping).unwrap();
+        assert_eq!(a.len(), 4);
+        assert!(a.iter().zip(&b).all(|(p, q)| same(p, q)));
+        assert!(!same(&a[0], &g.group(9, 4, grouping).unwrap()[0]));
+        // Every local centre within twice the radius of every other.
+        for p in &a {
+            for q in &a {
+                assert!((p.x - q.x).hypot(p.y - q.y) <= 12.0 + 1e-9);
+            }
+        }
+        let d = group_distances(&a, 4);
+        assert_eq!(d.len(), 16);
+        for (i, p) in a.iter().enumerate() {
+            assert!((d[i * 5] as f64 - p.distance_m).abs() < 1e-4);
+        }
+        // Local 1 against global 2: from local 1's centre to global 2's.
+        let want = (a[2].x + a[2].dx - a[1].x).hypot(a[2].y + a[2].dy - a[1].y);
+        assert!((d[4 + 2] as f64 - want).abs() < 1e-4);
+        assert!(
+            g.group(
+                9,
+                0,
+                Grouping {
+                    size: 0,
+                    radius_m: 1.0
+                }
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn a_shift_set_shares_its_local_map_and_keeps_each_distance() {
+        let g = PairGenerator::new(&dem(), SimConfig::default()).unwrap();
+        let set = g.shift_set(4, 7, &[0.0, 30.0, 12.5]).unwrap();
+        assert_eq!(set.len(), 3);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert!(set.iter().all(|p| bits(&p.local) == bits(&set[0].local)));
+        for (p, want) in set.iter().zip([0.0, 30.0, 12.5]) {
+            assert!((p.distance_m - want).abs() < 1e-9);
+            assert_eq!((p.x, p.y), (set[0].x, set[0].y));
+        }
+        assert_ne!(bits(&set[0].global), bits(&set[1].global));
+        let again = g.shift_set(4, 7, &[0.0, 30.0, 12.5]).unwrap();
+        assert!(set.iter().zip(&again).all(|(p, q)| same(p, q)));
     }
 
     #[test]

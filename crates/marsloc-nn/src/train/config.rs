@@ -10,7 +10,7 @@ use marsloc_core::Raster;
 use marsloc_core::config::{Valid, Validate, variant_from_str};
 use marsloc_core::io::{ReadOptions, read_dem};
 use marsloc_core::netconfig::ModelConfig;
-use marsloc_core::sim::pairs::SimConfig;
+use marsloc_core::sim::pairs::{Grouping, SimConfig};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -67,6 +67,17 @@ pub struct TrainSettings {
     pub device: String,
     /// Batches made ahead of the trainer.
     pub prefetch: usize,
+    /// Pairs per group (1: independent pairs). With more, a batch is groups
+    /// of pairs around one anchor each, and the loss takes every local map
+    /// against every global patch of its group: `group_size^2` distances
+    /// per group for `group_size` passes per branch (see
+    /// [`marsloc_core::sim::pairs::Grouping`]). `batch_size` must be a
+    /// multiple of it.
+    pub group_size: usize,
+    /// Local map centres of a group lie within this distance of its anchor,
+    /// metres (default: `sim.shift_std_m`, so cross distances span the
+    /// pairs' own range).
+    pub group_radius_m: Option<f64>,
     /// How the weights start (ignored on resume); see [`Start`].
     pub start: Start,
 }
@@ -89,6 +100,8 @@ impl Default for TrainSettings {
             restore_best: true,
             device: "flex".into(),
             prefetch: 4,
+            group_size: 1,
+            group_radius_m: None,
             start: Start::default(),
         }
     }
@@ -175,6 +188,15 @@ impl TrainConfig {
         Ok(cfg)
     }
 
+    /// How the trainer draws its pairs: `None` for independent pairs, else
+    /// groups of `train.group_size` around one anchor each.
+    pub fn grouping(&self) -> Option<Grouping> {
+        (self.train.group_size > 1).then(|| Grouping {
+            size: self.train.group_size,
+            radius_m: self.train.group_radius_m.unwrap_or(self.sim.shift_std_m),
+        })
+    }
+
     /// The loss with its constants.
     pub fn loss(&self) -> Loss {
         Loss::new(
@@ -207,6 +229,17 @@ impl Validate for TrainConfig {
         }
         if t.validation_pairs == 0 {
             return bad("train.validation_pairs must be at least 1");
+        }
+        if t.group_size == 0 || !t.batch_size.is_multiple_of(t.group_size) {
+            return Err(Error::Config(format!(
+                "train.group_size = {} must be at least 1 and divide train.batch_size = {}",
+                t.group_size, t.batch_size
+            )));
+        }
+        if t.group_radius_m
+            .is_some_and(|r| !(r.is_finite() && r >= 0.0))
+        {
+            return bad("train.group_radius_m must be 0 or more");
         }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate must be positive");

@@ -15,8 +15,8 @@
 //!
 //! Design decisions:
 //! - Data is deterministic: batch `b` of a run is pairs `b * batch_size ..`
-//!   of the seed, so a resumed run sees exactly the batches it would have
-//!   seen. The backend's random numbers (dropout masks) are reseeded at
+//!   of the seed (with `train.group_size` k > 1, groups `b * batch_size / k
+//!   ..`), so a resumed run sees exactly the batches it would have seen. The backend's random numbers (dropout masks) are reseeded at
 //!   every step from the seed and the step's number, so one config, seed
 //!   and thread count give the same metrics and weights, bit for bit,
 //!   whether or not the run was killed and resumed or extended with more
@@ -56,7 +56,7 @@ use marsloc_core::config::Valid;
 use marsloc_core::io::write_atomic;
 use marsloc_core::model::{MODEL_FORMAT, ModelFile, Provenance, WEIGHTS_FILE};
 use marsloc_core::netconfig::ModelConfig;
-use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource};
+use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource, group_distances};
 use marsloc_core::sim::stream::PairStream;
 use report::{write_loss_plot, write_metrics, write_scatter};
 use serde::{Deserialize, Serialize};
@@ -342,7 +342,15 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
     let loss_fn = cfg.loss();
     let loss_name = format!("{:?}", t.loss).to_lowercase();
     let first_batch = (state.epoch * t.steps_per_epoch + state.step) as u64;
-    let mut stream = PairStream::new(source, cfg.seed, t.batch_size, first_batch, t.prefetch)?;
+    let grouping = cfg.grouping();
+    let mut stream = PairStream::grouped(
+        source,
+        cfg.seed,
+        t.batch_size,
+        grouping,
+        first_batch,
+        t.prefetch,
+    )?;
 
     let bar = epoch_bar(t.steps_per_epoch, opts.quiet);
     let log_lines = !std::io::stderr().is_terminal() && !opts.quiet;
@@ -380,13 +388,27 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
                 state.epoch * t.steps_per_epoch + state.step,
             ));
             let (l, g, truth) = batch_tensors(&pairs, &cfg.model, &ad);
-            let pred = net.forward(l, g);
+            let (pred, truth) = match grouping {
+                None => (net.forward(l, g), truth),
+                Some(gr) => {
+                    let d = group_distances(&pairs, gr.size);
+                    let n = d.len();
+                    let pred = net.compare_groups(net.embed_local(l), net.embed_global(g), gr.size);
+                    (pred, Tensor::from_data(TensorData::new(d, [n]), &ad))
+                }
+            };
             if let Ok(values) = pred.clone().into_data().try_to_vec::<f32>() {
-                state.train_pred.extend(
-                    values
-                        .into_iter()
-                        .zip(pairs.iter().map(|p| p.distance_m as f32)),
-                );
+                // The pairs' own distances (a group's diagonal), comparable
+                // with validation.
+                let k = grouping.map_or(1, |g| g.size);
+                state
+                    .train_pred
+                    .extend(pairs.iter().enumerate().map(|(i, p)| {
+                        (
+                            values[(i / k) * k * k + (i % k) * (k + 1)],
+                            p.distance_m as f32,
+                        )
+                    }));
             }
             let loss = loss_fn.forward(pred, truth);
             let value = loss

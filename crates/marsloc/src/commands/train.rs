@@ -460,6 +460,126 @@ pub fn run_predict(args: PredictArgs) -> Result<()> {
     Ok(())
 }
 
+/// Arguments of `marsloc rank`.
+#[derive(Debug, Args)]
+#[command(
+    after_long_help = "Simulates COUNT local maps on the DEM (the default rover: noise, \
+    warp, occlusion) at the DEM's own cell size, and asks the network for the distance of each to \
+    its aligned orbital patch and to one shifted SHIFT cells in a random direction. A network \
+    that can localize predicts the shifted patch farther nearly always; one at chance, half the \
+    time. Map i is the same for every model (seeded by --seed), so two models are compared on the \
+    same maps. A model trained at another cell size takes the DEM's cells as its own."
+)]
+pub struct RankArgs {
+    /// Model directory of a Siamese (thesis) network.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The DEM to draw the local maps and patches from.
+    #[arg(long)]
+    pub dem: PathBuf,
+    /// How far the farther patch is shifted, in the DEM's cells.
+    #[arg(long, default_value_t = 30.0)]
+    pub shift_cells: f64,
+    /// Local maps to test.
+    #[arg(long, default_value_t = 200)]
+    pub count: usize,
+    /// Seed of the simulated maps.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// Also write every map's two predicted distances as a scatter plot (PNG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Print JSON (with every map's two distances) instead of sentences.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `marsloc rank`.
+pub fn run_rank(args: RankArgs) -> Result<()> {
+    use marsloc_core::model::{DENSE_KIND, model_kind};
+    use marsloc_core::sim::ranking::shift_ranking;
+    if args.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    if !(args.shift_cells.is_finite() && args.shift_cells > 0.0) {
+        bail!(
+            "--shift-cells {}: must be a positive number of cells",
+            args.shift_cells
+        );
+    }
+    if let Some(p) = &args.plot {
+        marsloc_core::io::check_output(p, &[&args.dem, &args.model])?;
+    }
+    let dir = store::model_dir(&args.model);
+    if model_kind(&dir)? == DENSE_KIND {
+        bail!(
+            "{}: a dense model scores whole windows, not distances; rank takes a Siamese model \
+             (test a dense model with marsloc evaluate --methods dense)",
+            args.model.display()
+        );
+    }
+    let mut engine = Engine::load(&dir)?;
+    let dem = super::methods::read(&args.dem)?;
+    let r = shift_ranking(&mut engine, &dem, args.seed, args.count, args.shift_cells)
+        .with_context(|| format!("{}", args.dem.display()))?;
+    if let Some(p) = &args.plot {
+        use marsloc_core::plot::{ChartStyle, Series, save, scatter};
+        let points = r
+            .aligned_m
+            .iter()
+            .zip(&r.shifted_m)
+            .map(|(&a, &s)| (f64::from(a), f64::from(s)))
+            .collect();
+        let style = ChartStyle::new(
+            format!(
+                "{}: {:.0} % of {} maps rank the {:.0} m shift farther",
+                args.dem
+                    .file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
+                100.0 * r.fraction,
+                r.count,
+                r.shift_m
+            ),
+            "predicted distance to the aligned patch (m)",
+            "predicted distance to the shifted patch (m)",
+        );
+        let series = Series {
+            name: "one local map (above the diagonal: ranked right)".into(),
+            points,
+        };
+        save(&scatter(&style, &[series], true)?, p)?;
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "model": dir,
+                "dem": args.dem,
+                "seed": args.seed,
+                "resolution_m": dem.resolution_m(),
+                "ranking": r,
+            })
+        );
+    } else {
+        println!(
+            "{} of {} maps ({:.1} %) put the patch shifted {} cells ({:.1} m) farther than the aligned one",
+            r.ranked,
+            r.count,
+            100.0 * r.fraction,
+            r.shift_cells,
+            r.shift_m
+        );
+        println!(
+            "median predicted distance: {:.2} m aligned, {:.2} m shifted",
+            r.median_aligned_m, r.median_shifted_m
+        );
+        if let Some(p) = &args.plot {
+            println!("scatter plot: {}", p.display());
+        }
+    }
+    Ok(())
+}
+
 /// One prediction on burn's forward pass (the training implementation), for
 /// users who want it on a GPU or to cross-check the engine.
 fn burn_predict(
