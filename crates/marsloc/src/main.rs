@@ -72,8 +72,28 @@ fn negative_numbers(cmd: clap::Command) -> clap::Command {
         .mut_subcommands(negative_numbers)
 }
 
+/// Gives SIGPIPE its default action back (Rust's runtime ignores it), so
+/// that `marsloc ... --json | head` ends quietly when the reader closes the
+/// pipe, as a Unix filter does, instead of panicking in `println!`.
+#[cfg(unix)]
+fn default_sigpipe() {
+    // SAFETY: `signal` is called once, at the start of `main`, before any
+    // other thread exists, with a valid signal number and the default
+    // disposition: nothing can race it, no handler runs Rust code, and no
+    // invariant of the standard library depends on SIGPIPE being ignored
+    // (writes to a closed pipe then end the process instead of returning
+    // EPIPE; marsloc opens no sockets, and files are unaffected).
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+#[cfg(not(unix))]
+fn default_sigpipe() {}
+
 fn main() {
     use clap::{CommandFactory, FromArgMatches};
+    default_sigpipe();
     let matches = negative_numbers(Cli::command()).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     commands::interrupt::install();

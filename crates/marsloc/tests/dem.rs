@@ -353,3 +353,21 @@ fn an_output_that_is_the_input_is_refused_and_the_input_kept() {
     assert_eq!(std::fs::read(&a).unwrap(), before);
     assert_eq!(files_in(dir.path()), vec!["a.tif".to_string()]);
 }
+
+#[test]
+fn a_reader_that_closes_the_pipe_ends_the_run_quietly() {
+    use std::process::Stdio;
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("marsloc"))
+        .args(["dem", "info", "--json"])
+        .arg(data("gale_hirise_1m.tif"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Closed before the DEM is read and anything printed, as `| head` does
+    // once it has what it wants.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
