@@ -196,6 +196,36 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
         .assert()
         .code(1)
         .stderr(contains("g.desc").and(contains("another orbital map")));
+    // A cache of other weights is refused before any map is read (the DEM
+    // named here does not exist), by localize and by evaluate.
+    let missing = dir.path().join("no-such-dem.tif");
+    marsloc()
+        .args(["localize", "--method", "dense", "--prior", "100,100"])
+        .arg("--dem")
+        .arg(&missing)
+        .arg("--local")
+        .arg(&local)
+        .arg("--model")
+        .arg(models("dense_stage1"))
+        .arg("--embeddings")
+        .arg(&cache)
+        .assert()
+        .code(1)
+        .stderr(contains("g.desc").and(contains("another dense model")));
+    marsloc()
+        .args(["evaluate", "--methods", "dense,census", "--count", "2"])
+        .arg("--dem")
+        .arg(&missing)
+        .arg("--model")
+        .arg(models("dense_stage1"))
+        .arg("--embeddings")
+        .arg(&cache)
+        .arg("-o")
+        .arg(dir.path().join("never"))
+        .assert()
+        .code(1)
+        .stderr(contains("g.desc").and(contains("another dense model")));
+    assert!(!dir.path().join("never").exists());
     // Descriptors are per cell: no stride.
     marsloc()
         .args(["embed", "--stride", "2", "--dem"])

@@ -410,6 +410,18 @@ fn the_embedding_cache_gives_the_same_fix_as_the_network() {
             .code(1)
             .stderr(contains("--dims").and(contains(why)));
     }
+    // A cache of another model is refused before any map is read (the
+    // DEM named here does not exist).
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/shipped");
+    let missing = dir.path().join("no-such-dem.tif");
+    let mut other: Vec<&str> = with.clone();
+    other[2] = missing.to_str().unwrap();
+    other[12] = shipped.to_str().unwrap();
+    marsloc()
+        .args(&other)
+        .assert()
+        .failure()
+        .stderr(contains("g.emb").and(contains("made by another model")));
     // A damaged cache is refused, naming the file.
     std::fs::write(&emb, b"MLEMB1\n\x05\x00\x00\x00{oops").unwrap();
     marsloc()

@@ -149,6 +149,22 @@ pub struct DescriptorHeader {
 }
 
 impl DescriptorHeader {
+    /// Refuses a cache made by other weights than `model`'s, or with another
+    /// descriptor length; `path` names it in the error. The part of
+    /// [`DescriptorMap::check`] that needs no orbital map.
+    pub fn check_model(&self, model: &DenseModel, path: &Path) -> Result<()> {
+        let bad = |r: &str| Err(Error::format(path, WHAT, r));
+        if self.model_fingerprint != format!("{:016x}", model.fingerprint()) {
+            return bad("it was made by another dense model (weights differ)");
+        }
+        if self.descriptor != model.file.dense.descriptor {
+            return bad("its descriptor length differs from the model's");
+        }
+        Ok(())
+    }
+}
+
+impl DescriptorHeader {
     /// Tiles per row and rows of tiles.
     pub fn tiles(&self) -> (usize, usize) {
         (
@@ -416,14 +432,7 @@ impl DescriptorMap {
     /// Refuses a cache made by other weights or for another map.
     pub fn check(&self, model: &DenseModel, dem: &Raster, path: &Path) -> Result<()> {
         let bad = |r: String| Error::format(path, WHAT, r);
-        if self.header.model_fingerprint != format!("{:016x}", model.fingerprint()) {
-            return Err(bad(
-                "it was made by another dense model (weights differ)".into()
-            ));
-        }
-        if self.header.descriptor != model.file.dense.descriptor {
-            return Err(bad("its descriptor length differs from the model's".into()));
-        }
+        self.header.check_model(model, path)?;
         if self.header.width != dem.width()
             || self.header.height != dem.height()
             || self.header.dem_fingerprint != dem_fingerprint(dem)

@@ -72,6 +72,32 @@ pub struct EmbeddingHeader {
     pub dims: Option<usize>,
 }
 
+impl EmbeddingHeader {
+    /// Refuses a cache made by another model than `engine` (its config or
+    /// the fingerprint of its weights); `path` names it in the error. The
+    /// part of [`EmbeddingMap::check`] that needs no orbital map.
+    pub fn check_model(&self, engine: &Engine, path: &Path) -> Result<()> {
+        if self.model != *engine.config()
+            || self.model_fingerprint != format!("{:016x}", engine.fingerprint())
+        {
+            return Err(Error::format(
+                path,
+                "embedding file",
+                format!(
+                    "made by another model (weights {}), not this one ({:016x}); run marsloc embed again",
+                    if self.model_fingerprint.is_empty() {
+                        "unrecorded"
+                    } else {
+                        &self.model_fingerprint
+                    },
+                    engine.fingerprint()
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// A linear projection of global embeddings onto their principal subspace,
 /// with the squared norm of what it drops kept beside: the Euclidean
 /// distance of two embeddings is then estimated as
@@ -420,19 +446,7 @@ impl EmbeddingMap {
     pub fn check(&self, engine: &Engine, global: &Raster, path: &Path) -> Result<()> {
         let bad = |r: String| Err(Error::format(path, "embedding file", r));
         let h = &self.header;
-        if h.model != *engine.config()
-            || h.model_fingerprint != format!("{:016x}", engine.fingerprint())
-        {
-            return bad(format!(
-                "made by another model (weights {}), not this one ({:016x}); run marsloc embed again",
-                if h.model_fingerprint.is_empty() {
-                    "unrecorded"
-                } else {
-                    &h.model_fingerprint
-                },
-                engine.fingerprint()
-            ));
-        }
+        h.check_model(engine, path)?;
         if h.dem_fingerprint != dem_fingerprint(global) {
             return bad(format!(
                 "made from another orbital map ({}), or an earlier version of this one; run marsloc embed again",
@@ -465,6 +479,13 @@ impl EmbeddingMap {
             ),
         }
         framed::write(path, MAGIC, &self.header, &body)
+    }
+
+    /// Reads only a file's header (the body may be hundreds of megabytes),
+    /// so that a cache can be refused before any other input is read.
+    pub fn read_header(path: &Path) -> Result<EmbeddingHeader> {
+        let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        Ok(framed::read_head(path, &mut f, MAGIC, "embedding file")?.0)
     }
 
     /// Reads a file; the error names it and what is wrong.

@@ -158,6 +158,28 @@ impl<'a> Models<'a> {
         }
     }
 
+    /// Refuses, before any map is read, a cache of `methods` that another
+    /// model made: each learned method's model is loaded and its cache's
+    /// header checked against it. What needs the orbital map (its
+    /// fingerprint) is checked again when the matcher is loaded.
+    pub fn check_caches(&self, methods: &[Method]) -> Result<()> {
+        for &m in methods {
+            let (Some(dir), Some(cache)) = (self.dir(m), self.cache(m)) else {
+                continue;
+            };
+            match m {
+                Method::Nn => {
+                    EmbeddingMap::read_header(cache)?.check_model(&Engine::load(dir)?, cache)?
+                }
+                Method::Dense => DescriptorMap::open(cache)?
+                    .header
+                    .check_model(&DenseModel::load(dir)?, cache)?,
+                Method::Ncc | Method::Census => {}
+            }
+        }
+        Ok(())
+    }
+
     /// The fingerprinted models of `methods`, for reports.
     pub fn infos(&self, methods: &[Method]) -> Result<Vec<(String, ModelInfo)>> {
         methods

@@ -99,6 +99,12 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         eprintln!("{from}; --shard 0/1 runs the whole evaluation");
     }
     let search = args.search.search(args.seed)?;
+    let models = Models::of(
+        args.model.as_deref(),
+        args.dense_model.as_deref(),
+        args.embeddings.as_deref(),
+    );
+    models.check_caches(&args.methods)?;
     // The orbital map, its name in the report, the cases, what they are and
     // the simulation that made them.
     let (dem, name, cases, described, window, sim) = if let Some(dir) = &args.log {
@@ -146,11 +152,7 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         &described,
         sim.as_ref(),
         &args.methods,
-        &Models::of(
-            args.model.as_deref(),
-            args.dense_model.as_deref(),
-            args.embeddings.as_deref(),
-        ),
+        &models,
         &search,
         window,
         args.seed,

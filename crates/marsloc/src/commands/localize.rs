@@ -149,6 +149,8 @@ fn inputs(args: &LocalizeArgs) -> Result<Inputs> {
 /// `marsloc localize`.
 pub fn run_localize(args: LocalizeArgs) -> Result<()> {
     let search = args.search.search(0)?;
+    let models = Models::of(args.model.as_deref(), None, args.embeddings.as_deref());
+    models.check_caches(&[args.method])?;
     let Inputs {
         dem: global,
         local,
@@ -161,11 +163,7 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         let files: Vec<&std::path::Path> = files.iter().map(|p| p.as_path()).collect();
         check_output(h, &files)?;
     }
-    let m = matcher(
-        args.method,
-        &Models::of(args.model.as_deref(), None, args.embeddings.as_deref()),
-        &global,
-    )?;
+    let m = matcher(args.method, &models, &global)?;
     let acceptance = Acceptance {
         min_score: args.min_score,
         reject_window_edge: !args.accept_window_edge,
