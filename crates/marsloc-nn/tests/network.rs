@@ -571,3 +571,27 @@ fn blur_depthwise_makes_every_depthwise_kernel_a_signed_blur() {
     }
     assert!(signs[0] > 100 && signs[1] > 100, "random signs: {signs:?}");
 }
+
+#[test]
+fn the_shipped_thesis_configs_parse_and_the_second_stage_starts_from_the_first() {
+    use marsloc_core::engine::Engine;
+    use marsloc_nn::train::{Start, TrainConfig};
+    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let read = |name: &str| {
+        let text = std::fs::read_to_string(models.join(name)).unwrap();
+        TrainConfig::from_toml(&text, Some(&models)).unwrap_or_else(|e| panic!("{name}: {e}"))
+    };
+    let stage1 = read("shipped_stage1.toml");
+    let stage2 = read("shipped.toml");
+    assert_eq!(stage1.model, stage2.model);
+    assert_eq!(stage1.data.train, stage2.data.train);
+    assert_ne!(stage1.seed, stage2.seed, "stage 2 sees new pairs");
+    let Start::Model(dir) = &stage2.train.start else {
+        panic!("stage 2 starts from a model");
+    };
+    let start = Engine::load(std::path::Path::new(dir)).unwrap();
+    let first = Engine::load(&models.join("shipped_stage1")).unwrap();
+    assert_eq!(start.fingerprint(), first.fingerprint());
+    let shipped = Engine::load(&models.join("shipped")).unwrap();
+    assert_ne!(shipped.fingerprint(), first.fingerprint());
+}
