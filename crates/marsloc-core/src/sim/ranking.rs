@@ -48,15 +48,21 @@ pub fn ranking_sim(engine: &Engine, dem: &Raster) -> SimConfig {
     }
 }
 
+/// Maps simulated and embedded at a time: memory stays bounded (about
+/// 40 MB at 80 x 80 cells) whatever the count.
+const CHUNK: usize = 256;
+
 /// Runs the test on `count` local maps of `dem` (map `i` is
 /// [`PairGenerator::shift_set`] `i` of `seed`), the farther patch
 /// `shift_cells` cells from the local map's centre in a random direction.
+/// `progress` is called with the number of maps done after each chunk.
 pub fn shift_ranking(
     engine: &mut Engine,
     dem: &Raster,
     seed: u64,
     count: usize,
     shift_cells: f64,
+    mut progress: impl FnMut(usize),
 ) -> Result<ShiftRanking> {
     if count == 0 {
         return Err(Error::invalid(
@@ -68,29 +74,46 @@ pub fn shift_ranking(
             "the shift must be a positive number of cells",
         ));
     }
+    let (side, patch) = (
+        dem.width().min(dem.height()),
+        engine.cells(Side::Local).max(engine.cells(Side::Global)),
+    );
+    if shift_cells + patch as f64 > side as f64 {
+        return Err(Error::invalid(format!(
+            "a shift of {shift_cells} cells with {patch}-cell patches does not fit on a DEM of \
+             {} x {} cells",
+            dem.width(),
+            dem.height()
+        )));
+    }
     let generator = PairGenerator::new(dem, ranking_sim(engine, dem))?;
     let shift_m = shift_cells * dem.resolution_m();
-    let (nl, ng) = (engine.cells(Side::Local), engine.cells(Side::Global));
-    let mut locals = Vec::with_capacity(count * nl * nl);
-    let mut globals = Vec::with_capacity(2 * count * ng * ng);
-    for i in 0..count as u64 {
-        let set = generator.shift_set(seed, i, &[0.0, shift_m])?;
-        locals.extend_from_slice(&set[0].local);
-        globals.extend_from_slice(&set[0].global);
-        globals.extend_from_slice(&set[1].global);
-    }
     let (ll, lg) = (
         engine.embedding_len(Side::Local),
         engine.embedding_len(Side::Global),
     );
-    let mut el = vec![0.0; count * ll];
-    let mut eg = vec![0.0; 2 * count * lg];
-    engine.embed(Side::Local, &locals, &mut el)?;
-    engine.embed(Side::Global, &globals, &mut eg)?;
     let (mut aligned_m, mut shifted_m) = (Vec::new(), Vec::new());
-    for (l, g) in el.chunks(ll).zip(eg.chunks(2 * lg)) {
-        aligned_m.push(engine.compare(l, &g[..lg]));
-        shifted_m.push(engine.compare(l, &g[lg..]));
+    let (mut locals, mut globals, mut el, mut eg) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for start in (0..count).step_by(CHUNK) {
+        let n = CHUNK.min(count - start);
+        locals.clear();
+        globals.clear();
+        for i in start..start + n {
+            let set = generator.shift_set(seed, i as u64, &[0.0, shift_m])?;
+            locals.extend_from_slice(&set[0].local);
+            globals.extend_from_slice(&set[0].global);
+            globals.extend_from_slice(&set[1].global);
+        }
+        el.resize(n * ll, 0.0);
+        eg.resize(2 * n * lg, 0.0);
+        engine.embed(Side::Local, &locals, &mut el)?;
+        engine.embed(Side::Global, &globals, &mut eg)?;
+        for (l, g) in el.chunks(ll).zip(eg.chunks(2 * lg)) {
+            aligned_m.push(engine.compare(l, &g[..lg]));
+            shifted_m.push(engine.compare(l, &g[lg..]));
+        }
+        progress(start + n);
     }
     let ranked = aligned_m
         .iter()
@@ -141,7 +164,9 @@ mod tests {
         })
         .unwrap();
         let mut engine = tiny();
-        let r = shift_ranking(&mut engine, &dem, 3, 6, 10.0).unwrap();
+        let mut done = 0;
+        let r = shift_ranking(&mut engine, &dem, 3, 6, 10.0, |d| done = d).unwrap();
+        assert_eq!(done, 6);
         assert_eq!((r.count, r.aligned_m.len(), r.shifted_m.len()), (6, 6, 6));
         let want = r
             .aligned_m
@@ -159,7 +184,13 @@ mod tests {
             .unwrap();
         let d = engine.predict(&set[0].local, &set[0].global).unwrap();
         assert!((d - r.aligned_m[0]).abs() < 1e-4 * d.max(1.0));
-        assert!(shift_ranking(&mut engine, &dem, 3, 0, 10.0).is_err());
-        assert!(shift_ranking(&mut engine, &dem, 3, 2, -1.0).is_err());
+        assert!(shift_ranking(&mut engine, &dem, 3, 0, 10.0, |_| ()).is_err());
+        assert!(shift_ranking(&mut engine, &dem, 3, 2, -1.0, |_| ()).is_err());
+        let err = shift_ranking(&mut engine, &dem, 3, 2, 140.0, |_| ()).unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("does not fit on a DEM of 160 x 160"),
+            "{err}"
+        );
     }
 }

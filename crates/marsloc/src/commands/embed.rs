@@ -79,7 +79,9 @@ fn threads() -> String {
     }
 }
 
-fn progress_bar(what: &str) -> ProgressBar {
+/// A bar of `{what} [...] pos/len elapsed ETA`, length set by the caller
+/// (hidden when stderr is not a terminal, as indicatif does).
+pub(super) fn progress_bar(what: &str) -> ProgressBar {
     let bar = ProgressBar::new(1);
     bar.set_style(
         ProgressStyle::with_template(&format!(

@@ -520,8 +520,18 @@ pub fn run_rank(args: RankArgs) -> Result<()> {
     }
     let mut engine = Engine::load(&dir)?;
     let dem = super::methods::read(&args.dem)?;
-    let r = shift_ranking(&mut engine, &dem, args.seed, args.count, args.shift_cells)
-        .with_context(|| format!("{}", args.dem.display()))?;
+    let bar = super::embed::progress_bar("ranking");
+    bar.set_length(args.count as u64);
+    let r = shift_ranking(
+        &mut engine,
+        &dem,
+        args.seed,
+        args.count,
+        args.shift_cells,
+        |done| bar.set_position(done as u64),
+    )
+    .with_context(|| format!("{}", args.dem.display()))?;
+    bar.finish_and_clear();
     if let Some(p) = &args.plot {
         use marsloc_core::plot::{ChartStyle, Series, save, scatter};
         let points = r
