@@ -446,13 +446,15 @@ impl PairGenerator {
                 return Ok(p);
             }
         }
-        Err(self.no_pair(&rej))
+        Err(self.no_pair(self.config.max_tries, &rej))
     }
 
     /// Group `index` of `seed`: `grouping.size` pairs whose local map
     /// centres are drawn uniformly within `grouping.radius_m` of one anchor
     /// (and inside the DEM), each with its own shift. An anchor where a
-    /// member finds no valid pair in `max_tries` is replaced by another.
+    /// member finds no valid pair in `max_tries` is replaced by another;
+    /// after `max_tries * size` tries in all (what `size` calls of
+    /// [`Self::pair`] may spend) the group is refused.
     pub fn group(&self, seed: u64, index: u64, grouping: Grouping) -> Result<Vec<Pair>> {
         if grouping.size == 0 || !(grouping.radius_m.is_finite() && grouping.radius_m >= 0.0) {
             return Err(Error::invalid(
@@ -464,6 +466,7 @@ impl PairGenerator {
         rng.set_stream(index);
         let mut rej = Rejections::default();
         let (x0, y0, x1, y1) = self.bounds;
+        let mut tries_left = self.config.max_tries.saturating_mul(grouping.size);
         'anchor: for _ in 0..self.config.max_tries {
             let ax = rng.random_range(x0..=x1);
             let ay = rng.random_range(y0..=y1);
@@ -471,6 +474,10 @@ impl PairGenerator {
             while group.len() < grouping.size {
                 let mut found = None;
                 for _ in 0..self.config.max_tries {
+                    if tries_left == 0 {
+                        break 'anchor;
+                    }
+                    tries_left -= 1;
                     let r = grouping.radius_m * rng.random_range(0.0f64..=1.0).sqrt();
                     let a = rng.random_range(0.0..std::f64::consts::TAU);
                     let x = (ax + r * a.cos()).clamp(x0, x1);
@@ -487,7 +494,10 @@ impl PairGenerator {
             }
             return Ok(group);
         }
-        Err(self.no_pair(&rej))
+        Err(self.no_pair(
+            self.config.max_tries.saturating_mul(grouping.size) - tries_left,
+            &rej,
+        ))
     }
 
     /// A pair whose local map is centred at (`x`, `y`), with a shift drawn
@@ -507,16 +517,11 @@ impl PairGenerator {
     }
 
     /// The error when sampling gave up, with the reasons counted.
-    fn no_pair(&self, rej: &Rejections) -> Error {
+    fn no_pair(&self, tries: usize, rej: &Rejections) -> Error {
         Error::invalid(format!(
-            "no valid pair in {} tries: {} local patches over max_nan {}, {} global patches over max_nan, \
+            "no valid pair in {tries} tries: {} local patches over max_nan {}, {} global patches over max_nan, \
              {} outside the slope filter; the DEM may hold too little valid data for {} m patches",
-            self.config.max_tries,
-            rej.local_nan,
-            self.config.max_nan,
-            rej.global_nan,
-            rej.slope,
-            self.config.map_length_m
+            rej.local_nan, self.config.max_nan, rej.global_nan, rej.slope, self.config.map_length_m
         ))
     }
 
@@ -548,7 +553,7 @@ impl PairGenerator {
             }
             return Ok(set);
         }
-        Err(self.no_pair(&rej))
+        Err(self.no_pair(self.config.max_tries, &rej))
     }
 
     /// Pairs `start..start + count` of `seed`, made in parallel.
@@ -899,5 +904,13 @@ mod tests {
         .unwrap();
         let e = g.pair(0, 0).unwrap_err().to_string();
         assert!(e.contains("no valid pair in 20 tries"), "{e}");
+        // A group spends what its pairs would, not max_tries per anchor and
+        // member (20^2 x 3 tries here).
+        let grouping = Grouping {
+            size: 3,
+            radius_m: 5.0,
+        };
+        let e = g.group(0, 0, grouping).unwrap_err().to_string();
+        assert!(e.contains("no valid pair in 60 tries"), "{e}");
     }
 }
