@@ -591,6 +591,21 @@ mod tests {
         );
     }
 
+    /// Every pair of the projection's directions is orthonormal.
+    fn assert_orthonormal(p: &Projection, dim: usize, what: &str) {
+        for a in 0..p.dims {
+            for b in 0..p.dims {
+                let d: f32 = (0..dim)
+                    .map(|j| p.basis[a * dim + j] * p.basis[b * dim + j])
+                    .sum();
+                assert!(
+                    (d - f32::from(u8::from(a == b))).abs() < 1e-4,
+                    "{what} {a}.{b}: {d}"
+                );
+            }
+        }
+    }
+
     #[test]
     fn a_projection_keeps_distances_in_the_subspace_and_estimates_the_rest() {
         use rand::{RngExt, SeedableRng};
@@ -609,17 +624,7 @@ mod tests {
             })
             .collect();
         let p = Projection::fit(&rows, dim, 3).unwrap();
-        for a in 0..3 {
-            for b in 0..3 {
-                let d: f32 = (0..dim)
-                    .map(|j| p.basis[a * dim + j] * p.basis[b * dim + j])
-                    .sum();
-                assert!(
-                    (d - f32::from(u8::from(a == b))).abs() < 1e-4,
-                    "basis {a}.{b}: {d}"
-                );
-            }
-        }
+        assert_orthonormal(&p, dim, "basis");
         let projected = p.project_all(&rows);
         for (i, j) in [(0, 1), (5, 300), (42, 399)] {
             let (a, b) = (&rows[i * dim..][..dim], &rows[j * dim..][..dim]);
@@ -652,17 +657,7 @@ mod tests {
             .flat_map(|i| (0..dim).map(move |j| i as f32 * (j as f32 + 1.0) / dim as f32))
             .collect();
         let p3 = Projection::fit(&line, dim, 3).unwrap();
-        for a in 0..3 {
-            for b in 0..3 {
-                let d: f32 = (0..dim)
-                    .map(|j| p3.basis[a * dim + j] * p3.basis[b * dim + j])
-                    .sum();
-                assert!(
-                    (d - f32::from(u8::from(a == b))).abs() < 1e-4,
-                    "line basis {a}.{b}: {d}"
-                );
-            }
-        }
+        assert_orthonormal(&p3, dim, "line basis");
     }
 
     #[test]
