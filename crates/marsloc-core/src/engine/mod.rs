@@ -29,6 +29,7 @@ pub mod descriptors;
 pub mod embed;
 pub mod input;
 pub mod kernels;
+pub mod planar;
 
 use crate::error::{Error, Result};
 use crate::model::weights::{Tensors, read_safetensors};
