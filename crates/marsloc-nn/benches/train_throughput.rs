@@ -1,6 +1,10 @@
 //! Training throughput of the Siamese network on burn-flex: pairs per
 //! second of full training steps (forward, WMSE, backward, Adam), for the
-//! thesis's chosen model at alpha 0.35 and 1.0, 80 x 80, batch 32.
+//! thesis's chosen model at alpha 0.35 and 1.0, 80 x 80, batch 32: with
+//! the crate's own layer formulations (`marsloc_nn::ops`: depthwise
+//! convolution, 1 x 1 layers as matrix products, batch norm with ReLU6;
+//! what training uses) and, in the same run, with them replaced one by one
+//! by burn's own layers.
 //!
 //! `cargo bench -p marsloc-nn --bench train_throughput [-- STEPS]` prints a
 //! Markdown table; `bench/train.sh` runs it beside Keras on TensorFlow.
@@ -35,32 +39,55 @@ fn main() {
     let threads = rayon::current_num_threads();
     println!("| model | threads | batch | pairs/s | ms/step |");
     println!("|---|---|---|---|---|");
+    use marsloc_nn::ops::OwnOps;
+    let variants = [
+        (OwnOps::ALL, "own ops"),
+        (
+            OwnOps {
+                norm: false,
+                ..OwnOps::ALL
+            },
+            "own depthwise and 1x1, burn's batch norm",
+        ),
+        (
+            OwnOps {
+                norm: false,
+                pointwise: false,
+                ..OwnOps::ALL
+            },
+            "own depthwise only",
+        ),
+        (OwnOps::NONE, "burn's layers"),
+    ];
     for alpha in [0.35, 1.0] {
-        let cfg = ModelConfig {
-            alpha,
-            ..ModelConfig::default()
-        };
-        let ad = Device::flex().autodiff();
-        let mut net = SiameseNet::new(&cfg, &ad);
-        let mut optim = AdamConfig::new().with_epsilon(1e-7).init();
-        let loss = Loss::Wmse { scale_m: 15.0 };
-        let mut step = |net: SiameseNet| {
-            let (l, g, t) = batch_tensors(&pairs, &cfg, &ad);
-            let value = loss.forward(net.forward(l, g), t);
-            let grads = GradientsParams::from_grads(value.backward(), &net);
-            optim.step(1e-3, net, grads)
-        };
-        net = step(net); // warm-up: allocations, kernel selection
-        let t0 = Instant::now();
-        for _ in 0..steps {
-            net = step(net);
+        for (ops, layers) in variants {
+            marsloc_nn::ops::set_own_ops(ops);
+            let cfg = ModelConfig {
+                alpha,
+                ..ModelConfig::default()
+            };
+            let ad = Device::flex().autodiff();
+            let mut net = SiameseNet::new(&cfg, &ad);
+            let mut optim = AdamConfig::new().with_epsilon(1e-7).init();
+            let loss = Loss::Wmse { scale_m: 15.0 };
+            let mut step = |net: SiameseNet| {
+                let (l, g, t) = batch_tensors(&pairs, &cfg, &ad);
+                let value = loss.forward(net.forward(l, g), t);
+                let grads = GradientsParams::from_grads(value.backward(), &net);
+                optim.step(1e-3, net, grads)
+            };
+            net = step(net); // warm-up: allocations, kernel selection
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                net = step(net);
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            println!(
+                "| marsloc burn-flex ({layers}), alpha {alpha} | {threads} | {batch} | {:.1} | {:.0} |",
+                (steps * batch) as f64 / secs,
+                1e3 * secs / steps as f64
+            );
+            drop(net);
         }
-        let secs = t0.elapsed().as_secs_f64();
-        println!(
-            "| marsloc burn-flex, alpha {alpha} | {threads} | {batch} | {:.1} | {:.0} |",
-            (steps * batch) as f64 / secs,
-            1e3 * secs / steps as f64
-        );
-        drop(net);
     }
 }

@@ -20,6 +20,8 @@ pub mod error;
 pub mod input;
 pub mod loss;
 pub mod mobilenet;
+#[cfg(feature = "flex")]
+pub mod ops;
 pub mod params;
 pub mod resources;
 pub mod siamese;

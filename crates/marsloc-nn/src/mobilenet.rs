@@ -96,8 +96,41 @@ impl ConvBn {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = self.bn.forward(self.conv.forward(x));
+        let y = self.convolve(x);
+        #[cfg(feature = "flex")]
+        if y.device().is_autodiff()
+            && self.bn.training.is_enabled()
+            && crate::ops::own_ops().norm
+            && crate::ops::runs_here(&y.device())
+        {
+            return crate::ops::batch_norm_train(&self.bn, y, self.relu6);
+        }
+        let y = self.bn.forward(y);
         if self.relu6 { relu6(y) } else { y }
+    }
+
+    /// The convolution, the same function on every path: a depthwise
+    /// 3 x 3 layer runs on this crate's own operation where it can, a 1 x 1
+    /// layer as a batched matrix product (both have faster backward passes
+    /// on the CPU, [`crate::ops`], as has the batch norm in `forward`), the
+    /// stem on burn's convolution.
+    fn convolve(&self, x: Tensor<4>) -> Tensor<4> {
+        #[cfg(feature = "flex")]
+        if self.conv.groups > 1
+            && self.conv.kernel_size == [3, 3]
+            && crate::ops::own_ops().depthwise
+            && crate::ops::runs_here(&x.device())
+        {
+            return crate::ops::depthwise3x3(x, self.conv.weight.val(), self.conv.stride[0]);
+        }
+        if self.conv.kernel_size == [1, 1]
+            && self.conv.groups == 1
+            && self.conv.stride == [1, 1]
+            && crate::ops::own_ops().pointwise
+        {
+            return crate::ops::pointwise(x, self.conv.weight.val());
+        }
+        self.conv.forward(x)
     }
 }
 

@@ -1,0 +1,728 @@
+//! Custom burn operations for training on the CPU backend (burn's backend
+//! extension): a depthwise 3 x 3 convolution with "same" padding, and
+//! training-mode batch norm with ReLU6 fused, whose forward passes and
+//! gradients run on the core's planar kernels
+//! ([`marsloc_core::engine::planar`]); and 1 x 1 layers as matrix products.
+//!
+//! Why: on burn-flex a depthwise layer's weight gradient goes through
+//! burn's generic grouped-convolution path, one group at a time with a
+//! transposed copy of the input each, and was the largest single cost of a
+//! training step (`../shared/notes/burn-on-cpu.md`); batch statistics and
+//! their gradients went through transposed copies of the activation. Here
+//! every (image,
+//! channel) plane is one call of a vectorised kernel, spread over rayon's
+//! threads, and each output value is summed in a fixed order, so a step's
+//! result does not depend on the thread count.
+//!
+//! The model stays one burn model: [`depthwise3x3`] takes and returns
+//! ordinary tensors, records its own backward step on an autodiff device,
+//! and is used only where it runs (a Flex device, plain or autodiff;
+//! [`runs_here`]). Elsewhere (CUDA, wgpu) the model keeps burn's own
+//! convolution, which computes the same function.
+
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{
+    Autodiff, Backend, Dispatch, DispatchDevice, ExtensionType, Flex, TensorMetadata,
+    backend_extension,
+};
+use burn::nn::BatchNorm;
+use burn::tensor::{Device, Shape, Tensor, TensorData};
+use marsloc_core::engine::kernels::Geometry;
+use marsloc_core::engine::planar::{
+    ChannelNorm, batch_norm_plane, batch_norm_plane_sums, batch_norm_plane_x_grad, channel_moments,
+    depthwise_plane, depthwise_plane_w_grad, depthwise_plane_x_grad,
+};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// The backend operations this crate adds.
+#[backend_extension(Flex, Autodiff)]
+pub trait DepthwiseOps: Backend {
+    /// Depthwise 3 x 3 convolution, no bias, "same" padding at `stride`:
+    /// `x` is `[n, c, h, w]`, `weight` is `[c, 1, 3, 3]`.
+    fn depthwise3x3(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+    ) -> FloatTensor<Self>;
+
+    /// Training-mode batch norm of `x` (`[n, c, h, w]`) with scale `gamma`
+    /// and shift `beta` (`[c]`), then ReLU6 if `relu6`: the output and the
+    /// batch's mean and biased variance per channel.
+    fn batch_norm_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+        relu6: bool,
+    ) -> NormTrain<Self>;
+}
+
+/// What [`DepthwiseOps::batch_norm_train`] returns.
+#[derive(ExtensionType)]
+pub struct NormTrain<B: Backend> {
+    /// The normalised (and activated) input.
+    pub output: FloatTensor<B>,
+    /// The batch mean per channel, `[c]`.
+    pub mean: FloatTensor<B>,
+    /// The batch's biased variance per channel, `[c]`.
+    pub variance: FloatTensor<B>,
+}
+
+/// Whether [`depthwise3x3`] runs on `device` (Flex, with or without autodiff).
+pub fn runs_here(device: &Device) -> bool {
+    matches!(
+        device.clone().inner().as_dispatch(),
+        DispatchDevice::Flex(_)
+    )
+}
+
+/// Which of this module's formulations the model uses where they run. All
+/// are on by default; each computes the same function as burn's layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OwnOps {
+    /// Depthwise 3 x 3 layers on [`depthwise3x3`].
+    pub depthwise: bool,
+    /// 1 x 1 layers as one batched matrix product ([`pointwise`]).
+    pub pointwise: bool,
+    /// Training-mode batch norm (and the ReLU6 after it) on [`batch_norm_train`].
+    pub norm: bool,
+}
+
+impl OwnOps {
+    /// Everything on (the default).
+    pub const ALL: Self = Self {
+        depthwise: true,
+        pointwise: true,
+        norm: true,
+    };
+    /// Everything off: burn's own layers only.
+    pub const NONE: Self = Self {
+        depthwise: false,
+        pointwise: false,
+        norm: false,
+    };
+}
+
+static DEPTHWISE: AtomicBool = AtomicBool::new(true);
+static POINTWISE: AtomicBool = AtomicBool::new(true);
+static NORM: AtomicBool = AtomicBool::new(true);
+
+/// The formulations in use ([`set_own_ops`]).
+pub fn own_ops() -> OwnOps {
+    OwnOps {
+        depthwise: DEPTHWISE.load(Ordering::Relaxed),
+        pointwise: POINTWISE.load(Ordering::Relaxed),
+        norm: NORM.load(Ordering::Relaxed),
+    }
+}
+
+/// Chooses the formulations for the whole process, so a benchmark can time
+/// burn's own layers and these side by side in one run.
+pub fn set_own_ops(ops: OwnOps) {
+    DEPTHWISE.store(ops.depthwise, Ordering::Relaxed);
+    POINTWISE.store(ops.pointwise, Ordering::Relaxed);
+    NORM.store(ops.norm, Ordering::Relaxed);
+}
+
+/// A 1 x 1 convolution without bias as one batched matrix product:
+/// `x` `[n, cin, h, w]` and `weight` `[cout, cin, 1, 1]` give
+/// `[n, cout, h, w]`. Its gradients are matrix products too, where burn's
+/// convolution path makes transposed copies of `x` and of the gradient.
+/// Any device.
+pub fn pointwise(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
+    let [n, cin, h, w] = x.dims();
+    let [cout, ..] = weight.dims();
+    let y = weight
+        .reshape([1, cout, cin])
+        .matmul(x.reshape([n, cin, h * w]));
+    y.reshape([n, cout, h, w])
+}
+
+/// Depthwise 3 x 3 convolution of `x` (`[n, c, h, w]`) with `weight`
+/// (`[c, 1, 3, 3]`), no bias, "same" padding at `stride`, as burn's
+/// `Conv2d` with `groups = c` and `PaddingConfig2d::Same` computes it;
+/// differentiable in both. Only for a device where [`runs_here`].
+pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4> {
+    let out =
+        <Dispatch as DepthwiseOps>::depthwise3x3(x.into_dispatch(), weight.into_dispatch(), stride);
+    Tensor::from_dispatch(out)
+}
+
+/// Training-mode batch norm of `x` (`[n, c, h, w]`) by `bn`'s scale and
+/// shift, then ReLU6 if `relu6`, updating `bn`'s running statistics as
+/// burn's `BatchNorm::forward` does in training; differentiable in `x` and
+/// both parameters. Only for a device where [`runs_here`].
+pub fn batch_norm_train(bn: &BatchNorm, x: Tensor<4>, relu6: bool) -> Tensor<4> {
+    let out = <Dispatch as DepthwiseOps>::batch_norm_train(
+        x.into_dispatch(),
+        bn.gamma.val().into_dispatch(),
+        bn.beta.val().into_dispatch(),
+        bn.epsilon,
+        relu6,
+    );
+    let output = Tensor::<4>::from_dispatch(out.output);
+    let device = output.device();
+    let mean = Tensor::<1>::from_dispatch(out.mean).detach();
+    let variance = Tensor::<1>::from_dispatch(out.variance).detach();
+    let blend = |running: Tensor<1>, batch: Tensor<1>| {
+        running
+            .to_device(&device)
+            .mul_scalar(1.0 - bn.momentum)
+            .add(batch.mul_scalar(bn.momentum))
+            .detach()
+    };
+    bn.running_mean
+        .update(blend(bn.running_mean.value_sync(), mean));
+    bn.running_var
+        .update(blend(bn.running_var.value_sync(), variance));
+    output
+}
+
+impl DepthwiseOps for Flex {
+    fn depthwise3x3(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
+        let p = Planes::new(&x.shape(), &weight.shape(), stride);
+        let x = x.to_contiguous();
+        let xs = f32s(&x);
+        let kernels = kernels(&weight, p.c);
+        let mut out = vec![0.0f32; p.n * p.c * p.g.oh * p.g.ow];
+        out.par_chunks_mut(p.out_len())
+            .with_min_len(p.min_planes())
+            .enumerate()
+            .for_each(|(i, o)| depthwise_plane(&p.g, p.input(xs, i), &kernels[i % p.c], o));
+        tensor(out, [p.n, p.c, p.g.oh, p.g.ow])
+    }
+
+    fn batch_norm_train(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        epsilon: f64,
+        relu6: bool,
+    ) -> NormTrain<Self> {
+        let (output, norms) = norm_forward(&x, &gamma, &beta, epsilon, relu6);
+        let (mean, variance) = norm_stats(&norms, epsilon);
+        NormTrain {
+            output,
+            mean,
+            variance,
+        }
+    }
+}
+
+/// Training-mode batch norm on Flex: the output and each channel's
+/// statistics and parameters (what the backward step needs).
+fn norm_forward(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: &FlexTensor,
+    epsilon: f64,
+    relu6: bool,
+) -> (FlexTensor, Vec<ChannelNorm>) {
+    let [n, c, h, w] = dims4(&x.shape(), "input");
+    let plane = h * w;
+    let x = x.to_contiguous();
+    let xs = f32s(&x);
+    let (gamma, beta) = (gamma.to_contiguous(), beta.to_contiguous());
+    let (gs, bs) = (f32s(&gamma), f32s(&beta));
+    assert!(
+        gs.len() == c && bs.len() == c,
+        "batch_norm_train: {c} channels but {} scales and {} shifts",
+        gs.len(),
+        bs.len()
+    );
+    let norms: Vec<ChannelNorm> = (0..c)
+        .into_par_iter()
+        .map(|ci| {
+            let planes = (0..n).map(|ni| &xs[(ni * c + ci) * plane..][..plane]);
+            let (mean, var) = channel_moments(planes);
+            ChannelNorm {
+                mean,
+                inv_std: 1.0 / (var as f64 + epsilon).sqrt() as f32,
+                gamma: gs[ci],
+                beta: bs[ci],
+                relu6,
+            }
+        })
+        .collect();
+    let mut out = vec![0.0f32; n * c * plane];
+    out.par_chunks_mut(plane.max(1))
+        .with_min_len((4096 / plane.max(1)).max(1))
+        .enumerate()
+        .for_each(|(i, o)| batch_norm_plane(&norms[i % c], &xs[i * plane..][..plane], o));
+    (tensor(out, [n, c, h, w]), norms)
+}
+
+/// The mean and biased variance tensors of the channels' statistics.
+fn norm_stats(norms: &[ChannelNorm], epsilon: f64) -> (FlexTensor, FlexTensor) {
+    let mean = norms.iter().map(|n| n.mean).collect::<Vec<_>>();
+    let var = norms
+        .iter()
+        .map(|n| ((1.0 / (n.inv_std as f64).powi(2)) - epsilon).max(0.0) as f32)
+        .collect::<Vec<_>>();
+    let c = norms.len();
+    (
+        FlexTensor::from_data(TensorData::new(mean, [c])),
+        FlexTensor::from_data(TensorData::new(var, [c])),
+    )
+}
+
+impl<C: CheckpointStrategy> DepthwiseOps for Autodiff<Flex, C> {
+    fn depthwise3x3(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+    ) -> FloatTensor<Self> {
+        match DepthwiseBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let w_state = prep.checkpoint(&weight);
+                let out = Flex::depthwise3x3(x.into_primitive(), weight.into_primitive(), stride);
+                prep.finish((x_state, w_state, stride), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(Flex::depthwise3x3(
+                x.into_primitive(),
+                weight.into_primitive(),
+                stride,
+            )),
+        }
+    }
+    fn batch_norm_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+        relu6: bool,
+    ) -> NormTrain<Self> {
+        let untracked = |t: FlexTensor| FloatTensor::<Self>::new(t);
+        match NormBackward
+            .prepare::<C>([x.node(), gamma.node(), beta.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let (out, norms) = norm_forward(
+                    x.primitive(),
+                    gamma.primitive(),
+                    beta.primitive(),
+                    epsilon,
+                    relu6,
+                );
+                let (mean, variance) = norm_stats(&norms, epsilon);
+                let output = prep.finish((x_state, norms), out);
+                NormTrain {
+                    output,
+                    mean: untracked(mean),
+                    variance: untracked(variance),
+                }
+            }
+            OpsKind::UnTracked(prep) => {
+                let (out, norms) = norm_forward(
+                    x.primitive(),
+                    gamma.primitive(),
+                    beta.primitive(),
+                    epsilon,
+                    relu6,
+                );
+                let (mean, variance) = norm_stats(&norms, epsilon);
+                NormTrain {
+                    output: prep.finish(out),
+                    mean: untracked(mean),
+                    variance: untracked(variance),
+                }
+            }
+        }
+    }
+}
+
+/// The backward step of [`DepthwiseOps::batch_norm_train`] on Flex: each
+/// channel's two gradient sums over the batch (which are also the shift's
+/// and the scale's gradients), then the input gradient plane by plane.
+#[derive(Debug)]
+struct NormBackward;
+
+impl Backward<Flex, 3> for NormBackward {
+    type State = (NodeId, Vec<ChannelNorm>);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 3>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let gout = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (x_state, norms) = ops.state;
+        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
+        let x = x.to_contiguous();
+        let [n, c, h, w] = dims4(&x.shape(), "input");
+        let plane = h * w;
+        let (xs, gs) = (f32s(&x), f32s(&gout));
+        let sums: Vec<[f64; 2]> = (0..c)
+            .into_par_iter()
+            .map(|ci| {
+                let mut acc = [0.0f64; 2];
+                for ni in 0..n {
+                    let at = (ni * c + ci) * plane;
+                    batch_norm_plane_sums(
+                        &norms[ci],
+                        &xs[at..][..plane],
+                        &gs[at..][..plane],
+                        &mut acc,
+                    );
+                }
+                acc
+            })
+            .collect();
+        if let Some(node) = node_x {
+            let mut gx = vec![0.0f32; n * c * plane];
+            gx.par_chunks_mut(plane.max(1))
+                .with_min_len((4096 / plane.max(1)).max(1))
+                .enumerate()
+                .for_each(|(i, o)| {
+                    let at = i * plane;
+                    batch_norm_plane_x_grad(
+                        &norms[i % c],
+                        &sums[i % c],
+                        n * plane,
+                        &xs[at..][..plane],
+                        &gs[at..][..plane],
+                        o,
+                    )
+                });
+            grads.register::<Flex>(node.id, tensor(gx, [n, c, h, w]));
+        }
+        let per_channel = |k: usize| {
+            let v: Vec<f32> = sums.iter().map(|s| s[k] as f32).collect();
+            FlexTensor::from_data(TensorData::new(v, [c]))
+        };
+        if let Some(node) = node_gamma {
+            grads.register::<Flex>(node.id, per_channel(1));
+        }
+        if let Some(node) = node_beta {
+            grads.register::<Flex>(node.id, per_channel(0));
+        }
+    }
+}
+
+/// The backward step of [`depthwise3x3`] on Flex: the input gradient plane
+/// by plane, the kernel gradient channel by channel (summed over the batch).
+#[derive(Debug)]
+struct DepthwiseBackward;
+
+impl Backward<Flex, 2> for DepthwiseBackward {
+    type State = (NodeId, NodeId, usize);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_w] = ops.parents;
+        let gout = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (x_state, w_state, stride) = ops.state;
+        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
+        let weight: FlexTensor = checkpointer.retrieve_node_output(w_state);
+        let p = Planes::new(&x.shape(), &weight.shape(), stride);
+        let gs = f32s(&gout);
+        if let Some(node) = node_x {
+            let kernels = kernels(&weight, p.c);
+            let mut gx = vec![0.0f32; p.n * p.c * p.in_len()];
+            gx.par_chunks_mut(p.in_len())
+                .with_min_len(p.min_planes())
+                .enumerate()
+                .for_each(|(i, gx)| {
+                    depthwise_plane_x_grad(&p.g, &kernels[i % p.c], p.output(gs, i), gx)
+                });
+            grads.register::<Flex>(node.id, tensor(gx, [p.n, p.c, p.g.h, p.g.w]));
+        }
+        if let Some(node) = node_w {
+            let x = x.to_contiguous();
+            let xs = f32s(&x);
+            let gw: Vec<f32> = (0..p.c)
+                .into_par_iter()
+                .flat_map_iter(|c| {
+                    let mut acc = [0.0f32; 9];
+                    for n in 0..p.n {
+                        let i = n * p.c + c;
+                        depthwise_plane_w_grad(&p.g, p.input(xs, i), p.output(gs, i), &mut acc);
+                    }
+                    acc
+                })
+                .collect();
+            grads.register::<Flex>(node.id, tensor(gw, [p.c, 1, 3, 3]));
+        }
+    }
+}
+
+/// The plane layout of one depthwise call.
+struct Planes {
+    n: usize,
+    c: usize,
+    g: Geometry,
+}
+
+impl Planes {
+    fn new(x: &Shape, weight: &Shape, stride: usize) -> Self {
+        let [n, c, h, w] = dims4(x, "input");
+        let [wc, one, kh, kw] = dims4(weight, "weight");
+        assert!(
+            wc == c && one == 1 && kh == 3 && kw == 3,
+            "depthwise3x3: weight {weight:?} does not fit input {x:?}"
+        );
+        assert!(stride >= 1, "depthwise3x3: stride 0");
+        Self {
+            n,
+            c,
+            g: Geometry::same(h, w, stride),
+        }
+    }
+
+    fn in_len(&self) -> usize {
+        self.g.h * self.g.w
+    }
+
+    fn out_len(&self) -> usize {
+        self.g.oh * self.g.ow
+    }
+
+    /// Planes per rayon task: about 4,096 output values, so the small maps
+    /// of the deep layers are not split into tasks of a few values.
+    fn min_planes(&self) -> usize {
+        (4096 / self.out_len().max(1)).max(1)
+    }
+
+    fn input<'a>(&self, xs: &'a [f32], plane: usize) -> &'a [f32] {
+        &xs[plane * self.in_len()..][..self.in_len()]
+    }
+
+    fn output<'a>(&self, gs: &'a [f32], plane: usize) -> &'a [f32] {
+        &gs[plane * self.out_len()..][..self.out_len()]
+    }
+}
+
+fn dims4(s: &Shape, what: &str) -> [usize; 4] {
+    let d: Vec<usize> = s.iter().copied().collect();
+    d.try_into().unwrap_or_else(|d: Vec<usize>| {
+        panic!("depthwise3x3: {what} has {} dimensions, not 4", d.len())
+    })
+}
+
+/// The values of a contiguous f32 tensor.
+fn f32s(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>()
+        .expect("depthwise3x3 runs on contiguous f32 tensors (the model's dtype)")
+}
+
+/// The `[c, 1, 3, 3]` weight as one 3 x 3 kernel per channel.
+fn kernels(weight: &FlexTensor, c: usize) -> Vec<[f32; 9]> {
+    let w = weight.to_contiguous();
+    let ws = f32s(&w);
+    (0..c)
+        .map(|i| std::array::from_fn(|t| ws[i * 9 + t]))
+        .collect()
+}
+
+fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::Distribution;
+
+    fn close(a: Tensor<4>, b: Tensor<4>, what: &str) {
+        let (a, b) = (
+            a.into_data().try_to_vec::<f32>().unwrap(),
+            b.into_data().try_to_vec::<f32>().unwrap(),
+        );
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-4 * scale,
+                "{what}[{i}]: {x} against burn's {y}"
+            );
+        }
+    }
+
+    /// Forward pass, input gradient and weight gradient equal burn's own
+    /// grouped `Conv2d` ("same" padding) on random shapes at strides 1 and 2,
+    /// odd and even sizes, under a random upstream gradient.
+    #[test]
+    fn forward_and_gradients_equal_burns_grouped_convolution() {
+        let device = Device::flex().autodiff();
+        for (i, &(n, c, h, w)) in [
+            (1, 1, 1, 1),
+            (2, 3, 5, 5),
+            (3, 4, 8, 6),
+            (2, 16, 11, 9),
+            (4, 8, 40, 40),
+        ]
+        .iter()
+        .enumerate()
+        {
+            for stride in [1, 2] {
+                let what = format!("case {i} stride {stride}");
+                let conv = Conv2dConfig::new([c, c], [3, 3])
+                    .with_stride([stride, stride])
+                    .with_groups(c)
+                    .with_padding(PaddingConfig2d::Same)
+                    .with_bias(false)
+                    .init(&device);
+                let x0 = Tensor::<4>::random([n, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+                let x_ref = x0.clone().detach().require_grad();
+                let x_ours = x0.detach().require_grad();
+                let want = conv.forward(x_ref.clone());
+                let upstream =
+                    Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
+                let w_ours = conv.weight.val().detach().require_grad();
+                let got = depthwise3x3(x_ours.clone(), w_ours.clone(), stride);
+                close(got.clone(), want.clone(), &format!("{what} forward"));
+                let g_ref = (want * upstream.clone()).sum().backward();
+                let g_ours = (got * upstream).sum().backward();
+                close(
+                    x_ours.grad(&g_ours).unwrap(),
+                    x_ref.grad(&g_ref).unwrap(),
+                    &format!("{what} input gradient"),
+                );
+                close(
+                    w_ours.grad(&g_ours).unwrap(),
+                    conv.weight.val().grad(&g_ref).unwrap(),
+                    &format!("{what} weight gradient"),
+                );
+            }
+        }
+    }
+
+    /// The matrix-product form of a 1 x 1 layer equals burn's convolution,
+    /// values and both gradients.
+    #[test]
+    fn pointwise_equals_burns_one_by_one_convolution() {
+        let device = Device::flex().autodiff();
+        for &(n, cin, cout, h, w) in &[(1, 1, 1, 1, 1), (3, 5, 7, 4, 6), (2, 16, 24, 10, 10)] {
+            let conv = Conv2dConfig::new([cin, cout], [1, 1])
+                .with_bias(false)
+                .init(&device);
+            let x0 = Tensor::<4>::random([n, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let x_ref = x0.clone().detach().require_grad();
+            let x_ours = x0.detach().require_grad();
+            let w_ours = conv.weight.val().detach().require_grad();
+            let want = conv.forward(x_ref.clone());
+            let got = pointwise(x_ours.clone(), w_ours.clone());
+            let upstream =
+                Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
+            close(got.clone(), want.clone(), "pointwise forward");
+            let g_ref = (want * upstream.clone()).sum().backward();
+            let g_ours = (got * upstream).sum().backward();
+            close(
+                x_ours.grad(&g_ours).unwrap(),
+                x_ref.grad(&g_ref).unwrap(),
+                "pointwise input gradient",
+            );
+            close(
+                w_ours.grad(&g_ours).unwrap(),
+                conv.weight.val().grad(&g_ref).unwrap(),
+                "pointwise weight gradient",
+            );
+        }
+    }
+
+    /// Batch norm with and without ReLU6 equals burn's `BatchNorm` (then
+    /// the model's ReLU6) in training: the output, the gradients of the
+    /// input, scale and shift, and the running statistics after the step.
+    #[test]
+    fn batch_norm_equals_burns_in_training() {
+        use burn::nn::BatchNormConfig;
+        let device = Device::flex().autodiff();
+        for &(n, c, h, w) in &[(1, 1, 1, 2), (2, 3, 5, 4), (4, 16, 10, 10)] {
+            for relu6 in [false, true] {
+                let what = format!("{n}x{c}x{h}x{w} relu6 {relu6}");
+                let make = || {
+                    let bn = BatchNormConfig::new(c)
+                        .with_momentum(0.1)
+                        .with_epsilon(1e-3)
+                        .init(&device);
+                    let gamma = Tensor::<1>::random([c], Distribution::Uniform(0.5, 2.0), &device);
+                    let beta = Tensor::<1>::random([c], Distribution::Uniform(-1.0, 3.0), &device);
+                    (bn, gamma, beta)
+                };
+                let (mut ours, gamma, beta) = make();
+                let (mut theirs, _, _) = make();
+                for bn in [&mut ours, &mut theirs] {
+                    bn.gamma = burn::module::Param::from_tensor(gamma.clone().detach());
+                    bn.beta = burn::module::Param::from_tensor(beta.clone().detach());
+                }
+                let x0 = Tensor::<4>::random([n, c, h, w], Distribution::Normal(1.0, 2.0), &device);
+                let x_ref = x0.clone().detach().require_grad();
+                let x_ours = x0.detach().require_grad();
+                let mut want = theirs.forward(x_ref.clone());
+                if relu6 {
+                    want = crate::mobilenet::relu6(want);
+                }
+                let got = batch_norm_train(&ours, x_ours.clone(), relu6);
+                close(got.clone(), want.clone(), &format!("{what} forward"));
+                let upstream =
+                    Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
+                let g_ref = (want * upstream.clone()).sum().backward();
+                let g_ours = (got * upstream).sum().backward();
+                close(
+                    x_ours.grad(&g_ours).unwrap(),
+                    x_ref.grad(&g_ref).unwrap(),
+                    &format!("{what} input gradient"),
+                );
+                let as4 = |t: Tensor<1>| t.reshape([1, c, 1, 1]);
+                close(
+                    as4(ours.gamma.val().grad(&g_ours).unwrap()),
+                    as4(theirs.gamma.val().grad(&g_ref).unwrap()),
+                    &format!("{what} scale gradient"),
+                );
+                close(
+                    as4(ours.beta.val().grad(&g_ours).unwrap()),
+                    as4(theirs.beta.val().grad(&g_ref).unwrap()),
+                    &format!("{what} shift gradient"),
+                );
+                close(
+                    as4(ours.running_mean.value().inner()),
+                    as4(theirs.running_mean.value().inner()),
+                    &format!("{what} running mean"),
+                );
+                close(
+                    as4(ours.running_var.value().inner()),
+                    as4(theirs.running_var.value().inner()),
+                    &format!("{what} running variance"),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn it_runs_on_flex_with_and_without_autodiff() {
+        assert!(runs_here(&Device::flex()));
+        assert!(runs_here(&Device::flex().autodiff()));
+        let x = Tensor::<4>::ones([1, 2, 4, 4], &Device::flex());
+        let w = Tensor::<4>::ones([2, 1, 3, 3], &Device::flex());
+        let y = depthwise3x3(x, w, 2)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        // 4 x 4 at stride 2: 2 x 2 out, padding 0 before and 1 after, so the
+        // first output sees 9 ones, the last 4.
+        assert_eq!(&y[..4], &[9.0, 6.0, 6.0, 4.0]);
+    }
+}
