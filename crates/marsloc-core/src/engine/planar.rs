@@ -176,19 +176,34 @@ impl ChannelNorm {
     }
 }
 
-/// Mean and biased variance of one channel over its planes (two passes,
-/// summed in f64 so a large batch loses nothing to rounding).
+/// Mean and biased variance of one channel over its planes (two passes;
+/// each plane is summed in eight f32 lanes, the planes in f64, so a large
+/// batch loses nothing to rounding).
 pub fn channel_moments<'a>(planes: impl Iterator<Item = &'a [f32]> + Clone) -> (f32, f32) {
     let (mut sum, mut count) = (0.0f64, 0usize);
     for p in planes.clone() {
-        sum += p.iter().map(|&v| v as f64).sum::<f64>();
+        sum += lanes(p, |v| v) as f64;
         count += p.len();
     }
-    let mean = sum / count.max(1) as f64;
+    let mean = (sum / count.max(1) as f64) as f32;
     let sq: f64 = planes
-        .map(|p| p.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>())
+        .map(|p| lanes(p, |v| (v - mean) * (v - mean)) as f64)
         .sum();
-    (mean as f32, (sq / count.max(1) as f64) as f32)
+    (mean, (sq / count.max(1) as f64) as f32)
+}
+
+/// The sum of `f` over `x` in eight independent partial sums (vectorisable).
+#[inline]
+fn lanes(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += f(c[i]);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// Batch norm (then ReLU6 if `n.relu6`) of one plane into `out`.
@@ -203,18 +218,37 @@ pub fn batch_norm_plane(n: &ChannelNorm, x: &[f32], out: &mut [f32]) {
 /// Adds one plane's share of the parameter gradients of [`batch_norm_plane`]
 /// to `acc`: `acc[0] += sum of g` (beta's gradient) and `acc[1] += sum of
 /// g * x_hat` (gamma's), where `g` is the output gradient passed by the
-/// activation and `x_hat` the normalised input.
+/// activation and `x_hat` the normalised input. The plane is summed in
+/// eight f32 lanes without branches (the activation's mask is a select).
 pub fn batch_norm_plane_sums(n: &ChannelNorm, x: &[f32], gout: &[f32], acc: &mut [f64; 2]) {
-    let (mut sg, mut sgx) = (0.0f64, 0.0f64);
-    for (&v, &g) in x.iter().zip(gout) {
-        if n.passes(n.pre(v)) {
-            let xhat = (v - n.mean) * n.inv_std;
-            sg += g as f64;
-            sgx += (g * xhat) as f64;
+    let (scale, shift) = (n.inv_std * n.gamma, n.beta - n.mean * n.inv_std * n.gamma);
+    let len = x.len().min(gout.len());
+    let (x, gout) = (&x[..len], &gout[..len]);
+    let passed = |v: f32, g: f32| {
+        let p = v * scale + shift;
+        if !n.relu6 || (p > 0.0 && p < 6.0) {
+            g
+        } else {
+            0.0
+        }
+    };
+    let (mut sg, mut sgd) = ([0.0f32; 8], [0.0f32; 8]);
+    let (xc, gc) = (x.chunks_exact(8), gout.chunks_exact(8));
+    let (mut tg, mut tgd) = (0.0f32, 0.0f32);
+    for (&v, &g) in xc.remainder().iter().zip(gc.remainder()) {
+        let g = passed(v, g);
+        tg += g;
+        tgd += g * (v - n.mean);
+    }
+    for (xv, gv) in xc.zip(gc) {
+        for i in 0..8 {
+            let g = passed(xv[i], gv[i]);
+            sg[i] += g;
+            sgd[i] += g * (xv[i] - n.mean);
         }
     }
-    acc[0] += sg;
-    acc[1] += sgx;
+    acc[0] += (sg.iter().sum::<f32>() + tg) as f64;
+    acc[1] += ((sgd.iter().sum::<f32>() + tgd) * n.inv_std) as f64;
 }
 
 /// The input gradient of [`batch_norm_plane`] on one plane, from the
