@@ -15,13 +15,43 @@
 //! gradient (`../shared/notes/burn-on-cpu.md`). Each kernel walks a tap's rows as one
 //! contiguous run of columns (strided at stride 2), which the compiler
 //! vectorises at stride 1; every output value is computed by one loop in a
-//! fixed order, so results do not depend on the thread count.
+//! fixed order, so results do not depend on the thread count. Each kernel
+//! is compiled twice, portable and for AVX2 + FMA, and picks one at run
+//! time ([`multiversion!`]): a portable x86-64 build otherwise gets only
+//! SSE2. Rust never contracts `a * b + c` into an FMA on its own, so both
+//! builds compute bit-identical results.
 
 use super::kernels::Geometry;
 use std::ops::Range;
 
+/// Defines `pub fn $name` from a body written once, compiled portable and
+/// for AVX2 + FMA, the latter chosen at run time where the CPU has them.
+macro_rules! multiversion {
+    ($(#[$meta:meta])* pub fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        pub fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            if super::kernels::has_avx2_fma() {
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                // SAFETY: the CPU supports AVX2 and FMA (checked just
+                // above), which is all `target_feature` requires; the body
+                // is safe code.
+                unsafe { avx2($($arg),*) };
+                return;
+            }
+            imp($($arg),*)
+        }
+    };
+}
+
 /// The output positions (along one axis) whose tap `t` reads inside the
 /// `n`-long input: those `o < out` with `0 <= o * stride + t - pad < n`.
+#[inline(always)]
 fn valid(t: usize, stride: usize, pad: usize, n: usize, out: usize) -> Range<usize> {
     let first = pad.saturating_sub(t).div_ceil(stride);
     let last = match (n + pad).checked_sub(t + 1) {
@@ -32,73 +62,71 @@ fn valid(t: usize, stride: usize, pad: usize, n: usize, out: usize) -> Range<usi
 }
 
 /// The input index of output `o`, tap `t` (callers keep `o` in [`valid`]).
-#[inline]
+#[inline(always)]
 fn src(o: usize, t: usize, stride: usize, pad: usize) -> usize {
     o * stride + t - pad
 }
 
+/// Calls `f(iy, oy, x0, cols, kv)` for every tap of the 3 x 3 kernel `k`
+/// and output row `oy` whose tap reads inside the map: the tap reads input
+/// row `iy` from column `x0` (every `g.stride`-th column) for the output
+/// columns `cols`, with weight `kv`.
+#[inline(always)]
+fn for_each_tap(
+    g: &Geometry,
+    k: &[f32; 9],
+    mut f: impl FnMut(usize, usize, usize, Range<usize>, f32),
+) {
+    for ky in 0..3 {
+        for oy in valid(ky, g.stride, g.top, g.h, g.oh) {
+            let iy = src(oy, ky, g.stride, g.top);
+            for kx in 0..3 {
+                let cols = valid(kx, g.stride, g.left, g.w, g.ow);
+                if !cols.is_empty() {
+                    let x0 = src(cols.start, kx, g.stride, g.left);
+                    f(iy, oy, x0, cols, k[ky * 3 + kx]);
+                }
+            }
+        }
+    }
+}
+
+multiversion! {
 /// `out = x (*) k` on one plane: `x` is `g.h x g.w`, `out` is `g.oh x g.ow`
 /// (overwritten), `k` is the 3 x 3 kernel, row-major.
 pub fn depthwise_plane(g: &Geometry, x: &[f32], k: &[f32; 9], out: &mut [f32]) {
     assert!(x.len() >= g.h * g.w && out.len() >= g.oh * g.ow);
     out[..g.oh * g.ow].fill(0.0);
-    for ky in 0..3 {
-        for oy in valid(ky, g.stride, g.top, g.h, g.oh) {
-            let xrow = &x[src(oy, ky, g.stride, g.top) * g.w..][..g.w];
-            let orow = &mut out[oy * g.ow..][..g.ow];
-            for kx in 0..3 {
-                let kv = k[ky * 3 + kx];
-                let cols = valid(kx, g.stride, g.left, g.w, g.ow);
-                if cols.is_empty() {
-                    continue;
-                }
-                let x0 = src(cols.start, kx, g.stride, g.left);
-                let o = &mut orow[cols.clone()];
-                if g.stride == 1 {
-                    for (o, &xv) in o.iter_mut().zip(&xrow[x0..]) {
-                        *o += kv * xv;
-                    }
-                } else {
-                    for (o, &xv) in o.iter_mut().zip(xrow[x0..].iter().step_by(g.stride)) {
-                        *o += kv * xv;
-                    }
-                }
-            }
+    for_each_tap(g, k, |iy, oy, x0, cols, kv| {
+        let (xs, o) = (&x[iy * g.w + x0..(iy + 1) * g.w], &mut out[oy * g.ow..][cols]);
+        // Stride 1 as a plain zip, which vectorises; `step_by` does not.
+        if g.stride == 1 {
+            o.iter_mut().zip(xs).for_each(|(o, &xv)| *o += kv * xv);
+        } else {
+            o.iter_mut().zip(xs.iter().step_by(g.stride)).for_each(|(o, &xv)| *o += kv * xv);
         }
-    }
+    });
+}
 }
 
+multiversion! {
 /// The input gradient of [`depthwise_plane`]: `gx` (`g.h x g.w`,
 /// overwritten) from the output gradient `gout` (`g.oh x g.ow`).
 pub fn depthwise_plane_x_grad(g: &Geometry, k: &[f32; 9], gout: &[f32], gx: &mut [f32]) {
     assert!(gout.len() >= g.oh * g.ow && gx.len() >= g.h * g.w);
     gx[..g.h * g.w].fill(0.0);
-    for ky in 0..3 {
-        for oy in valid(ky, g.stride, g.top, g.h, g.oh) {
-            let grow = &gout[oy * g.ow..][..g.ow];
-            let xrow = &mut gx[src(oy, ky, g.stride, g.top) * g.w..][..g.w];
-            for kx in 0..3 {
-                let kv = k[ky * 3 + kx];
-                let cols = valid(kx, g.stride, g.left, g.w, g.ow);
-                if cols.is_empty() {
-                    continue;
-                }
-                let x0 = src(cols.start, kx, g.stride, g.left);
-                let gr = &grow[cols.clone()];
-                if g.stride == 1 {
-                    for (xv, &gv) in xrow[x0..].iter_mut().zip(gr) {
-                        *xv += kv * gv;
-                    }
-                } else {
-                    for (xv, &gv) in xrow[x0..].iter_mut().step_by(g.stride).zip(gr) {
-                        *xv += kv * gv;
-                    }
-                }
-            }
+    for_each_tap(g, k, |iy, oy, x0, cols, kv| {
+        let (xs, gr) = (&mut gx[iy * g.w + x0..(iy + 1) * g.w], &gout[oy * g.ow..][cols]);
+        if g.stride == 1 {
+            xs.iter_mut().zip(gr).for_each(|(xv, &gv)| *xv += kv * gv);
+        } else {
+            xs.iter_mut().step_by(g.stride).zip(gr).for_each(|(xv, &gv)| *xv += kv * gv);
         }
-    }
+    });
+}
 }
 
+multiversion! {
 /// The kernel gradient of [`depthwise_plane`] for one plane, added to
 /// `acc` (row-major 3 x 3): `acc[t] += sum over outputs of gout * x at tap t`.
 pub fn depthwise_plane_w_grad(g: &Geometry, x: &[f32], gout: &[f32], acc: &mut [f32; 9]) {
@@ -127,16 +155,18 @@ pub fn depthwise_plane_w_grad(g: &Geometry, x: &[f32], gout: &[f32], acc: &mut [
         }
     }
 }
+}
 
 /// A dot product in eight independent partial sums, so the compiler can
 /// keep them in one vector register (a single running sum is a serial chain).
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut lanes = [0.0f32; 8];
-    let (ac, ar) = a.split_at(n - n % 8);
-    let (bc, br) = b.split_at(n - n % 8);
-    for (x, y) in ac.chunks_exact(8).zip(bc.chunks_exact(8)) {
+    let (ac, ar) = a.as_chunks::<8>();
+    let (bc, br) = b.as_chunks::<8>();
+    for (x, y) in ac.iter().zip(bc) {
         for i in 0..8 {
             lanes[i] += x[i] * y[i];
         }
@@ -193,11 +223,11 @@ pub fn channel_moments<'a>(planes: impl Iterator<Item = &'a [f32]> + Clone) -> (
 }
 
 /// The sum of `f` over `x` in eight independent partial sums (vectorisable).
-#[inline]
+#[inline(always)]
 fn lanes(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0.0f32; 8];
-    let chunks = x.chunks_exact(8);
-    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    let (chunks, rest) = x.as_chunks::<8>();
+    let tail: f32 = rest.iter().map(|&v| f(v)).sum();
     for c in chunks {
         for i in 0..8 {
             acc[i] += f(c[i]);
@@ -206,6 +236,7 @@ fn lanes(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+multiversion! {
 /// Batch norm (then ReLU6 if `n.relu6`) of one plane into `out`.
 pub fn batch_norm_plane(n: &ChannelNorm, x: &[f32], out: &mut [f32]) {
     let (scale, shift) = (n.inv_std * n.gamma, n.beta - n.mean * n.inv_std * n.gamma);
@@ -214,7 +245,9 @@ pub fn batch_norm_plane(n: &ChannelNorm, x: &[f32], out: &mut [f32]) {
         *o = if n.relu6 { p.clamp(0.0, 6.0) } else { p };
     }
 }
+}
 
+multiversion! {
 /// Adds one plane's share of the parameter gradients of [`batch_norm_plane`]
 /// to `acc`: `acc[0] += sum of g` (beta's gradient) and `acc[1] += sum of
 /// g * x_hat` (gamma's), where `g` is the output gradient passed by the
@@ -224,23 +257,26 @@ pub fn batch_norm_plane_sums(n: &ChannelNorm, x: &[f32], gout: &[f32], acc: &mut
     let (scale, shift) = (n.inv_std * n.gamma, n.beta - n.mean * n.inv_std * n.gamma);
     let len = x.len().min(gout.len());
     let (x, gout) = (&x[..len], &gout[..len]);
+    // The activation passes the gradient strictly inside (lo, hi).
+    let (lo, hi) = if n.relu6 {
+        (0.0, 6.0)
+    } else {
+        (f32::NEG_INFINITY, f32::INFINITY)
+    };
     let passed = |v: f32, g: f32| {
         let p = v * scale + shift;
-        if !n.relu6 || (p > 0.0 && p < 6.0) {
-            g
-        } else {
-            0.0
-        }
+        // A multiply by 0 or 1, not a branch, so the loop vectorises.
+        g * ((p > lo) & (p < hi)) as u8 as f32
     };
     let (mut sg, mut sgd) = ([0.0f32; 8], [0.0f32; 8]);
-    let (xc, gc) = (x.chunks_exact(8), gout.chunks_exact(8));
+    let ((xc, xr), (gc, gr)) = (x.as_chunks::<8>(), gout.as_chunks::<8>());
     let (mut tg, mut tgd) = (0.0f32, 0.0f32);
-    for (&v, &g) in xc.remainder().iter().zip(gc.remainder()) {
+    for (&v, &g) in xr.iter().zip(gr) {
         let g = passed(v, g);
         tg += g;
         tgd += g * (v - n.mean);
     }
-    for (xv, gv) in xc.zip(gc) {
+    for (xv, gv) in xc.iter().zip(gc) {
         for i in 0..8 {
             let g = passed(xv[i], gv[i]);
             sg[i] += g;
@@ -250,7 +286,9 @@ pub fn batch_norm_plane_sums(n: &ChannelNorm, x: &[f32], gout: &[f32], acc: &mut
     acc[0] += (sg.iter().sum::<f32>() + tg) as f64;
     acc[1] += ((sgd.iter().sum::<f32>() + tgd) * n.inv_std) as f64;
 }
+}
 
+multiversion! {
 /// The input gradient of [`batch_norm_plane`] on one plane, from the
 /// channel's sums ([`batch_norm_plane_sums`] over all its planes) and its
 /// number of values `count`: `gx = gamma inv_std (g - (sum g + x_hat sum g
@@ -273,6 +311,7 @@ pub fn batch_norm_plane_x_grad(
         let xhat = (v - n.mean) * n.inv_std;
         *o = k * (g - mg - xhat * mgx);
     }
+}
 }
 
 #[cfg(test)]
