@@ -9,16 +9,15 @@
 //! transposed copy of the input each, and was the largest single cost of a
 //! training step (`../shared/notes/burn-on-cpu.md`); batch statistics and
 //! their gradients went through transposed copies of the activation. Here
-//! every (image,
-//! channel) plane is one call of a vectorised kernel, spread over rayon's
-//! threads, and each output value is summed in a fixed order, so a step's
-//! result does not depend on the thread count.
+//! every (image, channel) plane is one call of a vectorised kernel, spread
+//! over rayon's threads, and each output value is summed in a fixed order,
+//! so a step's result does not depend on the thread count.
 //!
-//! The model stays one burn model: [`depthwise3x3`] takes and returns
-//! ordinary tensors, records its own backward step on an autodiff device,
-//! and is used only where it runs (a Flex device, plain or autodiff;
-//! [`runs_here`]). Elsewhere (CUDA, wgpu) the model keeps burn's own
-//! convolution, which computes the same function.
+//! The model stays one burn model: [`depthwise3x3`] and [`batch_norm_train`]
+//! take and return ordinary tensors, record their own backward steps on an
+//! autodiff device, and are used only where they run (a Flex device, plain
+//! or autodiff; [`runs_here`]). Elsewhere (CUDA, wgpu) the model keeps
+//! burn's own layers, which compute the same functions.
 
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -43,7 +42,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The backend operations this crate adds.
 #[backend_extension(Flex, Autodiff)]
-pub trait DepthwiseOps: Backend {
+pub trait TrainingOps: Backend {
     /// Depthwise 3 x 3 convolution, no bias, "same" padding at `stride`:
     /// `x` is `[n, c, h, w]`, `weight` is `[c, 1, 3, 3]`.
     fn depthwise3x3(
@@ -64,7 +63,7 @@ pub trait DepthwiseOps: Backend {
     ) -> NormTrain<Self>;
 }
 
-/// What [`DepthwiseOps::batch_norm_train`] returns.
+/// What [`TrainingOps::batch_norm_train`] returns.
 #[derive(ExtensionType)]
 pub struct NormTrain<B: Backend> {
     /// The normalised (and activated) input.
@@ -75,7 +74,8 @@ pub struct NormTrain<B: Backend> {
     pub variance: FloatTensor<B>,
 }
 
-/// Whether [`depthwise3x3`] runs on `device` (Flex, with or without autodiff).
+/// Whether [`depthwise3x3`] and [`batch_norm_train`] run on `device` (Flex,
+/// with or without autodiff).
 pub fn runs_here(device: &Device) -> bool {
     matches!(
         device.clone().inner().as_dispatch(),
@@ -151,7 +151,7 @@ pub fn pointwise(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
 /// differentiable in both. Only for a device where [`runs_here`].
 pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4> {
     let out =
-        <Dispatch as DepthwiseOps>::depthwise3x3(x.into_dispatch(), weight.into_dispatch(), stride);
+        <Dispatch as TrainingOps>::depthwise3x3(x.into_dispatch(), weight.into_dispatch(), stride);
     Tensor::from_dispatch(out)
 }
 
@@ -160,7 +160,7 @@ pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4>
 /// burn's `BatchNorm::forward` does in training; differentiable in `x` and
 /// both parameters. Only for a device where [`runs_here`].
 pub fn batch_norm_train(bn: &BatchNorm, x: Tensor<4>, relu6: bool) -> Tensor<4> {
-    let out = <Dispatch as DepthwiseOps>::batch_norm_train(
+    let out = <Dispatch as TrainingOps>::batch_norm_train(
         x.into_dispatch(),
         bn.gamma.val().into_dispatch(),
         bn.beta.val().into_dispatch(),
@@ -185,14 +185,14 @@ pub fn batch_norm_train(bn: &BatchNorm, x: Tensor<4>, relu6: bool) -> Tensor<4> 
     output
 }
 
-impl DepthwiseOps for Flex {
+impl TrainingOps for Flex {
     fn depthwise3x3(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
         let p = Planes::new(&x.shape(), &weight.shape(), stride);
         let x = x.to_contiguous();
         let xs = f32s(&x);
         let kernels = kernels(&weight, p.c);
         let mut out = vec![0.0f32; p.n * p.c * p.g.oh * p.g.ow];
-        out.par_chunks_mut(p.out_len())
+        out.par_chunks_mut(p.out_len().max(1))
             .with_min_len(p.min_planes())
             .enumerate()
             .for_each(|(i, o)| depthwise_plane(&p.g, p.input(xs, i), &kernels[i % p.c], o));
@@ -206,8 +206,8 @@ impl DepthwiseOps for Flex {
         epsilon: f64,
         relu6: bool,
     ) -> NormTrain<Self> {
-        let (output, norms) = norm_forward(&x, &gamma, &beta, epsilon, relu6);
-        let (mean, variance) = norm_stats(&norms, epsilon);
+        let (output, norms, variance) = norm_forward(&x, &gamma, &beta, epsilon, relu6);
+        let (mean, variance) = norm_stats(&norms, variance);
         NormTrain {
             output,
             mean,
@@ -224,7 +224,7 @@ fn norm_forward(
     beta: &FlexTensor,
     epsilon: f64,
     relu6: bool,
-) -> (FlexTensor, Vec<ChannelNorm>) {
+) -> (FlexTensor, Vec<ChannelNorm>, Vec<f32>) {
     let [n, c, h, w] = dims4(&x.shape(), "input");
     let plane = h * w;
     let x = x.to_contiguous();
@@ -237,18 +237,19 @@ fn norm_forward(
         gs.len(),
         bs.len()
     );
-    let norms: Vec<ChannelNorm> = (0..c)
+    let moments: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
-        .map(|ci| {
-            let planes = (0..n).map(|ni| &xs[(ni * c + ci) * plane..][..plane]);
-            let (mean, var) = channel_moments(planes);
-            ChannelNorm {
-                mean,
-                inv_std: 1.0 / (var as f64 + epsilon).sqrt() as f32,
-                gamma: gs[ci],
-                beta: bs[ci],
-                relu6,
-            }
+        .map(|ci| channel_moments((0..n).map(|ni| &xs[(ni * c + ci) * plane..][..plane])))
+        .collect();
+    let norms: Vec<ChannelNorm> = moments
+        .iter()
+        .zip(gs.iter().zip(bs))
+        .map(|(&(mean, var), (&gamma, &beta))| ChannelNorm {
+            mean,
+            inv_std: 1.0 / (var as f64 + epsilon).sqrt() as f32,
+            gamma,
+            beta,
+            relu6,
         })
         .collect();
     let mut out = vec![0.0f32; n * c * plane];
@@ -256,24 +257,21 @@ fn norm_forward(
         .with_min_len((4096 / plane.max(1)).max(1))
         .enumerate()
         .for_each(|(i, o)| batch_norm_plane(&norms[i % c], &xs[i * plane..][..plane], o));
-    (tensor(out, [n, c, h, w]), norms)
+    let variance = moments.iter().map(|m| m.1).collect();
+    (tensor(out, [n, c, h, w]), norms, variance)
 }
 
 /// The mean and biased variance tensors of the channels' statistics.
-fn norm_stats(norms: &[ChannelNorm], epsilon: f64) -> (FlexTensor, FlexTensor) {
+fn norm_stats(norms: &[ChannelNorm], variance: Vec<f32>) -> (FlexTensor, FlexTensor) {
     let mean = norms.iter().map(|n| n.mean).collect::<Vec<_>>();
-    let var = norms
-        .iter()
-        .map(|n| ((1.0 / (n.inv_std as f64).powi(2)) - epsilon).max(0.0) as f32)
-        .collect::<Vec<_>>();
     let c = norms.len();
     (
         FlexTensor::from_data(TensorData::new(mean, [c])),
-        FlexTensor::from_data(TensorData::new(var, [c])),
+        FlexTensor::from_data(TensorData::new(variance, [c])),
     )
 }
 
-impl<C: CheckpointStrategy> DepthwiseOps for Autodiff<Flex, C> {
+impl<C: CheckpointStrategy> TrainingOps for Autodiff<Flex, C> {
     fn depthwise3x3(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -297,6 +295,7 @@ impl<C: CheckpointStrategy> DepthwiseOps for Autodiff<Flex, C> {
             )),
         }
     }
+
     fn batch_norm_train(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -304,49 +303,36 @@ impl<C: CheckpointStrategy> DepthwiseOps for Autodiff<Flex, C> {
         epsilon: f64,
         relu6: bool,
     ) -> NormTrain<Self> {
-        let untracked = |t: FlexTensor| FloatTensor::<Self>::new(t);
-        match NormBackward
+        let (out, norms, variance) = norm_forward(
+            x.primitive(),
+            gamma.primitive(),
+            beta.primitive(),
+            epsilon,
+            relu6,
+        );
+        let (mean, variance) = norm_stats(&norms, variance);
+        let output = match NormBackward
             .prepare::<C>([x.node(), gamma.node(), beta.node()])
             .compute_bound()
             .stateful()
         {
             OpsKind::Tracked(mut prep) => {
                 let x_state = prep.checkpoint(&x);
-                let (out, norms) = norm_forward(
-                    x.primitive(),
-                    gamma.primitive(),
-                    beta.primitive(),
-                    epsilon,
-                    relu6,
-                );
-                let (mean, variance) = norm_stats(&norms, epsilon);
-                let output = prep.finish((x_state, norms), out);
-                NormTrain {
-                    output,
-                    mean: untracked(mean),
-                    variance: untracked(variance),
-                }
+                prep.finish((x_state, norms), out)
             }
-            OpsKind::UnTracked(prep) => {
-                let (out, norms) = norm_forward(
-                    x.primitive(),
-                    gamma.primitive(),
-                    beta.primitive(),
-                    epsilon,
-                    relu6,
-                );
-                let (mean, variance) = norm_stats(&norms, epsilon);
-                NormTrain {
-                    output: prep.finish(out),
-                    mean: untracked(mean),
-                    variance: untracked(variance),
-                }
-            }
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        // The statistics carry no gradient (burn's batch norm detaches them too).
+        let untracked = |t: FlexTensor| FloatTensor::<Self>::new(t);
+        NormTrain {
+            output,
+            mean: untracked(mean),
+            variance: untracked(variance),
         }
     }
 }
 
-/// The backward step of [`DepthwiseOps::batch_norm_train`] on Flex: each
+/// The backward step of [`TrainingOps::batch_norm_train`] on Flex: each
 /// channel's two gradient sums over the batch (which are also the shift's
 /// and the scale's gradients), then the input gradient plane by plane.
 #[derive(Debug)]
@@ -440,7 +426,7 @@ impl Backward<Flex, 2> for DepthwiseBackward {
         if let Some(node) = node_x {
             let kernels = kernels(&weight, p.c);
             let mut gx = vec![0.0f32; p.n * p.c * p.in_len()];
-            gx.par_chunks_mut(p.in_len())
+            gx.par_chunks_mut(p.in_len().max(1))
                 .with_min_len(p.min_planes())
                 .enumerate()
                 .for_each(|(i, gx)| {
