@@ -17,7 +17,7 @@
 //! vectorises at stride 1; every output value is computed by one loop in a
 //! fixed order, so results do not depend on the thread count. Each kernel
 //! is compiled twice, portable and for AVX2 + FMA, and picks one at run
-//! time ([`multiversion!`]): a portable x86-64 build otherwise gets only
+//! time (`multiversion!`): a portable x86-64 build otherwise gets only
 //! SSE2. Rust never contracts `a * b + c` into an FMA on its own, so both
 //! builds compute bit-identical results.
 
