@@ -440,31 +440,30 @@ mod tests {
         // so the differences below (step 2e-3) never cross one.
         let (gamma, beta, eps) = (3.1f32, 2.4f32, 1e-3f32);
         for relu6 in [false, true] {
-            let loss = |x: &[f32]| -> f64 {
+            // The channel's norm with this batch's statistics, and the loss.
+            let norm_of = |x: &[f32], gamma: f32, beta: f32| {
                 let (mean, var) = channel_moments(x.chunks(len));
-                let n = ChannelNorm {
+                let inv_std = 1.0 / (var + eps).sqrt();
+                ChannelNorm {
                     mean,
-                    inv_std: 1.0 / (var + eps).sqrt(),
+                    inv_std,
                     gamma,
                     beta,
                     relu6,
-                };
-                let mut out = vec![0.0; len];
-                let mut total = 0.0f64;
-                for (p, rp) in x.chunks(len).zip(r.chunks(len)) {
-                    batch_norm_plane(&n, p, &mut out);
-                    total += out.iter().zip(rp).map(|(a, b)| (a * b) as f64).sum::<f64>();
                 }
-                total
             };
-            let (mean, var) = channel_moments(x.chunks(len));
-            let n = ChannelNorm {
-                mean,
-                inv_std: 1.0 / (var + eps).sqrt(),
-                gamma,
-                beta,
-                relu6,
+            let weighted = |n: &ChannelNorm, x: &[f32]| -> f64 {
+                let mut out = vec![0.0; len];
+                x.chunks(len)
+                    .zip(r.chunks(len))
+                    .map(|(p, rp)| {
+                        batch_norm_plane(n, p, &mut out);
+                        out.iter().zip(rp).map(|(a, b)| (a * b) as f64).sum::<f64>()
+                    })
+                    .sum()
             };
+            let loss = |x: &[f32]| weighted(&norm_of(x, gamma, beta), x);
+            let n = norm_of(&x, gamma, beta);
             let mut sums = [0.0f64; 2];
             for (p, rp) in x.chunks(len).zip(r.chunks(len)) {
                 batch_norm_plane_sums(&n, p, rp, &mut sums);
@@ -487,20 +486,16 @@ mod tests {
             }
             // beta's gradient is the passed-gradient sum, gamma's the sum
             // against x_hat: check both by differences in beta and gamma.
+            // With the statistics held, as the parameters do not move them.
             let with = |g: f32, b: f32| {
-                let n = ChannelNorm {
-                    gamma: g,
-                    beta: b,
-                    ..n
-                };
-                let mut out = vec![0.0; len];
-                x.chunks(len)
-                    .zip(r.chunks(len))
-                    .map(|(p, rp)| {
-                        batch_norm_plane(&n, p, &mut out);
-                        out.iter().zip(rp).map(|(a, b)| (a * b) as f64).sum::<f64>()
-                    })
-                    .sum::<f64>()
+                weighted(
+                    &ChannelNorm {
+                        gamma: g,
+                        beta: b,
+                        ..n
+                    },
+                    &x,
+                )
             };
             let fd_beta = (with(gamma, beta + h) - with(gamma, beta - h)) / (2.0 * h as f64);
             let fd_gamma = (with(gamma + h, beta) - with(gamma - h, beta)) / (2.0 * h as f64);
