@@ -123,10 +123,12 @@ impl ConvBn {
         {
             return crate::ops::depthwise3x3(x, self.conv.weight.val(), self.conv.stride[0]);
         }
+        #[cfg(feature = "flex")]
         if self.conv.kernel_size == [1, 1]
             && self.conv.groups == 1
             && self.conv.stride == [1, 1]
             && crate::ops::own_ops().pointwise
+            && crate::ops::runs_here(&x.device())
         {
             return crate::ops::pointwise(x, self.conv.weight.val());
         }

@@ -135,7 +135,8 @@ pub fn set_own_ops(ops: OwnOps) {
 /// `x` `[n, cin, h, w]` and `weight` `[cout, cin, 1, 1]` give
 /// `[n, cout, h, w]`. Its gradients are matrix products too, where burn's
 /// convolution path makes transposed copies of `x` and of the gradient.
-/// Any device.
+/// It runs on any device; the model uses it where [`runs_here`], as the
+/// CPU is where it helps.
 pub fn pointwise(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
     let [n, cin, h, w] = x.dims();
     let [cout, ..] = weight.dims();
