@@ -192,17 +192,30 @@ pub struct ChannelNorm {
 }
 
 impl ChannelNorm {
-    /// The normalised value of `x` before the activation.
-    #[inline]
-    fn pre(&self, x: f32) -> f32 {
-        (x - self.mean) * self.inv_std * self.gamma + self.beta
+    /// The normalisation as `x * scale + shift`, the one form the forward
+    /// pass and the activation's gate both evaluate.
+    #[inline(always)]
+    fn affine(&self) -> (f32, f32) {
+        let scale = self.inv_std * self.gamma;
+        (scale, self.beta - self.mean * scale)
     }
 
-    /// Whether the activation passes the gradient at pre-activation `p`
-    /// (ReLU6 is flat below 0 and above 6).
-    #[inline]
-    fn passes(&self, p: f32) -> bool {
-        !self.relu6 || (p > 0.0 && p < 6.0)
+    /// The activation's gradient at input `x` as a multiplier, 0 or 1:
+    /// ReLU6 passes it strictly inside (0, 6) of the normalised value,
+    /// no activation everywhere. A multiply, not a branch, so the loops
+    /// that use it vectorise.
+    #[inline(always)]
+    fn gate(&self) -> impl Fn(f32) -> f32 {
+        let (scale, shift) = self.affine();
+        let (lo, hi) = if self.relu6 {
+            (0.0, 6.0)
+        } else {
+            (f32::NEG_INFINITY, f32::INFINITY)
+        };
+        move |x| {
+            let p = x * scale + shift;
+            ((p > lo) & (p < hi)) as u8 as f32
+        }
     }
 }
 
@@ -239,7 +252,7 @@ fn lanes(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
 multiversion! {
 /// Batch norm (then ReLU6 if `n.relu6`) of one plane into `out`.
 pub fn batch_norm_plane(n: &ChannelNorm, x: &[f32], out: &mut [f32]) {
-    let (scale, shift) = (n.inv_std * n.gamma, n.beta - n.mean * n.inv_std * n.gamma);
+    let (scale, shift) = n.affine();
     for (o, &v) in out.iter_mut().zip(x) {
         let p = v * scale + shift;
         *o = if n.relu6 { p.clamp(0.0, 6.0) } else { p };
@@ -254,20 +267,10 @@ multiversion! {
 /// activation and `x_hat` the normalised input. The plane is summed in
 /// eight f32 lanes without branches (the activation's mask is a select).
 pub fn batch_norm_plane_sums(n: &ChannelNorm, x: &[f32], gout: &[f32], acc: &mut [f64; 2]) {
-    let (scale, shift) = (n.inv_std * n.gamma, n.beta - n.mean * n.inv_std * n.gamma);
     let len = x.len().min(gout.len());
     let (x, gout) = (&x[..len], &gout[..len]);
-    // The activation passes the gradient strictly inside (lo, hi).
-    let (lo, hi) = if n.relu6 {
-        (0.0, 6.0)
-    } else {
-        (f32::NEG_INFINITY, f32::INFINITY)
-    };
-    let passed = |v: f32, g: f32| {
-        let p = v * scale + shift;
-        // A multiply by 0 or 1, not a branch, so the loop vectorises.
-        g * ((p > lo) & (p < hi)) as u8 as f32
-    };
+    let gate = n.gate();
+    let passed = |v: f32, g: f32| g * gate(v);
     let (mut sg, mut sgd) = ([0.0f32; 8], [0.0f32; 8]);
     let ((xc, xr), (gc, gr)) = (x.as_chunks::<8>(), gout.as_chunks::<8>());
     let (mut tg, mut tgd) = (0.0f32, 0.0f32);
@@ -302,12 +305,13 @@ pub fn batch_norm_plane_x_grad(
     gx: &mut [f32],
 ) {
     let k = n.gamma * n.inv_std;
+    let gate = n.gate();
     let (mg, mgx) = (
         (sums[0] / count as f64) as f32,
         (sums[1] / count as f64) as f32,
     );
     for ((o, &v), &g) in gx.iter_mut().zip(x).zip(gout) {
-        let g = if n.passes(n.pre(v)) { g } else { 0.0 };
+        let g = g * gate(v);
         let xhat = (v - n.mean) * n.inv_std;
         *o = k * (g - mg - xhat * mgx);
     }
