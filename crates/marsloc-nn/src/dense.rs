@@ -254,7 +254,7 @@ pub struct DenseTrainConfig {
     pub sim: SimConfig,
     /// Optimisation, stopping and calibration.
     pub train: DenseTrainSettings,
-    /// Training and validation DEMs (`synthvar:SEED` for terrain of varied style).
+    /// Training and validation DEMs (`synthvar:SEED`, `synthmix:SEED` for terrain of varied style).
     pub data: DataConfig,
 }
 

@@ -11,7 +11,12 @@
 //!   `depth_ratio * D` inside a raised rim of `rim_ratio * D`, with ejecta
 //!   falling off as `r^-3` out to three radii; a random degradation factor
 //!   makes older craters shallower and softer;
-//! - **rocks**: power-law sized boulders, each a smooth dome.
+//! - **rocks**: power-law sized boulders, each a smooth dome;
+//! - optionally, **ridges or valleys**: a ridged multifractal (`noise`'s
+//!   `RidgedMulti` over Perlin noise), the sharp crests and branching
+//!   drainage of eroded Earth terrain that fractal relief and craters lack;
+//! - optionally, a **vertical step**: elevations rounded to a multiple, as
+//!   DEMs stored in whole feet or metres are.
 //!
 //! Sizes are in metres, so the same config gives the same landscape sampled
 //! at any resolution.
@@ -63,6 +68,14 @@ pub struct TerrainConfig {
     pub rock_min_diameter_m: f64,
     /// Largest rock diameter, metres.
     pub rock_max_diameter_m: f64,
+    /// Height of the ridged layer, metres: positive raises ridges,
+    /// negative cuts valleys, 0 leaves it out.
+    pub ridge_m: f64,
+    /// Longest wavelength of the ridged layer, metres.
+    pub ridge_wavelength_m: f64,
+    /// Vertical step of the stored elevations, metres (0.3048 for a DEM in
+    /// whole feet); 0 keeps them continuous.
+    pub quantum_m: f64,
 }
 
 impl Default for TerrainConfig {
@@ -84,6 +97,9 @@ impl Default for TerrainConfig {
             rock_density_per_m2: 0.004,
             rock_min_diameter_m: 0.6,
             rock_max_diameter_m: 3.0,
+            ridge_m: 0.0,
+            ridge_wavelength_m: 300.0,
+            quantum_m: 0.0,
         }
     }
 }
@@ -117,6 +133,37 @@ impl TerrainConfig {
                 rng.random_range(0.0..0.01)
             },
             ..Self::default()
+        }
+    }
+
+    /// [`Self::varied`] widened towards eroded Earth terrain: most seeds
+    /// add a ridged layer (ridges or valleys, 1..40 m high, log-uniform,
+    /// wavelength 80..800 m) and some store the elevations in steps of
+    /// 0.1 m, one foot or 1 m. `varied` stays as it was, so the tiles that
+    /// trained the shipped models are unchanged.
+    pub fn mixed(width: usize, height: usize, resolution_m: f64, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d69_7865_6421);
+        let ridge_m = if rng.random_bool(0.75) {
+            let height = (rng.random_range(1.0f64.ln()..40.0f64.ln())).exp();
+            if rng.random_bool(0.5) {
+                height
+            } else {
+                -height
+            }
+        } else {
+            0.0
+        };
+        let ridge_wavelength_m = rng.random_range(80.0..800.0);
+        let quantum_m = if rng.random_bool(0.4) {
+            [0.1, 0.3048, 1.0][rng.random_range(0..3)]
+        } else {
+            0.0
+        };
+        Self {
+            ridge_m,
+            ridge_wavelength_m,
+            quantum_m,
+            ..Self::varied(width, height, resolution_m, seed)
         }
     }
 
@@ -165,6 +212,12 @@ impl TerrainConfig {
         }
         if self.crater_sfd_slope <= 0.0 {
             return bad("crater_sfd_slope must be positive");
+        }
+        if !(self.ridge_m.is_finite() && self.ridge_wavelength_m > 0.0) {
+            return bad("ridge_m must be finite and ridge_wavelength_m positive");
+        }
+        if !(self.quantum_m >= 0.0 && self.quantum_m.is_finite()) {
+            return bad("quantum_m must not be negative");
         }
         Ok(())
     }
@@ -284,6 +337,9 @@ pub fn synthesize(cfg: &TerrainConfig) -> Result<Raster> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let (w, h, res) = (cfg.width, cfg.height, cfg.resolution_m);
     let mut z = fractal_relief(cfg, &mut rng);
+    if cfg.ridge_m != 0.0 {
+        add_ridges(&mut z, cfg);
+    }
     let area_m2 = w as f64 * h as f64 * res * res;
 
     // Craters, largest footprint 3 radii: margin so edge craters cut in naturally.
@@ -334,8 +390,38 @@ pub fn synthesize(cfg: &TerrainConfig) -> Result<Raster> {
             height * (1.0 - t * t).powi(2)
         });
     }
+    if cfg.quantum_m > 0.0 {
+        let q = cfg.quantum_m as f32;
+        z.iter_mut().for_each(|v| *v = (*v / q).round() * q);
+    }
     let t = GeoTransform::new(0.0, h as f64 * res, res, res)?;
     Raster::new(w, h, z, t)
+}
+
+/// Adds the ridged layer: `RidgedMulti` (six octaves, lacunarity 2) at
+/// `ridge_wavelength_m`, zero mean, scaled so its crests stand `ridge_m`
+/// above its mean (below it for valleys). Its noise is seeded from
+/// `cfg.seed` alone, so it leaves the other layers' draws unchanged.
+fn add_ridges(z: &mut [f32], cfg: &TerrainConfig) {
+    use noise::{MultiFractal, NoiseFn, Perlin, RidgedMulti};
+    let ridged = RidgedMulti::<Perlin>::new((cfg.seed ^ 0x7269_6467) as u32).set_octaves(6);
+    let (w, res) = (cfg.width, cfg.resolution_m);
+    let f = res / cfg.ridge_wavelength_m;
+    let mut layer = vec![0.0f64; z.len()];
+    layer.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v = ridged.get([(c as f64 + 0.5) * f, (r as f64 + 0.5) * f]);
+        }
+    });
+    let mean = layer.iter().sum::<f64>() / layer.len() as f64;
+    let peak = layer.iter().fold(f64::MIN, |m, &v| m.max(v)) - mean;
+    if peak <= 0.0 {
+        return;
+    }
+    let scale = cfg.ridge_m / peak;
+    for (zi, v) in z.iter_mut().zip(&layer) {
+        *zi += ((v - mean) * scale) as f32;
+    }
 }
 
 /// Adds `f(distance)` to every cell whose centre lies within `reach` metres of (x, y).
@@ -404,6 +490,80 @@ mod tests {
         let s = synthesize(&cfg).unwrap().stats();
         assert!((s.std - 3.0).abs() < 1e-3, "std {}", s.std);
         assert!(s.mean.abs() < 1e-3);
+    }
+
+    #[test]
+    fn ridges_and_valleys_reach_their_height_and_steps_round() {
+        let flat = TerrainConfig {
+            crater_density_per_km2: 0.0,
+            rock_density_per_m2: 0.0,
+            relief_std_m: 0.0,
+            ridge_wavelength_m: 60.0,
+            ..small(3)
+        };
+        let ridges = synthesize(&TerrainConfig {
+            ridge_m: 5.0,
+            ..flat.clone()
+        })
+        .unwrap();
+        let s = ridges.stats();
+        assert!(
+            (s.max - s.mean - 5.0).abs() < 1e-3,
+            "crest {}",
+            s.max - s.mean
+        );
+        assert!(s.mean - s.min > 0.5, "the layer has relief below its mean");
+        let valleys = synthesize(&TerrainConfig {
+            ridge_m: -5.0,
+            ..flat.clone()
+        })
+        .unwrap();
+        let v = valleys.stats();
+        assert!(
+            (v.mean - v.min - 5.0).abs() < 1e-3,
+            "floor {}",
+            v.mean - v.min
+        );
+        let stepped = synthesize(&TerrainConfig {
+            quantum_m: 0.3048,
+            ..small(3)
+        })
+        .unwrap();
+        let smooth = synthesize(&small(3)).unwrap();
+        for (a, b) in stepped.data().iter().zip(smooth.data()) {
+            let k = a / 0.3048;
+            assert!(
+                (k - k.round()).abs() < 1e-3,
+                "{a} is not a whole number of feet"
+            );
+            assert!((a - b).abs() <= 0.1525, "{a} is not {b} rounded");
+        }
+        // Off by default: the same seed gives the same terrain as before.
+        let off = synthesize(&TerrainConfig {
+            ridge_wavelength_m: 60.0,
+            ..small(3)
+        })
+        .unwrap();
+        assert_eq!(off.data(), smooth.data());
+    }
+
+    #[test]
+    fn mixed_styles_vary_and_keep_varieds_draws() {
+        let styles: Vec<TerrainConfig> = (0..40)
+            .map(|s| TerrainConfig::mixed(64, 64, 1.0, s))
+            .collect();
+        assert!(styles.iter().any(|c| c.ridge_m > 0.0));
+        assert!(styles.iter().any(|c| c.ridge_m < 0.0));
+        assert!(styles.iter().any(|c| c.ridge_m == 0.0));
+        assert!(styles.iter().any(|c| c.quantum_m > 0.0));
+        for (s, c) in styles.iter().enumerate() {
+            let v = TerrainConfig::varied(64, 64, 1.0, s as u64);
+            assert_eq!(
+                (c.hurst, c.relief_std_m, c.crater_density_per_km2),
+                (v.hurst, v.relief_std_m, v.crater_density_per_km2)
+            );
+            assert!(synthesize(c).unwrap().data().iter().all(|z| z.is_finite()));
+        }
     }
 
     #[test]

@@ -111,7 +111,7 @@ impl Default for TrainSettings {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DataConfig {
-    /// Training DEMs: file paths, or `synth:SEED` for synthesized Mars-like terrain.
+    /// Training DEMs: file paths, or `synth:SEED` for synthesized Mars-like terrain, `synthvar:SEED` / `synthmix:SEED` for varied styles ([`load_dem`]).
     pub train: Vec<String>,
     /// The validation DEM (thesis: a different DTM than training).
     pub validation: String,
@@ -261,7 +261,7 @@ impl Validate for TrainConfig {
 }
 
 /// Takes a relative file path in a training config relative to `base`
-/// (the config file's directory); `synth:`/`synthvar:` names and absolute
+/// (the config file's directory); synthesized names and absolute
 /// paths are left as they are.
 pub(crate) fn resolve_path(base: &Path, p: &mut String) {
     if !is_synthesized(p) && Path::new(p.as_str()).is_relative() {
@@ -269,9 +269,35 @@ pub(crate) fn resolve_path(base: &Path, p: &mut String) {
     }
 }
 
-/// True for a DEM name [`load_dem`] synthesizes (`synth:SEED`, `synthvar:SEED`).
+/// True for a DEM name [`load_dem`] synthesizes (`synth:`, `synthvar:`, `synthmix:`).
 fn is_synthesized(name: &str) -> bool {
-    name.starts_with("synth:") || name.starts_with("synthvar:")
+    synthesized_style(name).is_some()
+}
+
+/// The terrain styles a DEM name can ask for: prefix, and the config of a
+/// `cells` x `cells` tile at `resolution_m` for a seed.
+type Style = fn(usize, f64, u64) -> TerrainConfig;
+const STYLES: [(&str, Style); 3] = [
+    ("synth:", |cells, resolution_m, seed| TerrainConfig {
+        width: cells,
+        height: cells,
+        resolution_m,
+        seed,
+        ..TerrainConfig::default()
+    }),
+    ("synthvar:", |cells, res, seed| {
+        TerrainConfig::varied(cells, cells, res, seed)
+    }),
+    ("synthmix:", |cells, res, seed| {
+        TerrainConfig::mixed(cells, cells, res, seed)
+    }),
+];
+
+/// The style and the seed text of a synthesized DEM name.
+fn synthesized_style(name: &str) -> Option<(&'static str, Style, &str)> {
+    STYLES
+        .iter()
+        .find_map(|&(prefix, style)| name.strip_prefix(prefix).map(|seed| (prefix, style, seed)))
 }
 
 impl DataConfig {
@@ -283,32 +309,20 @@ impl DataConfig {
     }
 }
 
-/// Reads a DEM by name: a file, `synth:SEED` (the default Mars-like style)
-/// or `synthvar:SEED` (a style drawn from the seed,
-/// [`TerrainConfig::varied`]) synthesized at the configured size.
+/// Reads a DEM by name: a file, `synth:SEED` (the default Mars-like style),
+/// `synthvar:SEED` (a style drawn from the seed, [`TerrainConfig::varied`])
+/// or `synthmix:SEED` (that widened towards eroded, stepped Earth DEMs,
+/// [`TerrainConfig::mixed`]), synthesized at the configured size.
 pub fn load_dem(name: &str, data: &DataConfig) -> Result<Raster> {
-    if let Some(seed) = name.strip_prefix("synthvar:") {
+    if let Some((prefix, style, seed)) = synthesized_style(name) {
         let seed: u64 = seed
             .parse()
-            .map_err(|_| Error::Config(format!("\"{name}\": synthvar: needs an integer seed")))?;
-        return Ok(synthesize(&TerrainConfig::varied(
-            data.synth_cells,
+            .map_err(|_| Error::Config(format!("\"{name}\": {prefix} needs an integer seed")))?;
+        return Ok(synthesize(&style(
             data.synth_cells,
             data.synth_resolution_m,
             seed,
         ))?);
-    }
-    if let Some(seed) = name.strip_prefix("synth:") {
-        let seed: u64 = seed
-            .parse()
-            .map_err(|_| Error::Config(format!("\"{name}\": synth: needs an integer seed")))?;
-        return Ok(synthesize(&TerrainConfig {
-            width: data.synth_cells,
-            height: data.synth_cells,
-            resolution_m: data.synth_resolution_m,
-            seed,
-            ..TerrainConfig::default()
-        })?);
     }
     Ok(read_dem(Path::new(name), &ReadOptions::default())?.raster)
 }
@@ -343,15 +357,44 @@ mod tests {
             [train]
             start = { model = "stage1" }
             [data]
-            train = ["synthvar:1", "synth:2", "dems/a.tif", "/abs/b.tif"]
+            train = ["synthvar:1", "synth:2", "synthmix:4", "dems/a.tif", "/abs/b.tif"]
             validation = "synthvar:3"
         "#;
         let cfg = TrainConfig::parse(text, Some(Path::new("/cfg"))).unwrap();
         assert_eq!(
             cfg.data.train,
-            ["synthvar:1", "synth:2", "/cfg/dems/a.tif", "/abs/b.tif"]
+            [
+                "synthvar:1",
+                "synth:2",
+                "synthmix:4",
+                "/cfg/dems/a.tif",
+                "/abs/b.tif"
+            ]
         );
         assert_eq!(cfg.data.validation, "synthvar:3");
         assert_eq!(cfg.train.start, Start::Model("/cfg/stage1".into()));
+    }
+
+    #[test]
+    fn each_synthesized_style_loads_and_a_bad_seed_is_named() {
+        let data = DataConfig {
+            synth_cells: 64,
+            ..DataConfig::default()
+        };
+        let mix = load_dem("synthmix:5", &data).unwrap();
+        assert_eq!((mix.width(), mix.height()), (64, 64));
+        assert_eq!(
+            mix.data(),
+            synthesize(&TerrainConfig::mixed(64, 64, 1.0, 5))
+                .unwrap()
+                .data()
+        );
+        assert_ne!(mix.data(), load_dem("synthvar:5", &data).unwrap().data());
+        assert_ne!(mix.data(), load_dem("synth:5", &data).unwrap().data());
+        let e = load_dem("synthmix:five", &data).unwrap_err().to_string();
+        assert!(
+            e.contains("\"synthmix:five\": synthmix: needs an integer seed"),
+            "{e}"
+        );
     }
 }

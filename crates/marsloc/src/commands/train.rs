@@ -304,7 +304,7 @@ pub struct CalibrateArgs {
     /// the calibration settings ([train] calibration_*).
     #[arg(long)]
     pub config: PathBuf,
-    /// Calibration DEMs, comma-separated: files, synth:SEED or synthvar:SEED
+    /// Calibration DEMs, comma-separated: files, synth:SEED, synthvar:SEED or synthmix:SEED
     /// (default: the config's train.calibration_dems, else data.validation);
     /// never one the model trained on.
     #[arg(long, value_delimiter = ',')]
