@@ -109,6 +109,21 @@ type Chart<'a, 'b> = ChartContext<
     Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
 >;
 
+/// Length of the tick marks, pixels: long enough to read as a mark, where
+/// plotters' default reads as a dot after the label ("1.0.").
+const TICK_PX: u32 = 6;
+
+/// A tick label: at most four decimals, without trailing zeros or a
+/// trailing point ("2", "0.35", "-12.5"), as a reader writes the number.
+fn tick(v: &f64) -> String {
+    let text = format!("{v:.4}");
+    let text = text.trim_end_matches('0').trim_end_matches('.');
+    match text {
+        "-0" | "" => "0".to_string(),
+        t => t.to_string(),
+    }
+}
+
 /// The titled, labelled axes every x-y chart shares.
 fn frame<'a, 'b>(
     root: &'a DrawingArea<Canvas<'b>, plotters::coord::Shift>,
@@ -127,7 +142,10 @@ fn frame<'a, 'b>(
         .configure_mesh()
         .x_desc(&style.x_label)
         .y_desc(&style.y_label)
+        .x_label_formatter(&tick)
+        .y_label_formatter(&tick)
         .label_style((FONT_FAMILY, 14))
+        .set_all_tick_mark_size(TICK_PX)
         .draw()
         .map_err(err)?;
     Ok(chart)
@@ -250,8 +268,10 @@ pub fn boxplot(style: &ChartStyle, groups: &[(String, Vec<f64>)]) -> Result<RgbI
                     String::new()
                 }
             })
+            .y_label_formatter(&tick)
             .disable_x_mesh()
             .label_style((FONT_FAMILY, 14))
+            .set_all_tick_mark_size(TICK_PX)
             .draw()
             .map_err(err)?;
         for (i, (_, values)) in groups.iter().enumerate() {
@@ -359,7 +379,10 @@ pub fn render_heatmap(map: &ScoreMap, marks: &[Mark], title: &str) -> Result<Rgb
             .disable_mesh()
             .x_desc("east of prior (m)")
             .y_desc("north of prior (m)")
+            .x_label_formatter(&tick)
+            .y_label_formatter(&tick)
             .label_style((FONT_FAMILY, 13))
+            .set_all_tick_mark_size(TICK_PX)
             .draw()
             .map_err(err)?;
         let step = map.step_m;
@@ -465,6 +488,23 @@ pub fn fix_heatmap(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tick_labels_read_as_numbers() {
+        let cases = [
+            (2.0, "2"),
+            (60.0, "60"),
+            (0.35, "0.35"),
+            (0.1 + 0.2, "0.3"),
+            (-12.5, "-12.5"),
+            (-0.00001, "0"),
+            (0.0, "0"),
+            (1e-4, "0.0001"),
+        ];
+        for (v, want) in cases {
+            assert_eq!(tick(&v), want, "{v}");
+        }
+    }
 
     #[test]
     fn quartiles_and_cdf() {
