@@ -149,3 +149,36 @@ fn the_limits_leave_real_work_alone() {
         .success()
         .stderr(predicate::str::contains("wrote"));
 }
+
+#[test]
+fn a_missing_dem_is_named_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    for args in [
+        &[
+            "localize",
+            "--dem",
+            "no-such.tif",
+            "--local",
+            "l.tif",
+            "--prior",
+            "0,0",
+        ][..],
+        &[
+            "evaluate",
+            "--dem",
+            "no-such.tif",
+            "--methods",
+            "ncc",
+            "--count",
+            "2",
+            "-o",
+            "out",
+        ][..],
+    ] {
+        refused(d, args, &["no-such.tif"]);
+        let out = marsloc().current_dir(d).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.matches("no-such.tif").count(), 1, "{args:?}: {err}");
+    }
+}
