@@ -13,8 +13,10 @@
 //! at a time, through a transposed copy of the input per group, and batch
 //! statistics through transposed copies of the activation and of its
 //! gradient (`../shared/notes/burn-on-cpu.md`). Each kernel walks a tap's rows as one
-//! contiguous run of columns (strided at stride 2), which the compiler
-//! vectorises at stride 1; every output value is computed by one loop in a
+//! contiguous run of columns, which the compiler vectorises: at stride 2
+//! the plane is first split into its even and then its odd columns, row by
+//! row ([`split_columns`]), so that a tap's every other column is one run
+//! there too. Every output value is computed by one loop in a
 //! fixed order, so results do not depend on the thread count. Each kernel
 //! is compiled twice, portable and for AVX2 + FMA, and picks one at run
 //! time (`multiversion!`): a portable x86-64 build otherwise gets only
@@ -91,16 +93,88 @@ fn for_each_tap(
     }
 }
 
+/// The index of column `c` in a `w`-wide row split into its even columns,
+/// then its odd ones.
+#[inline(always)]
+fn split_index(c: usize, w: usize) -> usize {
+    if c.is_multiple_of(2) {
+        c / 2
+    } else {
+        w.div_ceil(2) + c / 2
+    }
+}
+
+/// `x` (`h x w`) with each row's even columns first, then its odd ones
+/// ([`split_index`]): the columns a stride-2 tap reads, `x0, x0 + 2, ...`,
+/// are then one contiguous run from `split_index(x0)`.
+#[inline(always)]
+fn split_columns(x: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let mut out = vec![0.0; h * w];
+    let even = w.div_ceil(2);
+    for (row, dst) in x[..h * w].chunks_exact(w).zip(out.chunks_exact_mut(w)) {
+        let (e, o) = dst.split_at_mut(even);
+        e.iter_mut()
+            .zip(row.iter().step_by(2))
+            .for_each(|(d, &v)| *d = v);
+        o.iter_mut()
+            .zip(row.iter().skip(1).step_by(2))
+            .for_each(|(d, &v)| *d = v);
+    }
+    out
+}
+
+/// The plane a tap walk reads contiguously, and where in a row the run of
+/// a tap starting at column `x0` begins: `x` itself at stride 1, its
+/// [`split_columns`] at stride 2. Other strides have no contiguous form and
+/// walk `x` with `step_by`.
+struct Runs<'a> {
+    plane: std::borrow::Cow<'a, [f32]>,
+    split: bool,
+    w: usize,
+}
+
+impl<'a> Runs<'a> {
+    #[inline(always)]
+    fn new(g: &Geometry, x: &'a [f32]) -> Self {
+        let split = g.stride == 2;
+        let plane = if split {
+            std::borrow::Cow::Owned(split_columns(x, g.h, g.w))
+        } else {
+            std::borrow::Cow::Borrowed(&x[..g.h * g.w])
+        };
+        Self {
+            plane,
+            split,
+            w: g.w,
+        }
+    }
+
+    /// The run of row `iy` that starts at column `x0`: at strides 1 and 2
+    /// its consecutive values are the tap's consecutive columns; at other
+    /// strides every `stride`-th value is.
+    #[inline(always)]
+    fn row(&self, iy: usize, x0: usize) -> &[f32] {
+        let start = if self.split {
+            split_index(x0, self.w)
+        } else {
+            x0
+        };
+        &self.plane[iy * self.w + start..(iy + 1) * self.w]
+    }
+}
+
 multiversion! {
 /// `out = x (*) k` on one plane: `x` is `g.h x g.w`, `out` is `g.oh x g.ow`
 /// (overwritten), `k` is the 3 x 3 kernel, row-major.
 pub fn depthwise_plane(g: &Geometry, x: &[f32], k: &[f32; 9], out: &mut [f32]) {
     assert!(x.len() >= g.h * g.w && out.len() >= g.oh * g.ow);
     out[..g.oh * g.ow].fill(0.0);
+    let runs = Runs::new(g, x);
+    let contiguous = g.stride <= 2;
     for_each_tap(g, k, |iy, oy, x0, cols, kv| {
-        let (xs, o) = (&x[iy * g.w + x0..(iy + 1) * g.w], &mut out[oy * g.ow..][cols]);
-        // Stride 1 as a plain zip, which vectorises; `step_by` does not.
-        if g.stride == 1 {
+        let (xs, o) = (runs.row(iy, x0), &mut out[oy * g.ow..][cols]);
+        // A plain zip vectorises; `step_by` does not.
+        if contiguous {
             o.iter_mut().zip(xs).for_each(|(o, &xv)| *o += kv * xv);
         } else {
             o.iter_mut().zip(xs.iter().step_by(g.stride)).for_each(|(o, &xv)| *o += kv * xv);
@@ -114,7 +188,23 @@ multiversion! {
 /// overwritten) from the output gradient `gout` (`g.oh x g.ow`).
 pub fn depthwise_plane_x_grad(g: &Geometry, k: &[f32; 9], gout: &[f32], gx: &mut [f32]) {
     assert!(gout.len() >= g.oh * g.ow && gx.len() >= g.h * g.w);
-    gx[..g.h * g.w].fill(0.0);
+    let n = g.h * g.w;
+    if g.stride == 2 {
+        // Summed on the split columns, where each tap is one run, then put back in place.
+        let mut split = vec![0.0f32; n];
+        for_each_tap(g, k, |iy, oy, x0, cols, kv| {
+            let start = iy * g.w + split_index(x0, g.w);
+            let (xs, gr) = (&mut split[start..(iy + 1) * g.w], &gout[oy * g.ow..][cols]);
+            xs.iter_mut().zip(gr).for_each(|(xv, &gv)| *xv += kv * gv);
+        });
+        for (dst, row) in gx[..n].chunks_exact_mut(g.w).zip(split.chunks_exact(g.w)) {
+            let (e, o) = row.split_at(g.w.div_ceil(2));
+            dst.iter_mut().step_by(2).zip(e).for_each(|(d, &v)| *d = v);
+            dst.iter_mut().skip(1).step_by(2).zip(o).for_each(|(d, &v)| *d = v);
+        }
+        return;
+    }
+    gx[..n].fill(0.0);
     for_each_tap(g, k, |iy, oy, x0, cols, kv| {
         let (xs, gr) = (&mut gx[iy * g.w + x0..(iy + 1) * g.w], &gout[oy * g.ow..][cols]);
         if g.stride == 1 {
@@ -131,6 +221,8 @@ multiversion! {
 /// `acc` (row-major 3 x 3): `acc[t] += sum over outputs of gout * x at tap t`.
 pub fn depthwise_plane_w_grad(g: &Geometry, x: &[f32], gout: &[f32], acc: &mut [f32; 9]) {
     assert!(x.len() >= g.h * g.w && gout.len() >= g.oh * g.ow);
+    let runs = Runs::new(g, x);
+    let contiguous = g.stride <= 2;
     for ky in 0..3 {
         for kx in 0..3 {
             let cols = valid(kx, g.stride, g.left, g.w, g.ow);
@@ -140,13 +232,13 @@ pub fn depthwise_plane_w_grad(g: &Geometry, x: &[f32], gout: &[f32], acc: &mut [
             let x0 = src(cols.start, kx, g.stride, g.left);
             let mut sum = 0.0f32;
             for oy in valid(ky, g.stride, g.top, g.h, g.oh) {
-                let xrow = &x[src(oy, ky, g.stride, g.top) * g.w..][..g.w];
+                let xrow = runs.row(src(oy, ky, g.stride, g.top), x0);
                 let gr = &gout[oy * g.ow..][cols.clone()];
-                sum += if g.stride == 1 {
-                    dot(gr, &xrow[x0..])
+                sum += if contiguous {
+                    dot(gr, xrow)
                 } else {
                     gr.iter()
-                        .zip(xrow[x0..].iter().step_by(g.stride))
+                        .zip(xrow.iter().step_by(g.stride))
                         .map(|(a, b)| a * b)
                         .sum::<f32>()
                 };
