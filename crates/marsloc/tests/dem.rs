@@ -138,6 +138,27 @@ fn convert_point_cloud_with_filter_resolution_and_colour() {
 }
 
 #[test]
+fn fill_holes_makes_a_whole_dtm_from_ground_returns() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("dtm.tif");
+    marsloc()
+        .args(["dem", "convert", "--ground-only", "--fill-holes"])
+        .arg(data("quebec_lidar_points.ply"))
+        .arg(&out)
+        .assert()
+        .success()
+        .stderr(predicate::str::contains("81796 valid, 74043 filled"));
+    let (filled, sparse) = (
+        info_json(&out, &[]),
+        info_json(&data("quebec_lidar_points.ply"), &["--ground-only"]),
+    );
+    assert_eq!(filled["missing_cells"], 0);
+    // Filled cells stay within the returns' range (harmonic: no overshoot).
+    assert!(filled["min"].as_f64().unwrap() >= sparse["min"].as_f64().unwrap());
+    assert!(filled["max"].as_f64().unwrap() <= sparse["max"].as_f64().unwrap());
+}
+
+#[test]
 fn render_writes_a_png() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("gale.png");

@@ -41,6 +41,12 @@ pub enum DemCommand {
         /// For point clouds with red/green/blue: also write the mean colour per cell as PNG.
         #[arg(long, value_name = "PNG")]
         color: Option<PathBuf>,
+        /// Fill every missing cell from the valid ones around it (harmonic
+        /// interpolation, smooth and without overshoot), as a lidar DTM is
+        /// interpolated between its ground returns. It fills edge wedges
+        /// too, so clip the result to the surveyed area you trust.
+        #[arg(long)]
+        fill_holes: bool,
     },
     /// Draw a DEM as shaded relief with a colour bar in metres and a scale bar.
     Render {
@@ -223,6 +229,7 @@ pub fn run(cmd: DemCommand) -> Result<()> {
             output,
             points,
             color,
+            fill_holes,
         } => {
             let output = output.path();
             // Check the output name before reading anything.
@@ -231,12 +238,18 @@ pub fn run(cmd: DemCommand) -> Result<()> {
             if let Some(png) = &color {
                 io::check_output(png, &[input.as_path(), output.as_path()])?;
             }
-            let dem = points.read(&input)?;
+            let mut dem = points.read(&input)?;
             if color.is_some() && dem.color.is_none() {
                 bail!(
                     "{}: --color needs a point cloud with red, green and blue",
                     input.display()
                 );
+            }
+            let before = dem.raster.stats();
+            let missing = before.cells - before.valid;
+            if fill_holes {
+                dem.raster = marsloc_core::inpaint::inpaint(&dem.raster)
+                    .with_context(|| format!("{}: --fill-holes", input.display()))?;
             }
             io::write_raster(&dem.raster, &output)?;
             if let (Some(png), Some(c)) = (color, &dem.color) {
@@ -249,8 +262,13 @@ pub fn run(cmd: DemCommand) -> Result<()> {
                 eprintln!("wrote {}", png.display());
             }
             let s = dem.raster.stats();
+            let filled = if fill_holes {
+                format!(", {missing} filled")
+            } else {
+                String::new()
+            };
             eprintln!(
-                "wrote {} ({} x {} cells, {} m, {} valid)",
+                "wrote {} ({} x {} cells, {} m, {} valid{filled})",
                 output.display(),
                 dem.raster.width(),
                 dem.raster.height(),
