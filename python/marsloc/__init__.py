@@ -4,7 +4,9 @@ The Rust library behind the ``marsloc`` CLI, with numpy arrays in and out:
 
 - :func:`read_dem` reads any DEM the CLI reads (GeoTIFF, PDS3 ``.IMG``,
   PLY point clouds, NPY) into a :class:`Dem`, whose ``array`` is the
-  raster itself, not a copy.
+  raster itself, not a copy; :func:`synthesize` makes terrain in the
+  styles of ``marsloc sim terrain --style`` (the training tiles
+  ``synth:``, ``synthvar:`` and ``synthmix:``).
 - :class:`PairGenerator` makes the training pairs of ``marsloc train`` and
   ``marsloc dataset export`` (same seed, same pairs) on background threads,
   without holding the GIL.
@@ -25,7 +27,7 @@ from typing import Any, Iterable, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from . import _marsloc
-from ._marsloc import Dem, Fix, Model, PairGenerator, __version__, read_dem
+from ._marsloc import Dem, Fix, Model, PairGenerator, __version__, read_dem, synthesize
 
 __all__ = [
     "Dem",
@@ -35,6 +37,7 @@ __all__ = [
     "evaluate",
     "localize",
     "read_dem",
+    "synthesize",
     "__version__",
 ]
 

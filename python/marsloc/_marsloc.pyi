@@ -35,6 +35,13 @@ class Dem:
     def write(self, path: _Path) -> None: ...
 
 def read_dem(path: _Path, point_resolution: float = 1.0) -> Dem: ...
+def synthesize(
+    size: int,
+    seed: int = 0,
+    style: str = "default",
+    resolution: float = 1.0,
+    height: Optional[int] = None,
+) -> Dem: ...
 
 class Batches(Iterator[_Batch]):
     def __iter__(self) -> Batches: ...

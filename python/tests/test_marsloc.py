@@ -36,6 +36,17 @@ def test_read_dem_exposes_the_raster_without_a_copy(data):
     assert "EPSG" in (marsloc.read_dem(data / "quebec_lidar_points.ply").crs or "")
 
 
+def test_synthesize_gives_the_clis_tiles(cli, tmp_path):
+    for style in ["default", "varied", "mixed"]:
+        out = tmp_path / f"{style}.tif"
+        run(cli, "sim", "terrain", "--size", 80, "--height", 60, "--seed", 9, "--style", style, "-o", out)
+        dem = marsloc.synthesize(80, seed=9, style=style, height=60)
+        assert dem.shape == (60, 80)
+        np.testing.assert_array_equal(dem.array, marsloc.read_dem(out).array)
+    with pytest.raises(ValueError, match="use default, varied or mixed"):
+        marsloc.synthesize(80, style="rough")
+
+
 def test_write_round_trips_and_never_overwrites_its_input(data, tmp_path):
     dem = marsloc.read_dem(data / GALE)
     out = tmp_path / "copy.tif"

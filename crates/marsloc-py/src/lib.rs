@@ -18,6 +18,7 @@ use marsloc_core::matching::{Method, Models, load_matcher, matcher};
 use marsloc_core::raster::{Crs, GeoTransform};
 use marsloc_core::search::{Search, Strategy};
 use marsloc_core::sim::pairs::{PairGenerator as CoreGenerator, PairMix, PairSource, SimConfig};
+use marsloc_core::sim::terrain::{TerrainStyle, synthesize as synthesize_terrain};
 use marsloc_core::{Error, Raster};
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyOSError, PyValueError};
@@ -205,6 +206,26 @@ fn read_dem(py: Python<'_>, path: PathBuf, point_resolution: f64) -> PyResult<De
     };
     let dem = py.detach(|| io::read_dem(&path, &opts)).map_err(py_err)?;
     Dem::of(py, dem.raster, dem.nodata, Some(path))
+}
+
+/// Synthesizes terrain, metres: `size` columns (and rows, unless `height`
+/// is given) of `resolution` m in a named `style` (`default`, `varied`,
+/// `mixed`), the same tiles as `marsloc sim terrain --style` and training
+/// configs' `synth:`, `synthvar:` and `synthmix:` names.
+#[pyfunction]
+#[pyo3(signature = (size, seed = 0, style = "default", resolution = 1.0, height = None))]
+fn synthesize(
+    py: Python<'_>,
+    size: usize,
+    seed: u64,
+    style: &str,
+    resolution: f64,
+    height: Option<usize>,
+) -> PyResult<Dem> {
+    let style: TerrainStyle = style.parse().map_err(py_err)?;
+    let cfg = style.config(size, height.unwrap_or(size), resolution, seed);
+    let raster = py.detach(|| synthesize_terrain(&cfg)).map_err(py_err)?;
+    Dem::of(py, raster, None, None)
 }
 
 /// Simulation settings from a dict or TOML text (None: the defaults).
@@ -818,6 +839,7 @@ fn _marsloc(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Fix>()?;
     m.add_class::<Model>()?;
     m.add_function(wrap_pyfunction!(read_dem, m)?)?;
+    m.add_function(wrap_pyfunction!(synthesize, m)?)?;
     m.add_function(wrap_pyfunction!(localize, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     Ok(())

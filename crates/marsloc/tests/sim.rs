@@ -57,6 +57,51 @@ fn terrain_is_seeded_and_sized() {
 }
 
 #[test]
+fn terrain_styles_are_the_training_tiles_and_refuse_a_config_beside_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let tile = |style: &str, seed: &str| {
+        let p = dir.path().join(format!("{style}-{seed}.tif"));
+        marsloc()
+            .args([
+                "sim", "terrain", "--size", "96", "--style", style, "--seed", seed, "-o",
+            ])
+            .arg(&p)
+            .assert()
+            .success();
+        std::fs::read(&p).unwrap()
+    };
+    let plain = dir.path().join("plain.tif");
+    marsloc()
+        .args(["sim", "terrain", "--size", "96", "--seed", "3", "-o"])
+        .arg(&plain)
+        .assert()
+        .success();
+    assert_eq!(tile("default", "3"), std::fs::read(&plain).unwrap());
+    let (varied, mixed) = (tile("varied", "3"), tile("mixed", "3"));
+    assert_ne!(varied, mixed);
+    assert_ne!(varied, std::fs::read(&plain).unwrap());
+    assert_eq!(mixed, tile("mixed", "3"));
+    let cfg = dir.path().join("t.toml");
+    std::fs::write(&cfg, "hurst = 0.5\n").unwrap();
+    let e = marsloc()
+        .args(["sim", "terrain", "--style", "mixed", "--config"])
+        .arg(&cfg)
+        .arg("-o")
+        .arg(dir.path().join("never.tif"))
+        .output()
+        .unwrap();
+    assert_eq!(e.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&e.stderr).contains("--config"));
+    let e = marsloc()
+        .args(["sim", "terrain", "--style", "rough", "-o"])
+        .arg(dir.path().join("never.tif"))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&e.stderr).contains("use default, varied or mixed"));
+    assert!(!dir.path().join("never.tif").exists());
+}
+
+#[test]
 fn occlude_hides_cells_of_a_real_dem() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("occ.tif");

@@ -223,6 +223,94 @@ impl TerrainConfig {
     }
 }
 
+/// A named family of terrain: the one home of the names training configs
+/// (`synth:SEED`, `synthvar:SEED`, `synthmix:SEED`), `marsloc sim terrain
+/// --style` and Python's `synthesize` use for a [`TerrainConfig`], so a
+/// training tile can be made again anywhere from its name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TerrainStyle {
+    /// [`TerrainConfig::default`]: a cratered Martian plain.
+    Default,
+    /// [`TerrainConfig::varied`]: roughness, relief, craters and rocks drawn from the seed.
+    Varied,
+    /// [`TerrainConfig::mixed`]: varied, with ridges or valleys and vertical steps.
+    Mixed,
+}
+
+impl TerrainStyle {
+    /// Every style, in the order of their names' documentation.
+    pub const ALL: [TerrainStyle; 3] = [Self::Default, Self::Varied, Self::Mixed];
+
+    /// The style's name (`default`, `varied`, `mixed`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Default => "default",
+            Self::Varied => "varied",
+            Self::Mixed => "mixed",
+        }
+    }
+
+    /// The prefix of a DEM name that asks for a tile of this style.
+    pub fn prefix(self) -> &'static str {
+        match self {
+            Self::Default => "synth:",
+            Self::Varied => "synthvar:",
+            Self::Mixed => "synthmix:",
+        }
+    }
+
+    /// The config of a `width x height` tile at `resolution_m` for `seed`.
+    pub fn config(
+        self,
+        width: usize,
+        height: usize,
+        resolution_m: f64,
+        seed: u64,
+    ) -> TerrainConfig {
+        match self {
+            Self::Default => TerrainConfig {
+                width,
+                height,
+                resolution_m,
+                seed,
+                ..TerrainConfig::default()
+            },
+            Self::Varied => TerrainConfig::varied(width, height, resolution_m, seed),
+            Self::Mixed => TerrainConfig::mixed(width, height, resolution_m, seed),
+        }
+    }
+
+    /// The style and seed a DEM name asks for (`synthmix:12`); `None` for a
+    /// name that is no synthesized tile (a file path), an error for a
+    /// style prefix without an integer seed.
+    pub fn parse_name(name: &str) -> Option<Result<(Self, u64)>> {
+        Self::ALL.into_iter().find_map(|style| {
+            let seed = name.strip_prefix(style.prefix())?;
+            Some(seed.parse().map(|seed| (style, seed)).map_err(|_| {
+                Error::invalid(format!(
+                    "\"{name}\": {} needs an integer seed",
+                    style.prefix()
+                ))
+            }))
+        })
+    }
+}
+
+impl std::str::FromStr for TerrainStyle {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| {
+                Error::invalid(format!(
+                    "unknown terrain style {s:?}: use default, varied or mixed"
+                ))
+            })
+    }
+}
+
 /// The most craters and rocks one terrain may expect to hold.
 const MAX_FEATURES: f64 = 1e7;
 
@@ -545,6 +633,38 @@ mod tests {
         })
         .unwrap();
         assert_eq!(off.data(), smooth.data());
+    }
+
+    #[test]
+    fn style_names_round_trip_and_bad_seeds_are_named() {
+        for style in TerrainStyle::ALL {
+            assert_eq!(style.name().parse::<TerrainStyle>().unwrap(), style);
+            let name = format!("{}42", style.prefix());
+            let (back, seed) = TerrainStyle::parse_name(&name).unwrap().unwrap();
+            assert_eq!((back, seed), (style, 42));
+            assert_eq!(style.config(64, 32, 2.0, 42).seed, 42);
+            assert_eq!(
+                (
+                    style.config(64, 32, 2.0, 42).width,
+                    style.config(64, 32, 2.0, 42).height
+                ),
+                (64, 32)
+            );
+        }
+        assert_eq!(
+            TerrainStyle::Mixed.config(8, 8, 1.0, 3),
+            TerrainConfig::mixed(8, 8, 1.0, 3)
+        );
+        assert!(TerrainStyle::parse_name("dems/synth:1.tif").is_none());
+        let e = TerrainStyle::parse_name("synthvar:x")
+            .unwrap()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("\"synthvar:x\": synthvar: needs an integer seed"),
+            "{e}"
+        );
+        assert!("rough".parse::<TerrainStyle>().is_err());
     }
 
     #[test]

@@ -11,7 +11,7 @@ use marsloc_core::config::{Valid, Validate, variant_from_str};
 use marsloc_core::io::{ReadOptions, read_dem};
 use marsloc_core::netconfig::ModelConfig;
 use marsloc_core::sim::pairs::{Grouping, SimConfig};
-use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use marsloc_core::sim::terrain::{TerrainStyle, synthesize};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -269,35 +269,9 @@ pub(crate) fn resolve_path(base: &Path, p: &mut String) {
     }
 }
 
-/// True for a DEM name [`load_dem`] synthesizes (`synth:`, `synthvar:`, `synthmix:`).
+/// True for a DEM name [`load_dem`] synthesizes ([`TerrainStyle::parse_name`]).
 fn is_synthesized(name: &str) -> bool {
-    synthesized_style(name).is_some()
-}
-
-/// The terrain styles a DEM name can ask for: prefix, and the config of a
-/// `cells` x `cells` tile at `resolution_m` for a seed.
-type Style = fn(usize, f64, u64) -> TerrainConfig;
-const STYLES: [(&str, Style); 3] = [
-    ("synth:", |cells, resolution_m, seed| TerrainConfig {
-        width: cells,
-        height: cells,
-        resolution_m,
-        seed,
-        ..TerrainConfig::default()
-    }),
-    ("synthvar:", |cells, res, seed| {
-        TerrainConfig::varied(cells, cells, res, seed)
-    }),
-    ("synthmix:", |cells, res, seed| {
-        TerrainConfig::mixed(cells, cells, res, seed)
-    }),
-];
-
-/// The style and the seed text of a synthesized DEM name.
-fn synthesized_style(name: &str) -> Option<(&'static str, Style, &str)> {
-    STYLES
-        .iter()
-        .find_map(|&(prefix, style)| name.strip_prefix(prefix).map(|seed| (prefix, style, seed)))
+    TerrainStyle::parse_name(name).is_some()
 }
 
 impl DataConfig {
@@ -310,19 +284,14 @@ impl DataConfig {
 }
 
 /// Reads a DEM by name: a file, `synth:SEED` (the default Mars-like style),
-/// `synthvar:SEED` (a style drawn from the seed, [`TerrainConfig::varied`])
+/// `synthvar:SEED` (a style drawn from the seed, [`marsloc_core::sim::terrain::TerrainConfig::varied`])
 /// or `synthmix:SEED` (that widened towards eroded, stepped Earth DEMs,
-/// [`TerrainConfig::mixed`]), synthesized at the configured size.
+/// [`marsloc_core::sim::terrain::TerrainConfig::mixed`]), synthesized at the configured size.
 pub fn load_dem(name: &str, data: &DataConfig) -> Result<Raster> {
-    if let Some((prefix, style, seed)) = synthesized_style(name) {
-        let seed: u64 = seed
-            .parse()
-            .map_err(|_| Error::Config(format!("\"{name}\": {prefix} needs an integer seed")))?;
-        return Ok(synthesize(&style(
-            data.synth_cells,
-            data.synth_resolution_m,
-            seed,
-        ))?);
+    if let Some(named) = TerrainStyle::parse_name(name) {
+        let (style, seed) = named.map_err(|e| Error::Config(e.to_string()))?;
+        let (cells, res) = (data.synth_cells, data.synth_resolution_m);
+        return Ok(synthesize(&style.config(cells, cells, res, seed))?);
     }
     Ok(read_dem(Path::new(name), &ReadOptions::default())?.raster)
 }
@@ -385,9 +354,11 @@ mod tests {
         assert_eq!((mix.width(), mix.height()), (64, 64));
         assert_eq!(
             mix.data(),
-            synthesize(&TerrainConfig::mixed(64, 64, 1.0, 5))
-                .unwrap()
-                .data()
+            synthesize(&marsloc_core::sim::terrain::TerrainConfig::mixed(
+                64, 64, 1.0, 5
+            ))
+            .unwrap()
+            .data()
         );
         assert_ne!(mix.data(), load_dem("synthvar:5", &data).unwrap().data());
         assert_ne!(mix.data(), load_dem("synth:5", &data).unwrap().data());

@@ -4,7 +4,7 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use marsloc_core::io::{self, ReadOptions};
 use marsloc_core::sim::occlusion::{OcclusionOptions, occlude};
-use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
+use marsloc_core::sim::terrain::{TerrainConfig, TerrainStyle, synthesize};
 use std::path::PathBuf;
 
 /// The `sim` verbs.
@@ -16,7 +16,10 @@ pub enum SimCommand {
     /// --config TOML may set any TerrainConfig field (hurst, relief_std_m,
     /// crater_density_per_km2, crater_min_diameter_m, crater_max_diameter_m,
     /// crater_sfd_slope, crater_depth_ratio, crater_rim_ratio,
-    /// rock_density_per_m2, ...); command-line options override it.
+    /// rock_density_per_m2, ridge_m, ridge_wavelength_m, quantum_m, ...);
+    /// command-line options override it. --style varied or mixed draws the
+    /// style from the seed instead, as training configs' synthvar:SEED and
+    /// synthmix:SEED tiles do (the same size and seed give the same tile).
     Terrain {
         /// Columns (and rows, unless --height is given).
         #[arg(long, default_value_t = 512)]
@@ -33,6 +36,12 @@ pub enum SimCommand {
         /// TOML with terrain parameters.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// A named style instead of --config: default (a cratered Martian
+        /// plain), varied (roughness, relief, craters and rocks drawn from
+        /// the seed) or mixed (varied, most seeds with ridges or valleys,
+        /// some stored in steps of 0.1 m, a foot or 1 m).
+        #[arg(long, conflicts_with = "config", value_parser = parse_style)]
+        style: Option<TerrainStyle>,
         /// Output GeoTIFF (.tif) or NPY (.npy).
         #[arg(short, long)]
         output: PathBuf,
@@ -58,6 +67,11 @@ pub enum SimCommand {
     Traverse(super::traverse::TraverseArgs),
 }
 
+/// `--style`: a [`TerrainStyle`] by name.
+fn parse_style(s: &str) -> Result<TerrainStyle, String> {
+    s.parse().map_err(|e: marsloc_core::Error| e.to_string())
+}
+
 /// Runs one `sim` verb.
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
@@ -67,14 +81,21 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             resolution,
             seed,
             config,
+            style,
             output,
             preview,
         } => {
-            let mut cfg: TerrainConfig = super::read_toml_or_default(config.as_deref())?;
-            cfg.width = size;
-            cfg.height = height.unwrap_or(size);
-            cfg.resolution_m = resolution;
-            cfg.seed = seed;
+            let height = height.unwrap_or(size);
+            let cfg = match style {
+                Some(style) => style.config(size, height, resolution, seed),
+                None => TerrainConfig {
+                    width: size,
+                    height,
+                    resolution_m: resolution,
+                    seed,
+                    ..super::read_toml_or_default(config.as_deref())?
+                },
+            };
             io::RasterFormat::from_path(&output)?;
             for p in std::iter::once(&output).chain(preview.as_ref()) {
                 io::check_output(p, &[])?;
