@@ -144,11 +144,11 @@ impl TerrainConfig {
     pub fn mixed(width: usize, height: usize, resolution_m: f64, seed: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d69_7865_6421);
         let ridge_m = if rng.random_bool(0.75) {
-            let height = (rng.random_range(1.0f64.ln()..40.0f64.ln())).exp();
+            let crest_m = (rng.random_range(1.0f64.ln()..40.0f64.ln())).exp();
             if rng.random_bool(0.5) {
-                height
+                crest_m
             } else {
-                -height
+                -crest_m
             }
         } else {
             0.0
