@@ -43,7 +43,7 @@ def test_synthesize_gives_the_clis_tiles(cli, tmp_path):
         dem = marsloc.synthesize(80, seed=9, style=style, height=60)
         assert dem.shape == (60, 80)
         np.testing.assert_array_equal(dem.array, marsloc.read_dem(out).array)
-    with pytest.raises(ValueError, match="use default, varied or mixed"):
+    with pytest.raises(ValueError, match="expected one of `default`, `varied`, `mixed`"):
         marsloc.synthesize(80, style="rough")
 
 

@@ -97,7 +97,9 @@ fn terrain_styles_are_the_training_tiles_and_refuse_a_config_beside_them() {
         .arg(dir.path().join("never.tif"))
         .output()
         .unwrap();
-    assert!(String::from_utf8_lossy(&e.stderr).contains("use default, varied or mixed"));
+    assert!(
+        String::from_utf8_lossy(&e.stderr).contains("expected one of `default`, `varied`, `mixed`")
+    );
     assert!(!dir.path().join("never.tif").exists());
 }
 

@@ -227,7 +227,8 @@ impl TerrainConfig {
 /// (`synth:SEED`, `synthvar:SEED`, `synthmix:SEED`), `marsloc sim terrain
 /// --style` and Python's `synthesize` use for a [`TerrainConfig`], so a
 /// training tile can be made again anywhere from its name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum TerrainStyle {
     /// [`TerrainConfig::default`]: a cratered Martian plain.
     Default,
@@ -300,14 +301,8 @@ impl std::str::FromStr for TerrainStyle {
     type Err = Error;
 
     fn from_str(s: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|t| t.name() == s)
-            .ok_or_else(|| {
-                Error::invalid(format!(
-                    "unknown terrain style {s:?}: use default, varied or mixed"
-                ))
-            })
+        crate::config::variant_from_str(s)
+            .map_err(|e| Error::invalid(format!("terrain style {s:?}: {e}")))
     }
 }
 
