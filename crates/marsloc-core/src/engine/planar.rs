@@ -109,16 +109,10 @@ fn split_index(c: usize, w: usize) -> usize {
 /// are then one contiguous run from `split_index(x0)`.
 #[inline(always)]
 fn split_columns(x: &[f32], h: usize, w: usize) -> Vec<f32> {
-    let mut out = vec![0.0; h * w];
-    let even = w.div_ceil(2);
-    for (row, dst) in x[..h * w].chunks_exact(w).zip(out.chunks_exact_mut(w)) {
-        let (e, o) = dst.split_at_mut(even);
-        e.iter_mut()
-            .zip(row.iter().step_by(2))
-            .for_each(|(d, &v)| *d = v);
-        o.iter_mut()
-            .zip(row.iter().skip(1).step_by(2))
-            .for_each(|(d, &v)| *d = v);
+    let mut out = Vec::with_capacity(h * w);
+    for row in x[..h * w].chunks_exact(w) {
+        out.extend(row.iter().step_by(2));
+        out.extend(row.iter().skip(1).step_by(2));
     }
     out
 }
