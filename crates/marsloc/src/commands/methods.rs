@@ -84,11 +84,12 @@ impl SearchArgs {
 }
 
 /// Reads a DEM, the error naming the file once: the reader's I/O and
-/// format errors already name it, anything else gets it in front.
+/// format errors carry it already, anything else gets it in front.
 pub fn read(p: &Path) -> Result<Raster> {
+    use marsloc_core::Error;
     match read_dem(p, &ReadOptions::default()) {
         Ok(dem) => Ok(dem.raster),
-        Err(e) if e.to_string().contains(&p.display().to_string()) => Err(e.into()),
+        Err(e @ (Error::Io { .. } | Error::Format { .. })) => Err(e.into()),
         Err(e) => Err(anyhow::Error::from(e).context(p.display().to_string())),
     }
 }
