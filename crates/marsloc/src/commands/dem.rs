@@ -245,11 +245,12 @@ pub fn run(cmd: DemCommand) -> Result<()> {
                     input.display()
                 );
             }
-            let before = dem.raster.stats();
-            let missing = before.cells - before.valid;
+            let mut filled = String::new();
             if fill_holes {
+                let before = dem.raster.stats();
                 dem.raster = marsloc_core::inpaint::inpaint(&dem.raster)
                     .with_context(|| format!("{}: --fill-holes", input.display()))?;
+                filled = format!(", {} filled", before.cells - before.valid);
             }
             io::write_raster(&dem.raster, &output)?;
             if let (Some(png), Some(c)) = (color, &dem.color) {
@@ -262,11 +263,6 @@ pub fn run(cmd: DemCommand) -> Result<()> {
                 eprintln!("wrote {}", png.display());
             }
             let s = dem.raster.stats();
-            let filled = if fill_holes {
-                format!(", {missing} filled")
-            } else {
-                String::new()
-            };
             eprintln!(
                 "wrote {} ({} x {} cells, {} m, {} valid{filled})",
                 output.display(),
