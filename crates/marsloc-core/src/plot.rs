@@ -114,8 +114,12 @@ type Chart<'a, 'b> = ChartContext<
 const TICK_PX: u32 = 6;
 
 /// A tick label: at most four decimals, without trailing zeros or a
-/// trailing point ("2", "0.35", "-12.5"), as a reader writes the number.
+/// trailing point ("2", "0.35", "-12.5"), as a reader writes the number;
+/// values too small for four decimals in scientific form ("2e-5").
 fn tick(v: &f64) -> String {
+    if *v != 0.0 && v.abs() < 5e-5 {
+        return format!("{v:e}");
+    }
     let text = format!("{v:.4}");
     let text = text.trim_end_matches('0').trim_end_matches('.');
     match text {
@@ -497,7 +501,9 @@ mod tests {
             (0.35, "0.35"),
             (0.1 + 0.2, "0.3"),
             (-12.5, "-12.5"),
-            (-0.00001, "0"),
+            (-0.00001, "-1e-5"),
+            (2e-5, "2e-5"),
+            (-0.0, "0"),
             (0.0, "0"),
             (1e-4, "0.0001"),
         ];
