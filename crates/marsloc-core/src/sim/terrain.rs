@@ -637,13 +637,10 @@ mod tests {
             let name = format!("{}42", style.prefix());
             let (back, seed) = TerrainStyle::parse_name(&name).unwrap().unwrap();
             assert_eq!((back, seed), (style, 42));
-            assert_eq!(style.config(64, 32, 2.0, 42).seed, 42);
+            let c = style.config(64, 32, 2.0, 42);
             assert_eq!(
-                (
-                    style.config(64, 32, 2.0, 42).width,
-                    style.config(64, 32, 2.0, 42).height
-                ),
-                (64, 32)
+                (c.width, c.height, c.resolution_m, c.seed),
+                (64, 32, 2.0, 42)
             );
         }
         assert_eq!(
