@@ -8,11 +8,15 @@
 # gale. 1 thread; `evaluate --count N --seed S`. Each dense model gets its
 # own row; census and NCC run once per terrain. Inputs it makes go to
 # eval/inputs, reports to eval/dense/<terrain>/<model>.
-# Usage: bench/dense_eval.sh [COUNT] [SEED] MODEL_DIR [MODEL_DIR...]
+# Usage: bench/dense_eval.sh COUNT SEED MODEL_DIR [MODEL_DIR...]
+# (the README's table: bench/dense_eval.sh 100 7 models/dense)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-count=${1:-100}; seed=${2:-7}; shift 2 || true
-[ $# -ge 1 ] || { echo "usage: bench/dense_eval.sh [COUNT] [SEED] MODEL_DIR..." >&2; exit 2; }
+usage() { echo "usage: bench/dense_eval.sh COUNT SEED MODEL_DIR [MODEL_DIR...]" >&2; exit 2; }
+[ $# -ge 3 ] || usage
+count=$1; seed=$2; shift 2
+[[ $count =~ ^[1-9][0-9]*$ && $seed =~ ^[0-9]+$ ]] || usage
+for m in "$@"; do [ -f "$m/model.toml" ] || { echo "bench/dense_eval.sh: $m: no model.toml there" >&2; exit 1; }; done
 bin=target/release/marsloc
 [ -x "$bin" ] || cargo build -q --release -p marsloc
 data=../shared/data
