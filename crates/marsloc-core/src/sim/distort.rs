@@ -124,8 +124,25 @@ pub fn homography(src: [(f64, f64); 4], dst: [(f64, f64); 4]) -> Option<Homograp
     Some(h)
 }
 
+/// Where homography `h` takes the point `(x, y)`.
+pub fn apply_homography(h: &Homography, (x, y): (f64, f64)) -> (f64, f64) {
+    let d = h[6] * x + h[7] * y + h[8];
+    (
+        (h[0] * x + h[1] * y + h[2]) / d,
+        (h[3] * x + h[4] * y + h[5]) / d,
+    )
+}
+
 /// A random perspective warp in the manner of imgaug's `PerspectiveTransform`:
 /// each corner moves by a normal offset of `scale` times the patch size.
+///
+/// The warp then keeps the patch's centre where it was. A local map is
+/// built around the rover, which sits at its centre, so a mapping error
+/// distorts the terrain around the rover and does not move the rover within
+/// its own map. imgaug's warp moves the centre too (by about `scale / 2`
+/// of the patch, per axis, one standard deviation), which would put an error
+/// in the truth itself: a perfect matcher would be called several metres
+/// off under strong warps.
 pub fn random_perspective(
     rng: &mut impl rand::Rng,
     w: usize,
@@ -145,6 +162,15 @@ pub fn random_perspective(
         c.1 += ny * scale * fh;
     }
     // Output corners `corners` read the input at the displaced corners.
+    let free = homography(corners, moved)?;
+    // Translating every displaced corner by the centre's displacement composes
+    // the warp with that translation, so the centre then maps to itself.
+    let centre = (fw / 2.0, fh / 2.0);
+    let (cx, cy) = apply_homography(&free, centre);
+    for c in &mut moved {
+        c.0 += centre.0 - cx;
+        c.1 += centre.1 - cy;
+    }
     homography(corners, moved)
 }
 
@@ -214,12 +240,27 @@ mod tests {
         let dst = [(1.0, 0.5), (9.0, -0.2), (10.5, 10.0), (-0.3, 9.0)];
         let h = homography(src, dst).unwrap();
         for k in 0..4 {
-            let (x, y) = src[k];
-            let d = h[6] * x + h[7] * y + h[8];
-            let u = (h[0] * x + h[1] * y + h[2]) / d;
-            let v = (h[3] * x + h[4] * y + h[5]) / d;
+            let (u, v) = apply_homography(&h, src[k]);
             assert!((u - dst[k].0).abs() < 1e-9 && (v - dst[k].1).abs() < 1e-9);
         }
+    }
+
+    #[test]
+    fn random_warps_keep_the_rover_at_the_centre_and_still_distort() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let w = 80;
+        let centre = (39.5, 39.5);
+        let mut corner_moves = 0.0f64;
+        for _ in 0..50 {
+            let h = random_perspective(&mut rng, w, w, 0.03).unwrap();
+            let (u, v) = apply_homography(&h, centre);
+            assert!((u - centre.0).abs() < 1e-9 && (v - centre.1).abs() < 1e-9);
+            let (u, v) = apply_homography(&h, (0.0, 0.0));
+            corner_moves = corner_moves.max(u.hypot(v));
+        }
+        // The terrain around the rover is still warped (0.03 of 79 cells
+        // is 2.4 cells per axis, one standard deviation).
+        assert!(corner_moves > 2.0, "{corner_moves}");
     }
 
     #[test]
