@@ -154,6 +154,41 @@ impl ScoreMap {
         }
     }
 
+    /// World position of the peak, between candidates: the best candidate
+    /// moved along each axis to the vertex of the parabola through it and
+    /// its two neighbours (at most half a step). A true position is
+    /// anywhere between two candidates, so the best candidate alone is a
+    /// median of about 0.38 steps off even from a perfect score map. No
+    /// move along an axis where the best candidate is on the map's edge,
+    /// a neighbour is not finite, or the three scores do not bend down.
+    pub fn peak_position(&self) -> (f64, f64) {
+        let (i, j, best) = self.best();
+        let at = |i: usize, j: usize| self.scores[j * self.size + i];
+        // Vertex of the parabola through (-1, before), (0, best), (1, after).
+        let vertex = |before: Option<f32>, after: Option<f32>| -> f64 {
+            let (Some(a), Some(c)) = (before, after) else {
+                return 0.0;
+            };
+            let (a, b, c) = (f64::from(a), f64::from(best), f64::from(c));
+            let bend = a - 2.0 * b + c;
+            if !(a.is_finite() && c.is_finite() && bend < 0.0) {
+                return 0.0;
+            }
+            (0.5 * (a - c) / bend).clamp(-0.5, 0.5)
+        };
+        let last = self.size.saturating_sub(1);
+        let di = vertex(
+            (i > 0).then(|| at(i - 1, j)),
+            (i < last).then(|| at(i + 1, j)),
+        );
+        let dj = vertex(
+            (j > 0).then(|| at(i, j - 1)),
+            (j < last).then(|| at(i, j + 1)),
+        );
+        let (x, y) = self.position(i, j);
+        (x + di * self.step_m, y - dj * self.step_m)
+    }
+
     /// The best candidate: (i, j, score).
     pub fn best(&self) -> (usize, usize, f32) {
         let (k, s) = self
@@ -220,6 +255,54 @@ pub(crate) fn search_region(
 mod tests {
     use super::*;
     use crate::sim::terrain::{TerrainConfig, synthesize};
+
+    #[test]
+    fn the_peak_lies_between_candidates_where_the_scores_put_it() {
+        // A smooth peak at candidate (10.3, 6.8) of a 21 x 21 map, 2 m steps.
+        let (size, step) = (21, 2.0);
+        let peak = (10.3f64, 6.8f64);
+        let scores = (0..size * size)
+            .map(|k| {
+                let (i, j) = ((k % size) as f64, (k / size) as f64);
+                (-((i - peak.0).powi(2) + (j - peak.1).powi(2)) / 8.0).exp() as f32
+            })
+            .collect();
+        let map = ScoreMap {
+            size,
+            step_m: step,
+            prior: (100.0, 200.0),
+            scores,
+        };
+        let (bi, bj, _) = map.best();
+        assert_eq!((bi, bj), (10, 7));
+        let want = (
+            100.0 + (peak.0 - 10.0) * step,
+            200.0 - (peak.1 - 10.0) * step,
+        );
+        let (x, y) = map.peak_position();
+        let grid = map.position(bi, bj);
+        // Closer than the best candidate, within a tenth of a step.
+        assert!((x - want.0).abs() < 0.1 * step && (y - want.1).abs() < 0.1 * step);
+        assert!((x - want.0).hypot(y - want.1) < (grid.0 - want.0).hypot(grid.1 - want.1));
+        // A peak on the map's edge, or with a non-finite neighbour, stays on its candidate.
+        let mut edge = map.clone();
+        edge.scores = (0..size * size).map(|k| (k % size) as f32).collect();
+        let (ei, ej, _) = edge.best();
+        assert_eq!(ei, size - 1);
+        assert_eq!(edge.peak_position(), edge.position(ei, ej));
+        let mut blocked = map.clone();
+        blocked.scores[7 * size + 9] = f32::NEG_INFINITY;
+        let (nx, ny) = blocked.peak_position();
+        assert_eq!(nx, grid.0);
+        assert!((ny - want.1).abs() < 0.1 * step);
+        // A flat map does not move either.
+        let flat = ScoreMap {
+            scores: vec![0.5; size * size],
+            ..map
+        };
+        let (fi, fj, _) = flat.best();
+        assert_eq!(flat.peak_position(), flat.position(fi, fj));
+    }
 
     #[test]
     fn ncc_finds_an_exact_crop_at_its_offset() {

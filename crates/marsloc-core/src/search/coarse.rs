@@ -35,7 +35,7 @@ pub fn search(
     let centre = pts[argmax(&scores)];
     let (fine, angles) = scorer.score_map(centre, 2.0 * step + res)?;
     let (i, j, score) = fine.best();
-    let at = fine.position(i, j);
+    let at = fine.peak_position();
     Ok(Found {
         at,
         score,

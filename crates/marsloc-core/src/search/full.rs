@@ -15,7 +15,7 @@ pub fn search(
     let (map, angles) = scorer.score_map(prior, window_m)?;
     let (i, j, score) = map.best();
     Ok(Found {
-        at: map.position(i, j),
+        at: map.peak_position(),
         score,
         distinctiveness: map.distinctiveness(peak_radius_m),
         evaluations: map.scores.len() * scorer.rotations(),
