@@ -520,7 +520,8 @@ fn on_grid(local: &[f32], n: usize, from_m: f64, to_m: f64) -> std::borrow::Cow<
     std::borrow::Cow::Owned(resampled.into_data())
 }
 
-/// What one pass gives per pair: the score map's loss, argmax error and peak mass.
+/// What one pass gives per pair: the score map's loss, the error of its peak
+/// (between cells, as a fix) and peak mass.
 struct PairResult {
     loss: f64,
     error_cells: f64,
@@ -567,14 +568,17 @@ fn score_pair(
     let best = (0..s.len())
         .max_by(|&a, &b| s[a].total_cmp(&s[b]))
         .unwrap_or(0);
-    let (bu, bv) = ((best % side) as f64, (best / side) as f64);
+    let (bi, bj) = (best % side, best / side);
+    let (bu, bv) = (bi as f64, bj as f64);
+    // The error of the fix the matcher would report: between cells.
+    let (du, dv) = marsloc_core::matching::peak_offset(side, side, bi, bj, |i, j| s[j * side + i]);
     let peak_mass = (0..s.len())
         .filter(|&k| ((k % side) as f64 - bu).hypot((k / side) as f64 - bv) <= 2.0)
         .map(|k| p[k])
         .sum();
     let mut out = PairResult {
         loss,
-        error_cells: (bu - truth.0).hypot(bv - truth.1),
+        error_cells: (bu + du - truth.0).hypot(bv + dv - truth.1),
         peak_mass,
         grad_local: Vec::new(),
         grad_global: Vec::new(),
@@ -690,9 +694,10 @@ pub struct DenseEpoch {
     pub train_loss: f64,
     /// Validation cross-entropy.
     pub val_loss: f64,
-    /// Median validation argmax error, cells.
+    /// Median validation error of the score map's peak (between cells, as a
+    /// fix), cells.
     pub val_median_cells: f64,
-    /// Fraction of validation pairs whose argmax is within 2 cells.
+    /// Fraction of validation pairs whose peak is within 2 cells.
     pub val_within_2: f64,
     /// Mean validation peak mass (softmax mass within 2 cells of the argmax).
     pub val_peak_mass: f64,
@@ -1019,7 +1024,7 @@ fn write_plots(out: &Path, history: &[DenseEpoch]) -> Result<()> {
     )?;
     plot::save(
         &plot::lines(
-            &ChartStyle::new("validation argmax", "epoch", "fraction / cells"),
+            &ChartStyle::new("validation peak", "epoch", "fraction / cells"),
             &[
                 series("within 2 cells", &|m| m.val_within_2),
                 series("peak mass", &|m| m.val_peak_mass),

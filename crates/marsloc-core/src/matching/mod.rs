@@ -162,29 +162,10 @@ impl ScoreMap {
     /// move along an axis where the best candidate is on the map's edge,
     /// a neighbour is not finite, or the three scores do not bend down.
     pub fn peak_position(&self) -> (f64, f64) {
-        let (i, j, best) = self.best();
-        let at = |i: usize, j: usize| self.scores[j * self.size + i];
-        // Vertex of the parabola through (-1, before), (0, best), (1, after).
-        let vertex = |before: Option<f32>, after: Option<f32>| -> f64 {
-            let (Some(a), Some(c)) = (before, after) else {
-                return 0.0;
-            };
-            let (a, b, c) = (f64::from(a), f64::from(best), f64::from(c));
-            let bend = a - 2.0 * b + c;
-            if !(a.is_finite() && c.is_finite() && bend < 0.0) {
-                return 0.0;
-            }
-            (0.5 * (a - c) / bend).clamp(-0.5, 0.5)
-        };
-        let last = self.size.saturating_sub(1);
-        let di = vertex(
-            (i > 0).then(|| at(i - 1, j)),
-            (i < last).then(|| at(i + 1, j)),
-        );
-        let dj = vertex(
-            (j > 0).then(|| at(i, j - 1)),
-            (j < last).then(|| at(i, j + 1)),
-        );
+        let (i, j, _) = self.best();
+        let (di, dj) = peak_offset(self.size, self.size, i, j, |i, j| {
+            f64::from(self.scores[j * self.size + i])
+        });
         let (x, y) = self.position(i, j);
         (x + di * self.step_m, y - dj * self.step_m)
     }
@@ -200,6 +181,43 @@ impl ScoreMap {
             .unwrap_or((0, f32::NAN));
         (k % self.size, k / self.size, s)
     }
+}
+
+/// How far the peak of a score map lies from its best cell `(i, j)`, in
+/// cells along each axis (each within +-0.5): the vertex of the parabola
+/// through the best score and its two neighbours on that axis. 0 on an axis
+/// where the cell is on the map's edge (`width x height`), a neighbour is
+/// not finite, or the three scores do not bend down. The one rule every
+/// search and the dense matcher's training validation use.
+pub fn peak_offset(
+    width: usize,
+    height: usize,
+    i: usize,
+    j: usize,
+    score: impl Fn(usize, usize) -> f64,
+) -> (f64, f64) {
+    let best = score(i, j);
+    // Vertex of the parabola through (-1, a), (0, best), (1, c).
+    let vertex = |a: Option<f64>, c: Option<f64>| -> f64 {
+        let (Some(a), Some(c)) = (a, c) else {
+            return 0.0;
+        };
+        let bend = a - 2.0 * best + c;
+        if !(a.is_finite() && c.is_finite() && bend < 0.0) {
+            return 0.0;
+        }
+        (0.5 * (a - c) / bend).clamp(-0.5, 0.5)
+    };
+    (
+        vertex(
+            (i > 0).then(|| score(i - 1, j)),
+            (i + 1 < width).then(|| score(i + 1, j)),
+        ),
+        vertex(
+            (j > 0).then(|| score(i, j - 1)),
+            (j + 1 < height).then(|| score(i, j + 1)),
+        ),
+    )
 }
 
 /// Sobel gradient magnitude with NaN as 0 (what GA SLAM correlates).
