@@ -184,11 +184,14 @@ impl ScoreMap {
 }
 
 /// How far the peak of a score map lies from its best cell `(i, j)`, in
-/// cells along each axis (each within +-0.5): the vertex of the parabola
-/// through the best score and its two neighbours on that axis. 0 on an axis
-/// where the cell is on the map's edge (`width x height`), a neighbour is
-/// not finite, or the three scores do not bend down. The one rule every
-/// search and the dense matcher's training validation use.
+/// cells along each axis (each within +-0.5). Where the cell's eight
+/// neighbours are all on the map (`width x height`) and finite, it is the
+/// vertex of the quadratic surface fitted to those nine scores by least
+/// squares, which follows a peak that is elongated along a diagonal. Where
+/// they are not, or that surface has no maximum, each axis on its own: the
+/// vertex of the parabola through the best score and its two neighbours on
+/// that axis, 0 where one is missing or the three do not bend down. The one
+/// rule every search and the dense matcher's training validation use.
 pub fn peak_offset(
     width: usize,
     height: usize,
@@ -196,6 +199,9 @@ pub fn peak_offset(
     j: usize,
     score: impl Fn(usize, usize) -> f64,
 ) -> (f64, f64) {
+    if let Some(d) = quadratic_vertex(width, height, i, j, &score) {
+        return d;
+    }
     let best = score(i, j);
     // Vertex of the parabola through (-1, a), (0, best), (1, c).
     let vertex = |a: Option<f64>, c: Option<f64>| -> f64 {
@@ -218,6 +224,47 @@ pub fn peak_offset(
             (j + 1 < height).then(|| score(i, j + 1)),
         ),
     )
+}
+
+/// The maximum of `f = a + b x + c y + d x^2 + e x y + g y^2` fitted to the
+/// 3 x 3 scores around `(i, j)` (least squares; on this grid each
+/// coefficient is one weighted sum), or `None` where a neighbour is missing
+/// or not finite, the surface has no maximum, or its maximum lies outside
+/// the best cell (then the best cell is not the peak's).
+fn quadratic_vertex(
+    width: usize,
+    height: usize,
+    i: usize,
+    j: usize,
+    score: &impl Fn(usize, usize) -> f64,
+) -> Option<(f64, f64)> {
+    if i == 0 || j == 0 || i + 1 >= width || j + 1 >= height {
+        return None;
+    }
+    let (mut b, mut c, mut d, mut e, mut g) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for dy in -1i32..=1 {
+        for dx in -1i32..=1 {
+            let f = score((i as i32 + dx) as usize, (j as i32 + dy) as usize);
+            if !f.is_finite() {
+                return None;
+            }
+            let (x, y) = (f64::from(dx), f64::from(dy));
+            b += x * f / 6.0;
+            c += y * f / 6.0;
+            d += (3.0 * x * x - 2.0) * f / 6.0;
+            g += (3.0 * y * y - 2.0) * f / 6.0;
+            e += x * y * f / 4.0;
+        }
+    }
+    // The gradient is zero where [2d e; e 2g] (x, y) = -(b, c); a maximum
+    // needs that matrix negative definite.
+    let det = 4.0 * d * g - e * e;
+    if !(d < 0.0 && det > 0.0) {
+        return None;
+    }
+    let x = (-2.0 * g * b + e * c) / det;
+    let y = (-2.0 * d * c + e * b) / det;
+    (x.abs() <= 0.5 && y.abs() <= 0.5).then_some((x, y))
 }
 
 /// Sobel gradient magnitude with NaN as 0 (what GA SLAM correlates).
@@ -302,6 +349,24 @@ mod tests {
         // Closer than the best candidate, within a tenth of a step.
         assert!((x - want.0).abs() < 0.1 * step && (y - want.1).abs() < 0.1 * step);
         assert!((x - want.0).hypot(y - want.1) < (grid.0 - want.0).hypot(grid.1 - want.1));
+        // A peak elongated along a diagonal (a tilted quadratic surface, as
+        // the logits of a tilted Gaussian): found exactly, where a parabola
+        // per axis through the best candidate would miss it.
+        let tilted = ScoreMap {
+            scores: (0..size * size)
+                .map(|k| {
+                    let (x, y) = ((k % size) as f64 - peak.0, (k / size) as f64 - peak.1);
+                    let (u, v) = (x + y, x - y);
+                    (-(u * u / 4.0 + v * v / 0.5)) as f32
+                })
+                .collect(),
+            ..map.clone()
+        };
+        let (tx, ty) = tilted.peak_position();
+        assert!(
+            (tx - want.0).abs() < 1e-3 && (ty - want.1).abs() < 1e-3,
+            "{tx} {ty}"
+        );
         // A peak on the map's edge, or with a non-finite neighbour, stays on its candidate.
         let mut edge = map.clone();
         edge.scores = (0..size * size).map(|k| (k % size) as f32).collect();
