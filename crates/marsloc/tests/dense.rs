@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{data, json_of, marsloc};
+use common::{assert_same_fix, data, json_of, marsloc};
 use marsloc_core::io::{ReadOptions, read_dem, write_raster};
 use marsloc_core::window::window_at_world;
 use predicates::prelude::PredicateBooleanExt;
@@ -184,7 +184,7 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
         |dem: &PathBuf, embeddings: Option<&PathBuf>| fix_near_100_100(dem, &local, embeddings);
     let plain = json_of(&mut fix(&g, None));
     let cached = json_of(&mut fix(&g, Some(&cache)));
-    assert_eq!((&plain["x"], &plain["y"]), (&cached["x"], &cached["y"]));
+    assert_same_fix(&plain, &cached, 0.01);
     let (a, b) = (
         plain["score"].as_f64().unwrap(),
         cached["score"].as_f64().unwrap(),
@@ -302,8 +302,7 @@ fn an_int8_cache_built_in_shards_merges_into_the_whole_one_and_gives_the_same_fi
     );
     let fix = |embeddings: Option<&PathBuf>| json_of(&mut fix_near_100_100(&g, &local, embeddings));
     let (plain, cached) = (fix(None), fix(Some(&cache)));
-    assert_eq!((&plain["x"], &plain["y"]), (&cached["x"], &cached["y"]));
-    assert_eq!(plain["accepted"], cached["accepted"]);
+    assert_same_fix(&plain, &cached, 0.01);
     // int8's stated bound for 16 channels.
     let (a, b) = (
         plain["score"].as_f64().unwrap(),

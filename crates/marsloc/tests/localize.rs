@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{data, marsloc};
+use common::{assert_same_fix, data, marsloc};
 use marsloc_core::io::{ReadOptions, read_dem, write_raster};
 use marsloc_core::window::window_at_world;
 use predicates::prelude::PredicateBooleanExt;
@@ -373,8 +373,7 @@ fn the_embedding_cache_gives_the_same_fix_as_the_network() {
     let mut with: Vec<&str> = base.to_vec();
     with.extend(["--embeddings", emb.to_str().unwrap()]);
     let cached = fix_json(&with);
-    assert_eq!(plain["x"], cached["x"], "{plain} {cached}");
-    assert_eq!(plain["y"], cached["y"]);
+    assert_same_fix(&plain, &cached, 0.01);
     let (a, b) = (
         plain["score"].as_f64().unwrap(),
         cached["score"].as_f64().unwrap(),

@@ -50,6 +50,17 @@ pub fn json_of(cmd: &mut Command) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// Asserts that two fixes (`localize --json`) are the same: the same
+/// decision and positions within `tol_m`. A cache's scores differ from the
+/// network's by rounding (f16, int8), which moves the peak between cells by
+/// far less than a cell, never its best candidate.
+pub fn assert_same_fix(a: &serde_json::Value, b: &serde_json::Value, tol_m: f64) {
+    let at = |v: &serde_json::Value| (v["x"].as_f64().unwrap(), v["y"].as_f64().unwrap());
+    let ((ax, ay), (bx, by)) = (at(a), at(b));
+    assert!((ax - bx).hypot(ay - by) <= tol_m, "{a} {b}");
+    assert_eq!(a["accepted"], b["accepted"], "{a} {b}");
+}
+
 /// The names in a directory, sorted: to check that a verb left nothing behind.
 pub fn files_in(dir: &Path) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(dir)
