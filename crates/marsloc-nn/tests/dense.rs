@@ -241,20 +241,34 @@ fn a_dense_run_cycling_window_radii_trains_and_differs_from_one_radius() {
 }
 
 #[test]
-fn the_shipped_dense_configs_parse_and_the_second_stage_starts_from_the_first() {
-    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
-    let read = |name: &str| {
-        let text = std::fs::read_to_string(models.join(name)).unwrap();
-        DenseTrainConfig::from_toml(&text, Some(&models)).unwrap_or_else(|e| panic!("{name}: {e}"))
+fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let read = |config: &str| {
+        let path = root.join(config);
+        let text = std::fs::read_to_string(&path).unwrap();
+        DenseTrainConfig::from_toml(&text, path.parent())
+            .unwrap_or_else(|e| panic!("{config}: {e}"))
     };
-    let stage1 = read("dense_stage1.toml");
-    let stage2 = read("dense.toml");
-    assert_eq!(stage1.dense, stage2.dense);
-    assert_eq!(stage2.radius_cycle(), vec![16, 40]);
-    let Start::Model(dir) = &stage2.train.start else {
-        panic!("stage 2 starts from a model");
-    };
-    let start = DenseModel::load(std::path::Path::new(dir)).unwrap();
-    let first = DenseModel::load(&models.join("dense_stage1")).unwrap();
-    assert_eq!(start.fingerprint(), first.fingerprint());
+    // (config, the model directory its run started from); stage 1 starts
+    // from scratch.
+    let stages = [
+        ("models/dense_stage2.toml", "models/dense_stage1"),
+        (
+            "experiments/dense_stage3/dense_stage3.toml",
+            "models/dense_stage2",
+        ),
+        ("models/dense.toml", "experiments/dense_stage3/model"),
+    ];
+    let stage1 = read("models/dense_stage1.toml");
+    for (config, before) in stages {
+        let cfg = read(config);
+        assert_eq!(cfg.dense, stage1.dense, "{config}");
+        assert_eq!(cfg.radius_cycle(), vec![16, 40], "{config}");
+        let Start::Model(dir) = &cfg.train.start else {
+            panic!("{config} starts from a model");
+        };
+        let start = DenseModel::load(std::path::Path::new(dir)).unwrap();
+        let want = DenseModel::load(&root.join(before)).unwrap();
+        assert_eq!(start.fingerprint(), want.fingerprint(), "{config}");
+    }
 }
