@@ -566,6 +566,7 @@ fn localize(
     let (fix, map) = py
         .detach(|| {
             let m = load_matcher(method, model.as_deref(), embeddings.as_deref(), &global)?;
+            search.check_for(m.as_ref())?;
             core_localize(
                 m.as_ref(),
                 &local,
@@ -648,6 +649,9 @@ fn evaluate(
             .iter()
             .map(|&m| matcher(m, &models, &dem))
             .collect::<marsloc_core::Result<Vec<_>>>()?;
+        for m in &matchers {
+            search.check_for(m.as_ref())?;
+        }
         let refs: Vec<&dyn marsloc_core::matching::Matcher> =
             matchers.iter().map(|m| m.as_ref()).collect();
         let setup = ReportSetup::new(

@@ -185,6 +185,13 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
     let plain = json_of(&mut fix(&g, None));
     let cached = json_of(&mut fix(&g, Some(&cache)));
     assert_same_fix(&plain, &cached, 0.01);
+    // A search that makes no score map is refused before any fix: the
+    // calibrated dense matcher would reject every one of its fixes.
+    fix(&g, None)
+        .args(["--search", "coarse"])
+        .assert()
+        .code(1)
+        .stderr(contains("the coarse search does not make").and(contains("use the full search")));
     let (a, b) = (
         plain["score"].as_f64().unwrap(),
         cached["score"].as_f64().unwrap(),

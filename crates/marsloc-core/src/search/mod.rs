@@ -52,6 +52,15 @@ pub const DEFAULT_PARTICLES: usize = 200;
 pub const DEFAULT_ROUNDS: usize = 6;
 
 impl Strategy {
+    /// The name [`Strategy::named`] reads back (`full`, `coarse`, `particles`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Strategy::Full => "full",
+            Strategy::CoarseToFine { .. } => "coarse",
+            Strategy::Particles { .. } => "particles",
+        }
+    }
+
     /// A strategy by the name the CLI and the Python package use (`full`,
     /// `coarse`, `particles`), with the default settings; `seed` seeds the
     /// particle filter.
@@ -84,6 +93,22 @@ pub struct Search {
 }
 
 impl Search {
+    /// Refuses, before any fix, a search that makes no full score map for
+    /// a matcher that judges its fixes on one (the calibrated dense
+    /// matcher): every fix would be rejected, after scoring its candidates
+    /// one by one.
+    pub fn check_for(&self, matcher: &dyn Matcher) -> Result<()> {
+        if matcher.has_own_acceptance() && self.strategy != Strategy::Full {
+            return Err(crate::error::Error::invalid(format!(
+                "{} judges its fixes on the full score map, which the {} search does not \
+                 make: use the full search",
+                matcher.name(),
+                self.strategy.name()
+            )));
+        }
+        Ok(())
+    }
+
     /// Every cell of the window, no yaw: the thesis's search.
     pub const FULL: Self = Self {
         strategy: Strategy::Full,

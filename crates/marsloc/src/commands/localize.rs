@@ -164,6 +164,7 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
         check_output(h, &files)?;
     }
     let m = matcher(args.method, &models, &global)?;
+    search.check_for(m.as_ref())?;
     let acceptance = Acceptance {
         min_score: args.min_score,
         reject_window_edge: !args.accept_window_edge,
