@@ -191,7 +191,9 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
         .args(["--search", "coarse"])
         .assert()
         .code(1)
-        .stderr(contains("the coarse search does not make").and(contains("use the full search")));
+        .stderr(
+            contains("the coarse search makes no score map").and(contains("use the full search")),
+        );
     let (a, b) = (
         plain["score"].as_f64().unwrap(),
         cached["score"].as_f64().unwrap(),

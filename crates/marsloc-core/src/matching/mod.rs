@@ -155,12 +155,10 @@ impl ScoreMap {
     }
 
     /// World position of the peak, between candidates: the best candidate
-    /// moved along each axis to the vertex of the parabola through it and
-    /// its two neighbours (at most half a step). A true position is
-    /// anywhere between two candidates, so the best candidate alone is a
-    /// median of about 0.38 steps off even from a perfect score map. No
-    /// move along an axis where the best candidate is on the map's edge,
-    /// a neighbour is not finite, or the three scores do not bend down.
+    /// moved by [`peak_offset`] (at most half a step along each axis). A
+    /// true position is anywhere between two candidates, so the best
+    /// candidate alone is a median of about 0.38 steps off even from a
+    /// perfect score map.
     pub fn peak_position(&self) -> (f64, f64) {
         let (i, j, _) = self.best();
         let (di, dj) = peak_offset(self.size, self.size, i, j, |i, j| {

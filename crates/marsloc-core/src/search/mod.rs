@@ -65,20 +65,24 @@ impl Strategy {
     /// `coarse`, `particles`), with the default settings; `seed` seeds the
     /// particle filter.
     pub fn named(name: &str, seed: u64) -> Result<Self> {
-        match name {
-            "full" => Ok(Strategy::Full),
-            "coarse" => Ok(Strategy::CoarseToFine {
+        [
+            Strategy::Full,
+            Strategy::CoarseToFine {
                 step_cells: DEFAULT_COARSE_STEP,
-            }),
-            "particles" => Ok(Strategy::Particles {
+            },
+            Strategy::Particles {
                 particles: DEFAULT_PARTICLES,
                 iterations: DEFAULT_ROUNDS,
                 seed,
-            }),
-            other => Err(crate::error::Error::invalid(format!(
-                "unknown search {other:?}: use full, coarse or particles"
-            ))),
-        }
+            },
+        ]
+        .into_iter()
+        .find(|s| s.name() == name)
+        .ok_or_else(|| {
+            crate::error::Error::invalid(format!(
+                "unknown search {name:?}: use full, coarse or particles"
+            ))
+        })
     }
 }
 
@@ -99,10 +103,11 @@ impl Search {
     /// one by one.
     pub fn check_for(&self, matcher: &dyn Matcher) -> Result<()> {
         if matcher.has_own_acceptance() && self.strategy != Strategy::Full {
+            let why = crate::localize::Rejection::NeedsFullSearch {
+                method: matcher.name().to_string(),
+            };
             return Err(crate::error::Error::invalid(format!(
-                "{} judges its fixes on the full score map, which the {} search does not \
-                 make: use the full search",
-                matcher.name(),
+                "the {} search makes no score map, and {why}",
                 self.strategy.name()
             )));
         }
@@ -347,6 +352,23 @@ fn argmax(v: &[f32]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn strategies_read_back_from_their_names_and_refuse_others() {
+        for name in ["full", "coarse", "particles"] {
+            assert_eq!(Strategy::named(name, 3).unwrap().name(), name);
+        }
+        assert_eq!(
+            Strategy::named("particles", 3).unwrap(),
+            Strategy::Particles {
+                particles: DEFAULT_PARTICLES,
+                iterations: DEFAULT_ROUNDS,
+                seed: 3
+            }
+        );
+        let err = Strategy::named("wide", 0).unwrap_err().to_string();
+        assert!(err.contains("unknown search \"wide\""), "{err}");
+    }
 
     #[test]
     fn sparse_distinctiveness_ignores_points_near_the_best() {
