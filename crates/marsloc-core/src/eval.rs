@@ -176,6 +176,13 @@ pub struct MethodSummary {
     pub median_ms: f64,
     /// Median candidates scored per fix.
     pub evaluations: usize,
+    /// Median of fix minus truth, east, metres, over accepted fixes no
+    /// more than `wrong_m` off: a matcher's systematic offset (a datum or
+    /// convention error, or a learned lean), which the error's size hides.
+    /// NaN without such fixes.
+    pub offset_east_m: f64,
+    /// The same, north, metres.
+    pub offset_north_m: f64,
 }
 
 /// One fix of an evaluation, for `report.json`.
@@ -421,6 +428,14 @@ impl Evaluation {
             let fixes: Vec<&FixRecord> = self.fixes.iter().filter(|f| f.method == m).collect();
             let of = |g: &dyn Fn(&FixRecord) -> f64| fixes.iter().map(|f| g(f)).collect::<Vec<_>>();
             let errors = of(&|f| f.error_m);
+            let near = |g: &dyn Fn(&FixRecord) -> f64| {
+                fixes
+                    .iter()
+                    .filter(|f| f.accepted && f.error_m <= wrong_m)
+                    .map(|f| g(f))
+                    .filter(|v| v.is_finite())
+                    .collect::<Vec<_>>()
+            };
             let n = errors.len() as f64;
             let within = |d: f64| errors.iter().filter(|&&e| e <= d).count() as f64 / n;
             summaries.push(MethodSummary {
@@ -441,6 +456,8 @@ impl Evaluation {
                 median_observed: quantile(&of(&|f| f.observed), 0.5),
                 median_ms: quantile(&of(&|f| f.ms), 0.5),
                 evaluations: quantile(&of(&|f| f.evaluations as f64), 0.5) as usize,
+                offset_east_m: quantile(&near(&|f| f.x - f.true_x), 0.5),
+                offset_north_m: quantile(&near(&|f| f.y - f.true_y), 0.5),
             });
             all_errors.push((m.to_string(), errors));
         }
@@ -481,6 +498,24 @@ impl Evaluation {
                 s.accepted_wrong,
                 s.median_ms,
                 s.evaluations
+            );
+        }
+        let offsets: Vec<String> = self
+            .summaries
+            .iter()
+            .filter(|s| s.offset_east_m.is_finite())
+            .map(|s| {
+                format!(
+                    "{} {:+.2} m east, {:+.2} m north",
+                    s.method, s.offset_east_m, s.offset_north_m
+                )
+            })
+            .collect();
+        if !offsets.is_empty() {
+            md += &format!(
+                "\nSystematic offset (median of fix minus truth over accepted fixes within {} m): {}.\n",
+                self.summaries.first().map_or(WRONG_M, |s| s.wrong_m),
+                offsets.join("; ")
             );
         }
         md
@@ -718,5 +753,59 @@ mod tests {
         assert_eq!(wrong_threshold_m(1.0), 5.0);
         assert_eq!(wrong_threshold_m(0.1), 5.0);
         assert_eq!(wrong_threshold_m(30.0), 90.0);
+    }
+
+    fn record(method: &str, case: usize, dx: f64, dy: f64, accepted: bool) -> FixRecord {
+        FixRecord {
+            case,
+            method: method.into(),
+            true_x: 100.0,
+            true_y: 200.0,
+            prior_x: 90.0,
+            prior_y: 210.0,
+            x: 100.0 + dx,
+            y: 200.0 + dy,
+            error_m: dx.hypot(dy),
+            score: 0.9,
+            distinctiveness: 0.1,
+            confidence: None,
+            accepted,
+            observed: 1.0,
+            reason: None,
+            reject: None,
+            evaluations: 1,
+            ms: 1.0,
+        }
+    }
+
+    #[test]
+    fn a_systematic_offset_is_the_median_over_accepted_fixes_that_are_not_wrong() {
+        let fixes = vec![
+            record("a", 0, 0.3, -0.1, true),
+            record("a", 1, 0.2, -0.2, true),
+            record("a", 2, 0.4, -0.3, true),
+            // Rejected, or wrong (beyond 5 m): neither leans the median.
+            record("a", 3, -3.0, 3.0, false),
+            record("a", 4, -40.0, 40.0, true),
+            record("b", 0, 0.0, 0.1, true),
+            record("c", 0, 9.0, 0.0, true),
+        ];
+        let mut eval = Evaluation {
+            summaries: Vec::new(),
+            fixes,
+            maps: Vec::new(),
+            errors: Vec::new(),
+        };
+        eval.summarize(1.0);
+        let a = &eval.summaries[0];
+        assert!((a.offset_east_m - 0.3).abs() < 1e-12, "{}", a.offset_east_m);
+        assert!(
+            (a.offset_north_m + 0.2).abs() < 1e-12,
+            "{}",
+            a.offset_north_m
+        );
+        assert!((eval.summaries[1].offset_north_m - 0.1).abs() < 1e-12);
+        // Only a wrong fix: no offset to speak of.
+        assert!(eval.summaries[2].offset_east_m.is_nan());
     }
 }
