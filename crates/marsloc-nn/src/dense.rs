@@ -176,6 +176,14 @@ pub struct DenseTrainSettings {
     /// from `1 / relief_augment .. relief_augment` (1: off), so the network
     /// sees gentler and steeper versions of every terrain.
     pub relief_augment: f64,
+    /// Each pair gets a plane of slope drawn uniformly from `0 ..
+    /// tilt_augment` (m/m) in a direction drawn uniformly, added to its
+    /// local map and its window alike (0: off). Synthesized tiles are
+    /// nearly level at a map's scale while real ones lean (gale's 80 m
+    /// patches: median 0.10, St Helens' 0.24), and a network that never
+    /// saw a leaning map places its peak off along the lean, since the
+    /// slope it sees stops at a map's edges and holes.
+    pub tilt_augment: f64,
     /// Training DEM `k` simulates its local maps with noise
     /// `noise_levels_m[k % n]` (empty: `sim.noise_m` for all), so one run
     /// sees clean and rough sensors.
@@ -224,6 +232,7 @@ impl Default for DenseTrainSettings {
             radius_cycle_cells: Vec::new(),
             sigma_cells: 0.8,
             relief_augment: 3.0,
+            tilt_augment: 0.0,
             noise_levels_m: Vec::new(),
             mast_heights_m: Vec::new(),
             patience: 0,
@@ -406,6 +415,9 @@ impl Validate for DenseTrainConfig {
         if !(t.relief_augment >= 1.0 && t.relief_augment.is_finite()) {
             return bad("train.relief_augment must be at least 1");
         }
+        if !(0.0..=2.0).contains(&t.tilt_augment) {
+            return bad("train.tilt_augment must be a slope within 0..2 (m/m)");
+        }
         if t.calibration_fixes > 0
             && (t.calibration_local_cells < 8 || t.calibration_window_cells < 3)
         {
@@ -466,6 +478,7 @@ fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, radius: usize, seed: u64) -> 
     let sim_l = cfg.sim.local_size();
     let s = cfg.dense.slope_scale;
     let aug = cfg.train.relief_augment.ln();
+    let tilt = cfg.train.tilt_augment;
     let parts: Vec<PreparedPair> = pairs
         .par_iter()
         .enumerate()
@@ -477,11 +490,27 @@ fn prepare(pairs: &[Pair], cfg: &DenseTrainConfig, radius: usize, seed: u64) -> 
             } else {
                 1.0
             };
-            let lm: Vec<f32> = on_grid(&p.local, sim_l.cells, sim_l.resolution_m, res)
-                .iter()
-                .map(|v| v * f)
-                .collect();
-            let gm: Vec<f32> = p.global.iter().map(|v| v * f).collect();
+            // Drawn after the relief factor, so configs without a tilt
+            // keep their pairs.
+            let (tx, ty) = if tilt > 0.0 {
+                let (m, a) = (
+                    rng.random_range(0.0..tilt),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                );
+                ((m * a.cos() * res) as f32, (m * a.sin() * res) as f32)
+            } else {
+                (0.0, 0.0)
+            };
+            // The plane in a map's own cells: the same slope in both, and a
+            // constant between them, which the slope inputs do not see.
+            let lean = |map: &[f32], n: usize| -> Vec<f32> {
+                map.iter()
+                    .enumerate()
+                    .map(|(k, v)| v * f + tx * (k % n) as f32 + ty * (k / n) as f32)
+                    .collect()
+            };
+            let lm = lean(&on_grid(&p.local, sim_l.cells, sim_l.resolution_m, res), l);
+            let gm = lean(&p.global, g);
             let li = dense_input(&lm, l, l, res, s);
             let gi = dense_input(&gm, g, g, res, s);
             let observed = li[2 * l * l..].iter().filter(|&&m| m > 0.0).count().max(1);
@@ -787,10 +816,11 @@ pub fn train_dense(
     let val_gen = PairGenerator::new(&val_dem, sim.clone())
         .map_err(|e| Error::Config(format!("{}: {e}", cfg.data.validation)))?;
     let val_pairs = val_gen.batch(cfg.seed ^ 0x7661_6c69_6461_7465, 0, t.validation_pairs)?;
-    // Validation pairs are never relief-scaled.
+    // Validation pairs are never relief-scaled or tilted.
     let plain_cfg = DenseTrainConfig {
         train: DenseTrainSettings {
             relief_augment: 1.0,
+            tilt_augment: 0.0,
             ..t.clone()
         },
         ..(*cfg).clone()
@@ -1291,5 +1321,65 @@ mod tests {
         let e = 1e-4;
         let num = (loss(&ld, &gd, temp * (1.0 + e)) - loss(&ld, &gd, temp * (1.0 - e))) / (2.0 * e);
         assert!((num - r.grad_log_t).abs() < 1e-3, "{num} {}", r.grad_log_t);
+    }
+
+    /// The (east, south) slope a cell's input holds, m/m ([`dense_input`]).
+    fn slope_at(input: &[f32], n: usize, at: usize, cfg: &DenseTrainConfig) -> (f64, f64) {
+        let k = 8.0 * cfg.grid_m() * cfg.dense.slope_scale;
+        let un = |v: f32| f64::from(v).sinh() * k / 8.0;
+        (un(input[at]), un(input[n * n + at]))
+    }
+
+    #[test]
+    fn a_tilted_pair_leans_its_map_and_window_alike_and_a_plain_one_does_not() {
+        let mut cfg = DenseTrainConfig::default();
+        cfg.train.relief_augment = 1.0;
+        let (l, radius) = (cfg.local_cells(), 4);
+        let g = cfg.window_cells(radius);
+        let level = Pair {
+            local: vec![0.0; cfg.sim.local_size().cells.pow(2)],
+            global: vec![0.0; g * g],
+            x: 0.0,
+            y: 0.0,
+            dx: 0.0,
+            dy: 0.0,
+            distance_m: 0.0,
+        };
+        let pairs = vec![level; 8];
+        let plain = prepare(&pairs, &cfg, radius, 3);
+        assert!(plain.local.iter().chain(&plain.global).all(|v| {
+            // Slopes are 0 on level ground; the mask is 0 or 1.
+            *v == 0.0 || *v == 1.0
+        }));
+        cfg.train.tilt_augment = 0.5;
+        let tilted = prepare(&pairs, &cfg, radius, 3);
+        let (ln, gn) = (INPUT_CHANNELS * l * l, INPUT_CHANNELS * g * g);
+        let mut leans = Vec::new();
+        for k in 0..pairs.len() {
+            let (li, gi) = (
+                &tilted.local[k * ln..(k + 1) * ln],
+                &tilted.global[k * gn..(k + 1) * gn],
+            );
+            let a = slope_at(li, l, l + 1, &cfg);
+            let b = slope_at(li, l, (l - 2) * l + l - 2, &cfg);
+            let c = slope_at(gi, g, g * (g / 2) + g / 2, &cfg);
+            for s in [b, c] {
+                assert!(
+                    (a.0 - s.0).abs() < 1e-4 && (a.1 - s.1).abs() < 1e-4,
+                    "{a:?} {s:?}"
+                );
+            }
+            let m = a.0.hypot(a.1);
+            assert!(m < 0.5 + 1e-4, "slope {m}");
+            leans.push(m);
+        }
+        // Pairs draw their own lean.
+        assert!(
+            leans.iter().any(|&m| (m - leans[0]).abs() > 1e-3),
+            "{leans:?}"
+        );
+        let mut bad = cfg.clone();
+        bad.train.tilt_augment = -0.1;
+        assert!(bad.validate().is_err());
     }
 }
