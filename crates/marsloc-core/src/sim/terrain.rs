@@ -76,6 +76,13 @@ pub struct TerrainConfig {
     /// Vertical step of the stored elevations, metres (0.3048 for a DEM in
     /// whole feet); 0 keeps them continuous.
     pub quantum_m: f64,
+    /// Regional slope added over the whole tile, rise per metre east
+    /// (m/m). The relief alone is nearly level at a local map's scale
+    /// (longer wavelengths are flattened), while real terrain leans: this
+    /// makes the leaning tiles that test a matcher for it.
+    pub lean_east: f64,
+    /// The same, rise per metre north (m/m).
+    pub lean_north: f64,
 }
 
 impl Default for TerrainConfig {
@@ -100,6 +107,8 @@ impl Default for TerrainConfig {
             ridge_m: 0.0,
             ridge_wavelength_m: 300.0,
             quantum_m: 0.0,
+            lean_east: 0.0,
+            lean_north: 0.0,
         }
     }
 }
@@ -218,6 +227,9 @@ impl TerrainConfig {
         }
         if !(self.quantum_m >= 0.0 && self.quantum_m.is_finite()) {
             return bad("quantum_m must not be negative");
+        }
+        if !(self.lean_east.abs() <= 2.0 && self.lean_north.abs() <= 2.0) {
+            return bad("lean_east and lean_north must be slopes within -2..2 (m/m)");
         }
         Ok(())
     }
@@ -473,6 +485,14 @@ pub fn synthesize(cfg: &TerrainConfig) -> Result<Raster> {
             height * (1.0 - t * t).powi(2)
         });
     }
+    if cfg.lean_east != 0.0 || cfg.lean_north != 0.0 {
+        z.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+            let north = (h - 1 - r) as f64 * res * cfg.lean_north;
+            for (c, v) in row.iter_mut().enumerate() {
+                *v += (north + c as f64 * res * cfg.lean_east) as f32;
+            }
+        });
+    }
     if cfg.quantum_m > 0.0 {
         let q = cfg.quantum_m as f32;
         z.iter_mut().for_each(|v| *v = (*v / q).round() * q);
@@ -560,6 +580,35 @@ mod tests {
         assert_ne!(a.data(), c.data());
         assert_eq!((a.width(), a.height()), (128, 96));
         assert!(a.data().iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn a_lean_adds_its_plane_to_the_same_relief() {
+        let level = synthesize(&small(3)).unwrap();
+        let cfg = TerrainConfig {
+            lean_east: 0.25,
+            lean_north: -0.1,
+            resolution_m: 2.0,
+            ..small(3)
+        };
+        let leaned = synthesize(&cfg).unwrap();
+        let level2 = synthesize(&TerrainConfig {
+            resolution_m: 2.0,
+            ..small(3)
+        })
+        .unwrap();
+        assert_ne!(level.data(), leaned.data());
+        // Rises 0.5 m per 2 m cell east and drops 0.2 m per cell north.
+        for (r, c) in [(0, 0), (0, 127), (95, 0), (40, 70)] {
+            let d = leaned.get(c, r) - level2.get(c, r);
+            let want = 0.5 * c as f32 + 0.2 * (r as f32 - 95.0);
+            assert!((d - want).abs() < 1e-3, "({r}, {c}): {d} {want}");
+        }
+        let bad = TerrainConfig {
+            lean_north: 3.0,
+            ..small(3)
+        };
+        assert!(bad.validate().is_err());
     }
 
     #[test]

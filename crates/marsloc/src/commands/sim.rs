@@ -16,7 +16,8 @@ pub enum SimCommand {
     /// --config TOML may set any TerrainConfig field (hurst, relief_std_m,
     /// crater_density_per_km2, crater_min_diameter_m, crater_max_diameter_m,
     /// crater_sfd_slope, crater_depth_ratio, crater_rim_ratio,
-    /// rock_density_per_m2, ridge_m, ridge_wavelength_m, quantum_m, ...);
+    /// rock_density_per_m2, ridge_m, ridge_wavelength_m, quantum_m,
+    /// lean_east and lean_north for a regional slope in m/m, ...);
     /// command-line options override it. --style varied or mixed draws the
     /// style from the seed instead, as training configs' synthvar:SEED and
     /// synthmix:SEED tiles do (the same size and seed give the same tile).
