@@ -258,6 +258,7 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
             "models/dense_stage2",
         ),
         ("models/dense.toml", "experiments/dense_stage3/model"),
+        ("experiments/dense_lean/dense_lean.toml", "models/dense"),
     ];
     let stage1 = read("models/dense_stage1.toml");
     for (config, before) in stages {
