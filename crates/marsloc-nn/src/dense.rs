@@ -180,9 +180,10 @@ pub struct DenseTrainSettings {
     /// tilt_augment` (m/m) in a direction drawn uniformly, added to its
     /// local map and its window alike (0: off). Synthesized tiles are
     /// nearly level at a map's scale while real ones lean (gale's 80 m
-    /// patches: median 0.10, St Helens' 0.24), and a network that never
-    /// saw a leaning map places its peak off along the lean, since the
-    /// slope it sees stops at a map's edges and holes.
+    /// patches: median 0.10, St Helens' 0.24); a lean adds a constant to
+    /// every slope the branches see, which moves the point where the two
+    /// (separate) branches agree, and so the fix
+    /// (`experiments/dense_lean/README.md`).
     pub tilt_augment: f64,
     /// Training DEM `k` simulates its local maps with noise
     /// `noise_levels_m[k % n]` (empty: `sim.noise_m` for all), so one run
