@@ -257,8 +257,12 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
             "experiments/dense_stage3/dense_stage3.toml",
             "models/dense_stage2",
         ),
-        ("models/dense.toml", "experiments/dense_stage3/model"),
-        ("experiments/dense_lean/dense_lean.toml", "models/dense"),
+        ("models/dense_stage4.toml", "experiments/dense_stage3/model"),
+        ("models/dense.toml", "models/dense_stage4"),
+        (
+            "experiments/dense_lean/dense_lean.toml",
+            "models/dense_stage4",
+        ),
     ];
     let stage1 = read("models/dense_stage1.toml");
     for (config, before) in stages {
