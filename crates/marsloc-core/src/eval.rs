@@ -505,9 +505,13 @@ impl Evaluation {
             .iter()
             .filter(|s| s.offset_east_m.is_finite())
             .map(|s| {
+                // Rounded first, so that -0.001 reads +0.00, not -0.00.
+                let cm = |v: f64| (v * 100.0).round() / 100.0 + 0.0;
                 format!(
                     "{} {:+.2} m east, {:+.2} m north",
-                    s.method, s.offset_east_m, s.offset_north_m
+                    s.method,
+                    cm(s.offset_east_m),
+                    cm(s.offset_north_m)
                 )
             })
             .collect();
