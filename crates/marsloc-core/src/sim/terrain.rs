@@ -584,7 +584,6 @@ mod tests {
 
     #[test]
     fn a_lean_adds_its_plane_to_the_same_relief() {
-        let level = synthesize(&small(3)).unwrap();
         let cfg = TerrainConfig {
             lean_east: 0.25,
             lean_north: -0.1,
@@ -592,15 +591,14 @@ mod tests {
             ..small(3)
         };
         let leaned = synthesize(&cfg).unwrap();
-        let level2 = synthesize(&TerrainConfig {
+        let level = synthesize(&TerrainConfig {
             resolution_m: 2.0,
             ..small(3)
         })
         .unwrap();
-        assert_ne!(level.data(), leaned.data());
         // Rises 0.5 m per 2 m cell east and drops 0.2 m per cell north.
         for (r, c) in [(0, 0), (0, 127), (95, 0), (40, 70)] {
-            let d = leaned.get(c, r) - level2.get(c, r);
+            let d = leaned.get(c, r) - level.get(c, r);
             let want = 0.5 * c as f32 + 0.2 * (r as f32 - 95.0);
             assert!((d - want).abs() < 1e-3, "({r}, {c}): {d} {want}");
         }
