@@ -270,6 +270,8 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
 /// reproducibly) in a `window_m` square around each prior, judged by
 /// `acceptance`. The score maps of the first `keep_maps` cases per matcher
 /// are kept. `progress` is called after each fix with the matcher's name.
+/// A search a matcher cannot judge its fixes with is refused before any fix
+/// ([`Search::check_for`]).
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     dem: &Raster,
@@ -284,6 +286,9 @@ pub fn evaluate(
 ) -> Result<Evaluation> {
     if cases.is_empty() {
         return Err(Error::invalid("no case to evaluate"));
+    }
+    for m in matchers {
+        search.check_for(*m)?;
     }
     let res = dem.resolution_m();
     let mut out = Evaluation {

@@ -649,9 +649,6 @@ fn evaluate(
             .iter()
             .map(|&m| matcher(m, &models, &dem))
             .collect::<marsloc_core::Result<Vec<_>>>()?;
-        for m in &matchers {
-            search.check_for(m.as_ref())?;
-        }
         let refs: Vec<&dyn marsloc_core::matching::Matcher> =
             matchers.iter().map(|m| m.as_ref()).collect();
         let setup = ReportSetup::new(

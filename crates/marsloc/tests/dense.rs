@@ -194,6 +194,18 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
         .stderr(
             contains("the coarse search makes no score map").and(contains("use the full search")),
         );
+    marsloc()
+        .args(["evaluate", "--methods", "census,dense", "--count", "2"])
+        .args(["--search", "coarse", "--dem"])
+        .arg(&g)
+        .arg("--model")
+        .arg(models("dense"))
+        .arg("-o")
+        .arg(dir.path().join("coarse"))
+        .assert()
+        .code(1)
+        .stderr(contains("the coarse search makes no score map"));
+    assert!(!dir.path().join("coarse").exists());
     let (a, b) = (
         plain["score"].as_f64().unwrap(),
         cached["score"].as_f64().unwrap(),

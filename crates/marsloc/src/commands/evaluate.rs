@@ -232,9 +232,6 @@ pub fn evaluate_methods(
         .iter()
         .map(|&m| matcher(m, models, dem))
         .collect::<marsloc_core::Result<_>>()?;
-    for m in &matchers {
-        search.check_for(m.as_ref())?;
-    }
     let setup = ReportSetup::new(
         dem_name,
         described,
