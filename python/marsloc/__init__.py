@@ -6,7 +6,7 @@ The Rust library behind the ``marsloc`` CLI, with numpy arrays in and out:
   PLY point clouds, NPY) into a :class:`Dem`, whose ``array`` is the
   raster itself, not a copy; :func:`synthesize` makes terrain in the
   styles of ``marsloc sim terrain --style`` (the training tiles
-  ``synth:``, ``synthvar:`` and ``synthmix:``).
+  ``synth:``, ``synthvar:``, ``synthmix:`` and ``synthpatch:``).
 - :class:`PairGenerator` makes the training pairs of ``marsloc train`` and
   ``marsloc dataset export`` (same seed, same pairs) on background threads,
   without holding the GIL.

@@ -37,13 +37,13 @@ def test_read_dem_exposes_the_raster_without_a_copy(data):
 
 
 def test_synthesize_gives_the_clis_tiles(cli, tmp_path):
-    for style in ["default", "varied", "mixed"]:
+    for style in ["default", "varied", "mixed", "patchy"]:
         out = tmp_path / f"{style}.tif"
         run(cli, "sim", "terrain", "--size", 80, "--height", 60, "--seed", 9, "--style", style, "-o", out)
         dem = marsloc.synthesize(80, seed=9, style=style, height=60)
         assert dem.shape == (60, 80)
         np.testing.assert_array_equal(dem.array, marsloc.read_dem(out).array)
-    with pytest.raises(ValueError, match="expected one of `default`, `varied`, `mixed`"):
+    with pytest.raises(ValueError, match="expected one of `default`, `varied`, `mixed`, `patchy`"):
         marsloc.synthesize(80, style="rough")
 
 

@@ -210,8 +210,8 @@ fn read_dem(py: Python<'_>, path: PathBuf, point_resolution: f64) -> PyResult<De
 
 /// Synthesizes terrain, metres: `size` columns (and rows, unless `height`
 /// is given) of `resolution` m in a named `style` (`default`, `varied`,
-/// `mixed`), the same tiles as `marsloc sim terrain --style` and training
-/// configs' `synth:`, `synthvar:` and `synthmix:` names.
+/// `mixed`, `patchy`), the same tiles as `marsloc sim terrain --style` and
+/// training configs' `synth:`, `synthvar:`, `synthmix:` and `synthpatch:` names.
 #[pyfunction]
 #[pyo3(signature = (size, seed = 0, style = "default", resolution = 1.0, height = None))]
 fn synthesize(

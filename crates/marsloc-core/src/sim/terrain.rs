@@ -15,6 +15,13 @@
 //! - optionally, **ridges or valleys**: a ridged multifractal (`noise`'s
 //!   `RidgedMulti` over Perlin noise), the sharp crests and branching
 //!   drainage of eroded Earth terrain that fractal relief and craters lack;
+//! - optionally, **sand patches**: where a low-frequency noise field
+//!   (Perlin fBm at `sand_patch_m`) falls below the quantile
+//!   `sand_fraction`, the relief is blended towards a blurred copy of
+//!   itself (three box passes, about `sand_blur_m` of standard deviation),
+//!   as wind-blown sand fills the small relief of a plain. Real orbital
+//!   DEMs are patchy like this (smooth ripples and sand sheets beside rough
+//!   bedrock), where the other layers are the same statistics everywhere;
 //! - optionally, a **vertical step**: elevations rounded to a multiple, as
 //!   DEMs stored in whole feet or metres are.
 //!
@@ -83,6 +90,12 @@ pub struct TerrainConfig {
     pub lean_east: f64,
     /// The same, rise per metre north (m/m).
     pub lean_north: f64,
+    /// Fraction of the tile under sand patches (0 leaves them out, 1 covers it).
+    pub sand_fraction: f64,
+    /// Size of the sand patches: the wavelength of the field that places them, metres.
+    pub sand_patch_m: f64,
+    /// How far sand smooths the relief under it: the blur's standard deviation, metres.
+    pub sand_blur_m: f64,
 }
 
 impl Default for TerrainConfig {
@@ -109,6 +122,9 @@ impl Default for TerrainConfig {
             quantum_m: 0.0,
             lean_east: 0.0,
             lean_north: 0.0,
+            sand_fraction: 0.0,
+            sand_patch_m: 120.0,
+            sand_blur_m: 3.0,
         }
     }
 }
@@ -176,8 +192,32 @@ impl TerrainConfig {
         }
     }
 
+    /// [`Self::mixed`] with sand patches: 20..60 % of the tile, patches of
+    /// 40..300 m (log-uniform), smoothed by 2..6 m. A matcher trained on
+    /// tiles of one texture everywhere can score a place by how alike the
+    /// textures are on average; on these, the place next door differs.
+    pub fn patchy(width: usize, height: usize, resolution_m: f64, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7061_7463_6879);
+        Self {
+            sand_fraction: rng.random_range(0.2..0.6),
+            sand_patch_m: (rng.random_range(40.0f64.ln()..300.0f64.ln())).exp(),
+            sand_blur_m: rng.random_range(2.0..6.0),
+            ..Self::mixed(width, height, resolution_m, seed)
+        }
+    }
+
     fn validate(&self) -> Result<()> {
         let bad = |what: &str| Err(Error::invalid(format!("terrain config: {what}")));
+        if !(0.0..=1.0).contains(&self.sand_fraction) {
+            return bad("sand_fraction must be within 0..1");
+        }
+        if !(self.sand_patch_m > 0.0
+            && self.sand_patch_m.is_finite()
+            && self.sand_blur_m >= 0.0
+            && self.sand_blur_m.is_finite())
+        {
+            return bad("sand_patch_m must be positive and sand_blur_m not negative");
+        }
         if self.width < 2 || self.height < 2 {
             return bad("width and height must be at least 2");
         }
@@ -236,7 +276,7 @@ impl TerrainConfig {
 }
 
 /// A named family of terrain: the one home of the names training configs
-/// (`synth:SEED`, `synthvar:SEED`, `synthmix:SEED`), `marsloc sim terrain
+/// (`synth:SEED`, `synthvar:SEED`, `synthmix:SEED`, `synthpatch:SEED`), `marsloc sim terrain
 /// --style` and Python's `synthesize` use for a [`TerrainConfig`], so a
 /// training tile can be made again anywhere from its name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -248,18 +288,21 @@ pub enum TerrainStyle {
     Varied,
     /// [`TerrainConfig::mixed`]: varied, with ridges or valleys and vertical steps.
     Mixed,
+    /// [`TerrainConfig::patchy`]: mixed, with sand patches.
+    Patchy,
 }
 
 impl TerrainStyle {
     /// Every style, in the order of their names' documentation.
-    pub const ALL: [TerrainStyle; 3] = [Self::Default, Self::Varied, Self::Mixed];
+    pub const ALL: [TerrainStyle; 4] = [Self::Default, Self::Varied, Self::Mixed, Self::Patchy];
 
-    /// The style's name (`default`, `varied`, `mixed`).
+    /// The style's name (`default`, `varied`, `mixed`, `patchy`).
     pub fn name(self) -> &'static str {
         match self {
             Self::Default => "default",
             Self::Varied => "varied",
             Self::Mixed => "mixed",
+            Self::Patchy => "patchy",
         }
     }
 
@@ -269,6 +312,7 @@ impl TerrainStyle {
             Self::Default => "synth:",
             Self::Varied => "synthvar:",
             Self::Mixed => "synthmix:",
+            Self::Patchy => "synthpatch:",
         }
     }
 
@@ -290,6 +334,7 @@ impl TerrainStyle {
             },
             Self::Varied => TerrainConfig::varied(width, height, resolution_m, seed),
             Self::Mixed => TerrainConfig::mixed(width, height, resolution_m, seed),
+            Self::Patchy => TerrainConfig::patchy(width, height, resolution_m, seed),
         }
     }
 
@@ -485,6 +530,9 @@ pub fn synthesize(cfg: &TerrainConfig) -> Result<Raster> {
             height * (1.0 - t * t).powi(2)
         });
     }
+    if cfg.sand_fraction > 0.0 {
+        add_sand(&mut z, cfg);
+    }
     if cfg.lean_east != 0.0 || cfg.lean_north != 0.0 {
         z.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
             let north = (h - 1 - r) as f64 * res * cfg.lean_north;
@@ -525,6 +573,78 @@ fn add_ridges(z: &mut [f32], cfg: &TerrainConfig) {
     for (zi, v) in z.iter_mut().zip(&layer) {
         *zi += ((v - mean) * scale) as f32;
     }
+}
+
+/// Lays the sand patches ([`TerrainConfig::sand_fraction`]): cells where
+/// the patch field lies below its `sand_fraction` quantile take the blurred
+/// relief, with a soft edge (a tenth of the field's spread) between sand
+/// and rock. The field is seeded from `cfg.seed` alone, so the other
+/// layers' draws are unchanged.
+fn add_sand(z: &mut [f32], cfg: &TerrainConfig) {
+    use noise::{Fbm, MultiFractal, NoiseFn, Perlin};
+    let (w, h, res) = (cfg.width, cfg.height, cfg.resolution_m);
+    let fbm = Fbm::<Perlin>::new((cfg.seed ^ 0x7361_6e64) as u32).set_octaves(4);
+    let f = res / cfg.sand_patch_m;
+    let mut field = vec![0.0f64; z.len()];
+    field.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v = fbm.get([(c as f64 + 0.5) * f, (r as f64 + 0.5) * f]);
+        }
+    });
+    let mut sorted = field.clone();
+    sorted.sort_by(f64::total_cmp);
+    let quantile =
+        |q: f64| sorted[((q * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)];
+    let cut = quantile(cfg.sand_fraction);
+    let band = (0.1 * (quantile(0.95) - quantile(0.05))).max(1e-9);
+    let blurred = box_blur(z, w, h, cfg.sand_blur_m / res);
+    for ((zi, b), v) in z.iter_mut().zip(&blurred).zip(&field) {
+        // 1 deep in sand, 0 on rock, smooth in between.
+        let t = ((cut - v) / band + 0.5).clamp(0.0, 1.0);
+        let sand = (t * t * (3.0 - 2.0 * t)) as f32;
+        *zi += sand * (b - *zi);
+    }
+}
+
+/// Three passes of a box blur along rows and columns, edges clamped: about
+/// a Gaussian of standard deviation `sigma_cells` (none below half a cell).
+fn box_blur(z: &[f32], w: usize, h: usize, sigma_cells: f64) -> Vec<f32> {
+    // Three boxes of width 2r + 1 have variance 3 ((2r + 1)^2 - 1) / 12.
+    let r = ((((4.0 * sigma_cells * sigma_cells + 1.0).sqrt() - 1.0) / 2.0).round() as usize)
+        .min(w.max(h));
+    let mut out = z.to_vec();
+    if r == 0 {
+        return out;
+    }
+    let pass = |line: &mut [f32], scratch: &mut Vec<f32>| {
+        let n = line.len();
+        scratch.clear();
+        scratch.extend_from_slice(line);
+        let at = |k: isize| f64::from(scratch[k.clamp(0, n as isize - 1) as usize]);
+        let ri = r as isize;
+        let mut sum: f64 = (-ri..=ri).map(at).sum();
+        let inv = 1.0 / (2 * r + 1) as f64;
+        for k in 0..n as isize {
+            line[k as usize] = (sum * inv) as f32;
+            sum += at(k + ri + 1) - at(k - ri);
+        }
+    };
+    let mut col = vec![0.0f32; h];
+    let mut scratch = Vec::new();
+    for _ in 0..3 {
+        out.par_chunks_mut(w)
+            .for_each_init(Vec::new, |s, row| pass(row, s));
+        for c in 0..w {
+            for r in 0..h {
+                col[r] = out[r * w + c];
+            }
+            pass(&mut col, &mut scratch);
+            for r in 0..h {
+                out[r * w + c] = col[r];
+            }
+        }
+    }
+    out
 }
 
 /// Adds `f(distance)` to every cell whose centre lies within `reach` metres of (x, y).
@@ -607,6 +727,76 @@ mod tests {
             ..small(3)
         };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn sand_patches_smooth_the_relief_under_them_and_only_there() {
+        let rock = synthesize(&small(3)).unwrap();
+        let cfg = TerrainConfig {
+            sand_fraction: 0.5,
+            sand_patch_m: 40.0,
+            ..small(3)
+        };
+        let sanded = synthesize(&cfg).unwrap();
+        let (w, h) = (128, 96);
+        // Roughness at a cell: the size of its second differences.
+        let rough = |r: &Raster, c: usize, j: usize| {
+            let z = |c: usize, j: usize| r.get(c, j);
+            (z(c - 1, j) - 2.0 * z(c, j) + z(c + 1, j)).abs()
+                + (z(c, j - 1) - 2.0 * z(c, j) + z(c, j + 1)).abs()
+        };
+        let (mut moved, mut kept, mut before, mut after) = (0, 0, 0.0, 0.0);
+        for j in 1..h - 1 {
+            for c in 1..w - 1 {
+                if (sanded.get(c, j) - rock.get(c, j)).abs() < 1e-6 {
+                    kept += 1;
+                } else {
+                    moved += 1;
+                    before += rough(&rock, c, j);
+                    after += rough(&sanded, c, j);
+                }
+            }
+        }
+        // About half the tile is sand, some of it in the soft edge.
+        let frac = moved as f64 / (moved + kept) as f64;
+        assert!((0.35..0.75).contains(&frac), "{frac}");
+        // Under the sand the small relief is mostly gone.
+        assert!(after < 0.5 * before, "{after} {before}");
+        // Off by default, and refused out of range.
+        let off = synthesize(&TerrainConfig {
+            sand_patch_m: 40.0,
+            ..small(3)
+        })
+        .unwrap();
+        assert_eq!(off.data(), rock.data());
+        let bad = TerrainConfig {
+            sand_fraction: 1.5,
+            ..small(3)
+        };
+        assert!(bad.validate().is_err());
+        // The patchy style draws sand over mixed terrain.
+        let p = TerrainConfig::patchy(64, 64, 1.0, 9);
+        assert!(p.sand_fraction >= 0.2 && p.sand_fraction < 0.6);
+        assert_eq!(p.ridge_m, TerrainConfig::mixed(64, 64, 1.0, 9).ridge_m);
+    }
+
+    #[test]
+    fn a_box_blur_keeps_a_plane_and_spreads_a_spike() {
+        let (w, h) = (24, 20);
+        let plane = vec![3.0f32; w * h];
+        assert!(
+            box_blur(&plane, w, h, 2.0)
+                .iter()
+                .all(|v| (v - 3.0).abs() < 1e-5)
+        );
+        // A spike away from the edges keeps its mass and spreads it.
+        let mut spike = vec![0.0f32; w * h];
+        spike[10 * w + 12] = 1.0;
+        let b = box_blur(&spike, w, h, 2.0);
+        let sum: f32 = b.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-4, "{sum}");
+        assert!(b[10 * w + 12] < 0.2 && b[10 * w + 14] > 0.0);
+        assert_eq!(box_blur(&spike, w, h, 0.1), spike);
     }
 
     #[test]

@@ -111,7 +111,7 @@ impl Default for TrainSettings {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DataConfig {
-    /// Training DEMs: file paths, or `synth:SEED` for synthesized Mars-like terrain, `synthvar:SEED` / `synthmix:SEED` for varied styles ([`load_dem`]).
+    /// Training DEMs: file paths, or `synth:SEED` for synthesized Mars-like terrain, `synthvar:SEED` / `synthmix:SEED` / `synthpatch:SEED` for varied styles ([`load_dem`]).
     pub train: Vec<String>,
     /// The validation DEM (thesis: a different DTM than training).
     pub validation: String,
@@ -285,8 +285,10 @@ impl DataConfig {
 
 /// Reads a DEM by name: a file, `synth:SEED` (the default Mars-like style),
 /// `synthvar:SEED` (a style drawn from the seed, [`marsloc_core::sim::terrain::TerrainConfig::varied`])
-/// or `synthmix:SEED` (that widened towards eroded, stepped Earth DEMs,
-/// [`marsloc_core::sim::terrain::TerrainConfig::mixed`]), synthesized at the configured size.
+/// `synthmix:SEED` (that widened towards eroded, stepped Earth DEMs,
+/// [`marsloc_core::sim::terrain::TerrainConfig::mixed`]) or `synthpatch:SEED`
+/// (that with sand patches, [`marsloc_core::sim::terrain::TerrainConfig::patchy`]),
+/// synthesized at the configured size.
 pub fn load_dem(name: &str, data: &DataConfig) -> Result<Raster> {
     if let Some(named) = TerrainStyle::parse_name(name) {
         let (style, seed) = named.map_err(|e| Error::Config(e.to_string()))?;

@@ -17,10 +17,12 @@ pub enum SimCommand {
     /// crater_density_per_km2, crater_min_diameter_m, crater_max_diameter_m,
     /// crater_sfd_slope, crater_depth_ratio, crater_rim_ratio,
     /// rock_density_per_m2, ridge_m, ridge_wavelength_m, quantum_m,
-    /// lean_east and lean_north for a regional slope in m/m, ...);
-    /// command-line options override it. --style varied or mixed draws the
-    /// style from the seed instead, as training configs' synthvar:SEED and
-    /// synthmix:SEED tiles do (the same size and seed give the same tile).
+    /// lean_east and lean_north for a regional slope in m/m, sand_fraction,
+    /// sand_patch_m and sand_blur_m for patches of smoothed relief, ...);
+    /// command-line options override it. --style varied, mixed or patchy
+    /// draws the style from the seed instead, as training configs'
+    /// synthvar:SEED, synthmix:SEED and synthpatch:SEED tiles do (the same
+    /// size and seed give the same tile).
     Terrain {
         /// Columns (and rows, unless --height is given).
         #[arg(long, default_value_t = 512)]
@@ -39,8 +41,9 @@ pub enum SimCommand {
         config: Option<PathBuf>,
         /// A named style instead of --config: default (a cratered Martian
         /// plain), varied (roughness, relief, craters and rocks drawn from
-        /// the seed) or mixed (varied, most seeds with ridges or valleys,
-        /// some stored in steps of 0.1 m, a foot or 1 m).
+        /// the seed), mixed (varied, most seeds with ridges or valleys,
+        /// some stored in steps of 0.1 m, a foot or 1 m) or patchy (mixed,
+        /// with patches of sand-smoothed relief over 20-60 % of the tile).
         #[arg(long, conflicts_with = "config", value_parser = parse_style)]
         style: Option<TerrainStyle>,
         /// Output GeoTIFF (.tif) or NPY (.npy).
