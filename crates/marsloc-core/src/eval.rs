@@ -10,6 +10,7 @@
 //! version) and pictures. [`simulate_cases`] makes cases on a DEM.
 
 use crate::error::{Error, Result};
+use crate::io::rover_log::RoverLog;
 use crate::localize::{Acceptance, Fix, Rejection, localize};
 use crate::matching::{Matcher, ScoreMap};
 use crate::model::ModelInfo;
@@ -28,6 +29,29 @@ pub struct Case {
     pub truth: (f64, f64),
     /// The prior (drifted) position the search is centred on.
     pub prior: (f64, f64),
+}
+
+/// The poses of a rover log that pass the thesis's filters
+/// ([`RoverLog::thesis_filtered`]) and have a true position, as cases (at
+/// most `count`, in pose order): the recorded local map, its truth and its
+/// recorded position as the prior, on the log's orbital map. Empty when no
+/// pose qualifies.
+pub fn log_cases(log: &RoverLog, count: usize) -> Result<Vec<Case>> {
+    let mut cases = Vec::new();
+    for i in log.thesis_filtered()? {
+        if cases.len() == count {
+            break;
+        }
+        let pose = &log.poses[i];
+        if let Some(truth) = log.truth_position(pose) {
+            cases.push(Case {
+                local: log.local_maps[i].clone(),
+                truth,
+                prior: log.map_position(pose),
+            });
+        }
+    }
+    Ok(cases)
 }
 
 /// The simulation fields an evaluation uses: the local maps' size, cell

@@ -68,6 +68,13 @@ pub struct Pose {
     pub truth: Option<(f64, f64)>,
 }
 
+/// The most of a pose's local map that may be unobserved for it to be used
+/// (the thesis's filter).
+pub const MAX_LOCAL_NAN: f64 = 0.65;
+/// The most of the orbital patch around a pose that may be no data for it
+/// to be used (the thesis's filter).
+pub const MAX_GLOBAL_NAN: f64 = 0.05;
+
 /// A rover log in memory.
 #[derive(Debug, Clone)]
 pub struct RoverLog {
@@ -174,6 +181,13 @@ impl RoverLog {
                 self.poses.last().map_or(0, |p| p.id)
             ))
         })
+    }
+
+    /// Indices of the poses that pass [`Self::filtered`] at the thesis's
+    /// limits, [`MAX_LOCAL_NAN`] and [`MAX_GLOBAL_NAN`]: the poses every
+    /// evaluation, dataset and calibration of a log uses.
+    pub fn thesis_filtered(&self) -> Result<Vec<usize>> {
+        self.filtered(MAX_LOCAL_NAN, MAX_GLOBAL_NAN)
     }
 
     /// Indices of the poses that pass the thesis's filters: the local map at

@@ -4,7 +4,7 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::io::npy::NpyStreamWriter;
-use marsloc_core::io::rover_log::RoverLog;
+use marsloc_core::io::rover_log::{MAX_GLOBAL_NAN, MAX_LOCAL_NAN, RoverLog};
 use marsloc_core::io::{self, ReadOptions, write_atomic};
 use marsloc_core::render::{Panel, render_panels};
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
@@ -101,11 +101,13 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             let title;
             if let Some(dir) = log {
                 let log = RoverLog::load(&dir)?;
-                let keep = log.filtered(0.65, 0.05)?;
+                let keep = log.thesis_filtered()?;
                 if keep.is_empty() {
                     bail!(
-                        "{}: no pose passes the filters (local map <= 65 % NaN, global patch <= 5 % NaN)",
-                        dir.display()
+                        "{}: no pose passes the filters (local map <= {} % NaN, global patch <= {} % NaN)",
+                        dir.display(),
+                        MAX_LOCAL_NAN * 100.0,
+                        MAX_GLOBAL_NAN * 100.0
                     );
                 }
                 let n = log.manifest.local_cells;

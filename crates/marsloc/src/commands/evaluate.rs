@@ -9,9 +9,10 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
 use marsloc_core::eval::{
-    Case, ReportSetup, evaluate, merge_parts, orbital_map, sim_config_from_toml, simulate_cases,
-    write_part, write_report,
+    Case, ReportSetup, evaluate, log_cases, merge_parts, orbital_map, sim_config_from_toml,
+    simulate_cases, write_part, write_report,
 };
+use marsloc_core::io::rover_log::{MAX_GLOBAL_NAN, MAX_LOCAL_NAN};
 use marsloc_core::matching::Matcher;
 use marsloc_core::search::Search;
 use marsloc_core::shard::Shard;
@@ -109,7 +110,16 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
     // the simulation that made them.
     let (dem, name, cases, described, window, sim) = if let Some(dir) = &args.log {
         let log = marsloc_core::io::rover_log::RoverLog::load(dir)?;
-        let cases = log_cases(&log, dir, args.count)?;
+        let cases = log_cases(&log, args.count)?;
+        if cases.is_empty() {
+            bail!(
+                "{}: no pose has both a true position (true_x, true_y in poses.csv) and maps that \
+                 pass the filters (local map at most {} % NaN, global patch at most {} % NaN)",
+                dir.display(),
+                MAX_LOCAL_NAN * 100.0,
+                MAX_GLOBAL_NAN * 100.0
+            );
+        }
         let window = args.window.unwrap_or(100.0 * log.global.resolution_m());
         let described = format!(
             "{} recorded local maps of the rover log (their own noise and occlusion), each \
@@ -161,38 +171,6 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
     )?;
     print!("{report}");
     Ok(())
-}
-
-/// The poses of a rover log that pass the thesis's filters and have a true
-/// position, as cases: recorded local map, truth and prior in map frame.
-fn log_cases(
-    log: &marsloc_core::io::rover_log::RoverLog,
-    dir: &Path,
-    count: usize,
-) -> Result<Vec<Case>> {
-    let mut cases = Vec::new();
-    for i in log.filtered(0.65, 0.05)? {
-        let pose = &log.poses[i];
-        let Some(truth) = log.truth_position(pose) else {
-            continue;
-        };
-        cases.push(Case {
-            local: log.local_maps[i].clone(),
-            truth,
-            prior: log.map_position(pose),
-        });
-        if cases.len() == count {
-            break;
-        }
-    }
-    if cases.is_empty() {
-        bail!(
-            "{}: no pose has both a true position (true_x, true_y in poses.csv) and maps that pass the \
-             filters (local map at most 65 % NaN, global patch at most 5 % NaN)",
-            dir.display()
-        );
-    }
-    Ok(cases)
 }
 
 /// How many cases per method keep their score map for a heatmap.
