@@ -40,9 +40,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
 use marsloc_core::config::{Valid, Validate};
 use marsloc_core::engine::dense::{
-    DenseCalibration, DenseConfig, DenseModel, DenseModelFile, INPUT_CHANNELS, dense_input,
+    DenseCalibration, DenseConfig, DenseModel, DenseModelFile, INPUT_CHANNELS, centre_descriptors,
+    dense_input,
 };
-use marsloc_core::eval::simulate_cases;
+use marsloc_core::eval::{log_cases, simulate_cases};
 use marsloc_core::io::write_atomic;
 use marsloc_core::localize::{Acceptance, localize};
 use marsloc_core::matching::correlate::{
@@ -53,6 +54,7 @@ use marsloc_core::model::{CONFIG_FILE, DENSE_KIND, MODEL_FORMAT, WEIGHTS_FILE};
 use marsloc_core::plot::{self, ChartStyle, Series};
 use marsloc_core::search::Search;
 use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource, ShiftMode, SimConfig};
+use marsloc_core::sim::traverse::{TraverseConfig, simulate as simulate_traverse};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::io::IsTerminal;
@@ -573,7 +575,16 @@ fn score_pair(
     temperature: f64,
     sigma: f64,
     grads: bool,
+    centre_mask: Option<&[f32]>,
 ) -> Result<PairResult> {
+    // The template the matcher correlates: the local descriptors, less
+    // their mean over the observed cells where the model centres them.
+    let centred = centre_mask.map(|mask| {
+        let mut c = ld.to_vec();
+        centre_descriptors(&mut c, mask);
+        c
+    });
+    let ld = centred.as_deref().unwrap_or(ld);
     let raw = correlate_valid(ld, t, gd, g)?;
     let side = g.width - t.width + 1;
     let inv = 1.0 / observed as f64;
@@ -627,6 +638,11 @@ fn score_pair(
                 .map(|(sv, (a, b))| sv * (a - b))
                 .sum::<f64>();
         out.grad_local = correlate_grad_template(&d_raw, gd, g, t)?;
+        // Centring is self-adjoint: the same projection carries the
+        // gradient of the centred map back to the raw one.
+        if let Some(mask) = centre_mask {
+            centre_descriptors(&mut out.grad_local, mask);
+        }
         out.grad_global = correlate_grad_image(&d_raw, ld, t, g)?;
     }
     Ok(out)
@@ -692,6 +708,10 @@ fn pass(
                 temperature,
                 sigma,
                 train,
+                cfg.dense.centre_local.then(|| {
+                    let at = k * INPUT_CHANNELS * l * l;
+                    &batch.local[at + 2 * l * l..at + INPUT_CHANNELS * l * l]
+                }),
             )
         })
         .collect::<Result<_>>()?;
@@ -1125,11 +1145,17 @@ pub fn load_net(dir: &Path, device: &Device) -> Result<(DenseNet, DenseModelFile
 
 /// The weights of the dense model in `dir` (its directory or its
 /// `model.safetensors`) as the start of a run whose branches are `dense`;
-/// refused, naming the model, when its `[dense]` table differs.
+/// refused, naming the model, when its `[dense]` table differs in anything
+/// but `centre_local`, which changes how the score is taken, not the
+/// weights (a run may start centring a model trained without it).
 fn start_net(dir: &Path, dense: &DenseConfig, device: &Device) -> Result<DenseNet> {
     let dir = crate::store::model_dir(dir);
     let (net, file) = load_net(&dir, device)?;
-    if file.dense != *dense {
+    let same_weights = DenseConfig {
+        centre_local: dense.centre_local,
+        ..file.dense.clone()
+    };
+    if same_weights != *dense {
         return Err(Error::Config(format!(
             "train.start: {} has [dense] {:?} but this config has {:?}: a run continues a model of the same architecture",
             dir.display(),
@@ -1149,8 +1175,9 @@ pub const CONFIDENCE_FLOOR: f32 = 0.25;
 
 /// Chooses the acceptance threshold on validation fixes: localizes
 /// `calibration_fixes` simulated local maps spread over `dems` (the
-/// evaluation's sizes; on each DEM half with the base sensor, half with the
-/// roughest noise and lowest mast of the training) and takes the lowest
+/// evaluation's sizes; on each DEM a third with the base sensor, a third
+/// with the roughest noise and lowest mast of the training, a third from a
+/// simulated rover traverse, `sim traverse`'s maps) and takes the lowest
 /// confidence above every wrong fix's (more than `calibration_wrong_cells`
 /// off), plus [`CALIBRATION_MARGIN`], at least [`CONFIDENCE_FLOOR`].
 pub fn calibrate(
@@ -1222,8 +1249,9 @@ fn calibration_fixes(
         ..cfg.sim.clone()
     };
     let window = t.calibration_window_cells as f64 * res;
-    // Half the fixes with the base sensor, half with the roughest one the
-    // training saw (most noise, lowest mast): the threshold must hold there too.
+    // A third of the fixes with the base sensor, a third with the roughest
+    // one the training saw (most noise, lowest mast): the threshold must
+    // hold there too.
     let hard = SimConfig {
         noise_m: t.noise_levels_m.iter().copied().fold(sim.noise_m, f64::max),
         mast_height_m: t
@@ -1233,11 +1261,23 @@ fn calibration_fixes(
             .fold(sim.mast_height_m, f64::min),
         ..sim.clone()
     };
-    let half = count / 2;
+    // And a third from a simulated rover traverse: the one-sided, fused
+    // maps of a mast camera with a limited field of view, which no pair
+    // generator's map resembles (`sim traverse`, the rover logs).
+    let third = count / 3;
     let seed = cfg.seed ^ 0xca11 ^ salt.wrapping_mul(0x9e37_79b9);
-    let mut cases = simulate_cases(dem, &sim, count - half, window, seed)?;
-    if half > 0 {
-        cases.extend(simulate_cases(dem, &hard, half, window, seed ^ 1)?);
+    let mut cases = simulate_cases(dem, &sim, count - 2 * third, window, seed)?;
+    if third > 0 {
+        cases.extend(simulate_cases(dem, &hard, third, window, seed ^ 1)?);
+        let traverse = TraverseConfig {
+            traverses: third.div_ceil(TraverseConfig::default().poses_per_traverse) as u32,
+            map_length_m: sim.map_length_m,
+            resolution_m: local_res,
+            seed: seed ^ 2,
+            ..TraverseConfig::default()
+        };
+        let log = simulate_traverse(dem, &traverse)?;
+        cases.extend(log_cases(&log, third)?);
     }
     let orbital = marsloc_core::eval::orbital_map(dem.clone(), &sim)?;
     let matcher = DenseMatcher::new(model.clone());
@@ -1290,38 +1330,48 @@ mod tests {
         let ld: Vec<f32> = (0..t.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
         let gd: Vec<f32> = (0..g.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
         let (truth, obs, temp) = ((2.3, 3.6), 12, 3.0);
-        let r = score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, true).unwrap();
-        let loss = |ld: &[f32], gd: &[f32], temp: f64| {
-            score_pair(ld, gd, t, g, truth, obs, temp, 0.8, false)
-                .unwrap()
-                .loss
-        };
-        let h = 1e-3f32;
-        for k in [0, 7, 21] {
-            let (mut a, mut b) = (ld.clone(), ld.clone());
-            a[k] += h;
-            b[k] -= h;
-            let num = (loss(&a, &gd, temp) - loss(&b, &gd, temp)) / (2.0 * f64::from(h));
-            assert!(
-                (num - f64::from(r.grad_local[k])).abs() < 1e-3,
-                "local {k}: {num} {}",
-                r.grad_local[k]
-            );
+        // Plain, and centred over a mask that leaves four cells unobserved.
+        let mask: Vec<f32> = (0..16).map(|k| f32::from(k % 5 != 1)).collect();
+        for centre in [None, Some(&mask[..])] {
+            let r = score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, true, centre).unwrap();
+            let loss = |ld: &[f32], gd: &[f32], temp: f64| {
+                score_pair(ld, gd, t, g, truth, obs, temp, 0.8, false, centre)
+                    .unwrap()
+                    .loss
+            };
+            let h = 1e-3f32;
+            for k in [0, 6, 7, 21] {
+                let (mut a, mut b) = (ld.clone(), ld.clone());
+                a[k] += h;
+                b[k] -= h;
+                let num = (loss(&a, &gd, temp) - loss(&b, &gd, temp)) / (2.0 * f64::from(h));
+                assert!(
+                    (num - f64::from(r.grad_local[k])).abs() < 1e-3,
+                    "local {k}: {num} {}",
+                    r.grad_local[k]
+                );
+            }
+            for k in [0, 40, 100, 161] {
+                let (mut a, mut b) = (gd.clone(), gd.clone());
+                a[k] += h;
+                b[k] -= h;
+                let num = (loss(&ld, &a, temp) - loss(&ld, &b, temp)) / (2.0 * f64::from(h));
+                assert!(
+                    (num - f64::from(r.grad_global[k])).abs() < 1e-3,
+                    "global {k}: {num} {}",
+                    r.grad_global[k]
+                );
+            }
+            let e = 1e-4;
+            let num =
+                (loss(&ld, &gd, temp * (1.0 + e)) - loss(&ld, &gd, temp * (1.0 - e))) / (2.0 * e);
+            assert!((num - r.grad_log_t).abs() < 1e-3, "{num} {}", r.grad_log_t);
         }
-        for k in [0, 40, 100, 161] {
-            let (mut a, mut b) = (gd.clone(), gd.clone());
-            a[k] += h;
-            b[k] -= h;
-            let num = (loss(&ld, &a, temp) - loss(&ld, &b, temp)) / (2.0 * f64::from(h));
-            assert!(
-                (num - f64::from(r.grad_global[k])).abs() < 1e-3,
-                "global {k}: {num} {}",
-                r.grad_global[k]
-            );
-        }
-        let e = 1e-4;
-        let num = (loss(&ld, &gd, temp * (1.0 + e)) - loss(&ld, &gd, temp * (1.0 - e))) / (2.0 * e);
-        assert!((num - r.grad_log_t).abs() < 1e-3, "{num} {}", r.grad_log_t);
+        // Centring changes the scores: the mean descriptor no longer counts.
+        let plain = score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, false, None).unwrap();
+        let centred =
+            score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, false, Some(&mask)).unwrap();
+        assert!((plain.loss - centred.loss).abs() > 1e-6);
     }
 
     /// The (east, south) slope a cell's input holds, m/m ([`dense_input`]).

@@ -4,7 +4,7 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use marsloc_core::config::Valid;
-use marsloc_core::engine::dense::{DenseModel, INPUT_CHANNELS, dense_input};
+use marsloc_core::engine::dense::{DenseConfig, DenseModel, INPUT_CHANNELS, dense_input};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
 use marsloc_nn::dense::{DenseTrainConfig, load_net, train_dense};
 use marsloc_nn::train::{Start, TrainOptions};
@@ -126,6 +126,16 @@ fn a_tiny_dense_run_trains_calibrates_and_runs_onboard() {
     let err = train_dense(&staged(vec![8, 6]), &other, &opts).unwrap_err();
     assert!(err.to_string().contains("train.start"), "{err}");
     assert!(!other.exists());
+    // Centring the template changes no weight: a run may start centring a
+    // model trained without it; its scores, so its loss, differ, and its
+    // model says it centres.
+    let mut centre = (*staged(vec![6, 6])).clone();
+    centre.dense.centre_local = true;
+    let centred_dir = dir.path().join("centred");
+    let centred = train_dense(&Valid::new(centre).unwrap(), &centred_dir, &opts).unwrap();
+    assert!((centred.history[0].val_loss - stage.history[0].val_loss).abs() > 1e-6);
+    let file = DenseModel::load(&centred_dir.join("model")).unwrap().file;
+    assert!(file.dense.centre_local);
     // The thesis network's start options are refused for a dense run.
     let mut cfg = (*tiny()).clone();
     cfg.train.start = Start::Backbone(model_dir.clone());
@@ -263,11 +273,20 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
             "experiments/dense_lean/dense_lean.toml",
             "models/dense_stage4",
         ),
+        (
+            "experiments/dense_sharp_only/dense_sharp_only.toml",
+            "models/dense_stage4",
+        ),
     ];
     let stage1 = read("models/dense_stage1.toml");
     for (config, before) in stages {
         let cfg = read(config);
-        assert_eq!(cfg.dense, stage1.dense, "{config}");
+        // The same branches; a later stage may centre its template.
+        let branches = DenseConfig {
+            centre_local: false,
+            ..cfg.dense.clone()
+        };
+        assert_eq!(branches, stage1.dense, "{config}");
         assert_eq!(cfg.radius_cycle(), vec![16, 40], "{config}");
         let Start::Model(dir) = &cfg.train.start else {
             panic!("{config} starts from a model");

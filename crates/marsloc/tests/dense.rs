@@ -142,6 +142,39 @@ synth_cells = 120
         text.contains("kind = \"dense\"") && text.contains("min_confidence"),
         "{text}"
     );
+    assert!(!text.contains("centre_local = true"), "{text}");
+    // Recalibrated to score with a zero-mean template: the same weights,
+    // and the model says so. A training DEM is refused for calibration.
+    let model = out.join("model");
+    marsloc()
+        .args([
+            "calibrate",
+            "--centre-local",
+            "--fixes",
+            "3",
+            "--dem",
+            "synthpatch:7",
+        ])
+        .args(["--config"])
+        .arg(&cfg)
+        .arg("--model")
+        .arg(&model)
+        .assert()
+        .success()
+        .stdout(contains("centres its template and accepts confidence"));
+    let text = std::fs::read_to_string(model.join("model.toml")).unwrap();
+    assert!(
+        text.contains("centre_local = true") && text.contains("centred_by"),
+        "{text}"
+    );
+    marsloc()
+        .args(["calibrate", "--dem", "synthvar:4", "--config"])
+        .arg(&cfg)
+        .arg("--model")
+        .arg(&model)
+        .assert()
+        .code(1)
+        .stderr(contains("synthvar:4 is a training DEM"));
     // A thesis-network flag is refused for a dense config.
     marsloc()
         .args(["train", "--alpha", "0.5", "--config"])

@@ -19,9 +19,10 @@
 //!   between them, the last one linear; every cell's descriptor is then
 //!   scaled to unit length and multiplied by the mask. The local and the
 //!   global branch have their own weights unless `shared`.
-//! - **Score**: the correlation of the local descriptor map over the
-//!   window's, divided by the local map's observed cells, so it lies in
-//!   -1..1 (1: every observed cell's descriptor equals the orbital one).
+//! - **Score**: the correlation of the local descriptor map (less its mean
+//!   over the observed cells, with `centre_local`) over the window's,
+//!   divided by the local map's observed cells, so it lies in -1..1 (1:
+//!   every observed cell's descriptor equals the orbital one).
 //!
 //! Each convolution is three accumulated GEMMs (`gemm` crate, through
 //! [`super::kernels::matmul_rows`]), one per kernel row, on shifted,
@@ -51,6 +52,14 @@ pub struct DenseConfig {
     pub slope_scale: f64,
     /// One set of weights for the local and the global branch.
     pub shared: bool,
+    /// Subtract the local map's mean descriptor (over its observed cells)
+    /// before correlating ([`centre_descriptors`]): a zero-mean template, as
+    /// in ZNCC. Without it a placement scores higher wherever the orbital
+    /// texture resembles the local map's on average, which on terrain of
+    /// patchy texture (smooth sand beside rough bedrock) outweighs the
+    /// alignment. Absent in a file: false, as every model trained before it.
+    #[serde(default)]
+    pub centre_local: bool,
 }
 
 impl Default for DenseConfig {
@@ -60,6 +69,7 @@ impl Default for DenseConfig {
             descriptor: 16,
             slope_scale: 0.1,
             shared: false,
+            centre_local: false,
         }
     }
 }
@@ -121,6 +131,35 @@ impl DenseConfig {
                 ]
             })
             .collect()
+    }
+}
+
+/// Subtracts from each channel of a channel-major descriptor map its mean
+/// over the cells where `mask` (one value per cell) is positive, at those
+/// cells only; the others stay as they are (zero). The map is then a
+/// zero-mean template ([`DenseConfig::centre_local`]), and its correlation
+/// with any window gains nothing from a constant descriptor there. The
+/// operation is linear and self-adjoint, so training applies it to the
+/// gradient of the centred map to get the gradient of the raw one.
+pub fn centre_descriptors(desc: &mut [f32], mask: &[f32]) {
+    let n = mask.len();
+    let observed = mask.iter().filter(|&&m| m > 0.0).count();
+    if n == 0 || observed == 0 {
+        return;
+    }
+    for ch in desc.chunks_exact_mut(n) {
+        let sum: f64 = ch
+            .iter()
+            .zip(mask)
+            .filter(|(_, m)| **m > 0.0)
+            .map(|(v, _)| f64::from(*v))
+            .sum();
+        let mean = (sum / observed as f64) as f32;
+        for (v, m) in ch.iter_mut().zip(mask) {
+            if *m > 0.0 {
+                *v -= mean;
+            }
+        }
     }
 }
 
@@ -509,6 +548,38 @@ pub(crate) mod tests {
             assert_eq!((c[at], c[n + at], c[2 * n + at]), (0.0, 0.0, 0.0));
         }
         assert!(c.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn centred_descriptors_have_zero_mean_where_observed_and_ignore_a_constant_window() {
+        let (n, d) = (12, 2);
+        let mask: Vec<f32> = (0..n).map(|k| f32::from(k % 4 != 0)).collect();
+        let raw: Vec<f32> = (0..d * n)
+            .map(|k| {
+                if mask[k % n] > 0.0 {
+                    (k as f32 * 0.37).sin()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let mut c = raw.clone();
+        centre_descriptors(&mut c, &mask);
+        for ch in c.chunks(n) {
+            let sum: f32 = ch.iter().zip(&mask).map(|(v, m)| v * m).sum();
+            assert!(sum.abs() < 1e-5, "{sum}");
+        }
+        // Unobserved cells stay zero; observed ones moved.
+        assert!((0..d * n).filter(|k| k % n % 4 == 0).all(|k| c[k] == 0.0));
+        assert_ne!(c, raw);
+        // Against a window of one constant descriptor the correlation is 0.
+        let constant = [0.6f32, -0.8];
+        let corr: f32 = (0..d * n).map(|k| c[k] * constant[k / n]).sum();
+        assert!(corr.abs() < 1e-5, "{corr}");
+        // With no observed cell nothing changes.
+        let mut none = raw.clone();
+        centre_descriptors(&mut none, &[0.0; 12]);
+        assert_eq!(none, raw);
     }
 
     pub(crate) fn random_model(shared: bool) -> DenseModel {

@@ -2,9 +2,10 @@
 //!
 //! Both maps go through the fully convolutional branches of a
 //! [`DenseModel`]; the local descriptor
-//! map is correlated over the window's by FFT (all channels, one inverse
-//! transform), and each score is divided by the local map's observed
-//! cells, so scores lie in -1..1. One pass gives the whole score map. The
+//! map (less its mean where the model says `centre_local`) is correlated
+//! over the window's by FFT (all channels, one inverse transform), and each
+//! score is divided by the local map's observed cells, so scores lie in
+//! -1..1. One pass gives the whole score map. The
 //! prior is snapped (by at most half a cell) so that the window lies on
 //! whole orbital cells, as the training windows do.
 //!
@@ -23,7 +24,7 @@
 use super::correlate::MapShape;
 use super::ncc::CcorrPlan;
 use super::{Confidence, Matcher, ScoreMap};
-use crate::engine::dense::{DenseModel, dense_input};
+use crate::engine::dense::{DenseModel, centre_descriptors, dense_input};
 use crate::engine::descriptors::DescriptorMap;
 use crate::error::{Error, Result};
 use crate::raster::Raster;
@@ -89,7 +90,11 @@ impl DenseMatcher {
                 "the local map has no observed cell with all eight neighbours observed",
             ));
         }
-        Ok((self.model.local().descriptors(&input, w, h), observed))
+        let mut ld = self.model.local().descriptors(&input, w, h);
+        if cfg.centre_local {
+            centre_descriptors(&mut ld, &input[2 * w * h..]);
+        }
+        Ok((ld, observed))
     }
 }
 
@@ -204,5 +209,44 @@ pub fn confidence(map: &ScoreMap, temperature: f32, radius_cells: f64) -> f32 {
         1.0 - (-temperature * gap.max(0.0)).exp()
     } else {
         0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::dense::tests::random_model;
+    use crate::sim::terrain::{TerrainConfig, synthesize};
+    use crate::window::window_at_world;
+
+    #[test]
+    fn a_centred_template_scores_otherwise_and_still_finds_an_exact_crop() {
+        let dem = synthesize(&TerrainConfig {
+            width: 160,
+            height: 160,
+            seed: 4,
+            ..TerrainConfig::default()
+        })
+        .unwrap();
+        let (prior, truth) = ((80.0, 80.0), (86.0, 75.0));
+        let local = window_at_world(&dem, truth.0, truth.1, 32, 32).unwrap();
+        // One set of weights, so the crop's descriptors are the window's.
+        let plain = DenseMatcher::new(random_model(true));
+        let mut model = random_model(true);
+        model.file.dense.centre_local = true;
+        let centred = DenseMatcher::new(model);
+        let a = plain.score_map(&local, &dem, prior, 41.0).unwrap();
+        let b = centred.score_map(&local, &dem, prior, 41.0).unwrap();
+        for map in [&a, &b] {
+            let (i, j, _) = map.best();
+            assert_eq!(map.position(i, j), truth);
+        }
+        // The mean descriptor no longer counts, so every score moved.
+        let moved = a
+            .scores
+            .iter()
+            .zip(&b.scores)
+            .filter(|(x, y)| (*x - *y).abs() > 1e-4);
+        assert!(moved.count() > a.scores.len() * 9 / 10);
     }
 }

@@ -31,6 +31,12 @@ fn matchers() -> Vec<Box<dyn Matcher>> {
         Box::new(DenseMatcher::new(
             crate::engine::dense::tests::random_model(false),
         )),
+        Box::new(DenseMatcher::new({
+            // A zero-mean template stays within -1..1 too.
+            let mut m = crate::engine::dense::tests::random_model(false);
+            m.file.dense.centre_local = true;
+            m
+        })),
         Box::new(NetMatcher::new(
             Engine::random(cfg, 5).expect("a valid config"),
         )),

@@ -304,14 +304,21 @@ pub struct CalibrateArgs {
     /// the calibration settings ([train] calibration_*).
     #[arg(long)]
     pub config: PathBuf,
-    /// Calibration DEMs, comma-separated: files, synth:SEED, synthvar:SEED or synthmix:SEED
-    /// (default: the config's train.calibration_dems, else data.validation);
-    /// never one the model trained on.
+    /// Calibration DEMs, comma-separated: files, synth:SEED, synthvar:SEED,
+    /// synthmix:SEED or synthpatch:SEED (default: the config's
+    /// train.calibration_dems, else data.validation); never one the model
+    /// trained on.
     #[arg(long, value_delimiter = ',')]
     pub dem: Vec<String>,
     /// Calibration fixes (default: the config's train.calibration_fixes).
     #[arg(long)]
     pub fixes: Option<usize>,
+    /// First make the model score with a zero-mean local template (its
+    /// [dense] centre_local = true), then calibrate it so: the same weights,
+    /// for a model trained without centring. Its model.toml records it
+    /// under [training] as centred_by.
+    #[arg(long)]
+    pub centre_local: bool,
 }
 
 /// `marsloc calibrate`.
@@ -337,7 +344,15 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     if let Some(n) = names.iter().find(|n| cfg.data.train.contains(n)) {
         bail!("{n} is a training DEM of this model; calibrate on terrain it never saw");
     }
-    let model = marsloc_core::engine::dense::DenseModel::load(&args.model)?;
+    let mut model = marsloc_core::engine::dense::DenseModel::load(&args.model)?;
+    let centring = args.centre_local && !model.file.dense.centre_local;
+    if centring {
+        model.file.dense.centre_local = true;
+        model.file.training.insert(
+            "centred_by".into(),
+            "marsloc calibrate --centre-local".into(),
+        );
+    }
     let dems = names
         .iter()
         .map(|n| marsloc_nn::train::load_dem(n, &cfg.data).with_context(|| n.clone()))
@@ -349,8 +364,13 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     let (toml_path, _) = marsloc_core::model::model_files(&args.model);
     write_atomic(&toml_path, toml::to_string_pretty(&file)?.as_bytes())?;
     println!(
-        "{}: accepts confidence >= {:.3} ({} of {} fixes on {dem_name})",
+        "{}: {}accepts confidence >= {:.3} ({} of {} fixes on {dem_name})",
         toml_path.display(),
+        if centring {
+            "centres its template and "
+        } else {
+            ""
+        },
         cal.min_confidence,
         cal.accepted,
         cal.fixes
