@@ -4,8 +4,10 @@
 # resampled to 30 m (a stand-in for 30 m DEMs), a 1 m Earth lidar DTM (the
 # Quebec ground returns, holes filled: dem convert --fill-holes), a synthesized tile no model
 # trained on (sim terrain --seed 4242), the same tile under stress (noise
-# 1 m, mast 1 m, range 30 m, perspective 0.03) and a simulated rover log on
-# gale. 1 thread; `evaluate --count N --seed S`. Each dense model gets its
+# 1 m, mast 1 m, range 30 m, perspective 0.03), a simulated rover log on
+# gale (76 poses) and a longer one (10 traverses, 300 poses, all of them
+# whatever COUNT is: the short log hid confident wrong fixes that 300
+# poses show). 1 thread; `evaluate --count N --seed S`. Each dense model gets its
 # own row; census and NCC run once per terrain. Inputs it makes go to
 # eval/inputs, reports to eval/dense/<terrain>/<model>.
 # Usage: bench/dense_eval.sh COUNT SEED MODEL_DIR [MODEL_DIR...]
@@ -26,6 +28,7 @@ mkdir -p "$in"
 [ -f "$in/quebec1m.tif" ] || "$bin" dem convert "$data/quebec_lidar_points.ply" --ground-only --fill-holes --resolution 1 -o "$in/quebec1m.tif" >/dev/null 2>&1
 [ -f "$in/synth4242.tif" ] || "$bin" sim terrain --size 1024 --seed 4242 -o "$in/synth4242.tif" >/dev/null
 [ -d "$in/gale-log" ] || "$bin" sim traverse --dem "$data/gale_hirise_1m.tif" -o "$in/gale-log" >/dev/null
+[ -d "$in/gale-log-300" ] || "$bin" sim traverse --dem "$data/gale_hirise_1m.tif" --traverses 10 --seed 1 -o "$in/gale-log-300" >/dev/null
 printf 'noise_m = 1.0\nmast_height_m = 1.0\nmax_range_m = 30.0\nperspective_scale = 0.03\n' > "$in/stress.toml"
 terrains=(
   "gale|--dem $data/gale_hirise_1m.tif"
@@ -35,6 +38,7 @@ terrains=(
   "synth-4242|--dem $in/synth4242.tif"
   "synth-4242-stressed|--dem $in/synth4242.tif --config $in/stress.toml"
   "rover-log|--log $in/gale-log"
+  "rover-log-300|--log $in/gale-log-300"
 )
 echo "| terrain | method | median (cells) | within 2 cells | rejected | accepted > 5 m (3 cells) off | ms per fix |"
 echo "|---|---|---|---|---|---|---|"
@@ -45,9 +49,10 @@ for t in "${terrains[@]}"; do
     methods=dense; [ $first = 1 ] && methods=dense,census,ncc
     out=eval/dense/$name/$(basename "$model")
     rm -rf "$out"
+    n=$count; [ "$name" = rover-log-300 ] && n=300
     # shellcheck disable=SC2086
     "$bin" --threads 1 evaluate $args --methods $methods --model "$model" \
-      --count "$count" --seed "$seed" -o "$out" >/dev/null 2>&1
+      --count "$n" --seed "$seed" -o "$out" >/dev/null 2>&1
     awk -F'|' -v t="$name" -v m="$(basename "$model")" '$2 ~ /^ (dense|census|ncc) $/ {
       meth=$2; gsub(/ /,"",meth); if (meth=="dense") meth="dense (" m ")";
       printf "| %s | %s | %s | %s | %s | %s | %s |\n", t, meth, $7, $8, $9, $10, $11 }' "$out/report.md"
