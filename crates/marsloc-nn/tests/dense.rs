@@ -268,7 +268,8 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
             "models/dense_stage2",
         ),
         ("models/dense_stage4.toml", "experiments/dense_stage3/model"),
-        ("models/dense.toml", "models/dense_stage4"),
+        ("models/dense_stage5.toml", "models/dense_stage4"),
+        ("models/dense.toml", "models/dense_stage5"),
         (
             "experiments/dense_lean/dense_lean.toml",
             "models/dense_stage4",
@@ -276,6 +277,10 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
         (
             "experiments/dense_sharp_only/dense_sharp_only.toml",
             "models/dense_stage4",
+        ),
+        (
+            "experiments/dense_centred/dense_centred.toml",
+            "models/dense_stage5",
         ),
     ];
     let stage1 = read("models/dense_stage1.toml");
@@ -295,4 +300,8 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
         let want = DenseModel::load(&root.join(before)).unwrap();
         assert_eq!(start.fingerprint(), want.fingerprint(), "{config}");
     }
+    // The shipped model centres its template, as its config says.
+    let shipped = DenseModel::load(&root.join("models/dense")).unwrap();
+    assert!(shipped.file.dense.centre_local);
+    assert_eq!(shipped.file.dense, read("models/dense.toml").dense);
 }
