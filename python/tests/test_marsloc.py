@@ -1,6 +1,7 @@
 """The Python package against the CLI: same arrays, same fixes, clear errors."""
 
 import json
+import pathlib
 import subprocess
 
 import numpy as np
@@ -124,6 +125,10 @@ def test_bad_arguments_raise_with_the_clis_messages(data, tmp_path):
         marsloc.evaluate(dem, count=2, sim={"shift_std_m": 3.0})
     with pytest.raises(ValueError, match="2-D"):
         marsloc.localize(np.zeros(5), dem, (x0 + 150, y0 - 150))
+    # Refused before any case is simulated: a million would take hours.
+    dense = pathlib.Path(__file__).resolve().parents[2] / "models" / "dense"
+    with pytest.raises(ValueError, match="the coarse search makes no score map"):
+        marsloc.evaluate(dem, methods=["dense"], dense_model=str(dense), count=1_000_000, search="coarse")
 
 
 def test_evaluate_returns_the_report(data):
@@ -143,8 +148,6 @@ def test_evaluate_returns_the_report(data):
 
 
 def test_model_predicts_on_generated_pairs(data):
-    import pathlib
-
     root = pathlib.Path(__file__).resolve().parents[2] / "models" / "shipped"
     model = marsloc.Model.load(root)
     l, g = model.cells

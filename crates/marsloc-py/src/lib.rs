@@ -641,6 +641,7 @@ fn evaluate(
     };
     let window = window.unwrap_or(100.0 * sim.global_resolution_m.unwrap_or(dem.resolution_m()));
     let models = Models::of(model.as_deref(), dense_model.as_deref(), None);
+    models.check_search(&methods, &search).map_err(py_err)?;
     let interrupted = Mutex::new(None);
     let text = py.detach(|| -> marsloc_core::Result<String> {
         let cases = simulate_cases(&dem, &sim, count, window, seed)?;

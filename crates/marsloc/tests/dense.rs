@@ -227,8 +227,15 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
         .stderr(
             contains("the coarse search makes no score map").and(contains("use the full search")),
         );
+    // Before any case is simulated: a million would take hours.
     marsloc()
-        .args(["evaluate", "--methods", "census,dense", "--count", "2"])
+        .args([
+            "evaluate",
+            "--methods",
+            "census,dense",
+            "--count",
+            "1000000",
+        ])
         .args(["--search", "coarse", "--dem"])
         .arg(&g)
         .arg("--model")

@@ -11,6 +11,7 @@ use crate::engine::embed::EmbeddingMap;
 use crate::error::{Error, Result};
 use crate::model::ModelInfo;
 use crate::raster::Raster;
+use crate::search::Search;
 use std::fmt;
 use std::path::Path;
 use std::str::FromStr;
@@ -175,6 +176,20 @@ impl<'a> Models<'a> {
                     .header
                     .check_model(&DenseModel::load(dir)?, cache)?,
                 Method::Ncc | Method::Census => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Refuses, before any map is read or case simulated, a search that a
+    /// method of `methods` cannot use ([`Search::check_for`]): a dense
+    /// model with its own calibrated acceptance needs the full search's
+    /// score map. [`crate::eval::evaluate`] checks it again on the loaded
+    /// matchers, for callers that come to it directly.
+    pub fn check_search(&self, methods: &[Method], search: &Search) -> Result<()> {
+        for &m in methods {
+            if let (Method::Dense, Some(dir)) = (m, self.dir(m)) {
+                search.check_for(&DenseMatcher::new(DenseModel::load(dir)?))?;
             }
         }
         Ok(())

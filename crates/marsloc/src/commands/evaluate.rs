@@ -106,6 +106,7 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         args.embeddings.as_deref(),
     );
     models.check_caches(&args.methods)?;
+    models.check_search(&args.methods, &search)?;
     // The orbital map, its name in the report, the cases, what they are and
     // the simulation that made them.
     let (dem, name, cases, described, window, sim) = if let Some(dir) = &args.log {
