@@ -282,6 +282,10 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
             "experiments/dense_centred/dense_centred.toml",
             "models/dense_stage5",
         ),
+        (
+            "experiments/dense_stage6_lean/dense_stage6_lean.toml",
+            "models/dense",
+        ),
     ];
     let stage1 = read("models/dense_stage1.toml");
     for (config, before) in stages {
