@@ -2,7 +2,8 @@
 # The dense matcher against census and NCC on every terrain issue 12 names,
 # one binary, one run: gale (1 m HiRISE), Mount St Helens at its own 10 m and
 # resampled to 30 m (a stand-in for 30 m DEMs), a 1 m Earth lidar DTM (the
-# Quebec ground returns, holes filled: dem convert --fill-holes), a synthesized tile no model
+# Quebec ground returns, holes filled: dem convert --fill-holes), the 9.4 cm
+# Mars-yard DEM (its own rover: 80 cells, 7.5 m), a synthesized tile no model
 # trained on (sim terrain --seed 4242), the same tile under stress (noise
 # 1 m, mast 1 m, range 30 m, perspective 0.03), a simulated rover log on
 # gale (76 poses) and a longer one (10 traverses, 300 poses, all of them
@@ -35,6 +36,7 @@ terrains=(
   "mtsthelens-10m|--dem $data/mtsthelens_10m.tif"
   "mtsthelens-30m|--dem $in/sth30.tif"
   "quebec-lidar-1m|--dem $in/quebec1m.tif"
+  "marsyard-0.094m|--dem $data/marsyard2021_0094m.tif"
   "synth-4242|--dem $in/synth4242.tif"
   "synth-4242-stressed|--dem $in/synth4242.tif --config $in/stress.toml"
   "rover-log|--log $in/gale-log"
