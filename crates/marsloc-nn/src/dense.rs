@@ -9,15 +9,16 @@
 //! the true, sub-cell offset, so every candidate of the window is
 //! supervised at once.
 //!
-//! The correlation and its gradients run on the host, in
-//! [`marsloc_core::matching::correlate`] (direct, vectorised loops, the same
-//! code the tests check against the onboard FFT path), and reach the model
-//! through the chain rule: with `g_l` and `g_g` the loss's gradients with
+//! The correlation and its gradients run on the host, by FFT from one set
+//! of spectra per pair ([`CcorrPlan::channel_spectra`], which tests hold to
+//! the direct sums of [`marsloc_core::matching::correlate`]), and reach the
+//! model through the chain rule: with `g_l` and `g_g` the loss's gradients with
 //! respect to the local and global descriptor maps, the scalar
 //! `sum(local * g_l) + sum(global * g_g)` has exactly the gradients of the
 //! loss with respect to every weight, and burn's autodiff backpropagates it
 //! through the convolutions. So the model stays one burn model on every
-//! backend, and no large-kernel convolution is asked of burn-flex.
+//! backend, and no large-kernel convolution is asked of burn-flex. On the
+//! CPU backend the branches' 3 x 3 layers run on [`crate::ops::conv3x3`].
 //!
 //! A run directory holds `train.toml`, `metrics.csv`, `loss.png`,
 //! `error.png`, `checkpoint.json` with `checkpoints/` (resume with
@@ -46,10 +47,9 @@ use marsloc_core::engine::dense::{
 use marsloc_core::eval::{log_cases, simulate_cases};
 use marsloc_core::io::write_atomic;
 use marsloc_core::localize::{Acceptance, localize};
-use marsloc_core::matching::correlate::{
-    MapShape, correlate_grad_image, correlate_grad_template, correlate_valid,
-};
+use marsloc_core::matching::correlate::MapShape;
 use marsloc_core::matching::dense::{DenseMatcher, confidence};
+use marsloc_core::matching::ncc::CcorrPlan;
 use marsloc_core::model::{CONFIG_FILE, DENSE_KIND, MODEL_FORMAT, WEIGHTS_FILE};
 use marsloc_core::plot::{self, ChartStyle, Series};
 use marsloc_core::search::Search;
@@ -94,9 +94,18 @@ impl DenseBranchNet {
         let [b, _, h, w] = x.dims();
         let mask = x.clone().slice([0..b, 2..3, 0..h, 0..w]);
         let last = self.layers.len() - 1;
+        // On the CPU backend the layers run on the crate's own convolution
+        // (the same function, far fewer copies); elsewhere on burn's.
+        let own = crate::ops::runs_here(&x.device());
         let mut y = x;
         for (k, conv) in self.layers.iter().enumerate() {
-            y = conv.forward(y);
+            y = match (&conv.bias, own) {
+                (Some(bias), true) => {
+                    let c = bias.dims()[0];
+                    crate::ops::conv3x3(y, conv.weight.val()) + bias.val().reshape([1, c, 1, 1])
+                }
+                _ => conv.forward(y),
+            };
             if k < last {
                 y = relu(y);
             }
@@ -566,6 +575,7 @@ struct PairResult {
 /// Scores, loss and gradients of one pair on the host.
 #[allow(clippy::too_many_arguments)]
 fn score_pair(
+    plan: &CcorrPlan,
     ld: &[f32],
     gd: &[f32],
     t: MapShape,
@@ -585,7 +595,8 @@ fn score_pair(
         c
     });
     let ld = centred.as_deref().unwrap_or(ld);
-    let raw = correlate_valid(ld, t, gd, g)?;
+    let spectra = plan.channel_spectra(gd, ld, t)?;
+    let raw = spectra.scores();
     let side = g.width - t.width + 1;
     let inv = 1.0 / observed as f64;
     let s: Vec<f64> = raw.iter().map(|&v| f64::from(v) * inv).collect();
@@ -637,13 +648,14 @@ fn score_pair(
                 .zip(p.iter().zip(&q))
                 .map(|(sv, (a, b))| sv * (a - b))
                 .sum::<f64>();
-        out.grad_local = correlate_grad_template(&d_raw, gd, g, t)?;
+        let (grad_local, grad_global) = spectra.gradients(&d_raw)?;
+        out.grad_local = grad_local;
         // Centring is self-adjoint: the same projection carries the
         // gradient of the centred map back to the raw one.
         if let Some(mask) = centre_mask {
             centre_descriptors(&mut out.grad_local, mask);
         }
-        out.grad_global = correlate_grad_image(&d_raw, ld, t, g)?;
+        out.grad_global = grad_global;
     }
     Ok(out)
 }
@@ -695,10 +707,12 @@ fn pass(
         width: gc,
     };
     let sigma = cfg.train.sigma_cells;
+    let plan = CcorrPlan::new(gc, gc);
     let results: Vec<PairResult> = (0..b)
         .into_par_iter()
         .map(|k| {
             score_pair(
+                &plan,
                 &lv[k * ts.len()..(k + 1) * ts.len()],
                 &gv[k * gs.len()..(k + 1) * gs.len()],
                 ts,
@@ -1332,10 +1346,12 @@ mod tests {
         let (truth, obs, temp) = ((2.3, 3.6), 12, 3.0);
         // Plain, and centred over a mask that leaves four cells unobserved.
         let mask: Vec<f32> = (0..16).map(|k| f32::from(k % 5 != 1)).collect();
+        let plan = CcorrPlan::new(g.width, g.height);
+        let p = &plan;
         for centre in [None, Some(&mask[..])] {
-            let r = score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, true, centre).unwrap();
+            let r = score_pair(p, &ld, &gd, t, g, truth, obs, temp, 0.8, true, centre).unwrap();
             let loss = |ld: &[f32], gd: &[f32], temp: f64| {
-                score_pair(ld, gd, t, g, truth, obs, temp, 0.8, false, centre)
+                score_pair(p, ld, gd, t, g, truth, obs, temp, 0.8, false, centre)
                     .unwrap()
                     .loss
             };
@@ -1368,9 +1384,9 @@ mod tests {
             assert!((num - r.grad_log_t).abs() < 1e-3, "{num} {}", r.grad_log_t);
         }
         // Centring changes the scores: the mean descriptor no longer counts.
-        let plain = score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, false, None).unwrap();
+        let plain = score_pair(p, &ld, &gd, t, g, truth, obs, temp, 0.8, false, None).unwrap();
         let centred =
-            score_pair(&ld, &gd, t, g, truth, obs, temp, 0.8, false, Some(&mask)).unwrap();
+            score_pair(p, &ld, &gd, t, g, truth, obs, temp, 0.8, false, Some(&mask)).unwrap();
         assert!((plain.loss - centred.loss).abs() > 1e-6);
     }
 

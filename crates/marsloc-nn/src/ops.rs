@@ -2,7 +2,9 @@
 //! extension): a depthwise 3 x 3 convolution with "same" padding, and
 //! training-mode batch norm with ReLU6 fused, whose forward passes and
 //! gradients run on the core's planar kernels
-//! ([`marsloc_core::engine::planar`]); and 1 x 1 layers as matrix products.
+//! ([`marsloc_core::engine::planar`]); 1 x 1 layers as matrix products; and
+//! the dense matcher's full 3 x 3 convolution as nine shifted matrix
+//! products ([`marsloc_core::engine::conv3x3`]).
 //!
 //! Why: on burn-flex a depthwise layer's weight gradient goes through
 //! burn's generic grouped-convolution path, one group at a time with a
@@ -32,6 +34,7 @@ use burn::backend::{
 };
 use burn::nn::BatchNorm;
 use burn::tensor::{Device, Shape, Tensor, TensorData};
+use marsloc_core::engine::conv3x3::{self, Conv3x3};
 use marsloc_core::engine::kernels::Geometry;
 use marsloc_core::engine::planar::{
     ChannelNorm, batch_norm_plane, batch_norm_plane_sums, batch_norm_plane_x_grad, channel_moments,
@@ -50,6 +53,10 @@ pub trait TrainingOps: Backend {
         weight: FloatTensor<Self>,
         stride: usize,
     ) -> FloatTensor<Self>;
+
+    /// Full 3 x 3 convolution, no bias, stride 1, one cell of zero padding:
+    /// `x` is `[n, cin, h, w]`, `weight` is `[cout, cin, 3, 3]`.
+    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self>;
 
     /// Training-mode batch norm of `x` (`[n, c, h, w]`) with scale `gamma`
     /// and shift `beta` (`[c]`), then ReLU6 if `relu6`: the output and the
@@ -156,6 +163,16 @@ pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4>
     Tensor::from_dispatch(out)
 }
 
+/// Full 3 x 3 convolution of `x` (`[n, cin, h, w]`) with `weight` (`[cout,
+/// cin, 3, 3]`), no bias, stride 1, one cell of zero padding (burn's
+/// `Conv2d` with `PaddingConfig2d::Explicit(1, 1, 1, 1)`), on
+/// [`marsloc_core::engine::conv3x3`]; differentiable in both. The dense
+/// matcher's layers. Only for a device where [`runs_here`].
+pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
+    let out = <Dispatch as TrainingOps>::conv3x3(x.into_dispatch(), weight.into_dispatch());
+    Tensor::from_dispatch(out)
+}
+
 /// Training-mode batch norm of `x` (`[n, c, h, w]`) by `bn`'s scale and
 /// shift, then ReLU6 if `relu6`, updating `bn`'s running statistics as
 /// burn's `BatchNorm::forward` does in training; differentiable in `x` and
@@ -198,6 +215,21 @@ impl TrainingOps for Flex {
             .enumerate()
             .for_each(|(i, o)| depthwise_plane(&p.g, p.input(xs, i), &kernels[i % p.c], o));
         tensor(out, [p.n, p.c, p.g.oh, p.g.ow])
+    }
+
+    fn conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
+        let (n, s) = full_shape(&x.shape(), &weight.shape());
+        let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
+        let (xs, ws) = (f32s(&x), f32s(&weight));
+        let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.h * s.w);
+        let mut out = vec![0.0f32; n * plane_out];
+        out.par_chunks_mut(plane_out.max(1))
+            .enumerate()
+            .for_each(|(i, y)| {
+                let xp = conv3x3::pad(&s, &xs[i * plane_in..][..plane_in]);
+                conv3x3::forward(&s, &xp, ws, y);
+            });
+        tensor(out, [n, s.cout, s.h, s.w])
     }
 
     fn batch_norm_train(
@@ -273,6 +305,24 @@ fn norm_stats(norms: &[ChannelNorm], variance: Vec<f32>) -> (FlexTensor, FlexTen
 }
 
 impl<C: CheckpointStrategy> TrainingOps for Autodiff<Flex, C> {
+    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        match Conv3x3Backward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let w_state = prep.checkpoint(&weight);
+                let out = Flex::conv3x3(x.into_primitive(), weight.into_primitive());
+                prep.finish((x_state, w_state), out)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(Flex::conv3x3(x.into_primitive(), weight.into_primitive()))
+            }
+        }
+    }
+
     fn depthwise3x3(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -454,6 +504,73 @@ impl Backward<Flex, 2> for DepthwiseBackward {
     }
 }
 
+/// The backward step of [`conv3x3`] on Flex: each image's input gradient
+/// and weight gradient in parallel, the weight gradients then summed over
+/// the batch in image order (so the sum does not depend on the threads).
+#[derive(Debug)]
+struct Conv3x3Backward;
+
+impl Backward<Flex, 2> for Conv3x3Backward {
+    type State = (NodeId, NodeId);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_w] = ops.parents;
+        let gout = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (x_state, w_state) = ops.state;
+        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
+        let weight: FlexTensor = checkpointer.retrieve_node_output(w_state);
+        let (n, s) = full_shape(&x.shape(), &weight.shape());
+        let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
+        let (xs, ws, gs) = (f32s(&x), f32s(&weight), f32s(&gout));
+        let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.h * s.w);
+        let (want_x, want_w) = (node_x.is_some(), node_w.is_some());
+        let parts: Vec<(Vec<f32>, Vec<f32>)> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let xp = conv3x3::pad(&s, &xs[i * plane_in..][..plane_in]);
+                let mut gx = vec![0.0f32; if want_x { plane_in } else { 0 }];
+                let mut gw = vec![0.0f32; if want_w { s.weight_len() } else { 0 }];
+                conv3x3::gradients(
+                    &s,
+                    &xp,
+                    ws,
+                    &gs[i * plane_out..][..plane_out],
+                    want_x.then_some(&mut gx[..]),
+                    want_w.then_some(&mut gw[..]),
+                );
+                (gx, gw)
+            })
+            .collect();
+        if let Some(node) = node_w {
+            let mut gw = vec![0.0f32; s.weight_len()];
+            for (_, part) in &parts {
+                gw.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+            }
+            grads.register::<Flex>(node.id, tensor(gw, [s.cout, s.cin, 3, 3]));
+        }
+        if let Some(node) = node_x {
+            let gx: Vec<f32> = parts.into_iter().flat_map(|(gx, _)| gx).collect();
+            grads.register::<Flex>(node.id, tensor(gx, [n, s.cin, s.h, s.w]));
+        }
+    }
+}
+
+/// The batch size and per-image shape of one [`conv3x3`] call.
+fn full_shape(x: &Shape, weight: &Shape) -> (usize, Conv3x3) {
+    let [n, cin, h, w] = dims4(x, "input");
+    let [cout, wcin, kh, kw] = dims4(weight, "weight");
+    assert!(
+        wcin == cin && kh == 3 && kw == 3,
+        "conv3x3: weight {weight:?} does not fit input {x:?}"
+    );
+    (n, Conv3x3 { cin, cout, h, w })
+}
+
 /// The plane layout of one depthwise call.
 struct Planes {
     n: usize,
@@ -594,6 +711,47 @@ mod tests {
                     &format!("{what} weight gradient"),
                 );
             }
+        }
+    }
+
+    /// The full 3 x 3 layer equals burn's `Conv2d` with one cell of
+    /// padding, values and both gradients, on random shapes (one row, one
+    /// column, more and fewer outputs than inputs).
+    #[test]
+    fn full_conv3x3_equals_burns_convolution() {
+        let device = Device::flex().autodiff();
+        for &(n, cin, cout, h, w) in &[
+            (1, 1, 1, 1, 1),
+            (2, 3, 5, 7, 6),
+            (3, 4, 2, 1, 9),
+            (2, 24, 16, 13, 11),
+        ] {
+            let what = format!("{n} x {cin} -> {cout}, {h} x {w}");
+            let conv = Conv2dConfig::new([cin, cout], [3, 3])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .with_bias(false)
+                .init(&device);
+            let x0 = Tensor::<4>::random([n, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let x_ref = x0.clone().detach().require_grad();
+            let x_ours = x0.detach().require_grad();
+            let want = conv.forward(x_ref.clone());
+            let upstream =
+                Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
+            let w_ours = conv.weight.val().detach().require_grad();
+            let got = conv3x3(x_ours.clone(), w_ours.clone());
+            close(got.clone(), want.clone(), &format!("{what} forward"));
+            let g_ref = (want * upstream.clone()).sum().backward();
+            let g_ours = (got * upstream).sum().backward();
+            close(
+                x_ours.grad(&g_ours).unwrap(),
+                x_ref.grad(&g_ref).unwrap(),
+                &format!("{what} input gradient"),
+            );
+            close(
+                w_ours.grad(&g_ours).unwrap(),
+                conv.weight.val().grad(&g_ref).unwrap(),
+                &format!("{what} weight gradient"),
+            );
         }
     }
 

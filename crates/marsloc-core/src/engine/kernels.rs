@@ -39,39 +39,93 @@ pub fn matmul_rows(
     c: &mut [f32],
     accumulate: bool,
 ) {
+    matmul_strided(
+        (m, n, k),
+        (a, a_stride, 1),
+        (b, n, 1),
+        (c, n, 1),
+        accumulate,
+    );
+}
+
+/// The last index an `rows x cols` matrix with strides `(row, col)` reads,
+/// plus one (0 for an empty matrix).
+fn extent(rows: usize, cols: usize, row: usize, col: usize) -> usize {
+    if rows == 0 || cols == 0 {
+        0
+    } else {
+        (rows - 1) * row + (cols - 1) * col + 1
+    }
+}
+
+/// `c[m x n] (+)= a[m x k] * b[k x n]` with every matrix given as a slice
+/// and its (row, column) strides: element `(i, j)` of `a` is
+/// `a.0[i * a.1 + j * a.2]`, and so on. Transposed and shifted views cost
+/// nothing this way (a 3 x 3 convolution's taps, a gradient's transposes).
+/// `c`'s elements must be distinct (no zero stride where it has more than
+/// one row or column), which is checked; `a` and `b` may overlap themselves.
+pub fn matmul_strided(
+    (m, n, k): (usize, usize, usize),
+    a: (&[f32], usize, usize),
+    b: (&[f32], usize, usize),
+    c: (&mut [f32], usize, usize),
+    accumulate: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
-    assert!(a.len() >= (m - 1) * a_stride + k && b.len() >= k * n && c.len() >= m * n);
+    let (a, rsa, csa) = a;
+    let (b, rsb, csb) = b;
+    let (c, rsc, csc) = c;
+    assert!(
+        a.len() >= extent(m, k, rsa, csa)
+            && b.len() >= extent(k, n, rsb, csb)
+            && c.len() >= extent(m, n, rsc, csc),
+        "matmul: a matrix reaches past its slice"
+    );
+    // Distinct elements of c: one axis's stride steps past the whole run of
+    // the other (a sufficient condition, and what every layout here has).
+    let distinct = match (m > 1, n > 1) {
+        (false, false) => true,
+        (true, false) => rsc > 0,
+        (false, true) => csc > 0,
+        (true, true) => (csc > 0 && rsc > (n - 1) * csc) || (rsc > 0 && csc > (m - 1) * rsc),
+    };
+    assert!(
+        distinct,
+        "matmul: the output's strides make its elements overlap"
+    );
     if k == 0 {
         if !accumulate {
-            c[..m * n].fill(0.0);
+            for i in 0..m {
+                for j in 0..n {
+                    c[i * rsc + j * csc] = 0.0;
+                }
+            }
         }
         return;
     }
     // SAFETY: `a`, `b` and `c` are distinct slices (`c` is borrowed mutably,
-    // so it cannot alias the shared `a` and `b`), each at least as long as
-    // the extent the strides address: element (i, j) of `a` is at
-    // `i * a_stride + j <= (m - 1) * a_stride + k - 1`, and element (i, j)
-    // of an `r x s` matrix with row stride `s` (`b`, `c`) is at
-    // `i * s + j < r * s`, checked by the assertion above. gemm only reads
-    // `a` and `b` (overlapping rows of `a` are fine), and writes only
-    // inside `c`'s first `m * n` elements.
+    // so it cannot alias the shared `a` and `b`). Every element gemm
+    // addresses, `(i, j)` at `i * row + j * col`, lies below the extent
+    // checked by the first assertion, so inside its slice. gemm only reads
+    // `a` and `b` (overlapping views are fine) and writes each element of
+    // `c` once, which the second assertion makes distinct.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
             c.as_mut_ptr(),
-            1,
-            n as isize,
+            csc as isize,
+            rsc as isize,
             accumulate,
             a.as_ptr(),
-            1,
-            a_stride as isize,
+            csa as isize,
+            rsa as isize,
             b.as_ptr(),
-            1,
-            n as isize,
+            csb as isize,
+            rsb as isize,
             1.0,
             1.0,
             false,

@@ -24,6 +24,7 @@
 //! option). Weights are held as f32; f16, bf16 and int8 files
 //! ([`crate::model::weights`]) are widened at load.
 
+pub mod conv3x3;
 pub mod dense;
 pub mod descriptors;
 pub mod embed;

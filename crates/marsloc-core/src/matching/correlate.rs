@@ -13,10 +13,12 @@
 //! template and the image from its gradient with respect to `s`. Every loop
 //! is an axpy over contiguous rows (`out[..] += a * row[..]`), which the
 //! compiler vectorises without reordering a floating-point sum, so results
-//! do not depend on the CPU. Training uses these on small windows
-//! (33 x 33 placements); the onboard matcher correlates its 100 x 100 m
-//! windows by FFT instead ([`super::ncc::CcorrPlan::ccorr_channels`]), and a
-//! test checks that the two agree.
+//! do not depend on the CPU. They are the reference: the onboard matcher
+//! correlates its 100 x 100 m windows by FFT
+//! ([`super::ncc::CcorrPlan::ccorr_channels`]), training computes the scores
+//! and both adjoints from one set of spectra
+//! ([`super::ncc::CcorrPlan::channel_spectra`]), and tests check that each
+//! agrees with these.
 //!
 //! Written here because no crate offers a multi-channel valid correlation
 //! with its adjoints; the FFT path reuses `realfft`/`rustfft` through the
@@ -221,6 +223,32 @@ mod tests {
             assert!((a - b).abs() < 1e-3, "{a} {b}");
         }
         assert!(plan.ccorr_channels(&gv[1..], &tv, t).is_err());
+        // The kept spectra give the same scores and both adjoints.
+        let spectra = plan.channel_spectra(&gv, &tv, t).unwrap();
+        let close = |a: &[f32], b: &[f32], what: &str| {
+            assert_eq!(a.len(), b.len(), "{what}");
+            let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() < 1e-5 * scale, "{what}: {x} {y}");
+            }
+        };
+        close(&spectra.scores(), &direct, "scores");
+        let grad = random(direct.len(), 9);
+        let (gt, gg) = spectra.gradients(&grad).unwrap();
+        close(
+            &gt,
+            &correlate_grad_template(&grad, &gv, g, t).unwrap(),
+            "template",
+        );
+        close(
+            &gg,
+            &correlate_grad_image(&grad, &tv, t, g).unwrap(),
+            "image",
+        );
+        assert!(spectra.gradients(&grad[1..]).is_err());
+        assert!(plan.channel_spectra(&gv, &tv[1..], t).is_err());
+        // An image of another size than the plan's.
+        assert!(plan.channel_spectra(&gv[..g.len() - 1], &tv, t).is_err());
     }
 
     #[test]

@@ -336,6 +336,193 @@ impl CcorrPlan {
         }
         Ok(out)
     }
+
+    /// The spectra of a channel-major template and image (of the plan's
+    /// size), kept so that the valid correlation summed over channels and
+    /// both of its adjoints come from one set of forward transforms:
+    /// [`ChannelSpectra::scores`] gives what
+    /// [`correlate_valid`](super::correlate::correlate_valid) gives, and the
+    /// gradients those of
+    /// [`correlate_grad_template`](super::correlate::correlate_grad_template)
+    /// and [`correlate_grad_image`](super::correlate::correlate_grad_image),
+    /// within f32 rounding. Training the dense matcher uses it: a pair costs
+    /// about 70 transforms instead of three direct sums over every placement.
+    pub fn channel_spectra(
+        &self,
+        image: &[f32],
+        templ: &[f32],
+        t: super::correlate::MapShape,
+    ) -> Result<ChannelSpectra<'_>> {
+        let (iw, ih) = self.image;
+        let g = super::correlate::MapShape {
+            channels: t.channels,
+            height: ih,
+            width: iw,
+        };
+        if t.channels == 0
+            || image.len() != g.len()
+            || templ.len() != t.len()
+            || t.width > iw
+            || t.height > ih
+            || t.is_empty()
+        {
+            return Err(Error::invalid(format!(
+                "channel spectra: {} image and {} template values for {} channels of {iw} x {ih} and {} x {}",
+                image.len(),
+                templ.len(),
+                t.channels,
+                t.width,
+                t.height
+            )));
+        }
+        let n = self.h * (self.w / 2 + 1);
+        let mut bufs = self.buffers();
+        let mut spectra = |data: &[f32], width: usize, height: usize| {
+            let mut out = vec![Complex::new(0.0f32, 0.0); t.channels * n];
+            for (c, o) in out.chunks_mut(n).enumerate() {
+                let grid = Grid {
+                    data: &data[c * width * height..(c + 1) * width * height],
+                    width,
+                    height,
+                };
+                self.spectrum_transposed(&grid, o, &mut bufs);
+            }
+            out
+        };
+        let image = spectra(image, iw, ih);
+        let templ = spectra(templ, t.width, t.height);
+        Ok(ChannelSpectra {
+            plan: self,
+            t,
+            g,
+            image,
+            templ,
+        })
+    }
+
+    /// The top-left `width x height` values of the inverse transform of a
+    /// product spectrum held transposed, scaled: one channel of a result.
+    fn inverse_crop(
+        &self,
+        spec_t: &mut [Complex<f32>],
+        bufs: &mut SpectrumBuffers,
+        width: usize,
+        height: usize,
+        out: &mut [f32],
+    ) {
+        let corr = self.inverse_transposed(spec_t, bufs, height);
+        let scale = 1.0 / (self.w * self.h) as f32;
+        for (y, row) in out.chunks_mut(width).enumerate().take(height) {
+            for (o, v) in row.iter_mut().zip(&corr[y * self.w..y * self.w + width]) {
+                *o = v * scale;
+            }
+        }
+    }
+}
+
+/// Forward spectra of a template and an image, one per channel, from
+/// [`CcorrPlan::channel_spectra`].
+pub struct ChannelSpectra<'p> {
+    plan: &'p CcorrPlan,
+    t: super::correlate::MapShape,
+    g: super::correlate::MapShape,
+    /// Each channel's transposed spectrum, one after the other.
+    image: Vec<Complex<f32>>,
+    templ: Vec<Complex<f32>>,
+}
+
+impl std::fmt::Debug for ChannelSpectra<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ChannelSpectra")
+            .field("template", &self.t)
+            .field("image", &self.g)
+            .finish()
+    }
+}
+
+impl ChannelSpectra<'_> {
+    /// Placements per side (u, v).
+    fn placements(&self) -> (usize, usize) {
+        (
+            self.g.width - self.t.width + 1,
+            self.g.height - self.t.height + 1,
+        )
+    }
+
+    fn spectrum_len(&self) -> usize {
+        self.plan.h * (self.plan.w / 2 + 1)
+    }
+
+    /// The valid correlation summed over channels:
+    /// `(gh - th + 1) x (gw - tw + 1)` scores, row-major.
+    pub fn scores(&self) -> Vec<f32> {
+        let n = self.spectrum_len();
+        let mut acc = vec![Complex::new(0.0f32, 0.0); n];
+        for (x, y) in self.image.chunks(n).zip(self.templ.chunks(n)) {
+            for ((a, x), y) in acc.iter_mut().zip(x).zip(y) {
+                *a += x * y.conj();
+            }
+        }
+        let (ow, oh) = self.placements();
+        let mut out = vec![0.0f32; ow * oh];
+        let mut bufs = self.plan.buffers();
+        self.plan
+            .inverse_crop(&mut acc, &mut bufs, ow, oh, &mut out);
+        out
+    }
+
+    /// The spectrum of a gradient with respect to every score.
+    fn grad_spectrum(&self, grad: &[f32], bufs: &mut SpectrumBuffers) -> Result<Vec<Complex<f32>>> {
+        let (ow, oh) = self.placements();
+        if grad.len() != ow * oh {
+            return Err(Error::invalid("correlation gradient: shapes do not agree"));
+        }
+        let mut d = self.plan.transposed_zeros();
+        let grid = Grid {
+            data: grad,
+            width: ow,
+            height: oh,
+        };
+        self.plan.spectrum_transposed(&grid, &mut d, bufs);
+        Ok(d)
+    }
+
+    /// Both gradients of a loss, given `grad` (its gradient with respect to
+    /// every score): with respect to the template (`C x th x tw`) and to the
+    /// image (`C x gh x gw`). The template's is the correlation of the
+    /// gradient over each image channel, the image's the full convolution of
+    /// the gradient with each template channel; the plan's size holds both
+    /// without wrapping.
+    pub fn gradients(&self, grad: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let mut bufs = self.plan.buffers();
+        let d = self.grad_spectrum(grad, &mut bufs)?;
+        let n = self.spectrum_len();
+        let (t, g) = (self.t, self.g);
+        let mut grad_t = vec![0.0f32; t.len()];
+        let mut grad_g = vec![0.0f32; g.len()];
+        let mut prod = vec![Complex::new(0.0f32, 0.0); n];
+        let plane_t = t.width * t.height;
+        let plane_g = g.width * g.height;
+        for c in 0..t.channels {
+            let (ic, tc) = (
+                &self.image[c * n..(c + 1) * n],
+                &self.templ[c * n..(c + 1) * n],
+            );
+            for ((p, x), y) in prod.iter_mut().zip(ic).zip(&d) {
+                *p = x * y.conj();
+            }
+            let out = &mut grad_t[c * plane_t..(c + 1) * plane_t];
+            self.plan
+                .inverse_crop(&mut prod, &mut bufs, t.width, t.height, out);
+            for ((p, x), y) in prod.iter_mut().zip(tc).zip(&d) {
+                *p = x * y;
+            }
+            let out = &mut grad_g[c * plane_g..(c + 1) * plane_g];
+            self.plan
+                .inverse_crop(&mut prod, &mut bufs, g.width, g.height, out);
+        }
+        Ok((grad_t, grad_g))
+    }
 }
 
 /// `TM_CCORR_NORMED` of `templ` over `image` by FFT: a
