@@ -868,11 +868,11 @@ pub fn train_dense(
     // The calibration DEMs are read now, so a bad name fails before training.
     let mut calibration_dems = Vec::new();
     for name in &t.calibration_dems {
-        calibration_dems
-            .push(load_dem(name, &cfg.data).map_err(|e| Error::Config(format!("{name}: {e}")))?);
+        let dem = load_dem(name, &cfg.data).map_err(|e| Error::Config(format!("{name}: {e}")))?;
+        calibration_dems.push((name.clone(), dem));
     }
     if calibration_dems.is_empty() {
-        calibration_dems.push(val_dem);
+        calibration_dems.push((cfg.data.validation.clone(), val_dem));
     }
     let start = match (&t.start, opts.resume) {
         (Start::Model(dir), false) => Some(start_net(Path::new(dir), &cfg.dense, &ad)?),
@@ -1196,7 +1196,7 @@ pub const CONFIDENCE_FLOOR: f32 = 0.25;
 /// off), plus [`CALIBRATION_MARGIN`], at least [`CONFIDENCE_FLOOR`].
 pub fn calibrate(
     model: &DenseModel,
-    dems: &[Raster],
+    dems: &[(String, Raster)],
     cfg: &DenseTrainConfig,
     quiet: bool,
 ) -> Result<DenseCalibration> {
@@ -1216,10 +1216,14 @@ pub fn calibrate(
             .progress_chars("=> "),
     );
     let mut seen = Vec::new();
-    for (k, dem) in dems.iter().enumerate() {
+    for (k, (name, dem)) in dems.iter().enumerate() {
         let share = n / dems.len() + usize::from(k < n % dems.len());
         if share > 0 {
-            seen.extend(calibration_fixes(model, dem, cfg, share, k as u64, &bar)?);
+            // A DEM too small or too empty for its fixes (or for a rover
+            // traverse) fails with its name.
+            let fixes = calibration_fixes(model, dem, cfg, share, k as u64, &bar)
+                .map_err(|e| Error::Config(format!("calibration DEM {name}: {e}")))?;
+            seen.extend(fixes);
         }
     }
     bar.finish_and_clear();

@@ -175,6 +175,23 @@ synth_cells = 120
         .assert()
         .code(1)
         .stderr(contains("synthvar:4 is a training DEM"));
+    // A calibration DEM too small for the fixes is named in the error.
+    let tiny = dir.path().join("tiny.tif");
+    marsloc()
+        .args(["sim", "terrain", "--size", "12", "--seed", "3", "-o"])
+        .arg(&tiny)
+        .assert()
+        .success();
+    marsloc()
+        .args(["calibrate", "--fixes", "3", "--config"])
+        .arg(&cfg)
+        .arg("--model")
+        .arg(&model)
+        .arg("--dem")
+        .arg(&tiny)
+        .assert()
+        .code(1)
+        .stderr(contains(format!("calibration DEM {}", tiny.display())));
     // A thesis-network flag is refused for a dense config.
     marsloc()
         .args(["train", "--alpha", "0.5", "--config"])

@@ -355,7 +355,10 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     }
     let dems = names
         .iter()
-        .map(|n| marsloc_nn::train::load_dem(n, &cfg.data).with_context(|| n.clone()))
+        .map(|n| {
+            let dem = marsloc_nn::train::load_dem(n, &cfg.data).with_context(|| n.clone())?;
+            Ok((n.clone(), dem))
+        })
         .collect::<Result<Vec<_>>>()?;
     let cal = calibrate(&model, &dems, &cfg, false)?;
     let dem_name = names.join(", ");
