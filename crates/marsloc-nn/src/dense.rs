@@ -94,18 +94,9 @@ impl DenseBranchNet {
         let [b, _, h, w] = x.dims();
         let mask = x.clone().slice([0..b, 2..3, 0..h, 0..w]);
         let last = self.layers.len() - 1;
-        // On the CPU backend the layers run on the crate's own convolution
-        // (the same function, far fewer copies); elsewhere on burn's.
-        let own = crate::ops::runs_here(&x.device());
         let mut y = x;
         for (k, conv) in self.layers.iter().enumerate() {
-            y = match (&conv.bias, own) {
-                (Some(bias), true) => {
-                    let c = bias.dims()[0];
-                    crate::ops::conv3x3(y, conv.weight.val()) + bias.val().reshape([1, c, 1, 1])
-                }
-                _ => conv.forward(y),
-            };
+            y = convolve(conv, y);
             if k < last {
                 y = relu(y);
             }
@@ -113,6 +104,24 @@ impl DenseBranchNet {
         let norm = (y.clone() * y.clone()).sum_dim(1).add_scalar(1e-12).sqrt();
         y / norm * mask
     }
+}
+
+/// One layer of a branch: on the CPU backend the crate's own 3 x 3
+/// convolution (the same function with far fewer copies,
+/// [`crate::ops::conv3x3`]), elsewhere burn's.
+fn convolve(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    #[cfg(feature = "flex")]
+    if let Some(bias) = &conv.bias
+        && conv.kernel_size == [3, 3]
+        && conv.stride == [1, 1]
+        && conv.dilation == [1, 1]
+        && conv.groups == 1
+        && crate::ops::runs_here(&x.device())
+    {
+        let c = bias.dims()[0];
+        return crate::ops::conv3x3(x, conv.weight.val()) + bias.val().reshape([1, c, 1, 1]);
+    }
+    conv.forward(x)
 }
 
 /// The dense matcher's network: a local and (unless shared) a global
