@@ -665,6 +665,38 @@ mod tests {
         }
     }
 
+    /// Holds `ours(x, weight)` to burn's `conv` on a random input of
+    /// `shape`: the forward pass, and the input and weight gradients under
+    /// a random upstream gradient.
+    fn matches_burns(
+        conv: &burn::nn::conv::Conv2d,
+        shape: [usize; 4],
+        ours: impl Fn(Tensor<4>, Tensor<4>) -> Tensor<4>,
+        what: &str,
+    ) {
+        let device = conv.weight.val().device();
+        let x0 = Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
+        let x_ref = x0.clone().detach().require_grad();
+        let x_ours = x0.detach().require_grad();
+        let want = conv.forward(x_ref.clone());
+        let upstream = Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
+        let w_ours = conv.weight.val().detach().require_grad();
+        let got = ours(x_ours.clone(), w_ours.clone());
+        close(got.clone(), want.clone(), &format!("{what} forward"));
+        let g_ref = (want * upstream.clone()).sum().backward();
+        let g_ours = (got * upstream).sum().backward();
+        close(
+            x_ours.grad(&g_ours).unwrap(),
+            x_ref.grad(&g_ref).unwrap(),
+            &format!("{what} input gradient"),
+        );
+        close(
+            w_ours.grad(&g_ours).unwrap(),
+            conv.weight.val().grad(&g_ref).unwrap(),
+            &format!("{what} weight gradient"),
+        );
+    }
+
     /// Forward pass, input gradient and weight gradient equal burn's own
     /// grouped `Conv2d` ("same" padding) on random shapes at strides 1 and 2,
     /// odd and even sizes, under a random upstream gradient.
@@ -689,26 +721,11 @@ mod tests {
                     .with_padding(PaddingConfig2d::Same)
                     .with_bias(false)
                     .init(&device);
-                let x0 = Tensor::<4>::random([n, c, h, w], Distribution::Normal(0.0, 1.0), &device);
-                let x_ref = x0.clone().detach().require_grad();
-                let x_ours = x0.detach().require_grad();
-                let want = conv.forward(x_ref.clone());
-                let upstream =
-                    Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
-                let w_ours = conv.weight.val().detach().require_grad();
-                let got = depthwise3x3(x_ours.clone(), w_ours.clone(), stride);
-                close(got.clone(), want.clone(), &format!("{what} forward"));
-                let g_ref = (want * upstream.clone()).sum().backward();
-                let g_ours = (got * upstream).sum().backward();
-                close(
-                    x_ours.grad(&g_ours).unwrap(),
-                    x_ref.grad(&g_ref).unwrap(),
-                    &format!("{what} input gradient"),
-                );
-                close(
-                    w_ours.grad(&g_ours).unwrap(),
-                    conv.weight.val().grad(&g_ref).unwrap(),
-                    &format!("{what} weight gradient"),
+                matches_burns(
+                    &conv,
+                    [n, c, h, w],
+                    |x, w| depthwise3x3(x, w, stride),
+                    &what,
                 );
             }
         }
@@ -731,27 +748,7 @@ mod tests {
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
                 .with_bias(false)
                 .init(&device);
-            let x0 = Tensor::<4>::random([n, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
-            let x_ref = x0.clone().detach().require_grad();
-            let x_ours = x0.detach().require_grad();
-            let want = conv.forward(x_ref.clone());
-            let upstream =
-                Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
-            let w_ours = conv.weight.val().detach().require_grad();
-            let got = conv3x3(x_ours.clone(), w_ours.clone());
-            close(got.clone(), want.clone(), &format!("{what} forward"));
-            let g_ref = (want * upstream.clone()).sum().backward();
-            let g_ours = (got * upstream).sum().backward();
-            close(
-                x_ours.grad(&g_ours).unwrap(),
-                x_ref.grad(&g_ref).unwrap(),
-                &format!("{what} input gradient"),
-            );
-            close(
-                w_ours.grad(&g_ours).unwrap(),
-                conv.weight.val().grad(&g_ref).unwrap(),
-                &format!("{what} weight gradient"),
-            );
+            matches_burns(&conv, [n, cin, h, w], conv3x3, &what);
         }
     }
 
@@ -764,27 +761,7 @@ mod tests {
             let conv = Conv2dConfig::new([cin, cout], [1, 1])
                 .with_bias(false)
                 .init(&device);
-            let x0 = Tensor::<4>::random([n, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
-            let x_ref = x0.clone().detach().require_grad();
-            let x_ours = x0.detach().require_grad();
-            let w_ours = conv.weight.val().detach().require_grad();
-            let want = conv.forward(x_ref.clone());
-            let got = pointwise(x_ours.clone(), w_ours.clone());
-            let upstream =
-                Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
-            close(got.clone(), want.clone(), "pointwise forward");
-            let g_ref = (want * upstream.clone()).sum().backward();
-            let g_ours = (got * upstream).sum().backward();
-            close(
-                x_ours.grad(&g_ours).unwrap(),
-                x_ref.grad(&g_ref).unwrap(),
-                "pointwise input gradient",
-            );
-            close(
-                w_ours.grad(&g_ours).unwrap(),
-                conv.weight.val().grad(&g_ref).unwrap(),
-                "pointwise weight gradient",
-            );
+            matches_burns(&conv, [n, cin, h, w], pointwise, "pointwise");
         }
     }
 
