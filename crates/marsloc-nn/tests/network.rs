@@ -573,7 +573,7 @@ fn blur_depthwise_makes_every_depthwise_kernel_a_signed_blur() {
 }
 
 #[test]
-fn the_shipped_thesis_configs_parse_and_the_second_stage_starts_from_the_first() {
+fn the_shipped_thesis_configs_parse_and_each_stage_starts_from_the_one_before() {
     use marsloc_core::engine::Engine;
     use marsloc_nn::train::{Start, TrainConfig};
     let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
@@ -594,4 +594,20 @@ fn the_shipped_thesis_configs_parse_and_the_second_stage_starts_from_the_first()
     assert_eq!(start.fingerprint(), first.fingerprint());
     let shipped = Engine::load(&models.join("shipped")).unwrap();
     assert_ne!(shipped.fingerprint(), first.fingerprint());
+    // Stage 5 starts from stage 3, with the same network, on new pairs.
+    let stage5 = read("shipped_stage5.toml");
+    assert_eq!(stage5.model, stage2.model);
+    assert_ne!(stage5.seed, stage2.seed);
+    let Start::Model(dir) = &stage5.train.start else {
+        panic!("stage 5 starts from a model");
+    };
+    let third = Engine::load(&models.join("shipped_stage3")).unwrap();
+    assert_eq!(
+        Engine::load(std::path::Path::new(dir))
+            .unwrap()
+            .fingerprint(),
+        third.fingerprint()
+    );
+    let fifth = Engine::load(&models.join("shipped_stage5")).unwrap();
+    assert_ne!(fifth.fingerprint(), third.fingerprint());
 }
