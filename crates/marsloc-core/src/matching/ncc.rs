@@ -328,12 +328,8 @@ impl CcorrPlan {
                 *a += x * y.conj();
             }
         }
-        let corr = self.inverse_transposed(&mut acc, &mut bufs, oh);
-        let scale = 1.0 / (self.w * self.h) as f32;
-        let mut out = Vec::with_capacity(ow * oh);
-        for y in 0..oh {
-            out.extend(corr[y * self.w..y * self.w + ow].iter().map(|v| v * scale));
-        }
+        let mut out = vec![0.0f32; ow * oh];
+        self.inverse_crop(&mut acc, &mut bufs, ow, oh, &mut out);
         Ok(out)
     }
 
