@@ -51,6 +51,33 @@ fn metrics_rows(run: &Path) -> Vec<String> {
 }
 
 #[test]
+fn the_final_model_records_the_epoch_its_weights_are_from() {
+    // Only the first epoch can be best (no later one improves by 1e9), so
+    // the final model holds epoch 1's weights and must say so.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 2, 2);
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(
+        &cfg,
+        text.replace("patience = 0\n", "patience = 0\nmin_delta = 1e9\n"),
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    train_ok(&[], &cfg, &run, &[]);
+    assert_eq!(metrics_rows(&run).len(), 2);
+    let toml = std::fs::read_to_string(run.join("model/model.toml")).unwrap();
+    // 1 epoch of 2 steps of 4 pairs.
+    assert!(
+        toml.contains("epochs = 1\n") && toml.contains("pairs_seen = 8\n"),
+        "{toml}"
+    );
+    assert_eq!(
+        std::fs::read(run.join("model/model.safetensors")).unwrap(),
+        std::fs::read(run.join("best/model.safetensors")).unwrap()
+    );
+}
+
+#[test]
 fn train_writes_a_run_and_predict_uses_its_model() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config(dir.path(), 2, 3);

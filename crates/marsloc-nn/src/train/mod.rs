@@ -189,7 +189,9 @@ fn all_finite(net: &SiameseNet) -> bool {
     })
 }
 
-fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val: f64) -> ModelFile {
+/// The `model.toml` of weights from after `epochs` finished epochs, with
+/// validation loss `val`.
+fn model_file(cfg: &TrainConfig, epochs: usize, opts: &TrainOptions, val: f64) -> ModelFile {
     ModelFile {
         format: MODEL_FORMAT.into(),
         model: cfg.model.clone(),
@@ -201,8 +203,8 @@ fn model_file(cfg: &TrainConfig, state: &TrainerState, opts: &TrainOptions, val:
         training: Provenance {
             train_dems: cfg.data.train.clone(),
             validation_dem: cfg.data.validation.clone(),
-            epochs: state.history.len(),
-            pairs_seen: (state.epoch * cfg.train.steps_per_epoch * cfg.train.batch_size) as u64,
+            epochs,
+            pairs_seen: (epochs * cfg.train.steps_per_epoch * cfg.train.batch_size) as u64,
             validation_loss: val,
             loss: format!("{:?}", cfg.train.loss).to_lowercase(),
             command: opts.command.clone(),
@@ -501,7 +503,7 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
             store::save(
                 &out.join("best"),
                 &plain,
-                &model_file(&cfg, &state, opts, val_loss),
+                &model_file(&cfg, state.history.len(), opts, val_loss),
             )?;
         } else {
             state.wait += 1;
@@ -523,21 +525,22 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
     }
     bar.finish_and_clear();
 
-    // The final model: the best epoch's weights, or the last ones.
+    // The final model: the best epoch's weights, or the last ones, each
+    // recorded as from the epoch it is.
     let model_dir = out.join("model");
     if t.restore_best && out.join("best").join(WEIGHTS_FILE).exists() {
         let (best, _) = store::load(&out.join("best"), &device)?;
         store::save(
             &model_dir,
             &best,
-            &model_file(&cfg, &state, opts, state.best_val),
+            &model_file(&cfg, state.best_epoch, opts, state.best_val),
         )?;
     } else {
         let last = state.history.last().map(|m| m.val_loss).unwrap_or(f64::NAN);
         store::save(
             &model_dir,
             &net.valid(),
-            &model_file(&cfg, &state, opts, last),
+            &model_file(&cfg, state.history.len(), opts, last),
         )?;
     }
     Ok(TrainOutcome {
