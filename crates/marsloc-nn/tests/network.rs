@@ -577,37 +577,38 @@ fn the_shipped_thesis_configs_parse_and_each_stage_starts_from_the_one_before() 
     use marsloc_core::engine::Engine;
     use marsloc_nn::train::{Start, TrainConfig};
     let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
-    let read = |name: &str| {
-        let text = std::fs::read_to_string(models.join(name)).unwrap();
-        TrainConfig::from_toml(&text, Some(&models)).unwrap_or_else(|e| panic!("{name}: {e}"))
+    let read_in = |dir: &std::path::Path, name: &str| {
+        let text = std::fs::read_to_string(dir.join(name)).unwrap();
+        TrainConfig::from_toml(&text, Some(dir)).unwrap_or_else(|e| panic!("{name}: {e}"))
     };
+    let read = |name: &str| read_in(&models, name);
     let stage1 = read("shipped_stage1.toml");
-    let stage2 = read("shipped.toml");
+    let stage2 = read("shipped_stage2.toml");
     assert_eq!(stage1.model, stage2.model);
     assert_eq!(stage1.data.train, stage2.data.train);
     assert_ne!(stage1.seed, stage2.seed, "stage 2 sees new pairs");
-    let Start::Model(dir) = &stage2.train.start else {
-        panic!("stage 2 starts from a model");
-    };
-    let start = Engine::load(std::path::Path::new(dir)).unwrap();
-    let first = Engine::load(&models.join("shipped_stage1")).unwrap();
-    assert_eq!(start.fingerprint(), first.fingerprint());
-    let shipped = Engine::load(&models.join("shipped")).unwrap();
-    assert_ne!(shipped.fingerprint(), first.fingerprint());
-    // Stage 5 starts from stage 3, with the same network, on new pairs.
-    let stage5 = read("shipped_stage5.toml");
-    assert_eq!(stage5.model, stage2.model);
-    assert_ne!(stage5.seed, stage2.seed);
-    let Start::Model(dir) = &stage5.train.start else {
-        panic!("stage 5 starts from a model");
-    };
-    let third = Engine::load(&models.join("shipped_stage3")).unwrap();
-    assert_eq!(
+    let start_of = |cfg: &TrainConfig, stage: &str| {
+        let Start::Model(dir) = &cfg.train.start else {
+            panic!("{stage} starts from a model");
+        };
         Engine::load(std::path::Path::new(dir))
             .unwrap()
-            .fingerprint(),
-        third.fingerprint()
-    );
-    let fifth = Engine::load(&models.join("shipped_stage5")).unwrap();
+            .fingerprint()
+    };
+    let first = Engine::load(&models.join("shipped_stage1")).unwrap();
+    assert_eq!(start_of(&stage2, "stage 2"), first.fingerprint());
+    let second = Engine::load(&models.join("shipped_stage2")).unwrap();
+    assert_ne!(second.fingerprint(), first.fingerprint());
+    // Stage 3 (an experiment's config) starts from stage 2.
+    let stage3 = read_in(&models.join("../experiments/shipped_stage3"), "stage3.toml");
+    assert_eq!(start_of(&stage3, "stage 3"), second.fingerprint());
+    // The shipped model, stage 5, starts from stage 3 with the same
+    // network, on new pairs.
+    let shipped = read("shipped.toml");
+    assert_eq!(shipped.model, stage2.model);
+    assert_ne!(shipped.seed, stage2.seed);
+    let third = Engine::load(&models.join("shipped_stage3")).unwrap();
+    assert_eq!(start_of(&shipped, "stage 5"), third.fingerprint());
+    let fifth = Engine::load(&models.join("shipped")).unwrap();
     assert_ne!(fifth.fingerprint(), third.fingerprint());
 }
