@@ -30,9 +30,46 @@ pub fn inpaint(raster: &Raster) -> Result<Raster> {
     raster.with_data(data)
 }
 
+/// A NaN cell to fill: its index, row and column, which of its four
+/// neighbours lie inside the raster (bits west, east, north, south), and
+/// how many do, with its reciprocal. Worked out once, so the sweeps do no
+/// index arithmetic.
+struct Hole {
+    i: usize,
+    r: usize,
+    c: usize,
+    sides: u8,
+    n: f32,
+    inv_n: f32,
+}
+
+const WEST: u8 = 1;
+const EAST: u8 = 2;
+const NORTH: u8 = 4;
+const SOUTH: u8 = 8;
+
 /// Fills the NaN cells of `data` in place (at least one cell must be valid).
 fn fill(data: &mut [f32], w: usize, h: usize) {
-    let holes: Vec<usize> = (0..w * h).filter(|&i| data[i].is_nan()).collect();
+    let holes: Vec<Hole> = (0..h)
+        .flat_map(|r| (0..w).map(move |c| (r, c)))
+        .filter(|&(r, c)| data[r * w + c].is_nan())
+        .map(|(r, c)| {
+            let side = |inside: bool, bit: u8| if inside { bit } else { 0 };
+            let sides = side(c > 0, WEST)
+                | side(c + 1 < w, EAST)
+                | side(r > 0, NORTH)
+                | side(r + 1 < h, SOUTH);
+            let n = sides.count_ones() as f32;
+            Hole {
+                i: r * w + c,
+                r,
+                c,
+                sides,
+                n,
+                inv_n: 1.0 / n,
+            }
+        })
+        .collect();
     if holes.is_empty() {
         return;
     }
@@ -42,8 +79,8 @@ fn fill(data: &mut [f32], w: usize, h: usize) {
             .filter(|v| !v.is_nan())
             .fold((0.0f64, 0usize), |(s, n), &v| (s + v as f64, n + 1));
         let mean = (s / n as f64) as f32;
-        for &i in &holes {
-            data[i] = mean;
+        for hole in &holes {
+            data[hole.i] = mean;
         }
         return;
     }
@@ -71,8 +108,7 @@ fn fill(data: &mut [f32], w: usize, h: usize) {
     }
     fill(&mut coarse, cw, ch);
     // Initial guess: bilinear from the coarse level (coarse cell k centred at fine 2k + 0.5).
-    for &i in &holes {
-        let (r, c) = (i / w, i % w);
+    for &Hole { i, r, c, .. } in &holes {
         let x = ((c as f32 - 0.5) * 0.5).clamp(0.0, (cw - 1) as f32);
         let y = ((r as f32 - 0.5) * 0.5).clamp(0.0, (ch - 1) as f32);
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
@@ -82,29 +118,31 @@ fn fill(data: &mut [f32], w: usize, h: usize) {
         let bottom = coarse[y1 * cw + x0] * (1.0 - fx) + coarse[y1 * cw + x1] * fx;
         data[i] = top * (1.0 - fy) + bottom * fy;
     }
-    // Relax: each hole cell becomes the mean of its in-raster 4-neighbours.
+    // Relax: each hole cell becomes the mean of its in-raster 4-neighbours,
+    // summed west, east, north, south. Each cell waits for its western
+    // neighbour's new value, so the sweep runs at the speed of that chain:
+    // dividing by 1, 2 or 4 is multiplying by the exact reciprocal (the
+    // same rounded result, in a third of the latency), and only edge cells
+    // (3 neighbours) divide.
     for _ in 0..SWEEPS {
-        for &i in &holes {
-            let (r, c) = (i / w, i % w);
+        for &Hole {
+            i, sides, n, inv_n, ..
+        } in &holes
+        {
             let mut s = 0.0f32;
-            let mut n = 0.0f32;
-            if c > 0 {
+            if sides & WEST != 0 {
                 s += data[i - 1];
-                n += 1.0;
             }
-            if c + 1 < w {
+            if sides & EAST != 0 {
                 s += data[i + 1];
-                n += 1.0;
             }
-            if r > 0 {
+            if sides & NORTH != 0 {
                 s += data[i - w];
-                n += 1.0;
             }
-            if r + 1 < h {
+            if sides & SOUTH != 0 {
                 s += data[i + w];
-                n += 1.0;
             }
-            data[i] = s / n;
+            data[i] = if n == 3.0 { s / n } else { s * inv_n };
         }
     }
 }
