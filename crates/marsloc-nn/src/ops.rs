@@ -529,32 +529,38 @@ impl Backward<Flex, 2> for Conv3x3Backward {
         let (xs, ws, gs) = (f32s(&x), f32s(&weight), f32s(&gout));
         let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.h * s.w);
         let (want_x, want_w) = (node_x.is_some(), node_w.is_some());
-        let parts: Vec<(Vec<f32>, Vec<f32>)> = (0..n)
-            .into_par_iter()
-            .map(|i| {
-                let xp = conv3x3::pad(&s, &xs[i * plane_in..][..plane_in]);
-                let mut gx = vec![0.0f32; if want_x { plane_in } else { 0 }];
-                let mut gw = vec![0.0f32; if want_w { s.weight_len() } else { 0 }];
-                conv3x3::gradients(
-                    &s,
-                    &xp,
-                    ws,
-                    &gs[i * plane_out..][..plane_out],
-                    want_x.then_some(&mut gx[..]),
-                    want_w.then_some(&mut gw[..]),
-                );
-                (gx, gw)
-            })
-            .collect();
+        // Each image's input gradient goes straight into its plane of the
+        // batch's; its weight gradient comes back to be summed in image order.
+        let one = |i: usize, gx: Option<&mut [f32]>| {
+            let xp = conv3x3::pad(&s, &xs[i * plane_in..][..plane_in]);
+            let mut gw = vec![0.0f32; if want_w { s.weight_len() } else { 0 }];
+            conv3x3::gradients(
+                &s,
+                &xp,
+                ws,
+                &gs[i * plane_out..][..plane_out],
+                gx,
+                want_w.then_some(&mut gw[..]),
+            );
+            gw
+        };
+        let mut gx = vec![0.0f32; if want_x { n * plane_in } else { 0 }];
+        let parts: Vec<Vec<f32>> = if want_x {
+            gx.par_chunks_mut(plane_in)
+                .enumerate()
+                .map(|(i, gx)| one(i, Some(gx)))
+                .collect()
+        } else {
+            (0..n).into_par_iter().map(|i| one(i, None)).collect()
+        };
         if let Some(node) = node_w {
             let mut gw = vec![0.0f32; s.weight_len()];
-            for (_, part) in &parts {
+            for part in &parts {
                 gw.iter_mut().zip(part).for_each(|(a, b)| *a += b);
             }
             grads.register::<Flex>(node.id, tensor(gw, [s.cout, s.cin, 3, 3]));
         }
         if let Some(node) = node_x {
-            let gx: Vec<f32> = parts.into_iter().flat_map(|(gx, _)| gx).collect();
             grads.register::<Flex>(node.id, tensor(gx, [n, s.cin, s.h, s.w]));
         }
     }
