@@ -122,7 +122,7 @@ fn fill(data: &mut [f32], w: usize, h: usize) {
     // summed west, east, north, south. Each cell waits for its western
     // neighbour's new value, so the sweep runs at the speed of that chain:
     // dividing by 1, 2 or 4 is multiplying by the exact reciprocal (the
-    // same rounded result, in a third of the latency), and only edge cells
+    // same rounded result, at a fraction of the latency), and only edge cells
     // (3 neighbours) divide.
     for _ in 0..SWEEPS {
         for &Hole {
