@@ -671,6 +671,33 @@ mod tests {
         }
     }
 
+    /// Runs `theirs` (burn's layer) and `ours` on copies of `x0` and holds
+    /// our output and input gradient to burn's under one random upstream
+    /// gradient; returns both backward passes (burn's first), for the
+    /// caller's parameter gradients.
+    fn matches_burns_on_input(
+        x0: Tensor<4>,
+        theirs: impl FnOnce(Tensor<4>) -> Tensor<4>,
+        ours: impl FnOnce(Tensor<4>) -> Tensor<4>,
+        what: &str,
+    ) -> (burn::tensor::Gradients, burn::tensor::Gradients) {
+        let x_ref = x0.clone().detach().require_grad();
+        let x_ours = x0.detach().require_grad();
+        let want = theirs(x_ref.clone());
+        let got = ours(x_ours.clone());
+        close(got.clone(), want.clone(), &format!("{what} forward"));
+        let upstream =
+            Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &want.device());
+        let g_ref = (want * upstream.clone()).sum().backward();
+        let g_ours = (got * upstream).sum().backward();
+        close(
+            x_ours.grad(&g_ours).unwrap(),
+            x_ref.grad(&g_ref).unwrap(),
+            &format!("{what} input gradient"),
+        );
+        (g_ref, g_ours)
+    }
+
     /// Holds `ours(x, weight)` to burn's `conv` on a random input of
     /// `shape`: the forward pass, and the input and weight gradients under
     /// a random upstream gradient.
@@ -682,20 +709,9 @@ mod tests {
     ) {
         let device = conv.weight.val().device();
         let x0 = Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
-        let x_ref = x0.clone().detach().require_grad();
-        let x_ours = x0.detach().require_grad();
-        let want = conv.forward(x_ref.clone());
-        let upstream = Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
         let w_ours = conv.weight.val().detach().require_grad();
-        let got = ours(x_ours.clone(), w_ours.clone());
-        close(got.clone(), want.clone(), &format!("{what} forward"));
-        let g_ref = (want * upstream.clone()).sum().backward();
-        let g_ours = (got * upstream).sum().backward();
-        close(
-            x_ours.grad(&g_ours).unwrap(),
-            x_ref.grad(&g_ref).unwrap(),
-            &format!("{what} input gradient"),
-        );
+        let (g_ref, g_ours) =
+            matches_burns_on_input(x0, |x| conv.forward(x), |x| ours(x, w_ours.clone()), what);
         close(
             w_ours.grad(&g_ours).unwrap(),
             conv.weight.val().grad(&g_ref).unwrap(),
@@ -797,22 +813,14 @@ mod tests {
                     bn.beta = burn::module::Param::from_tensor(beta.clone().detach());
                 }
                 let x0 = Tensor::<4>::random([n, c, h, w], Distribution::Normal(1.0, 2.0), &device);
-                let x_ref = x0.clone().detach().require_grad();
-                let x_ours = x0.detach().require_grad();
-                let mut want = theirs.forward(x_ref.clone());
-                if relu6 {
-                    want = crate::mobilenet::relu6(want);
-                }
-                let got = batch_norm_train(&ours, x_ours.clone(), relu6);
-                close(got.clone(), want.clone(), &format!("{what} forward"));
-                let upstream =
-                    Tensor::<4>::random(want.shape(), Distribution::Normal(0.0, 1.0), &device);
-                let g_ref = (want * upstream.clone()).sum().backward();
-                let g_ours = (got * upstream).sum().backward();
-                close(
-                    x_ours.grad(&g_ours).unwrap(),
-                    x_ref.grad(&g_ref).unwrap(),
-                    &format!("{what} input gradient"),
+                let (g_ref, g_ours) = matches_burns_on_input(
+                    x0,
+                    |x| {
+                        let y = theirs.forward(x);
+                        if relu6 { crate::mobilenet::relu6(y) } else { y }
+                    },
+                    |x| batch_norm_train(&ours, x, relu6),
+                    &what,
                 );
                 let as4 = |t: Tensor<1>| t.reshape([1, c, 1, 1]);
                 close(
