@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{assert_same_fix, data, json_of, marsloc};
+use common::{assert_same_fix, data, json_of, marsloc, terrain};
 use marsloc_core::io::{ReadOptions, read_dem, write_raster};
 use marsloc_core::window::window_at_world;
 use predicates::prelude::PredicateBooleanExt;
@@ -177,11 +177,7 @@ synth_cells = 120
         .stderr(contains("synthvar:4 is a training DEM"));
     // A calibration DEM too small for the fixes is named in the error.
     let tiny = dir.path().join("tiny.tif");
-    marsloc()
-        .args(["sim", "terrain", "--size", "12", "--seed", "3", "-o"])
-        .arg(&tiny)
-        .assert()
-        .success();
+    terrain(&tiny, 12, 3);
     marsloc()
         .args(["calibrate", "--fixes", "3", "--config"])
         .arg(&cfg)
@@ -206,16 +202,9 @@ synth_cells = 120
 #[test]
 fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
     let dir = tempfile::tempdir().unwrap();
-    let terrain = |seed: &str, out: &PathBuf| {
-        marsloc()
-            .args(["sim", "terrain", "--size", "200", "--seed", seed, "-o"])
-            .arg(out)
-            .assert()
-            .success();
-    };
     let (g, other) = (dir.path().join("g.tif"), dir.path().join("other.tif"));
-    terrain("5", &g);
-    terrain("6", &other);
+    terrain(&g, 200, 5);
+    terrain(&other, 200, 6);
     let dem = read_dem(&g, &ReadOptions::default()).unwrap().raster;
     let local = dir.path().join("local.tif");
     write_raster(&window_at_world(&dem, 93.0, 108.0, 60, 60).unwrap(), &local).unwrap();
@@ -321,11 +310,7 @@ fn the_descriptor_cache_gives_the_same_fix_and_refuses_another_map() {
 fn an_int8_cache_built_in_shards_merges_into_the_whole_one_and_gives_the_same_fix() {
     let dir = tempfile::tempdir().unwrap();
     let g = dir.path().join("g.tif");
-    marsloc()
-        .args(["sim", "terrain", "--size", "200", "--seed", "5", "-o"])
-        .arg(&g)
-        .assert()
-        .success();
+    terrain(&g, 200, 5);
     let dem = read_dem(&g, &ReadOptions::default()).unwrap().raster;
     let local = dir.path().join("local.tif");
     write_raster(&window_at_world(&dem, 93.0, 108.0, 60, 60).unwrap(), &local).unwrap();

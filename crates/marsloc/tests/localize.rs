@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{assert_same_fix, data, marsloc};
+use common::{assert_same_fix, data, marsloc, terrain};
 use marsloc_core::io::{ReadOptions, read_dem, write_raster};
 use marsloc_core::window::window_at_world;
 use predicates::prelude::PredicateBooleanExt;
@@ -332,11 +332,7 @@ fn the_embedding_cache_gives_the_same_fix_as_the_network() {
         .assert()
         .success();
     let g = dir.path().join("g.tif");
-    marsloc()
-        .args(["sim", "terrain", "--size", "72", "--seed", "4", "-o"])
-        .arg(&g)
-        .assert()
-        .success();
+    terrain(&g, 72, 4);
     let local = dir.path().join("l.tif");
     cut_local_n(&g, 38.0, 33.0, &local, 32);
     let emb = dir.path().join("g.emb");

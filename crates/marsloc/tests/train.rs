@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{data, json_of, marsloc};
+use common::{data, json_of, marsloc, terrain};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -124,12 +124,8 @@ fn train_writes_a_run_and_predict_uses_its_model() {
     // predict: a 32 x 32 terrain (the model's size) against itself and another one.
     let a = dir.path().join("a.tif");
     let b = dir.path().join("b.tif");
-    for (seed, p) in [("1", &a), ("9", &b)] {
-        marsloc()
-            .args(["sim", "terrain", "--size", "32", "--seed", seed, "-o"])
-            .arg(p)
-            .assert()
-            .success();
+    for (seed, p) in [(1, &a), (9, &b)] {
+        terrain(p, 32, seed);
     }
     let predict = |model: &Path, extra: &[&str]| -> serde_json::Value {
         json_of(

@@ -28,6 +28,24 @@ pub fn marsloc() -> Command {
     cmd
 }
 
+/// `marsloc sim terrain --size SIZE --seed SEED -o PATH`, which must
+/// succeed: a synthesized DEM for a test to work on.
+pub fn terrain(path: &Path, size: usize, seed: u64) {
+    marsloc()
+        .args([
+            "sim",
+            "terrain",
+            "--size",
+            &size.to_string(),
+            "--seed",
+            &seed.to_string(),
+            "-o",
+        ])
+        .arg(path)
+        .assert()
+        .success();
+}
+
 /// `marsloc dem info --json PATH EXTRA...`, parsed.
 pub fn info_json(path: &Path, extra: &[&str]) -> serde_json::Value {
     json_of(
