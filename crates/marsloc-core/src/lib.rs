@@ -21,6 +21,8 @@
 //! - [`search`]: the strategies (full, coarse-to-fine, particles) and yaw;
 //! - [`localize`]: one fix, with the one acceptance rule;
 //! - [`eval`]: many fixes per matcher, summarized and reported;
+//! - `calibration` (feature `sim`): the learned matchers' acceptance,
+//!   chosen on simulated fixes;
 //! - [`model`]: the model directory format and weight files;
 //! - [`config`]: configs checked once ([`config::Valid`]);
 //! - [`netconfig`], [`engine`]: the Siamese network's architecture and the
@@ -32,6 +34,8 @@
 //! pictures (no plotters, image or embedded font), for flight software.
 #![deny(missing_docs)]
 
+#[cfg(feature = "sim")]
+pub mod calibration;
 #[cfg(feature = "pictures")]
 pub mod canvas;
 pub mod config;

@@ -39,22 +39,20 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 use indicatif::{ProgressBar, ProgressStyle};
 use marsloc_core::Raster;
+use marsloc_core::calibration::{Seen, calibration_cases, case_seed, localize_cases, worst_wrong};
 use marsloc_core::config::{Valid, Validate};
 use marsloc_core::engine::dense::{
     DenseCalibration, DenseConfig, DenseModel, DenseModelFile, INPUT_CHANNELS, centre_descriptors,
     dense_input,
 };
-use marsloc_core::eval::{log_cases, simulate_cases};
 use marsloc_core::io::write_atomic;
-use marsloc_core::localize::{Acceptance, localize};
+use marsloc_core::localize::Acceptance;
 use marsloc_core::matching::correlate::MapShape;
 use marsloc_core::matching::dense::{DenseMatcher, confidence};
 use marsloc_core::matching::ncc::CcorrPlan;
 use marsloc_core::model::{CONFIG_FILE, DENSE_KIND, MODEL_FORMAT, WEIGHTS_FILE};
 use marsloc_core::plot::{self, ChartStyle, Series};
-use marsloc_core::search::Search;
 use marsloc_core::sim::pairs::{Pair, PairGenerator, PairMix, PairSource, ShiftMode, SimConfig};
-use marsloc_core::sim::traverse::{TraverseConfig, simulate as simulate_traverse};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::io::IsTerminal;
@@ -1230,19 +1228,15 @@ pub fn calibrate(
         if share > 0 {
             // A DEM too small or too empty for its fixes (or for a rover
             // traverse) fails with its name.
-            let fixes = calibration_fixes(model, dem, cfg, share, k as u64, &bar)
+            let fixes = calibration_fixes(model, dem, cfg, share, k, &bar)
                 .map_err(|e| Error::Config(format!("calibration DEM {name}: {e}")))?;
             seen.extend(fixes);
         }
     }
     bar.finish_and_clear();
-    let worst_wrong = seen
-        .iter()
-        .filter(|(_, e)| *e > t.calibration_wrong_cells)
-        .map(|(c, _)| *c)
-        .fold(0.0f32, f32::max);
-    let min_confidence = (worst_wrong + CALIBRATION_MARGIN).clamp(CONFIDENCE_FLOOR, 0.99);
-    let accepted = seen.iter().filter(|(c, _)| *c >= min_confidence).count();
+    let worst = worst_wrong(&seen, t.calibration_wrong_cells).unwrap_or(0.0);
+    let min_confidence = (worst.max(0.0) + CALIBRATION_MARGIN).clamp(CONFIDENCE_FLOOR, 0.99);
+    let accepted = seen.iter().filter(|s| s.value >= min_confidence).count();
     Ok(DenseCalibration {
         min_confidence,
         radius_cells: t.confidence_radius_cells,
@@ -1253,15 +1247,16 @@ pub fn calibrate(
     })
 }
 
-/// (confidence, error in cells) of `count` simulated fixes on `dem`.
+/// `count` simulated fixes on `dem` ([`calibration_cases`]), localized,
+/// with their confidences.
 fn calibration_fixes(
     model: &DenseModel,
     dem: &Raster,
     cfg: &DenseTrainConfig,
     count: usize,
-    salt: u64,
+    salt: usize,
     bar: &ProgressBar,
-) -> Result<Vec<(f32, f64)>> {
+) -> Result<Vec<Seen>> {
     let t = &cfg.train;
     // The orbital map at the model's grid, or at the DEM's own cells where
     // those are coarser (a 10 m DEM stays 10 m); the local maps at the
@@ -1276,9 +1271,7 @@ fn calibration_fixes(
         ..cfg.sim.clone()
     };
     let window = t.calibration_window_cells as f64 * res;
-    // A third of the fixes with the base sensor, a third with the roughest
-    // one the training saw (most noise, lowest mast): the threshold must
-    // hold there too.
+    // The roughest sensor the training saw (most noise, lowest mast).
     let hard = SimConfig {
         noise_m: t.noise_levels_m.iter().copied().fold(sim.noise_m, f64::max),
         mast_height_m: t
@@ -1288,51 +1281,17 @@ fn calibration_fixes(
             .fold(sim.mast_height_m, f64::min),
         ..sim.clone()
     };
-    // And a third from a simulated rover traverse: the one-sided, fused
-    // maps of a mast camera with a limited field of view, which no pair
-    // generator's map resembles (`sim traverse`, the rover logs).
-    let third = count / 3;
-    let seed = cfg.seed ^ 0xca11 ^ salt.wrapping_mul(0x9e37_79b9);
-    let mut cases = simulate_cases(dem, &sim, count - 2 * third, window, seed)?;
-    if third > 0 {
-        cases.extend(simulate_cases(dem, &hard, third, window, seed ^ 1)?);
-        let traverse = TraverseConfig {
-            traverses: third.div_ceil(TraverseConfig::default().poses_per_traverse) as u32,
-            map_length_m: sim.map_length_m,
-            resolution_m: local_res,
-            seed: seed ^ 2,
-            ..TraverseConfig::default()
-        };
-        let log = simulate_traverse(dem, &traverse)?;
-        cases.extend(log_cases(&log, third)?);
-    }
+    let cases = calibration_cases(dem, &sim, &hard, count, window, case_seed(cfg.seed, salt))?;
     let orbital = marsloc_core::eval::orbital_map(dem.clone(), &sim)?;
     let matcher = DenseMatcher::new(model.clone());
-    let mut seen = Vec::new();
-    for c in &cases {
-        let (fix, map) = localize(
-            &matcher,
-            &c.local,
-            &orbital,
-            c.prior,
-            window,
-            &Search::FULL,
-            &Acceptance::default(),
-        )?;
-        bar.inc(1);
-        // A local map refused before the search (too little of it
-        // observed) is never accepted, whatever the threshold: it does not
-        // bear on where the threshold lies.
-        let Some(map) = map else {
-            continue;
-        };
-        let conf = confidence(
-            &map,
-            model.file.temperature,
-            cfg.train.confidence_radius_cells,
-        );
-        seen.push((conf, (fix.x - c.truth.0).hypot(fix.y - c.truth.1) / res));
-    }
+    let seen = localize_cases(
+        &matcher,
+        &cases,
+        &orbital,
+        window,
+        |_, map| confidence(map, model.file.temperature, t.confidence_radius_cells),
+        || bar.inc(1),
+    )?;
     Ok(seen)
 }
 

@@ -160,6 +160,7 @@ fn saved(net: &SiameseNet, cfg: &ModelConfig) -> tempfile::TempDir {
         scale_m: 15.0,
         resolution: None,
         training: Default::default(),
+        calibration: None,
     };
     store::save(dir.path(), net, &file).unwrap();
     dir

@@ -416,6 +416,7 @@ fn models_round_trip_and_refuse_a_foreign_config() {
         scale_m: 15.0,
         resolution: None,
         training: Default::default(),
+        calibration: None,
     };
     store::save(dir.path(), &net, &file).unwrap();
     let (back, file_back) = store::load(dir.path(), &d).unwrap();
@@ -469,6 +470,7 @@ fn a_backbone_from_a_file_seeds_both_branches() {
         scale_m: 15.0,
         resolution: None,
         training: Default::default(),
+        calibration: None,
     };
     store::save(dir.path(), &donor, &file).unwrap();
     let mut net = SiameseNet::new(&cfg, &d);

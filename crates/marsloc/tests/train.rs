@@ -5,6 +5,7 @@
 mod common;
 
 use common::{data, json_of, marsloc, terrain};
+use predicates::str::contains;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -75,6 +76,115 @@ fn the_final_model_records_the_epoch_its_weights_are_from() {
         std::fs::read(run.join("model/model.safetensors")).unwrap(),
         std::fs::read(run.join("best/model.safetensors")).unwrap()
     );
+}
+
+#[test]
+fn calibrate_sets_the_distance_a_siamese_model_accepts_and_localize_applies_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 1, 2);
+    let run = dir.path().join("run");
+    train_ok(&[], &cfg, &run, &[]);
+    let model = run.join("model");
+    let calibrate = |extra: &[&str]| {
+        let mut c = marsloc();
+        c.args(["calibrate", "--config"])
+            .arg(&cfg)
+            .arg("--model")
+            .arg(&model)
+            .args(extra);
+        c
+    };
+    let small = ["--tile-cells", "96", "--window-cells", "40", "--fixes", "6"];
+    calibrate(&small)
+        .args(["--dem", "synth:3300"])
+        .assert()
+        .success()
+        .stdout(contains("accepts a best candidate predicted within"));
+    let toml_path = model.join("model.toml");
+    let text = std::fs::read_to_string(&toml_path).unwrap();
+    assert!(
+        text.contains("[calibration]")
+            && text.contains("max_distance_m")
+            && text.contains("synth:3300"),
+        "{text}"
+    );
+    // Terrain it trained on, a dense-only flag and a window smaller than
+    // the local map are refused, and the model is left as it was.
+    calibrate(&small)
+        .args(["--dem", "synth:1"])
+        .assert()
+        .code(1)
+        .stderr(contains("synth:1 is a training DEM"));
+    calibrate(&["--centre-local"])
+        .assert()
+        .code(1)
+        .stderr(contains("--centre-local is for dense models"));
+    calibrate(&[
+        "--window-cells",
+        "8",
+        "--dem",
+        "synth:3300",
+        "--tile-cells",
+        "96",
+    ])
+    .assert()
+    .code(1)
+    .stderr(contains("window"));
+    assert_eq!(std::fs::read_to_string(&toml_path).unwrap(), text);
+
+    // The localizer applies the bar in model.toml: at 0 m nothing the
+    // network says is close enough (the score threshold is 1).
+    let g = dir.path().join("g.tif");
+    terrain(&g, 96, 4);
+    let dem = marsloc_core::io::read_dem(&g, &Default::default())
+        .unwrap()
+        .raster;
+    let local = dir.path().join("local.tif");
+    marsloc_core::io::write_raster(
+        &marsloc_core::window::window_at_world(&dem, 50.0, 46.0, 32, 32).unwrap(),
+        &local,
+    )
+    .unwrap();
+    let at = |bar: &str| {
+        let edited = with_value(&text, "max_distance_m", bar);
+        std::fs::write(&toml_path, edited).unwrap();
+        let mut c = marsloc();
+        c.args([
+            "localize", "--method", "nn", "--prior", "48,48", "--json", "--global",
+        ])
+        .arg(&g)
+        .arg("--local")
+        .arg(&local)
+        .arg("--model")
+        .arg(&model);
+        c
+    };
+    let v = json_of(&mut at("0.0"));
+    assert_eq!(v["accepted"], false, "{v}");
+    assert!(
+        v["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("under the acceptance threshold 1.000")),
+        "{v}"
+    );
+    at("-1.0")
+        .assert()
+        .code(1)
+        .stderr(contains("calibration.max_distance_m must be"));
+}
+
+/// `text` with the value of `key = ...` replaced by `value`.
+fn with_value(text: &str, key: &str, value: &str) -> String {
+    text.lines()
+        .map(|l| {
+            if l.starts_with(&format!("{key} =")) {
+                format!("{key} = {value}")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
 }
 
 #[test]

@@ -158,6 +158,8 @@ pub struct Engine {
     scale_m: f64,
     /// The cell sizes it was trained at, when `model.toml` says.
     resolution: Option<crate::model::TrainedResolution>,
+    /// The acceptance `marsloc calibrate` chose, when `model.toml` has one.
+    calibration: Option<crate::model::NetCalibration>,
     /// [`crate::model::tensors_fingerprint`] of the weights.
     fingerprint: u64,
     local: Branch,
@@ -682,7 +684,9 @@ impl Engine {
             },
             e => e,
         })?;
-        Ok(engine.with_resolution(file.resolution))
+        Ok(engine
+            .with_resolution(file.resolution)
+            .with_calibration(file.calibration))
     }
 
     /// Records the cell sizes the model was trained at (what
@@ -695,6 +699,18 @@ impl Engine {
     /// The cell sizes the model was trained at, when known.
     pub fn resolution(&self) -> Option<crate::model::TrainedResolution> {
         self.resolution
+    }
+
+    /// Records the acceptance calibrated for these weights (what
+    /// [`crate::matching::net::NetMatcher`] accepts fixes by).
+    pub fn with_calibration(mut self, calibration: Option<crate::model::NetCalibration>) -> Self {
+        self.calibration = calibration;
+        self
+    }
+
+    /// The calibrated acceptance, when the model has one.
+    pub fn calibration(&self) -> Option<&crate::model::NetCalibration> {
+        self.calibration.as_ref()
     }
 
     /// Builds an engine from a config and its tensors (names as in
@@ -780,6 +796,7 @@ impl Engine {
             config,
             scale_m,
             resolution: None,
+            calibration: None,
             fingerprint: 0,
             local,
             global,

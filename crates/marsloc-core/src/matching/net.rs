@@ -20,6 +20,8 @@ use std::sync::Mutex;
 pub struct NetMatcher {
     engine: Mutex<Engine>,
     cache: Option<EmbeddingMap>,
+    /// The distance bar, when set instead of the model's.
+    max_distance_m: Option<f64>,
     /// Orbital patches per engine call.
     pub batch: usize,
 }
@@ -30,6 +32,7 @@ impl NetMatcher {
         Self {
             engine: Mutex::new(engine),
             cache: None,
+            max_distance_m: None,
             batch: 256,
         }
     }
@@ -46,6 +49,31 @@ impl NetMatcher {
         cache.check(&self.lock(), global, path)?;
         self.cache = Some(cache);
         Ok(self)
+    }
+
+    /// The engine back, without its cache (to embed another map with it).
+    pub fn into_engine(self) -> Engine {
+        self.engine.into_inner().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Accepts fixes whose best candidate is predicted at most `d_m` from
+    /// the local map instead of the model's bar (calibration judges with
+    /// none, `f64::INFINITY`).
+    pub fn with_max_distance_m(mut self, d_m: f64) -> Self {
+        self.max_distance_m = Some(d_m);
+        self
+    }
+
+    /// The largest predicted distance of a best candidate that is accepted,
+    /// metres: the one set ([`NetMatcher::with_max_distance_m`]), else the
+    /// calibrated one (`model.toml`'s `[calibration]`), else
+    /// [`MAX_PREDICTED_DISTANCE_M`].
+    pub fn max_distance_m(&self) -> f64 {
+        self.max_distance_m.unwrap_or_else(|| {
+            self.lock()
+                .calibration()
+                .map_or(MAX_PREDICTED_DISTANCE_M, |c| c.max_distance_m)
+        })
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Engine> {
@@ -67,8 +95,25 @@ impl NetMatcher {
 }
 
 /// The network must predict its best candidate within this distance of
-/// the local map for a fix to be accepted, metres.
+/// the local map for a fix to be accepted, metres, until calibration
+/// ([`crate::calibration::calibrate_net`]) sets a lower bar.
 pub const MAX_PREDICTED_DISTANCE_M: f64 = 5.0;
+
+/// The score of a predicted distance `d` at the score scale `scale_m`:
+/// `1 - tanh(d / scale)`, 1 for "here", falling to 0 far away.
+pub fn distance_score(d_m: f64, scale_m: f64) -> f32 {
+    1.0 - (d_m.max(0.0) / scale_m).tanh() as f32
+}
+
+/// The predicted distance, metres, of a score made by [`distance_score`].
+pub fn score_distance(score: f32, scale_m: f64) -> f64 {
+    let t = (1.0 - f64::from(score)).clamp(0.0, 1.0);
+    if t >= 1.0 {
+        f64::INFINITY
+    } else {
+        t.atanh() * scale_m
+    }
+}
 
 impl Matcher for NetMatcher {
     fn name(&self) -> &str {
@@ -89,11 +134,11 @@ impl Matcher for NetMatcher {
         }
     }
 
-    /// `1 - tanh(5 m / scale)`: a network that puts no candidate within
-    /// [`MAX_PREDICTED_DISTANCE_M`] of the local map has not recognised the
-    /// place, however its scores rank (0.68 at the thesis's 15 m scale).
+    /// The score of [`NetMatcher::max_distance_m`]: a network that puts no
+    /// candidate that close to the local map has not recognised the place,
+    /// however its scores rank (0.68 for 5 m at the thesis's 15 m scale).
     fn min_score_floor(&self) -> f32 {
-        (1.0 - (MAX_PREDICTED_DISTANCE_M / self.lock().scale_m()).tanh()) as f32
+        distance_score(self.max_distance_m(), self.lock().scale_m())
     }
 
     fn score_map(
@@ -144,7 +189,7 @@ impl Matcher for NetMatcher {
             z
         });
         let width = self.cache.as_ref().map_or(dim, |c| c.width());
-        let to_score = |d: f32| 1.0 - (f64::from(d).max(0.0) / scale).tanh() as f32;
+        let to_score = |d: f32| distance_score(f64::from(d), scale);
         // A learned head can predict a distance under 0; it means "here",
         // so scores stay in 0..1. `stored` is a cache entry (projected or not).
         let stored = |engine: &Engine, e: &[f32]| match &local_z {

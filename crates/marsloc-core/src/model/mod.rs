@@ -71,6 +71,34 @@ pub struct ModelFile {
     /// Training provenance.
     #[serde(default)]
     pub training: Provenance,
+    /// The acceptance operating point chosen by `marsloc calibrate`; absent
+    /// until then, when a fix needs a predicted distance under
+    /// [`crate::matching::net::MAX_PREDICTED_DISTANCE_M`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<NetCalibration>,
+}
+
+/// What calibration chose for the thesis's network (`[calibration]` in
+/// `model.toml`): the largest predicted distance of a best candidate that
+/// is accepted, lower than that of every wrong fix on terrain the model
+/// never saw ([`crate::calibration`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetCalibration {
+    /// A fix is accepted when its best candidate is predicted at most this
+    /// far from the local map, metres.
+    pub max_distance_m: f64,
+    /// Search window the calibration fixes used, orbital cells a side.
+    pub window_cells: usize,
+    /// Error beyond which a calibration fix counted as wrong, metres (the
+    /// evaluation's rule, [`crate::eval::wrong_threshold_m`]).
+    pub wrong_m: f64,
+    /// Calibration fixes that reached the search.
+    pub fixes: usize,
+    /// Of those, accepted at the threshold (none of them wrong).
+    pub accepted: usize,
+    /// The DEMs the fixes were made on.
+    pub dems: Vec<String>,
 }
 
 /// The cell sizes a network was trained at (`[resolution]` in
@@ -129,6 +157,14 @@ impl ModelFile {
             return Err(bad(format!(
                 "scale_m must be positive, got {}",
                 file.scale_m
+            )));
+        }
+        if let Some(c) = &file.calibration
+            && !(c.max_distance_m.is_finite() && c.max_distance_m >= 0.0)
+        {
+            return Err(bad(format!(
+                "calibration.max_distance_m must be a distance of at least 0 m, got {}",
+                c.max_distance_m
             )));
         }
         Ok(file)

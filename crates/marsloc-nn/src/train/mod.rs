@@ -210,6 +210,7 @@ fn model_file(cfg: &TrainConfig, epochs: usize, opts: &TrainOptions, val: f64) -
             command: opts.command.clone(),
             start: cfg.train.start.describe(),
         },
+        calibration: None,
     }
 }
 

@@ -297,41 +297,172 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
 /// Arguments of `marsloc calibrate`.
 #[derive(Debug, Args)]
 pub struct CalibrateArgs {
-    /// The dense model directory; its model.toml gets the new threshold.
+    /// The model directory (dense or Siamese); its model.toml gets the new
+    /// acceptance.
     #[arg(long)]
     pub model: PathBuf,
-    /// The dense training config (a run's train.toml): the simulation and
-    /// the calibration settings ([train] calibration_*).
+    /// The model's training config (a run's train.toml): the simulated
+    /// sensor, and for a dense model the calibration settings ([train]
+    /// calibration_*).
     #[arg(long)]
     pub config: PathBuf,
     /// Calibration DEMs, comma-separated: files, synth:SEED, synthvar:SEED,
-    /// synthmix:SEED or synthpatch:SEED (default: the config's
-    /// train.calibration_dems, else data.validation); never one the model
-    /// trained on.
+    /// synthmix:SEED or synthpatch:SEED; never one the model trained on.
+    /// Default for a dense model: the config's train.calibration_dems, else
+    /// data.validation; for a Siamese model: eight synthesized tiles of
+    /// four styles (synthvar:3000, 3001, synthmix:3100, 3101, synthpatch:3200,
+    /// 3201, synth:3300, 3301).
     #[arg(long, value_delimiter = ',')]
     pub dem: Vec<String>,
-    /// Calibration fixes (default: the config's train.calibration_fixes).
+    /// Calibration fixes (default: the config's train.calibration_fixes for
+    /// a dense model, 800 for a Siamese one).
     #[arg(long)]
     pub fixes: Option<usize>,
-    /// First make the model score with a zero-mean local template (its
-    /// [dense] centre_local = true), then calibrate it so: the same weights,
-    /// for a model trained without centring. Its model.toml records it
-    /// under [training] as centred_by.
+    /// Side of each synthesized calibration tile, cells (default: the
+    /// config's data.synth_cells for a dense model, 320 for a Siamese one,
+    /// whose global branch embeds every cell of each tile once).
+    #[arg(long)]
+    pub tile_cells: Option<usize>,
+    /// Search window of each fix, orbital cells a side (default: the
+    /// config's train.calibration_window_cells for a dense model, 100 for a
+    /// Siamese one, the evaluation's).
+    #[arg(long)]
+    pub window_cells: Option<usize>,
+    /// Dense models: first make the model score with a zero-mean local
+    /// template (its [dense] centre_local = true), then calibrate it so:
+    /// the same weights, for a model trained without centring. Its
+    /// model.toml records it under [training] as centred_by.
     #[arg(long)]
     pub centre_local: bool,
 }
 
-/// `marsloc calibrate`.
+/// The Siamese model's default calibration tiles: four styles, seeds no
+/// shipped config trains on.
+pub const NET_CALIBRATION_DEMS: [&str; 8] = [
+    "synthvar:3000",
+    "synthvar:3001",
+    "synthmix:3100",
+    "synthmix:3101",
+    "synthpatch:3200",
+    "synthpatch:3201",
+    "synth:3300",
+    "synth:3301",
+];
+
+/// `marsloc calibrate`: the model's kind picks the calibration.
 pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
+    if args.fixes == Some(0) {
+        bail!("--fixes must be at least 1");
+    }
+    if args.tile_cells.is_some_and(|n| n < 16) {
+        bail!("--tile-cells must be at least 16");
+    }
+    if args.window_cells.is_some_and(|n| n < 3) {
+        bail!("--window-cells must be at least 3");
+    }
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("{}", args.config.display()))?;
-    let mut cfg = DenseTrainConfig::parse(&text, args.config.parent())
+    match marsloc_core::model::model_kind(&args.model)?.as_str() {
+        marsloc_core::model::DENSE_KIND => calibrate_dense(&args, &text),
+        _ => calibrate_siamese(&args, &text),
+    }
+}
+
+/// The calibration DEMs by name, refusing one the model trained on.
+fn calibration_dems(
+    names: &[String],
+    data: &marsloc_nn::train::DataConfig,
+) -> Result<Vec<(String, Raster)>> {
+    if let Some(n) = names.iter().find(|n| data.train.contains(n)) {
+        bail!("{n} is a training DEM of this model; calibrate on terrain it never saw");
+    }
+    names
+        .iter()
+        .map(|n| {
+            let dem = marsloc_nn::train::load_dem(n, data).with_context(|| n.clone())?;
+            Ok((n.clone(), dem))
+        })
+        .collect()
+}
+
+/// `marsloc calibrate` for the thesis's network: the largest predicted
+/// distance it accepts ([`marsloc_core::calibration::calibrate_net`]).
+fn calibrate_siamese(args: &CalibrateArgs, text: &str) -> Result<()> {
+    use marsloc_core::calibration::{NetCalibrationPlan, calibrate_net};
+    if args.centre_local {
+        bail!(
+            "--centre-local is for dense models; {} is a Siamese one",
+            args.model.display()
+        );
+    }
+    let mut cfg = TrainConfig::parse(text, args.config.parent())
+        .with_context(|| format!("{}", args.config.display()))?;
+    cfg.data.synth_cells = args.tile_cells.unwrap_or(320);
+    let cfg = Valid::new(cfg).with_context(|| format!("{}", args.config.display()))?;
+    let mut file = store::read_model_file(&args.model)?;
+    if file.model != cfg.model {
+        bail!(
+            "{}: the config's [model] is not the model's: calibrate with the config it was trained with",
+            args.config.display()
+        );
+    }
+    let names: Vec<String> = if args.dem.is_empty() {
+        NET_CALIBRATION_DEMS.iter().map(|s| s.to_string()).collect()
+    } else {
+        args.dem.clone()
+    };
+    let dems = calibration_dems(&names, &cfg.data)?;
+    let engine = Engine::load(&args.model)?;
+    // The roughest sensor: twice the training's noise.
+    let hard = SimConfig {
+        noise_m: 2.0 * cfg.sim.noise_m,
+        ..cfg.sim.clone()
+    };
+    let plan = NetCalibrationPlan {
+        sim: cfg.sim.clone(),
+        hard,
+        fixes: args.fixes.unwrap_or(800),
+        window_cells: args.window_cells.unwrap_or(100),
+        seed: cfg.seed,
+    };
+    let embedding = super::embed::progress_bar("embedding");
+    let fixing = super::embed::progress_bar("calibrating");
+    fixing.set_length(plan.fixes as u64);
+    let cal = calibrate_net(engine, &dems, &plan, |what, done, total| {
+        let bar = if what.is_empty() { &fixing } else { &embedding };
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    embedding.finish_and_clear();
+    fixing.finish_and_clear();
+    let (toml_path, _) = marsloc_core::model::model_files(&args.model);
+    println!(
+        "{}: accepts a best candidate predicted within {:.2} m ({} of {} fixes on {}, none more than {} m off)",
+        toml_path.display(),
+        cal.max_distance_m,
+        cal.accepted,
+        cal.fixes,
+        cal.dems.join(", "),
+        cal.wrong_m
+    );
+    file.calibration = Some(cal);
+    write_atomic(&toml_path, toml::to_string_pretty(&file)?.as_bytes())?;
+    Ok(())
+}
+
+/// `marsloc calibrate` for a dense model: its confidence threshold
+/// ([`calibrate`]).
+fn calibrate_dense(args: &CalibrateArgs, text: &str) -> Result<()> {
+    let mut cfg = DenseTrainConfig::parse(text, args.config.parent())
         .with_context(|| format!("{}", args.config.display()))?;
     if let Some(n) = args.fixes {
-        if n == 0 {
-            bail!("--fixes must be at least 1");
-        }
         cfg.train.calibration_fixes = n;
+    }
+    if let Some(n) = args.tile_cells {
+        cfg.data.synth_cells = n;
+    }
+    if let Some(n) = args.window_cells {
+        cfg.train.calibration_window_cells = n;
     }
     let cfg = Valid::new(cfg).with_context(|| format!("{}", args.config.display()))?;
     let mut names = args.dem.clone();
@@ -340,9 +471,6 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     }
     if names.is_empty() {
         names.push(cfg.data.validation.clone());
-    }
-    if let Some(n) = names.iter().find(|n| cfg.data.train.contains(n)) {
-        bail!("{n} is a training DEM of this model; calibrate on terrain it never saw");
     }
     let mut model = marsloc_core::engine::dense::DenseModel::load(&args.model)?;
     let centring = args.centre_local && !model.file.dense.centre_local;
@@ -353,13 +481,7 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
             "marsloc calibrate --centre-local".into(),
         );
     }
-    let dems = names
-        .iter()
-        .map(|n| {
-            let dem = marsloc_nn::train::load_dem(n, &cfg.data).with_context(|| n.clone())?;
-            Ok((n.clone(), dem))
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let dems = calibration_dems(&names, &cfg.data)?;
     let cal = calibrate(&model, &dems, &cfg, false)?;
     let dem_name = names.join(", ");
     let mut file = model.file.clone();
@@ -464,7 +586,7 @@ pub fn run_predict(args: PredictArgs) -> Result<()> {
             format!("burn-{name}"),
         ),
     };
-    let score = 1.0 - (d as f64 / file.scale_m).tanh();
+    let score = marsloc_core::matching::net::distance_score(f64::from(d), file.scale_m);
     if args.json {
         println!(
             "{}",
