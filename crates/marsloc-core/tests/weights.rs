@@ -65,18 +65,25 @@ fn f16_and_int8_copies_of_the_shipped_model_predict_nearly_the_same() {
 }
 
 #[test]
-fn the_shipped_network_accepts_only_fixes_it_predicts_within_5_m() {
+fn the_shipped_network_accepts_only_fixes_it_predicts_within_its_calibrated_distance() {
     use marsloc_core::localize::{Acceptance, localize};
     use marsloc_core::matching::Matcher;
-    use marsloc_core::matching::net::NetMatcher;
+    use marsloc_core::matching::net::{MAX_PREDICTED_DISTANCE_M, NetMatcher, distance_score};
     use marsloc_core::search::Search;
     use marsloc_core::window::window_at_world;
-    let matcher = NetMatcher::new(Engine::load(&shipped()).unwrap());
+    let engine = Engine::load(&shipped()).unwrap();
+    let bar = engine
+        .calibration()
+        .expect("the shipped model is calibrated")
+        .max_distance_m;
+    assert!(bar > 0.0 && bar < MAX_PREDICTED_DISTANCE_M, "{bar}");
+    let matcher = NetMatcher::new(engine);
     let floor = matcher.min_score_floor();
     assert!(
-        (floor - (1.0 - (5.0f64 / 15.0).tanh()) as f32).abs() < 1e-6,
+        (floor - (1.0 - (bar / 15.0).tanh()) as f32).abs() < 1e-6,
         "{floor}"
     );
+    assert_eq!(floor, distance_score(bar, 15.0));
     let terrain = synthesize(&TerrainConfig {
         width: 320,
         height: 320,
@@ -105,7 +112,10 @@ fn the_shipped_network_accepts_only_fixes_it_predicts_within_5_m() {
     if fix.score < floor {
         assert!(!fix.accepted);
         let reason = fix.reason.unwrap().to_string();
-        assert!(reason.contains("threshold 0.678"), "{reason}");
+        assert!(
+            reason.contains(&format!("threshold {floor:.3}")),
+            "{reason}"
+        );
     } else {
         assert!(fix.accepted || fix.distinctiveness < lenient.min_distinctiveness);
     }
