@@ -7,6 +7,11 @@
 //! comparison is per candidate. (The thesis ran the whole network per
 //! candidate.) It runs on the onboard [`Engine`], so a flight-software
 //! build localizes with the network without burn.
+//!
+//! A fix is accepted when the best candidate is predicted close enough:
+//! within the bar `marsloc calibrate` chose on terrain the model never saw
+//! (`[calibration]` in `model.toml`), or within
+//! [`MAX_PREDICTED_DISTANCE_M`] for a model not calibrated.
 
 use super::{Matcher, ScoreMap};
 use crate::Raster;
@@ -96,7 +101,7 @@ impl NetMatcher {
 
 /// The network must predict its best candidate within this distance of
 /// the local map for a fix to be accepted, metres, until calibration
-/// ([`crate::calibration::calibrate_net`]) sets a lower bar.
+/// (`marsloc calibrate`, recorded in `model.toml`) sets a lower bar.
 pub const MAX_PREDICTED_DISTANCE_M: f64 = 5.0;
 
 /// The score of a predicted distance `d` at the score scale `scale_m`:
