@@ -100,6 +100,10 @@ pub enum Rejection {
         score: f32,
         /// The threshold that applied.
         min: f32,
+        /// For a matcher whose score stands for a predicted distance (the
+        /// thesis's network): the best candidate's predicted distance and
+        /// the largest one accepted, metres.
+        distance_m: Option<(f64, f64)>,
     },
     /// Another place matches about as well.
     NotDistinctive {
@@ -176,7 +180,20 @@ impl fmt::Display for Rejection {
                 100.0 * feature_fraction,
                 100.0 * needed
             ),
-            Rejection::LowScore { score, min } => write!(
+            Rejection::LowScore {
+                score,
+                min,
+                distance_m: Some((d, max)),
+            } => write!(
+                f,
+                "the network predicts its best candidate {d:.2} m from the local map, farther than \
+                 the {max:.2} m it accepts (best score {score:.3} is under the acceptance threshold {min:.3})"
+            ),
+            Rejection::LowScore {
+                score,
+                min,
+                distance_m: None,
+            } => write!(
                 f,
                 "best score {score:.3} is under the acceptance threshold {min:.3}"
             ),
@@ -286,9 +303,11 @@ impl Acceptance {
         let min = self.min_score.max(matcher.min_score_floor());
         let d = found.distinctiveness;
         let rejection = if found.score.is_nan() || found.score < min {
+            let distance = |s: f32| matcher.predicted_distance_m(s).filter(|d| d.is_finite());
             Some(Rejection::LowScore {
                 score: found.score,
                 min,
+                distance_m: distance(found.score).zip(distance(min)),
             })
         } else if d.is_finite() && d < self.min_distinctiveness {
             Some(Rejection::NotDistinctive {

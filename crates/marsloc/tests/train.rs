@@ -164,7 +164,8 @@ fn calibrate_sets_the_distance_a_siamese_model_accepts_and_localize_applies_it()
     assert!(
         v["reason"]
             .as_str()
-            .is_some_and(|r| r.contains("under the acceptance threshold 1.000")),
+            .is_some_and(|r| r.contains("under the acceptance threshold 1.000")
+                && r.contains("m from the local map, farther than the 0.00 m it accepts")),
         "{v}"
     );
     at("-1.0")

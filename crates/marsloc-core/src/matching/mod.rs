@@ -84,6 +84,13 @@ pub trait Matcher {
         f32::NEG_INFINITY
     }
 
+    /// For a matcher whose score stands for a predicted distance (the
+    /// thesis's network), that distance in metres, so that a rejection can
+    /// say it so. The default is None.
+    fn predicted_distance_m(&self, _score: f32) -> Option<f64> {
+        None
+    }
+
     /// True for a matcher that judges its own fixes ([`Matcher::confidence`]):
     /// GA SLAM's feature criterion, score threshold and distinctiveness rule
     /// are then not applied. The default is false.

@@ -146,6 +146,11 @@ impl Matcher for NetMatcher {
         distance_score(self.max_distance_m(), self.lock().scale_m())
     }
 
+    /// `scale * atanh(1 - score)` ([`score_distance`]).
+    fn predicted_distance_m(&self, score: f32) -> Option<f64> {
+        Some(score_distance(score, self.lock().scale_m()))
+    }
+
     fn score_map(
         &self,
         local: &Raster,
