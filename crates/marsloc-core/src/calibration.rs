@@ -125,6 +125,24 @@ pub fn worst_wrong<'a>(seen: impl IntoIterator<Item = &'a Seen>, wrong_cells: f6
 /// fix to give the network's bar, metres.
 pub const NET_CALIBRATION_MARGIN_M: f64 = 0.25;
 
+/// The thesis's network's default calibration DEMs: eight synthesized
+/// tiles of four styles (the names `marsloc train` and `marsloc calibrate`
+/// read), on seeds no shipped config trains on.
+pub const DEFAULT_NET_CALIBRATION_DEMS: [&str; 8] = [
+    "synthvar:3000",
+    "synthvar:3001",
+    "synthmix:3100",
+    "synthmix:3101",
+    "synthpatch:3200",
+    "synthpatch:3201",
+    "synth:3300",
+    "synth:3301",
+];
+
+/// The side of each default calibration tile, cells: the global branch
+/// embeds every cell of each once.
+pub const DEFAULT_NET_CALIBRATION_TILE_CELLS: usize = 320;
+
 /// How [`calibrate_net`] makes its fixes.
 #[derive(Debug, Clone)]
 pub struct NetCalibrationPlan {
@@ -139,6 +157,23 @@ pub struct NetCalibrationPlan {
     pub window_cells: usize,
     /// Seed of the fixes.
     pub seed: u64,
+}
+
+impl NetCalibrationPlan {
+    /// The plan for a network trained with the sensor `sim`: its roughest
+    /// sensor has twice that noise.
+    pub fn for_sensor(sim: &SimConfig, fixes: usize, window_cells: usize, seed: u64) -> Self {
+        Self {
+            sim: sim.clone(),
+            hard: SimConfig {
+                noise_m: 2.0 * sim.noise_m,
+                ..sim.clone()
+            },
+            fixes,
+            window_cells,
+            seed,
+        }
+    }
 }
 
 /// Chooses the thesis's network's acceptance on `dems` (name, DEM; terrain

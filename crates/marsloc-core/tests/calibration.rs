@@ -34,17 +34,7 @@ fn the_localizer_accepts_what_calibration_counted_and_no_wrong_fix() {
         ..TerrainConfig::default()
     })
     .unwrap();
-    let sim = SimConfig::default();
-    let plan = NetCalibrationPlan {
-        hard: SimConfig {
-            noise_m: 2.0 * sim.noise_m,
-            ..sim.clone()
-        },
-        sim,
-        fixes: FIXES,
-        window_cells: 84,
-        seed: 5,
-    };
+    let plan = NetCalibrationPlan::for_sensor(&SimConfig::default(), FIXES, 84, 5);
     let cal = calibrate_net(
         Engine::load(&shipped()).unwrap(),
         &[("tile".to_string(), dem.clone())],

@@ -82,9 +82,30 @@ fn the_final_model_records_the_epoch_its_weights_are_from() {
 fn calibrate_sets_the_distance_a_siamese_model_accepts_and_localize_applies_it() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config(dir.path(), 1, 2);
+    // The training calibrates its final model when the config asks.
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "patience = 0\n",
+        "patience = 0\ncalibration_fixes = 3\ncalibration_dems = [\"synth:3301\"]\n\
+         calibration_tile_cells = 96\ncalibration_window_cells = 40\n",
+    );
+    std::fs::write(&cfg, text).unwrap();
     let run = dir.path().join("run");
-    train_ok(&[], &cfg, &run, &[]);
+    marsloc()
+        .args(["train", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .assert()
+        .success()
+        .stdout(contains(
+            "calibrated: accepts a best candidate predicted within",
+        ));
     let model = run.join("model");
+    let trained = std::fs::read_to_string(model.join("model.toml")).unwrap();
+    assert!(
+        trained.contains("[calibration]") && trained.contains("synth:3301"),
+        "{trained}"
+    );
     let calibrate = |extra: &[&str]| {
         let mut c = marsloc();
         c.args(["calibrate", "--config"])
@@ -777,6 +798,23 @@ fn bad_configs_are_named() {
         .assert()
         .failure()
         .stderr(predicates::str::contains("model.local_cells = 80"));
+    // Calibrating on a training DEM is refused before any work.
+    std::fs::write(
+        &cfg,
+        "[train]\ncalibration_fixes = 5\ncalibration_dems = [\"synth:2\"]\n",
+    )
+    .unwrap();
+    marsloc()
+        .args(["train", "--config"])
+        .arg(&cfg)
+        .args(["--out"])
+        .arg(dir.path().join("r"))
+        .assert()
+        .code(1)
+        .stderr(predicates::str::contains(
+            "train.calibration_dems: synth:2 is a training DEM",
+        ));
+    assert!(!dir.path().join("r").exists());
     std::fs::write(&cfg, "[data]\ntrain = [\"/nonexistent/dem.tif\"]\n").unwrap();
     marsloc()
         .args(["train", "--config"])

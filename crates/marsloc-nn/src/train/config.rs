@@ -78,6 +78,18 @@ pub struct TrainSettings {
     /// metres (default: `sim.shift_std_m`, so cross distances span the
     /// pairs' own range).
     pub group_radius_m: Option<f64>,
+    /// Simulated fixes the final model's acceptance is calibrated on
+    /// (`marsloc calibrate`'s, [`marsloc_core::calibration::calibrate_net`]);
+    /// 0 (the default) leaves the model uncalibrated, as it costs minutes.
+    pub calibration_fixes: usize,
+    /// The calibration DEMs (empty: eight synthesized tiles,
+    /// [`marsloc_core::calibration::DEFAULT_NET_CALIBRATION_DEMS`]); never a
+    /// training DEM.
+    pub calibration_dems: Vec<String>,
+    /// Side of each synthesized calibration tile, cells.
+    pub calibration_tile_cells: usize,
+    /// Search window of each calibration fix, orbital cells a side.
+    pub calibration_window_cells: usize,
     /// How the weights start (ignored on resume); see [`Start`].
     pub start: Start,
 }
@@ -102,6 +114,10 @@ impl Default for TrainSettings {
             prefetch: 4,
             group_size: 1,
             group_radius_m: None,
+            calibration_fixes: 0,
+            calibration_dems: Vec::new(),
+            calibration_tile_cells: marsloc_core::calibration::DEFAULT_NET_CALIBRATION_TILE_CELLS,
+            calibration_window_cells: 100,
             start: Start::default(),
         }
     }
@@ -181,6 +197,10 @@ impl TrainConfig {
             .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
         if let Some(base) = base {
             cfg.data.resolve_paths(base);
+            cfg.train
+                .calibration_dems
+                .iter_mut()
+                .for_each(|p| resolve_path(base, p));
             if let Some(p) = cfg.train.start.path_mut() {
                 resolve_path(base, p);
             }
@@ -255,6 +275,22 @@ impl Validate for TrainConfig {
         }
         if self.data.synth_cells < 2 * l.cells.max(g.cells) {
             return bad("data.synth_cells must be at least twice the patch size");
+        }
+        if t.calibration_fixes > 0 {
+            if t.calibration_window_cells < l.cells || t.calibration_tile_cells < 16 {
+                return bad(
+                    "train.calibration_window_cells must hold the local map and calibration_tile_cells be at least 16",
+                );
+            }
+            if let Some(d) = t
+                .calibration_dems
+                .iter()
+                .find(|d| self.data.train.contains(d))
+            {
+                return Err(Error::Config(format!(
+                    "train.calibration_dems: {d} is a training DEM; calibrate on terrain the model never saw"
+                )));
+            }
         }
         Ok(())
     }

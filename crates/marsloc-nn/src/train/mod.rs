@@ -191,6 +191,89 @@ fn all_finite(net: &SiameseNet) -> bool {
 
 /// The `model.toml` of weights from after `epochs` finished epochs, with
 /// validation loss `val`.
+/// The calibration DEMs by name: `names`, or the default tiles
+/// ([`marsloc_core::calibration::DEFAULT_NET_CALIBRATION_DEMS`]) when empty.
+pub fn calibration_dem_names(names: &[String]) -> Vec<String> {
+    if names.is_empty() {
+        marsloc_core::calibration::DEFAULT_NET_CALIBRATION_DEMS
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    } else {
+        names.to_vec()
+    }
+}
+
+/// Calibrates the Siamese model in `model_dir` (trained with `cfg`) on the
+/// DEMs `names` (synthesized ones at `train.calibration_tile_cells`; never
+/// a training DEM) with `fixes` simulated fixes, and writes the chosen bar
+/// into its `model.toml` ([`marsloc_core::calibration::calibrate_net`]).
+pub fn calibrate_model(
+    model_dir: &Path,
+    cfg: &TrainConfig,
+    names: &[String],
+    fixes: usize,
+    quiet: bool,
+) -> Result<marsloc_core::model::NetCalibration> {
+    use marsloc_core::calibration::{NetCalibrationPlan, calibrate_net};
+    use marsloc_core::engine::Engine;
+    let t = &cfg.train;
+    if let Some(n) = names.iter().find(|n| cfg.data.train.contains(n)) {
+        return Err(Error::Config(format!(
+            "{n} is a training DEM of this model; calibrate on terrain it never saw"
+        )));
+    }
+    let data = DataConfig {
+        synth_cells: t.calibration_tile_cells,
+        ..cfg.data.clone()
+    };
+    let dems = names
+        .iter()
+        .map(|n| {
+            load_dem(n, &data)
+                .map(|d| (n.clone(), d))
+                .map_err(|e| Error::Config(format!("calibration DEM {n}: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut file = store::read_model_file(model_dir)?;
+    let plan =
+        NetCalibrationPlan::for_sensor(&cfg.sim, fixes, t.calibration_window_cells, cfg.seed);
+    let bar = |what: &str| {
+        let b = if quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            indicatif::ProgressBar::new(1)
+        };
+        b.set_style(
+            indicatif::ProgressStyle::with_template(&format!(
+                "{what} [{{bar:30}}] {{pos}}/{{len}} {{elapsed}} ETA {{eta}}"
+            ))
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b
+    };
+    let (embedding, fixing) = (bar("embedding"), bar("calibrating"));
+    fixing.set_length(fixes as u64);
+    let cal = calibrate_net(
+        Engine::load(model_dir)?,
+        &dems,
+        &plan,
+        |what, done, total| {
+            let b = if what.is_empty() { &fixing } else { &embedding };
+            b.set_length(total as u64);
+            b.set_position(done as u64);
+        },
+    )?;
+    embedding.finish_and_clear();
+    fixing.finish_and_clear();
+    file.calibration = Some(cal.clone());
+    let (toml_path, _) = marsloc_core::model::model_files(model_dir);
+    let text = toml::to_string_pretty(&file).map_err(|e| Error::Config(e.to_string()))?;
+    write_atomic(&toml_path, text.as_bytes())?;
+    Ok(cal)
+}
+
 fn model_file(cfg: &TrainConfig, epochs: usize, opts: &TrainOptions, val: f64) -> ModelFile {
     ModelFile {
         format: MODEL_FORMAT.into(),
@@ -543,6 +626,16 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
             &net.valid(),
             &model_file(&cfg, state.history.len(), opts, last),
         )?;
+    }
+    if t.calibration_fixes > 0 {
+        let names = calibration_dem_names(&t.calibration_dems);
+        let cal = calibrate_model(&model_dir, &cfg, &names, t.calibration_fixes, opts.quiet)?;
+        if !opts.quiet {
+            println!(
+                "calibrated: accepts a best candidate predicted within {:.2} m ({} of {} calibration fixes)",
+                cal.max_distance_m, cal.accepted, cal.fixes
+            );
+        }
     }
     Ok(TrainOutcome {
         history: state.history.clone(),

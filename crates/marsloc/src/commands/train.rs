@@ -308,19 +308,20 @@ pub struct CalibrateArgs {
     pub config: PathBuf,
     /// Calibration DEMs, comma-separated: files, synth:SEED, synthvar:SEED,
     /// synthmix:SEED or synthpatch:SEED; never one the model trained on.
-    /// Default for a dense model: the config's train.calibration_dems, else
-    /// data.validation; for a Siamese model: eight synthesized tiles of
-    /// four styles (synthvar:3000, 3001, synthmix:3100, 3101, synthpatch:3200,
+    /// Default: the config's train.calibration_dems, else for a dense model
+    /// data.validation and for a Siamese one eight synthesized tiles of four
+    /// styles (synthvar:3000, 3001, synthmix:3100, 3101, synthpatch:3200,
     /// 3201, synth:3300, 3301).
     #[arg(long, value_delimiter = ',')]
     pub dem: Vec<String>,
-    /// Calibration fixes (default: the config's train.calibration_fixes for
-    /// a dense model, 800 for a Siamese one).
+    /// Calibration fixes (default: the config's train.calibration_fixes, or
+    /// 800 for a Siamese model whose config sets none).
     #[arg(long)]
     pub fixes: Option<usize>,
     /// Side of each synthesized calibration tile, cells (default: the
-    /// config's data.synth_cells for a dense model, 320 for a Siamese one,
-    /// whose global branch embeds every cell of each tile once).
+    /// config's data.synth_cells for a dense model, its
+    /// train.calibration_tile_cells, 320, for a Siamese one, whose global
+    /// branch embeds every cell of each tile once).
     #[arg(long)]
     pub tile_cells: Option<usize>,
     /// Search window of each fix, orbital cells a side (default: the
@@ -335,19 +336,6 @@ pub struct CalibrateArgs {
     #[arg(long)]
     pub centre_local: bool,
 }
-
-/// The Siamese model's default calibration tiles: four styles, seeds no
-/// shipped config trains on.
-pub const NET_CALIBRATION_DEMS: [&str; 8] = [
-    "synthvar:3000",
-    "synthvar:3001",
-    "synthmix:3100",
-    "synthmix:3101",
-    "synthpatch:3200",
-    "synthpatch:3201",
-    "synth:3300",
-    "synth:3301",
-];
 
 /// `marsloc calibrate`: the model's kind picks the calibration.
 pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
@@ -386,9 +374,8 @@ fn calibration_dems(
 }
 
 /// `marsloc calibrate` for the thesis's network: the largest predicted
-/// distance it accepts ([`marsloc_core::calibration::calibrate_net`]).
+/// distance it accepts ([`marsloc_nn::train::calibrate_model`]).
 fn calibrate_siamese(args: &CalibrateArgs, text: &str) -> Result<()> {
-    use marsloc_core::calibration::{NetCalibrationPlan, calibrate_net};
     if args.centre_local {
         bail!(
             "--centre-local is for dense models; {} is a Siamese one",
@@ -397,44 +384,29 @@ fn calibrate_siamese(args: &CalibrateArgs, text: &str) -> Result<()> {
     }
     let mut cfg = TrainConfig::parse(text, args.config.parent())
         .with_context(|| format!("{}", args.config.display()))?;
-    cfg.data.synth_cells = args.tile_cells.unwrap_or(320);
+    if let Some(n) = args.tile_cells {
+        cfg.train.calibration_tile_cells = n;
+    }
+    if let Some(n) = args.window_cells {
+        cfg.train.calibration_window_cells = n;
+    }
     let cfg = Valid::new(cfg).with_context(|| format!("{}", args.config.display()))?;
-    let mut file = store::read_model_file(&args.model)?;
-    if file.model != cfg.model {
+    if store::read_model_file(&args.model)?.model != cfg.model {
         bail!(
             "{}: the config's [model] is not the model's: calibrate with the config it was trained with",
             args.config.display()
         );
     }
-    let names: Vec<String> = if args.dem.is_empty() {
-        NET_CALIBRATION_DEMS.iter().map(|s| s.to_string()).collect()
+    let names = marsloc_nn::train::calibration_dem_names(if args.dem.is_empty() {
+        &cfg.train.calibration_dems
     } else {
-        args.dem.clone()
-    };
-    let dems = calibration_dems(&names, &cfg.data)?;
-    let engine = Engine::load(&args.model)?;
-    // The roughest sensor: twice the training's noise.
-    let hard = SimConfig {
-        noise_m: 2.0 * cfg.sim.noise_m,
-        ..cfg.sim.clone()
-    };
-    let plan = NetCalibrationPlan {
-        sim: cfg.sim.clone(),
-        hard,
-        fixes: args.fixes.unwrap_or(800),
-        window_cells: args.window_cells.unwrap_or(100),
-        seed: cfg.seed,
-    };
-    let embedding = super::embed::progress_bar("embedding");
-    let fixing = super::embed::progress_bar("calibrating");
-    fixing.set_length(plan.fixes as u64);
-    let cal = calibrate_net(engine, &dems, &plan, |what, done, total| {
-        let bar = if what.is_empty() { &fixing } else { &embedding };
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
-    })?;
-    embedding.finish_and_clear();
-    fixing.finish_and_clear();
+        &args.dem
+    });
+    let fixes = args.fixes.unwrap_or(match cfg.train.calibration_fixes {
+        0 => 800,
+        n => n,
+    });
+    let cal = marsloc_nn::train::calibrate_model(&args.model, &cfg, &names, fixes, false)?;
     let (toml_path, _) = marsloc_core::model::model_files(&args.model);
     println!(
         "{}: accepts a best candidate predicted within {:.2} m ({} of {} fixes on {}, none more than {} m off)",
@@ -445,8 +417,6 @@ fn calibrate_siamese(args: &CalibrateArgs, text: &str) -> Result<()> {
         cal.dems.join(", "),
         cal.wrong_m
     );
-    file.calibration = Some(cal);
-    write_atomic(&toml_path, toml::to_string_pretty(&file)?.as_bytes())?;
     Ok(())
 }
 
