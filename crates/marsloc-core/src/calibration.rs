@@ -203,9 +203,9 @@ pub fn calibrate_net(
         ));
     }
     let scale = engine.scale_m();
-    // Every DEM is at the model's orbital cell size (the cache refuses
-    // another), so one distance makes a fix wrong on all of them.
-    let res = dems[0].1.resolution_m();
+    // Every orbital map is at the model's orbital cell size (the cache
+    // refuses another), so one distance makes a fix wrong on all of them.
+    let res = orbital_map(dems[0].1.clone(), &plan.sim)?.resolution_m();
     let wrong_m = wrong_threshold_m(res);
     let mut engine = engine;
     let mut seen = Vec::new();
@@ -216,10 +216,11 @@ pub fn calibrate_net(
             continue;
         }
         let named = |e: Error| Error::invalid(format!("calibration DEM {name}: {e}"));
-        if (dem.resolution_m() - res).abs() > 1e-9 * res {
+        let orbital = orbital_map(dem.clone(), &plan.sim).map_err(named)?;
+        if (orbital.resolution_m() - res).abs() > 1e-9 * res {
             return Err(named(Error::invalid(format!(
                 "its cells are {} m, those of {} are {res} m: calibrate on DEMs of one cell size",
-                dem.resolution_m(),
+                orbital.resolution_m(),
                 dems[0].0
             ))));
         }
@@ -233,7 +234,6 @@ pub fn calibrate_net(
             case_seed(plan.seed, k),
         )
         .map_err(named)?;
-        let orbital = orbital_map(dem.clone(), &plan.sim).map_err(named)?;
         let cache = EmbeddingMap::compute(&mut engine, &orbital, name, 1, |r, rows| {
             progress(name, r, rows)
         })
