@@ -302,8 +302,7 @@ pub struct CalibrateArgs {
     #[arg(long)]
     pub model: PathBuf,
     /// The model's training config (a run's train.toml): the simulated
-    /// sensor, and for a dense model the calibration settings ([train]
-    /// calibration_*).
+    /// sensor and the calibration settings ([train] calibration_*).
     #[arg(long)]
     pub config: PathBuf,
     /// Calibration DEMs, comma-separated: files, synth:SEED, synthvar:SEED,
@@ -325,8 +324,8 @@ pub struct CalibrateArgs {
     #[arg(long)]
     pub tile_cells: Option<usize>,
     /// Search window of each fix, orbital cells a side (default: the
-    /// config's train.calibration_window_cells for a dense model, 100 for a
-    /// Siamese one, the evaluation's).
+    /// config's train.calibration_window_cells; 100, the evaluation's, for
+    /// a Siamese config that sets none).
     #[arg(long)]
     pub window_cells: Option<usize>,
     /// Dense models: first make the model score with a zero-mean local
