@@ -204,9 +204,9 @@ pub fn calibrate_net(
     }
     let scale = engine.scale_m();
     // Every orbital map is at the model's orbital cell size (the cache
-    // refuses another), so one distance makes a fix wrong on all of them.
-    let res = orbital_map(dems[0].1.clone(), &plan.sim)?.resolution_m();
-    let wrong_m = wrong_threshold_m(res);
+    // refuses another), so one distance makes a fix wrong on all of them:
+    // the first map's cell size, checked on the others.
+    let mut first_res: Option<(f64, &str)> = None;
     let mut engine = engine;
     let mut seen = Vec::new();
     let mut done = 0;
@@ -217,11 +217,11 @@ pub fn calibrate_net(
         }
         let named = |e: Error| Error::invalid(format!("calibration DEM {name}: {e}"));
         let orbital = orbital_map(dem.clone(), &plan.sim).map_err(named)?;
+        let (res, first) = *first_res.get_or_insert((orbital.resolution_m(), name));
         if (orbital.resolution_m() - res).abs() > 1e-9 * res {
             return Err(named(Error::invalid(format!(
-                "its cells are {} m, those of {} are {res} m: calibrate on DEMs of one cell size",
+                "its cells are {} m, those of {first} are {res} m: calibrate on DEMs of one cell size",
                 orbital.resolution_m(),
-                dems[0].0
             ))));
         }
         let window = plan.window_cells as f64 * res;
@@ -258,6 +258,8 @@ pub fn calibrate_net(
         )?);
         engine = matcher.into_engine();
     }
+    let res = first_res.map_or(1.0, |(r, _)| r);
+    let wrong_m = wrong_threshold_m(res);
     // Accepted but for the distance bar.
     let judged: Vec<&Seen> = seen.iter().filter(|s| s.fix.accepted).collect();
     let max_distance_m = match worst_wrong(judged.iter().copied(), wrong_m / res) {

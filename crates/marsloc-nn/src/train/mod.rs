@@ -189,8 +189,6 @@ fn all_finite(net: &SiameseNet) -> bool {
     })
 }
 
-/// The `model.toml` of weights from after `epochs` finished epochs, with
-/// validation loss `val`.
 /// The calibration DEMs by name: `names`, or the default tiles
 /// ([`marsloc_core::calibration::DEFAULT_NET_CALIBRATION_DEMS`]) when empty.
 pub fn calibration_dem_names(names: &[String]) -> Vec<String> {
@@ -202,6 +200,28 @@ pub fn calibration_dem_names(names: &[String]) -> Vec<String> {
     } else {
         names.to_vec()
     }
+}
+
+/// The calibration DEMs `names`, read or synthesized as `data` says
+/// ([`load_dem`]); a DEM of `data.train` is refused, as a model is
+/// calibrated on terrain it never saw. Shared by both kinds of model.
+pub fn load_calibration_dems(
+    names: &[String],
+    data: &DataConfig,
+) -> Result<Vec<(String, marsloc_core::Raster)>> {
+    if let Some(n) = names.iter().find(|n| data.train.contains(n)) {
+        return Err(Error::Config(format!(
+            "{n} is a training DEM of this model; calibrate on terrain it never saw"
+        )));
+    }
+    names
+        .iter()
+        .map(|n| {
+            load_dem(n, data)
+                .map(|d| (n.clone(), d))
+                .map_err(|e| Error::Config(format!("calibration DEM {n}: {e}")))
+        })
+        .collect()
 }
 
 /// Calibrates the Siamese model in `model_dir` (trained with `cfg`) on the
@@ -218,23 +238,11 @@ pub fn calibrate_model(
     use marsloc_core::calibration::{NetCalibrationPlan, calibrate_net};
     use marsloc_core::engine::Engine;
     let t = &cfg.train;
-    if let Some(n) = names.iter().find(|n| cfg.data.train.contains(n)) {
-        return Err(Error::Config(format!(
-            "{n} is a training DEM of this model; calibrate on terrain it never saw"
-        )));
-    }
     let data = DataConfig {
         synth_cells: t.calibration_tile_cells,
         ..cfg.data.clone()
     };
-    let dems = names
-        .iter()
-        .map(|n| {
-            load_dem(n, &data)
-                .map(|d| (n.clone(), d))
-                .map_err(|e| Error::Config(format!("calibration DEM {n}: {e}")))
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let dems = load_calibration_dems(names, &data)?;
     let mut file = store::read_model_file(model_dir)?;
     let plan =
         NetCalibrationPlan::for_sensor(&cfg.sim, fixes, t.calibration_window_cells, cfg.seed);
@@ -274,6 +282,8 @@ pub fn calibrate_model(
     Ok(cal)
 }
 
+/// The `model.toml` of weights from after `epochs` finished epochs, with
+/// validation loss `val`.
 fn model_file(cfg: &TrainConfig, epochs: usize, opts: &TrainOptions, val: f64) -> ModelFile {
     ModelFile {
         format: MODEL_FORMAT.into(),

@@ -355,23 +355,6 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     }
 }
 
-/// The calibration DEMs by name, refusing one the model trained on.
-fn calibration_dems(
-    names: &[String],
-    data: &marsloc_nn::train::DataConfig,
-) -> Result<Vec<(String, Raster)>> {
-    if let Some(n) = names.iter().find(|n| data.train.contains(n)) {
-        bail!("{n} is a training DEM of this model; calibrate on terrain it never saw");
-    }
-    names
-        .iter()
-        .map(|n| {
-            let dem = marsloc_nn::train::load_dem(n, data).with_context(|| n.clone())?;
-            Ok((n.clone(), dem))
-        })
-        .collect()
-}
-
 /// `marsloc calibrate` for the thesis's network: the largest predicted
 /// distance it accepts ([`marsloc_nn::train::calibrate_model`]).
 fn calibrate_siamese(args: &CalibrateArgs, text: &str) -> Result<()> {
@@ -450,7 +433,7 @@ fn calibrate_dense(args: &CalibrateArgs, text: &str) -> Result<()> {
             "marsloc calibrate --centre-local".into(),
         );
     }
-    let dems = calibration_dems(&names, &cfg.data)?;
+    let dems = marsloc_nn::train::load_calibration_dems(&names, &cfg.data)?;
     let cal = calibrate(&model, &dems, &cfg, false)?;
     let dem_name = names.join(", ");
     let mut file = model.file.clone();
