@@ -1,6 +1,7 @@
 //! GA SLAM's NCC over a full 100 x 100 candidate grid with an 80 x 80
-//! gradient template on one thread: the FFT path against the direct sum.
-//! Prints a Markdown table. The terrain is generated (seeded synthesis).
+//! gradient template on one thread: the FFT path against the direct sum,
+//! and census on the same grid, for a fully observed map (summed by FFT)
+//! and a quarter-observed one (summed directly). Prints a Markdown table. The terrain is generated (seeded synthesis).
 //! `bench/ncc.sh` runs it beside OpenCV's `matchTemplate` on the same arrays.
 
 use marsloc_core::gradient::sobel_magnitude;
@@ -51,6 +52,20 @@ fn main() {
     let ci = census_transform(&image);
     let ct = census_transform(&templ);
     let census_ms = time(&|| census_scores(&ci, 179, 179, &ct, 80, 80).unwrap(), 40);
+    // A rover's partial map: only its top-left 40 x 40 cells observed.
+    let sparse: Vec<u32> = (0..80 * 80)
+        .map(|k| {
+            if k / 80 < 40 && k % 80 < 40 {
+                ct[k]
+            } else {
+                u32::MAX
+            }
+        })
+        .collect();
+    let sparse_ms = time(
+        &|| census_scores(&ci, 179, 179, &sparse, 80, 80).unwrap(),
+        40,
+    );
     println!(
         "| NCC (TM_CCORR_NORMED), 100 x 100 grid, 80 x 80 template, 1 thread | ms per full grid |"
     );
@@ -59,6 +74,9 @@ fn main() {
     println!("| marsloc FFT, planned per call | {fft_ms:.2} |");
     println!("| marsloc direct sum (f64) | {direct_ms:.1} |");
     println!("| marsloc census (5 x 5 codes, Hamming), codes precomputed | {census_ms:.1} |");
+    println!(
+        "| marsloc census, a quarter of the map observed (summed directly) | {sparse_ms:.1} |"
+    );
     // Inputs and scores for bench/ncc_opencv.py, which times OpenCV on the same arrays.
     if let Some(dir) = std::env::var_os("MARSLOC_NCC_DUMP") {
         let dir = std::path::PathBuf::from(dir);

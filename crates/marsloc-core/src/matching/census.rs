@@ -10,12 +10,17 @@
 //! of agreeing bits over the cells valid in both (a window holding no data
 //! gives no code).
 //!
-//! The Hamming sums are written here by hand, as SIMD kernels chosen at run
-//! time: no crate correlates bit codes over a window, and a per-cell
-//! popcount library call would cost more than the sums themselves. Every
-//! kernel gives the same integers as the cell-by-cell definition (tested).
+//! The Hamming sums take one of two ways, whichever a cost model expects to
+//! be cheaper: for a well-observed map, 24 bit-plane correlations by FFT
+//! (the NCC plan's `realfft`/`rustfft` transforms), rounded back to exact
+//! integers ([`fft_sums`]); for a sparse one, SIMD kernels chosen at run
+//! time, written here by hand because no crate correlates bit codes over a
+//! window and a per-cell popcount library call would cost more than the
+//! sums themselves. Both ways and every kernel give the same integers as
+//! the cell-by-cell definition (tested).
 
-use super::ncc::Grid;
+use super::correlate::MapShape;
+use super::ncc::{CcorrPlan, Grid};
 use super::{Matcher, ScoreMap, search_region};
 use crate::error::{Error, Result};
 use crate::gradient::sobel_magnitude;
@@ -90,18 +95,33 @@ pub fn census_scores(
         .map(|k| (k / tw, k % tw, templ[k]))
         .collect();
     let clean = CleanRows::new(image, iw, ih, &cells, ow);
+    let by = SumsBy::cheaper(cells.len(), ow, oh, CcorrPlan::fft_size_for(iw, ih));
+    let sums = match by {
+        SumsBy::Fft => fft_sums(
+            &CcorrPlan::new(iw, ih),
+            image,
+            templ,
+            tw,
+            th,
+            cells.len(),
+            &clean,
+        ),
+        SumsBy::Direct => None,
+    };
     let mut out = vec![0.0f32; ow * oh];
     out.par_chunks_mut(ow).enumerate().for_each(|(y, row)| {
-        // One output row at a time, one template cell at a time: the image
-        // cells a template cell meets across the row are one contiguous
-        // slice, so the inner loop is branch-free and vectorises. The sums
-        // are the same integers as cell by cell, so the scores are exact.
         let mut agree = vec![0u32; ow];
         let mut n = vec![0u32; ow];
-        if clean.row(y) {
-            // Every image code this row meets is valid: only the
-            // disagreeing bits need counting, and every placement overlaps
-            // all of the template's valid cells.
+        if let Some((a, k)) = &sums {
+            agree.copy_from_slice(&a[y * ow..(y + 1) * ow]);
+            n.copy_from_slice(&k[y * ow..(y + 1) * ow]);
+        } else if clean.row(y) {
+            // One output row at a time, one template cell at a time: the
+            // image cells a template cell meets across the row are one
+            // contiguous slice, so the inner loop is branch-free and
+            // vectorises. Every image code this row meets is valid: only
+            // the disagreeing bits need counting, and every placement
+            // overlaps all of the template's valid cells.
             row_disagreements(&cells, image, iw, y, &mut agree);
             let bits = 24 * cells.len() as u32;
             agree.iter_mut().for_each(|a| *a = bits - *a);
@@ -124,6 +144,140 @@ pub fn census_scores(
         }
     });
     Ok(out)
+}
+
+/// How [`census_scores`] sums the agreeing bits; both ways give the same
+/// integers, so the choice changes only the time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SumsBy {
+    /// Code by code, over every placement: time grows with the template's
+    /// valid cells.
+    Direct,
+    /// One correlation per code bit, by FFT ([`fft_sums`]): time grows with
+    /// the image's size only.
+    Fft,
+}
+
+impl SumsBy {
+    /// Nanoseconds per template cell and placement of the direct sums (the
+    /// AVX2 kernel over rows of valid codes), and per value of the FFT plan
+    /// and transform of the correlations (about 50 transforms: 24 bit
+    /// planes of each side and the inverse, and the overlap counts' three
+    /// where the image has invalid codes). Both measured with `cargo bench
+    /// -p marsloc-core --bench matching` on one thread of this project's
+    /// 2-core AMD EPYC (AVX2) machines on 2026-12-18: 17.5 ms summing
+    /// directly for 5,776 cells over 100 x 100 placements, 6.5 ms by FFT on
+    /// a 192 x 192 plan. A CPU with AVX-512 sums directly about twice as
+    /// fast; the choice then costs only time, never a score.
+    const DIRECT_NS: f64 = 0.30;
+    const FFT_NS: f64 = 3.5;
+
+    /// The way expected to be cheaper for `cells` valid template cells over
+    /// `ow x oh` placements, with a `(w, h)` FFT plan.
+    fn cheaper(cells: usize, ow: usize, oh: usize, (w, h): (usize, usize)) -> Self {
+        let direct = (cells * ow * oh) as f64 * Self::DIRECT_NS;
+        let fft = (50 * w * h) as f64 * Self::FFT_NS;
+        if fft < direct {
+            Self::Fft
+        } else {
+            Self::Direct
+        }
+    }
+}
+
+/// The census sums of every placement by FFT: per placement, the agreeing
+/// bits over the template cells whose image code is valid, and how many such
+/// cells there are, in row-major `(iw - tw + 1) x (ih - th + 1)` order.
+///
+/// Each of the 24 code bits becomes a plane of +1 (set), -1 (clear) and 0
+/// (no code) on both sides; the correlation of the planes, summed over bits,
+/// is `S = agree - disagree` over the cells valid in both, so
+/// `agree = (24 k + S) / 2`, where `k`, the cells valid in both, is the
+/// correlation of the validity masks (or the template's valid cells, where
+/// every image code a placement meets is valid). `S` has the parity of
+/// `24 k`, so it is rounded to the nearest even integer: exact while the
+/// FFT's rounding error stays under 1 (it is about 0.01 for an 80 x 80
+/// template). A sum that lands farther than 0.5 from an even integer (or a
+/// count farther than 0.25 from an integer) means that bound may not hold,
+/// and the function gives `None`, so that the caller sums directly.
+fn fft_sums(
+    plan: &CcorrPlan,
+    image: &[u32],
+    templ: &[u32],
+    tw: usize,
+    th: usize,
+    cells: usize,
+    clean: &CleanRows,
+) -> Option<(Vec<u32>, Vec<u32>)> {
+    let (iw, ih) = plan.image_size();
+    let (ow, oh) = (iw - tw + 1, ih - th + 1);
+    // Row `r` of bit `first + c` of every code as +1 / -1 (0 for no code),
+    // and of the validity mask (1 / 0).
+    fn bit_row(
+        codes: &[u32],
+        width: usize,
+        first: usize,
+    ) -> impl Fn(usize, usize, &mut [f32]) + Sync + '_ {
+        move |c, r, row| {
+            let b = first + c;
+            for (d, &code) in row.iter_mut().zip(&codes[r * width..(r + 1) * width]) {
+                let valid = f32::from(u8::from(code != INVALID));
+                *d = valid * (2.0 * ((code >> b) & 1) as f32 - 1.0);
+            }
+        }
+    }
+    fn mask_row(codes: &[u32], width: usize) -> impl Fn(usize, usize, &mut [f32]) + Sync + '_ {
+        move |_, r, row| {
+            for (d, &code) in row.iter_mut().zip(&codes[r * width..(r + 1) * width]) {
+                *d = f32::from(u8::from(code != INVALID));
+            }
+        }
+    }
+    let shape = |channels| MapShape {
+        channels,
+        height: th,
+        width: tw,
+    };
+    // Groups of bits correlated side by side on the pool's threads; the
+    // rounding below makes the sums the same integers for any grouping.
+    let per_group = 24usize.div_ceil(rayon::current_num_threads().clamp(1, 24));
+    let partial: Vec<Vec<f32>> = (0..24)
+        .step_by(per_group)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|first| {
+            let bits = per_group.min(24 - first);
+            plan.ccorr_channels_by_rows(
+                shape(bits),
+                &bit_row(image, iw, first),
+                &bit_row(templ, tw, first),
+            )
+        })
+        .collect::<Result<_>>()
+        .ok()?;
+    let overlap = if (0..oh).all(|y| clean.row(y)) {
+        vec![cells as f32; ow * oh]
+    } else {
+        plan.ccorr_channels_by_rows(shape(1), &mask_row(image, iw), &mask_row(templ, tw))
+            .ok()?
+    };
+    let mut agree = vec![0u32; ow * oh];
+    let mut n = vec![0u32; ow * oh];
+    for (p, (a, k)) in agree.iter_mut().zip(n.iter_mut()).enumerate() {
+        let s: f32 = partial.iter().map(|part| part[p]).sum();
+        let even = 2.0 * (s / 2.0).round();
+        let count = overlap[p].round();
+        if (s - even).abs() > 0.5 || (overlap[p] - count).abs() > 0.25 {
+            return None;
+        }
+        let (count, even) = (count as i64, even as i64);
+        let sum = 24 * count + even;
+        if count < 0 || count > cells as i64 || sum < 0 || sum > 48 * count {
+            return None;
+        }
+        (*a, *k) = ((sum / 2) as u32, count as u32);
+    }
+    Some((agree, n))
 }
 
 /// Which output rows meet only valid image codes: those whose placements
@@ -719,6 +873,84 @@ mod tests {
                 reference_scores(&image, iw, &templ, tw, ow, oh),
                 "{iw}x{ih} {tw}x{th}"
             );
+        }
+    }
+
+    /// Random 24-bit codes, about one in `holes` invalid (none for 0), and
+    /// census's invalid 2-cell border.
+    fn random_codes(next: &mut impl FnMut() -> u32, w: usize, h: usize, holes: u32) -> Vec<u32> {
+        (0..w * h)
+            .map(|k| {
+                let (r, c) = (k / w, k % w);
+                let border = r < 2 || c < 2 || r + 2 >= h || c + 2 >= w;
+                if border || (holes > 0 && next().is_multiple_of(holes)) {
+                    INVALID
+                } else {
+                    next() & CODE_MASK
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_fft_sums_equal_the_direct_ones_exactly() {
+        let mut next = xorshift(0x5eed_f00du32);
+        // The full grid of a fix (100 x 100 placements of 80 x 80), with and
+        // without holes in the image, a template with holes, and odd sizes.
+        for (iw, ih, tw, th, image_holes, templ_holes) in [
+            (179, 179, 80, 80, 0, 0),
+            (179, 179, 80, 80, 0, 9),
+            (179, 179, 80, 80, 6, 0),
+            (121, 90, 41, 37, 4, 3),
+            (33, 30, 33, 30, 5, 5),
+        ] {
+            let image = random_codes(&mut next, iw, ih, image_holes);
+            let templ = random_codes(&mut next, tw, th, templ_holes);
+            let cells: Vec<(usize, usize, u32)> = (0..tw * th)
+                .filter(|&k| templ[k] != INVALID)
+                .map(|k| (k / tw, k % tw, templ[k]))
+                .collect();
+            let (ow, oh) = (iw - tw + 1, ih - th + 1);
+            let clean = CleanRows::new(&image, iw, ih, &cells, ow);
+            let plan = CcorrPlan::new(iw, ih);
+            let (agree, n) = fft_sums(&plan, &image, &templ, tw, th, cells.len(), &clean)
+                .expect("the FFT's rounding stays far under 1");
+            let mut want_agree = vec![0u32; ow];
+            let mut want_n = vec![0u32; ow];
+            for y in 0..oh {
+                want_agree.fill(0);
+                want_n.fill(0);
+                row_sums_portable(&cells, &image, iw, y, &mut want_agree, &mut want_n);
+                assert_eq!(
+                    &agree[y * ow..(y + 1) * ow],
+                    &want_agree[..],
+                    "{iw}x{ih} row {y}"
+                );
+                assert_eq!(&n[y * ow..(y + 1) * ow], &want_n[..], "{iw}x{ih} row {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_full_grid_sums_by_fft_a_sparse_map_directly_and_both_score_as_cell_by_cell() {
+        let mut next = xorshift(0xfeed_beefu32);
+        let (iw, ih, tw, th) = (179, 179, 80, 80);
+        let fft = CcorrPlan::fft_size_for(iw, ih);
+        assert_eq!(SumsBy::cheaper(76 * 76, 100, 100, fft), SumsBy::Fft);
+        assert_eq!(SumsBy::cheaper(600, 100, 100, fft), SumsBy::Direct);
+        let image = random_codes(&mut next, iw, ih, 50);
+        for holes in [0, 2] {
+            let mut templ = random_codes(&mut next, tw, th, holes);
+            if holes > 0 {
+                // A rover's sparse map: a few hundred cells observed.
+                for (k, c) in templ.iter_mut().enumerate() {
+                    if k % 9 != 0 {
+                        *c = INVALID;
+                    }
+                }
+            }
+            let want = reference_scores(&image, iw, &templ, tw, iw - tw + 1, ih - th + 1);
+            assert_eq!(census_scores(&image, iw, ih, &templ, tw, th).unwrap(), want);
         }
     }
 
