@@ -51,6 +51,14 @@ fn main() {
     let direct_ms = time(&|| ccorr_normed_direct(&image, &templ).unwrap(), 5);
     let ci = census_transform(&image);
     let ct = census_transform(&templ);
+    let transform_ms = time(
+        &|| {
+            let mut codes = census_transform(&image);
+            codes.extend(census_transform(&templ));
+            codes.iter().map(|&c| c as f32).take(1).collect()
+        },
+        100,
+    );
     let census_ms = time(&|| census_scores(&ci, 179, 179, &ct, 80, 80).unwrap(), 40);
     // A rover's partial map: only its top-left 40 x 40 cells observed.
     let sparse: Vec<u32> = (0..80 * 80)
@@ -77,6 +85,7 @@ fn main() {
     println!(
         "| marsloc census, a quarter of the map observed (summed directly) | {sparse_ms:.1} |"
     );
+    println!("| census transforms of the window and the map | {transform_ms:.2} |");
     // Inputs and scores for bench/ncc_opencv.py, which times OpenCV on the same arrays.
     if let Some(dir) = std::env::var_os("MARSLOC_NCC_DUMP") {
         let dir = std::path::PathBuf::from(dir);

@@ -35,34 +35,49 @@ const CODE_MASK: u32 = 0x00ff_ffff;
 
 /// The 5 x 5 census transform of a grid (NaN = no data); border cells and
 /// cells with NaN in their window get [`INVALID`].
+///
+/// Row by row, one neighbour offset at a time over the whole row, so that
+/// each comparison runs over contiguous slices and vectorises; a NaN
+/// compares false, and the cells whose window holds one are found from
+/// 5-wide running counts of NaN (across, then down) and marked invalid.
 pub fn census_transform(g: &Grid) -> Vec<u32> {
     let (w, h) = (g.width, g.height);
     let mut out = vec![INVALID; w * h];
     if w < 5 || h < 5 {
         return out;
     }
+    // NaN in the 5 cells centred on each cell of a row (columns 2..w-2).
+    let across: Vec<u8> = g
+        .data
+        .chunks(w)
+        .flat_map(|row| {
+            row.windows(5)
+                .map(|v| v.iter().map(|x| u8::from(x.is_nan())).sum::<u8>())
+        })
+        .collect();
+    let inner = w - 4;
     out.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
         if r < 2 || r + 2 >= h {
             return;
         }
-        for (c, slot) in row.iter_mut().enumerate().take(w - 2).skip(2) {
-            let centre = g.data[r * w + c];
-            if centre.is_nan() {
-                continue;
-            }
-            let mut code = 0u32;
-            let mut valid = true;
-            for dr in 0..5 {
-                for dc in 0..5 {
-                    if dr == 2 && dc == 2 {
-                        continue;
-                    }
-                    let v = g.data[(r + dr - 2) * w + c + dc - 2];
-                    valid &= !v.is_nan();
-                    code = (code << 1) | u32::from(v > centre);
+        let centre = &g.data[r * w + 2..r * w + 2 + inner];
+        let mut codes = vec![0u32; inner];
+        for dr in 0..5 {
+            for dc in 0..5 {
+                if dr == 2 && dc == 2 {
+                    continue;
+                }
+                let start = (r + dr - 2) * w + dc;
+                let neighbour = &g.data[start..start + inner];
+                for ((code, &v), &c) in codes.iter_mut().zip(neighbour).zip(centre) {
+                    *code = (*code << 1) | u32::from(v > c);
                 }
             }
-            if valid {
+        }
+        let nan_rows = &across[(r - 2) * inner..(r + 3) * inner];
+        for (k, (slot, &code)) in row[2..w - 2].iter_mut().zip(&codes).enumerate() {
+            let nans: u32 = (0..5).map(|j| u32::from(nan_rows[j * inner + k])).sum();
+            if nans == 0 {
                 *slot = code;
             }
         }
@@ -725,6 +740,55 @@ mod tests {
         });
         assert_eq!(holed[4 * w + 4], INVALID);
         assert_eq!(holed[5 * w + 5], codes[5 * w + 5]);
+    }
+
+    #[test]
+    fn the_row_wise_transform_equals_the_cell_by_cell_one() {
+        // The transform as first written: each cell's 24 comparisons in turn.
+        fn reference(g: &Grid) -> Vec<u32> {
+            let (w, h) = (g.width, g.height);
+            let mut out = vec![INVALID; w * h];
+            for r in 2..h.saturating_sub(2) {
+                for c in 2..w.saturating_sub(2) {
+                    let centre = g.data[r * w + c];
+                    let (mut code, mut valid) = (0u32, !centre.is_nan());
+                    for dr in 0..5 {
+                        for dc in 0..5 {
+                            if dr == 2 && dc == 2 {
+                                continue;
+                            }
+                            let v = g.data[(r + dr - 2) * w + c + dc - 2];
+                            valid &= !v.is_nan();
+                            code = (code << 1) | u32::from(v > centre);
+                        }
+                    }
+                    if valid {
+                        out[r * w + c] = code;
+                    }
+                }
+            }
+            out
+        }
+        let mut next = xorshift(0x0c0f_fee5u32);
+        for (w, h) in [(5, 5), (6, 9), (37, 23), (80, 80)] {
+            // Few distinct values (so ties occur) and about one NaN in 40.
+            let data: Vec<f32> = (0..w * h)
+                .map(|_| {
+                    let v = next();
+                    if v.is_multiple_of(40) {
+                        f32::NAN
+                    } else {
+                        (v % 7) as f32
+                    }
+                })
+                .collect();
+            let g = Grid {
+                data: &data,
+                width: w,
+                height: h,
+            };
+            assert_eq!(census_transform(&g), reference(&g), "{w} x {h}");
+        }
     }
 
     #[test]
