@@ -222,6 +222,28 @@ pub fn check_output_dir(path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Checks, before any work, that [`write_atomic`] will be able to replace
+/// `path`: its temporary file can be created beside it (and is removed
+/// again at once). A verb that rewrites a file after minutes of work
+/// (`marsloc calibrate` and its `model.toml`) calls this first, so that a
+/// read-only model directory is a one-line error at the start, not at the
+/// end.
+pub fn check_can_replace(path: &Path) -> Result<()> {
+    let tmp = TempFile::new(path)?;
+    let made = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(tmp.path());
+    match made {
+        Ok(_) => Ok(()),
+        Err(e) => Err(Error::invalid(format!(
+            "{}: cannot be rewritten ({e}); the directory must be writable",
+            path.display()
+        ))),
+    }
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory,
 /// so that readers never see a partial file and a failure leaves nothing.
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
@@ -352,6 +374,41 @@ mod tests {
     use super::*;
     use crate::io::npy::NpyStreamWriter;
     use crate::raster::GeoTransform;
+
+    #[test]
+    fn check_can_replace_leaves_nothing_and_refuses_a_directory_it_cannot_write() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("model.toml");
+        std::fs::write(&file, "kind = 1\n").unwrap();
+        check_can_replace(&file).unwrap();
+        // The file is untouched and no temporary file is left.
+        assert_eq!(std::fs::read_to_string(&file).unwrap(), "kind = 1\n");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+        let gone = dir.path().join("missing").join("model.toml");
+        let err = check_can_replace(&gone).unwrap_err().to_string();
+        assert!(
+            err.contains("missing/model.toml") && err.contains("writable"),
+            "{err}"
+        );
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o555)).unwrap();
+            // A privileged user writes anyway; the refusal is only checked
+            // where the directory really is read-only.
+            let read_only = std::fs::write(dir.path().join("probe"), "").is_err();
+            let result = check_can_replace(&file);
+            std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+            if read_only {
+                assert!(
+                    result
+                        .unwrap_err()
+                        .to_string()
+                        .contains("cannot be rewritten")
+                );
+            }
+        }
+    }
 
     #[test]
     fn write_and_read_back_both_formats() {

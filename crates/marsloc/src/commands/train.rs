@@ -349,7 +349,10 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     }
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("{}", args.config.display()))?;
-    match marsloc_core::model::model_kind(&args.model)?.as_str() {
+    let kind = marsloc_core::model::model_kind(&args.model)?;
+    // The calibration is written into model.toml after minutes of work.
+    marsloc_core::io::check_can_replace(&marsloc_core::model::model_files(&args.model).0)?;
+    match kind.as_str() {
         marsloc_core::model::DENSE_KIND => calibrate_dense(&args, &text),
         _ => calibrate_siamese(&args, &text),
     }
