@@ -661,26 +661,51 @@ pub fn census_score_map(
     window_m: f64,
 ) -> Result<ScoreMap> {
     let (size, region) = search_region(local, global, prior, window_m, 0)?;
-    let (lw, lh) = (local.width(), local.height());
-    let image = sobel_magnitude(&region)?;
-    let templ = sobel_magnitude(local)?;
-    let ci = census_transform(&Grid {
-        data: image.data(),
-        width: region.width(),
-        height: region.height(),
-    });
-    let ct = census_transform(&Grid {
-        data: templ.data(),
-        width: lw,
-        height: lh,
-    });
-    let scores = census_scores(&ci, region.width(), region.height(), &ct, lw, lh)?;
+    let scores = CensusTemplate::new(local)?.scores(&region)?;
     Ok(ScoreMap {
         size,
         step_m: global.resolution_m(),
         prior,
         scores,
     })
+}
+
+/// A local map's census codes (of its gradient magnitudes), made once and
+/// scored over as many orbital regions as a search needs.
+struct CensusTemplate {
+    codes: Vec<u32>,
+    width: usize,
+    height: usize,
+}
+
+impl CensusTemplate {
+    fn new(local: &Raster) -> Result<Self> {
+        let (width, height) = (local.width(), local.height());
+        let templ = sobel_magnitude(local)?;
+        let codes = census_transform(&Grid {
+            data: templ.data(),
+            width,
+            height,
+        });
+        Ok(Self {
+            codes,
+            width,
+            height,
+        })
+    }
+
+    /// The scores of every placement inside `region` (cut by
+    /// [`search_region`]).
+    fn scores(&self, region: &Raster) -> Result<Vec<f32>> {
+        let image = sobel_magnitude(region)?;
+        let (iw, ih) = (region.width(), region.height());
+        let ci = census_transform(&Grid {
+            data: image.data(),
+            width: iw,
+            height: ih,
+        });
+        census_scores(&ci, iw, ih, &self.codes, self.width, self.height)
+    }
 }
 
 /// Census codes of the gradient images, scored by agreeing bits.
@@ -702,6 +727,25 @@ impl Matcher for CensusMatcher {
         window_m: f64,
     ) -> Result<ScoreMap> {
         census_score_map(local, global, prior, window_m)
+    }
+
+    /// The scores of one-cell score maps at each point, as the default
+    /// gives them, with the local map's codes made once instead of at every
+    /// point, and the points scored in parallel.
+    fn score_points(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        points: &[(f64, f64)],
+    ) -> Result<Vec<f32>> {
+        let templ = CensusTemplate::new(local)?;
+        points
+            .par_iter()
+            .map(|&p| {
+                let (_, region) = search_region(local, global, p, global.resolution_m(), 0)?;
+                Ok(templ.scores(&region)?[0])
+            })
+            .collect()
     }
 }
 

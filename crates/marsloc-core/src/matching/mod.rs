@@ -426,6 +426,39 @@ mod tests {
     }
 
     #[test]
+    fn census_and_ncc_score_points_as_one_cell_score_maps_do() {
+        let dem = synthesize(&TerrainConfig {
+            width: 160,
+            height: 160,
+            seed: 17,
+            ..Default::default()
+        })
+        .unwrap();
+        // A local map with a hole, so that both sides have invalid cells.
+        let mut local = window_at_world(&dem, 80.0, 80.0, 40, 40).unwrap();
+        for r in 5..12 {
+            for c in 20..31 {
+                local.set(c, r, f32::NAN);
+            }
+        }
+        // Cell centres, points between cells, and one near the edge.
+        let points = [(80.0, 80.0), (83.5, 77.5), (71.25, 90.75), (21.0, 140.0)];
+        for m in [&CensusMatcher as &dyn Matcher, &NccMatcher] {
+            let got = m.score_points(&local, &dem, &points).unwrap();
+            let want: Vec<f32> = points
+                .iter()
+                .map(|&p| {
+                    m.score_map(&local, &dem, p, dem.resolution_m())
+                        .unwrap()
+                        .scores[0]
+                })
+                .collect();
+            assert_eq!(got, want, "{}", m.name());
+            assert!(m.score_points(&local, &dem, &[(1e6, 0.0)]).is_err());
+        }
+    }
+
+    #[test]
     fn scores_stay_in_range_and_off_map_fixes_are_never_accepted() {
         use crate::localize::{Acceptance, localize};
         use crate::search::Search;

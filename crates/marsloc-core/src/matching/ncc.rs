@@ -712,6 +712,39 @@ impl Matcher for NccMatcher {
     ) -> Result<ScoreMap> {
         ncc_score_map(local, global, prior, window_m)
     }
+
+    /// The scores of one-cell score maps at each point, as the default
+    /// gives them, with the local map's gradients and the FFT plan made
+    /// once instead of at every point, and the points scored in parallel.
+    fn score_points(
+        &self,
+        local: &Raster,
+        global: &Raster,
+        points: &[(f64, f64)],
+    ) -> Result<Vec<f32>> {
+        use rayon::prelude::*;
+        let (lw, lh) = (local.width(), local.height());
+        let templ = gradient_zero_nan(local)?;
+        let plan = CcorrPlan::new(lw, lh);
+        points
+            .par_iter()
+            .map(|&p| {
+                let (_, region) = search_region(local, global, p, global.resolution_m(), 0)?;
+                let image = gradient_zero_nan(&region)?;
+                let image = Grid {
+                    data: &image,
+                    width: lw,
+                    height: lh,
+                };
+                let templ = Grid {
+                    data: &templ,
+                    width: lw,
+                    height: lh,
+                };
+                Ok(plan.ccorr_normed(&image, &templ)?[0])
+            })
+            .collect()
+    }
 }
 
 #[cfg(test)]
