@@ -21,7 +21,7 @@
 
 use super::correlate::MapShape;
 use super::ncc::{CcorrPlan, Grid};
-use super::{Matcher, ScoreMap, search_region};
+use super::{Matcher, ScoreMap, score_point_regions, search_region};
 use crate::error::{Error, Result};
 use crate::gradient::sobel_magnitude;
 use crate::raster::Raster;
@@ -739,13 +739,7 @@ impl Matcher for CensusMatcher {
         points: &[(f64, f64)],
     ) -> Result<Vec<f32>> {
         let templ = CensusTemplate::new(local)?;
-        points
-            .par_iter()
-            .map(|&p| {
-                let (_, region) = search_region(local, global, p, global.resolution_m(), 0)?;
-                Ok(templ.scores(&region)?[0])
-            })
-            .collect()
+        score_point_regions(local, global, points, |region| Ok(templ.scores(region)?[0]))
     }
 }
 

@@ -281,6 +281,24 @@ pub(crate) fn gradient_zero_nan(r: &Raster) -> Result<Vec<f32>> {
         .collect())
 }
 
+/// Scores each point from its one-cell search region (the local map's
+/// footprint around it, as [`search_region`] cuts it for a window of one
+/// orbital cell), the points in parallel: how census and NCC score a
+/// search's points, with what they make once from the local map captured
+/// by `score`.
+pub(crate) fn score_point_regions(
+    local: &Raster,
+    global: &Raster,
+    points: &[(f64, f64)],
+    score: impl Fn(&Raster) -> Result<f32> + Sync,
+) -> Result<Vec<f32>> {
+    use rayon::prelude::*;
+    points
+        .par_iter()
+        .map(|&p| score(&search_region(local, global, p, global.resolution_m(), 0)?.1))
+        .collect()
+}
+
 /// Checks a search and cuts the global region holding every placement (the
 /// window plus the local map, plus `margin` cells on every side); returns
 /// the candidates per side and the region.

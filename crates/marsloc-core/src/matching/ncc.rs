@@ -10,7 +10,7 @@
 //! an integral image of `I^2`. This is the matcher of GA SLAM (Geromichalos et al. 2020),
 //! which correlates Sobel gradient magnitudes.
 
-use super::{Matcher, ScoreMap, gradient_zero_nan, search_region};
+use super::{Matcher, ScoreMap, gradient_zero_nan, score_point_regions, search_region};
 use crate::error::{Error, Result};
 use crate::raster::Raster;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
@@ -722,28 +722,23 @@ impl Matcher for NccMatcher {
         global: &Raster,
         points: &[(f64, f64)],
     ) -> Result<Vec<f32>> {
-        use rayon::prelude::*;
         let (lw, lh) = (local.width(), local.height());
         let templ = gradient_zero_nan(local)?;
+        let templ = Grid {
+            data: &templ,
+            width: lw,
+            height: lh,
+        };
         let plan = CcorrPlan::new(lw, lh);
-        points
-            .par_iter()
-            .map(|&p| {
-                let (_, region) = search_region(local, global, p, global.resolution_m(), 0)?;
-                let image = gradient_zero_nan(&region)?;
-                let image = Grid {
-                    data: &image,
-                    width: lw,
-                    height: lh,
-                };
-                let templ = Grid {
-                    data: &templ,
-                    width: lw,
-                    height: lh,
-                };
-                Ok(plan.ccorr_normed(&image, &templ)?[0])
-            })
-            .collect()
+        score_point_regions(local, global, points, |region| {
+            let image = gradient_zero_nan(region)?;
+            let image = Grid {
+                data: &image,
+                width: lw,
+                height: lh,
+            };
+            Ok(plan.ccorr_normed(&image, &templ)?[0])
+        })
     }
 }
 
