@@ -123,42 +123,61 @@ pub fn census_scores(
         ),
         SumsBy::Direct => None,
     };
-    let mut out = vec![0.0f32; ow * oh];
-    out.par_chunks_mut(ow).enumerate().for_each(|(y, row)| {
-        let mut agree = vec![0u32; ow];
-        let mut n = vec![0u32; ow];
-        if let Some((a, k)) = &sums {
-            agree.copy_from_slice(&a[y * ow..(y + 1) * ow]);
-            n.copy_from_slice(&k[y * ow..(y + 1) * ow]);
-        } else if clean.row(y) {
-            // One output row at a time, one template cell at a time: the
-            // image cells a template cell meets across the row are one
-            // contiguous slice, so the inner loop is branch-free and
-            // vectorises. Every image code this row meets is valid: only
-            // the disagreeing bits need counting, and every placement
-            // overlaps all of the template's valid cells.
-            row_disagreements(&cells, image, iw, y, &mut agree);
-            let bits = 24 * cells.len() as u32;
-            agree.iter_mut().for_each(|a| *a = bits - *a);
-            n.fill(cells.len() as u32);
-        } else {
-            row_sums(&cells, image, iw, y, &mut agree, &mut n);
-        }
-        for ((v, &a), &k) in row.iter_mut().zip(&agree).zip(&n) {
+    let (agree, n) = sums.unwrap_or_else(|| direct_sums(&cells, image, iw, ow, oh, &clean));
+    let total = cells.len() as f32;
+    Ok(agree
+        .iter()
+        .zip(&n)
+        .map(|(&a, &k)| {
             // Shrunk toward chance (1/2) by the fraction of the template's
             // valid cells that overlap valid image cells: a placement
             // reaching past the orbital map's edge is judged on fewer cells,
             // so without this its agreement is noisier and it wins by
             // chance. With full overlap the score is the plain agreement.
-            *v = if k == 0 {
+            if k == 0 {
                 0.5
             } else {
                 let agreement = a as f32 / (24 * k) as f32;
-                0.5 + (agreement - 0.5) * (k as f32 / cells.len() as f32)
-            };
-        }
-    });
-    Ok(out)
+                0.5 + (agreement - 0.5) * (k as f32 / total)
+            }
+        })
+        .collect())
+}
+
+/// The census sums of every placement summed code by code (row-major, as
+/// [`fft_sums`] gives them): the agreeing bits over the template cells
+/// whose image code is valid, and how many such cells there are.
+fn direct_sums(
+    cells: &[(usize, usize, u32)],
+    image: &[u32],
+    iw: usize,
+    ow: usize,
+    oh: usize,
+    clean: &CleanRows,
+) -> (Vec<u32>, Vec<u32>) {
+    let mut agree = vec![0u32; ow * oh];
+    let mut n = vec![0u32; ow * oh];
+    agree
+        .par_chunks_mut(ow)
+        .zip(n.par_chunks_mut(ow))
+        .enumerate()
+        .for_each(|(y, (agree, n))| {
+            if clean.row(y) {
+                // One output row at a time, one template cell at a time:
+                // the image cells a template cell meets across the row are
+                // one contiguous slice, so the inner loop is branch-free and
+                // vectorises. Every image code this row meets is valid: only
+                // the disagreeing bits need counting, and every placement
+                // overlaps all of the template's valid cells.
+                row_disagreements(cells, image, iw, y, agree);
+                let bits = 24 * cells.len() as u32;
+                agree.iter_mut().for_each(|a| *a = bits - *a);
+                n.fill(cells.len() as u32);
+            } else {
+                row_sums(cells, image, iw, y, agree, n);
+            }
+        });
+    (agree, n)
 }
 
 /// How [`census_scores`] sums the agreeing bits; both ways give the same
