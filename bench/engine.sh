@@ -5,7 +5,8 @@
 # with two inputs: the thesis's symconv and the plain raw elevation. For
 # symconv TFLite runs two graphs of the same function (the layer as marsloc
 # computes it, and one masked 3 x 3 convolution) and the ratio takes its
-# faster one. Makes a venv in target/bench-venv-tf with TensorFlow from PyPI.
+# faster one; each ratio takes the engine's time from a run just before
+# TFLite's. Makes a venv in target/bench-venv-tf with TensorFlow from PyPI.
 # Usage: bench/engine.sh [REPEATS]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,8 +31,12 @@ for kind in symconv plain; do
         tfl=$(echo "$theirs" | awk -F'|' '{print $6+0}')
         best=$(python3 -c "print(min(float(x) for x in '$best $tfl'.split()))")
       done
-      mine=$(echo "$ours" | awk -F'|' -v k="$kind" -v a="$alpha" -v b="$batch" \
-        '$3 ~ k && $4+0==a+0 && $5+0==b+0 {print $6+0}')
+      # The engine again, just before TFLite's row: this machine drifts by
+      # up to 2x over the minutes between the first table and this row.
+      mine=$(RAYON_NUM_THREADS=1 ENGINE_BENCH_ONLY="$kind:${alpha%.0}:$batch" \
+        cargo bench -q -p marsloc-core --bench engine -- "$repeats" | grep '^| marsloc')
+      echo "$mine"
+      mine=$(echo "$mine" | awk -F'|' '{print $6+0}')
       echo "ratio $kind alpha $alpha batch $batch: marsloc / best TFLite = $(python3 -c "print(f'{$mine/$best:.2f}')")"
     done
   done

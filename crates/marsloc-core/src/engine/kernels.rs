@@ -1,8 +1,8 @@
 //! The engine's compute kernels, on channels-last (HWC) activations.
 //!
-//! Pointwise convolutions and dense layers are one GEMM each on the `gemm`
-//! crate (the rows of a batch chunk's feature maps are the GEMM's rows), and
-//! so is the stem after an im2col. The depthwise 3 x 3 convolution is
+//! Dense layers and general products are one GEMM each on the `gemm` crate
+//! ([`matmul`]); the pointwise convolutions and the stem (after an im2col)
+//! run on [`super::packed`]. The depthwise 3 x 3 convolution is
 //! written here: no well-kept crate does a depthwise 3 x 3 on channels-last
 //! data with batch norm folded in and ReLU6 fused.
 //!
@@ -231,7 +231,7 @@ pub fn depthwise_relu6(
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn load8(v: &[f32; 8]) -> std::arch::x86_64::__m256 {
+pub(super) fn load8(v: &[f32; 8]) -> std::arch::x86_64::__m256 {
     // SAFETY: `v` is a valid, readable array of exactly 8 f32 (the type
     // says so); the unaligned load has no alignment requirement.
     unsafe { std::arch::x86_64::_mm256_loadu_ps(v.as_ptr()) }
@@ -241,7 +241,7 @@ fn load8(v: &[f32; 8]) -> std::arch::x86_64::__m256 {
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn store8(v: &mut [f32; 8], x: std::arch::x86_64::__m256) {
+pub(super) fn store8(v: &mut [f32; 8], x: std::arch::x86_64::__m256) {
     // SAFETY: `v` is a valid, writable array of exactly 8 f32, borrowed
     // mutably so nothing else aliases it; the store is unaligned.
     unsafe { std::arch::x86_64::_mm256_storeu_ps(v.as_mut_ptr(), x) }
@@ -331,8 +331,22 @@ macro_rules! depthwise_simd {
                     let row = (oy * g.stride + 1 - g.top) * pw;
                     let first = (row + 1 - g.left) * c + base;
                     let mut ox = 0;
-                    // Four output pixels at a time: four independent FMA
-                    // chains hide the latency a single chain would expose.
+                    // Eight output pixels at a time, then four: eight
+                    // independent FMA chains keep both FMA units busy
+                    // where four left them waiting on latency.
+                    while ox + 8 <= g.ow {
+                        let tl = first + ox * step;
+                        let mut acc = [b; 8];
+                        for t in 0..9 {
+                            for (p, a) in acc.iter_mut().enumerate() {
+                                *a = $fmadd($load(lanes(x, tl + p * step + offs[t])), w9[t], *a);
+                            }
+                        }
+                        for (p, a) in acc.into_iter().enumerate() {
+                            put(out, (oy * g.ow + ox + p) * c + base, a);
+                        }
+                        ox += 8;
+                    }
                     while ox + 4 <= g.ow {
                         let tl = first + ox * step;
                         let mut acc = [b; 4];
@@ -433,77 +447,40 @@ fn depthwise_portable(
 
 /// im2col of the stem: `x` is `h x w x cin`, `cols` gets one row of
 /// `9 * cin` values (`[ky][kx][ci]`, 0 outside the map) per output pixel.
+/// A window inside the map takes each kernel row as one run of `3 cin`
+/// contiguous values, copied value by value (the runs are 3 to 9 long, too
+/// short for a `memcpy` call to pay).
 pub fn im2col3x3(g: &Geometry, cin: usize, x: &[f32], cols: &mut [f32]) {
-    let k = 9 * cin;
+    let (k, run) = (9 * cin, 3 * cin);
     for oy in 0..g.oh {
+        let rows: [Option<usize>; 3] =
+            std::array::from_fn(|ky| Geometry::src(oy, ky, g.stride, g.top, g.h));
         for ox in 0..g.ow {
             let row = &mut cols[(oy * g.ow + ox) * k..][..k];
-            for ky in 0..3 {
-                let iy = Geometry::src(oy, ky, g.stride, g.top, g.h);
-                for kx in 0..3 {
-                    let dst = &mut row[(ky * 3 + kx) * cin..][..cin];
-                    match (iy, Geometry::src(ox, kx, g.stride, g.left, g.w)) {
-                        (Some(iy), Some(ix)) => {
-                            dst.copy_from_slice(&x[(iy * g.w + ix) * cin..][..cin])
+            let first = Geometry::src(ox, 0, g.stride, g.left, g.w);
+            let inside = first.is_some_and(|ix| ix + 2 < g.w);
+            for (ky, iy) in rows.iter().enumerate() {
+                let dst = &mut row[ky * run..][..run];
+                match (iy, first) {
+                    (Some(iy), Some(ix)) if inside => {
+                        for (d, s) in dst.iter_mut().zip(&x[(iy * g.w + ix) * cin..][..run]) {
+                            *d = *s;
                         }
-                        _ => dst.fill(0.0),
                     }
+                    (Some(iy), _) => {
+                        for (kx, dst) in dst.chunks_exact_mut(cin).enumerate() {
+                            match Geometry::src(ox, kx, g.stride, g.left, g.w) {
+                                Some(ix) => {
+                                    for (d, s) in dst.iter_mut().zip(&x[(iy * g.w + ix) * cin..]) {
+                                        *d = *s;
+                                    }
+                                }
+                                None => dst.fill(0.0),
+                            }
+                        }
+                    }
+                    (None, _) => dst.fill(0.0),
                 }
-            }
-        }
-    }
-}
-
-/// Adds a per-column bias to every row of `x` (`cols` wide), then applies
-/// ReLU6 when `act`.
-pub fn bias_act(x: &mut [f32], bias: &[f32], act: bool) {
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2_fma() {
-        // SAFETY: the CPU supports AVX2 and FMA (checked just above); the
-        // body is safe code.
-        unsafe { bias_act_avx2(x, bias, act) };
-        return;
-    }
-    bias_act_body(x, bias, act);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn bias_act_avx2(x: &mut [f32], bias: &[f32], act: bool) {
-    use std::arch::x86_64::*;
-    let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
-    let c = bias.len();
-    let blocks = c / 8;
-    for row in x.chunks_exact_mut(c) {
-        for blk in 0..blocks {
-            let at = blk * 8;
-            let v: &mut [f32; 8] = (&mut row[at..at + 8]).try_into().expect("8 values");
-            let mut y = _mm256_add_ps(load8(v), load8(lanes(bias, at)));
-            if act {
-                y = _mm256_min_ps(_mm256_max_ps(y, zero), six);
-            }
-            store8(v, y);
-        }
-        for (v, &b) in row[blocks * 8..].iter_mut().zip(&bias[blocks * 8..]) {
-            *v = if act {
-                (*v + b).clamp(0.0, 6.0)
-            } else {
-                *v + b
-            };
-        }
-    }
-}
-
-#[inline(always)]
-fn bias_act_body(x: &mut [f32], bias: &[f32], act: bool) {
-    for row in x.chunks_exact_mut(bias.len()) {
-        if act {
-            for (v, &b) in row.iter_mut().zip(bias) {
-                *v = (*v + b).clamp(0.0, 6.0);
-            }
-        } else {
-            for (v, &b) in row.iter_mut().zip(bias) {
-                *v += b;
             }
         }
     }
@@ -551,6 +528,32 @@ mod tests {
     }
 
     #[test]
+    fn im2col_equals_the_tap_by_tap_copy() {
+        for (side, stride, cin) in [(9, 2, 1), (8, 2, 3), (7, 1, 3), (5, 2, 2)] {
+            let g = Geometry::same(side, side, stride);
+            let x: Vec<f32> = (0..side * side * cin).map(|i| i as f32 + 1.0).collect();
+            let k = 9 * cin;
+            let mut got = vec![f32::NAN; g.oh * g.ow * k];
+            im2col3x3(&g, cin, &x, &mut got);
+            for oy in 0..g.oh {
+                for ox in 0..g.ow {
+                    for t in 0..9 {
+                        let iy = Geometry::src(oy, t / 3, g.stride, g.top, g.h);
+                        let ix = Geometry::src(ox, t % 3, g.stride, g.left, g.w);
+                        for c in 0..cin {
+                            let want = match (iy, ix) {
+                                (Some(iy), Some(ix)) => x[(iy * side + ix) * cin + c],
+                                _ => 0.0,
+                            };
+                            assert_eq!(got[(oy * g.ow + ox) * k + t * cin + c], want);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
     fn same_padding_matches_tensorflow() {
         assert_eq!(same_padding(80, 3, 2), (40, 0));
         assert_eq!(same_padding(5, 3, 2), (3, 1));
@@ -587,7 +590,7 @@ mod tests {
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn every_depthwise_variant_equals_the_portable_one() {
-        for (side, stride) in [(9, 1), (10, 2), (5, 2), (3, 1)] {
+        for (side, stride) in [(9, 1), (10, 2), (5, 2), (3, 1), (21, 1), (40, 2)] {
             let g = Geometry::same(side, side, stride);
             let c = 32;
             let x: Vec<f32> = (0..side * side * c)

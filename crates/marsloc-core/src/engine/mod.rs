@@ -9,12 +9,16 @@
 //!   load; ReLU6, the bias and the residual addition are fused into the pass
 //!   that writes each layer's output.
 //! - Activations are channels-last (HWC), so a pointwise convolution over a
-//!   chunk of images is a single GEMM (`gemm` crate) and the depthwise 3 x 3
-//!   kernels vectorise over channels ([`kernels`]).
+//!   chunk of images is a single matrix product on weights packed at load
+//!   ([`packed`]), and the depthwise 3 x 3 kernels vectorise over channels
+//!   ([`kernels`]).
+//! - The raw input's three channels hold one value, so its stem sums their
+//!   weights at load and reads one channel.
 //! - Every buffer is allocated once, when the engine is built: an embedding
-//!   call allocates nothing of its own (gemm keeps a per-thread scratch that
-//!   it allocates on first use). Batches go through in chunks (default 8 images) so
-//!   the late, small feature maps still make GEMMs of useful height.
+//!   call allocates nothing (the dense layers' `gemm` keeps a per-thread
+//!   scratch that it allocates on first use). Batches go through in chunks
+//!   (default 8 images) so the late, small feature maps still make products
+//!   of useful height.
 //! - Single-threaded by default; [`Engine::with_threads`] splits a batch
 //!   over threads, each with its own arena.
 //!
@@ -30,6 +34,7 @@ pub mod descriptors;
 pub mod embed;
 pub mod input;
 pub mod kernels;
+pub mod packed;
 pub mod planar;
 
 use crate::error::{Error, Result};
@@ -39,7 +44,8 @@ use crate::netconfig::{
     Activation, BLOCKS, Comparison, InputMode, ModelConfig, Pooling, block_channels,
     first_channels, last_channels,
 };
-use kernels::{Geometry, bias_act, depthwise_relu6, im2col3x3, matmul, pool, relu};
+use kernels::{Geometry, depthwise_relu6, im2col3x3, matmul, pool, relu};
+use packed::Packed;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -55,14 +61,37 @@ pub enum Side {
     Global,
 }
 
-/// A pointwise convolution with batch norm folded in: `w` is `[cin][cout]`.
+/// A pointwise convolution with batch norm folded in, its `[cin][cout]`
+/// weights and bias packed for the fused product.
 #[derive(Debug, Clone)]
 struct Pointwise {
-    cin: usize,
-    cout: usize,
-    w: Vec<f32>,
-    b: Vec<f32>,
+    packed: Packed,
     relu6: bool,
+}
+
+impl Pointwise {
+    /// Folded weights `w` (`[cin][cout]`) and bias `b`.
+    fn new(cin: usize, cout: usize, w: &[f32], b: &[f32], relu6: bool) -> Self {
+        Self {
+            packed: Packed::new(cin, cout, w, b),
+            relu6,
+        }
+    }
+
+    /// Output channels.
+    fn cout(&self) -> usize {
+        self.packed.n()
+    }
+
+    /// `out = x W + b` over `rows` pixels, then ReLU6 where the layer has it.
+    fn apply(&self, rows: usize, x: &[f32], out: &mut [f32]) {
+        self.packed.apply(rows, x, out, self.relu6, false);
+    }
+
+    /// `x += y W + b` over `rows` pixels: a projection onto its residual.
+    fn add_into(&self, rows: usize, y: &[f32], x: &mut [f32]) {
+        self.packed.apply(rows, y, x, false, true);
+    }
 }
 
 /// A depthwise 3 x 3 convolution with batch norm folded in: `w` is `[9][c]`.
@@ -234,13 +263,7 @@ impl Take<'_> {
                 t[i * cout + o] = w[o * cin + i] * scale[o];
             }
         }
-        Ok(Pointwise {
-            cin,
-            cout,
-            w: t,
-            b,
-            relu6: act,
-        })
+        Ok(Pointwise::new(cin, cout, &t, &b, act))
     }
 
     fn depthwise(
@@ -326,12 +349,16 @@ fn branch_weights(
     let stem_c = first_channels(cfg.alpha);
     let w = t.get(&format!("{bb}.stem.conv.weight"), &[stem_c, 3, 3, 3])?;
     let (scale, stem_b) = t.bn(&format!("{bb}.stem"), stem_c, eps)?;
-    let mut stem_w = vec![0.0; 27 * stem_c];
-    // burn's [cout][3][ky][kx] to the im2col order [ky][kx][3][cout].
+    // burn's [cout][3][ky][kx] to the im2col order [ky][kx][ci][cout]. The
+    // raw input's three channels are one value, so its stem sums the three
+    // channels' weights and reads one channel (a third of the products).
+    let stem_in = input_channels(&input);
+    let mut stem_w = vec![0.0; 9 * stem_in * stem_c];
     for o in 0..stem_c {
         for ci in 0..3 {
             for tap in 0..9 {
-                stem_w[(tap * 3 + ci) * stem_c + o] = w[(o * 3 + ci) * 9 + tap] * scale[o];
+                let at = (tap * stem_in + ci.min(stem_in - 1)) * stem_c + o;
+                stem_w[at] += w[(o * 3 + ci) * 9 + tap] * scale[o];
             }
         }
     }
@@ -369,13 +396,7 @@ fn branch_weights(
         .transpose()?;
     Ok(BranchWeights {
         input,
-        stem: Pointwise {
-            cin: 27,
-            cout: stem_c,
-            w: stem_w,
-            b: stem_b,
-            relu6: true,
-        },
+        stem: Pointwise::new(9 * stem_in, stem_c, &stem_w, &stem_b, true),
         blocks,
         head,
         pooling: cfg.pooling,
@@ -398,7 +419,7 @@ impl Branch {
                 g
             })
             .collect();
-        let last = weights.head.cout;
+        let last = weights.head.cout();
         let feat_len = match weights.pooling {
             Pooling::Avg | Pooling::Max => last,
             Pooling::None => last * n * n,
@@ -422,7 +443,7 @@ impl Branch {
     /// The arena this branch needs for `chunk` images.
     fn arena(&self, chunk: usize) -> Arena {
         let w = &self.weights;
-        let mut big = self.stem.oh * self.stem.ow * w.stem.cout.max(27);
+        let mut big = self.stem.oh * self.stem.ow * w.stem.cout().max(27);
         let mut pad = 0;
         let mut n = self.stem.oh;
         for (b, g) in w.blocks.iter().zip(&self.geoms) {
@@ -430,10 +451,10 @@ impl Branch {
             pad = pad.max((n + 2) * (n + 2) * hidden);
             big = big
                 .max(n * n * hidden)
-                .max(g.oh * g.ow * hidden.max(b.project.cout));
+                .max(g.oh * g.ow * hidden.max(b.project.cout()));
             n = g.oh;
         }
-        big = big.max(n * n * w.head.cout);
+        big = big.max(n * n * w.head.cout());
         let d1 = w.dense1.as_ref().map_or(0, |d| d.n_out);
         let d2 = w.dense2.as_ref().map_or(0, |d| d.n_out);
         Arena {
@@ -453,33 +474,34 @@ impl Branch {
     fn run(&self, a: &mut Arena, n: usize, maps: &[f32], out: &mut [f32]) {
         let w = &*self.weights;
         let hw = self.cells * self.cells;
+        let ch = input_channels(&w.input);
         for i in 0..n {
             input_layer(
                 &w.input,
                 self.cells,
                 &maps[i * hw..][..hw],
-                &mut a.input[i * hw * 3..][..hw * 3],
+                &mut a.input[i * hw * ch..][..hw * ch],
             );
         }
-        // Stem: im2col into t1, then one GEMM with the bias and ReLU6 fused after.
+        // Stem: im2col into t1, then one product with the bias and ReLU6 fused.
         let s = &self.stem;
-        let shw = s.oh * s.ow;
+        let (shw, k) = (s.oh * s.ow, 9 * ch);
         for i in 0..n {
             im2col3x3(
                 s,
-                3,
-                &a.input[i * hw * 3..][..hw * 3],
-                &mut a.t1[i * shw * 27..][..shw * 27],
+                ch,
+                &a.input[i * hw * ch..][..hw * ch],
+                &mut a.t1[i * shw * k..][..shw * k],
             );
         }
-        pointwise(&w.stem, n * shw, &a.t1, &mut a.x);
+        w.stem.apply(n * shw, &a.t1, &mut a.x);
         let mut side = s.oh;
         for (b, g) in w.blocks.iter().zip(&self.geoms) {
             let (inp, hid, ohw) = (side * side, b.depthwise.c, g.oh * g.ow);
             // Expand into t1 (or use x directly in block 0).
             let src: &[f32] = match &b.expand {
                 Some(e) => {
-                    pointwise(e, n * inp, &a.x, &mut a.t1);
+                    e.apply(n * inp, &a.x, &mut a.t1);
                     &a.t1
                 }
                 None => &a.x,
@@ -496,20 +518,16 @@ impl Branch {
                 );
             }
             if b.residual {
-                // x += project(t2) + bias, in place.
-                let rows = n * ohw;
-                let x = &mut a.x[..rows * b.project.cout];
-                matmul(rows, b.project.cout, hid, &a.t2, &b.project.w, x, true);
-                bias_act(x, &b.project.b, false);
+                b.project.add_into(n * ohw, &a.t2, &mut a.x);
             } else {
-                pointwise(&b.project, n * ohw, &a.t2, &mut a.t1);
+                b.project.apply(n * ohw, &a.t2, &mut a.t1);
                 std::mem::swap(&mut a.x, &mut a.t1);
             }
             side = g.oh;
         }
         let fhw = self.fcells * self.fcells;
-        pointwise(&w.head, n * fhw, &a.x, &mut a.t1);
-        let c = w.head.cout;
+        w.head.apply(n * fhw, &a.x, &mut a.t1);
+        let c = w.head.cout();
         for i in 0..n {
             let f = &a.t1[i * fhw * c..][..fhw * c];
             let o = &mut a.feat[i * self.feat_len..][..self.feat_len];
@@ -537,13 +555,6 @@ impl Branch {
         }
         out[..n * self.emb_len].copy_from_slice(&cur[..n * self.emb_len]);
     }
-}
-
-/// A pointwise convolution over `rows` pixels: `out = x W + b`, then ReLU6.
-fn pointwise(p: &Pointwise, rows: usize, x: &[f32], out: &mut [f32]) {
-    let o = &mut out[..rows * p.cout];
-    matmul(rows, p.cout, p.cin, x, &p.w, o, false);
-    bias_act(o, &p.b, p.relu6);
 }
 
 fn dense(d: &Dense, n: usize, x: &[f32], out: &mut [f32], act: Activation) {
@@ -591,11 +602,27 @@ fn symconv(coef: &[f32], cells: usize, map: &[f32], out: &mut [f32]) {
     }
 }
 
-/// Input processing of one `cells x cells` map into `cells x cells x 3`.
+/// Channels the input layer gives the stem: one for the raw elevation
+/// (the network's three input channels are that one value), else three.
+fn input_channels(input: &Input) -> usize {
+    match input {
+        Input::Raw => 1,
+        _ => 3,
+    }
+}
+
+/// Input processing of one `cells x cells` map into `cells x cells x`
+/// [`input_channels`].
 fn input_layer(input: &Input, cells: usize, map: &[f32], out: &mut [f32]) {
-    if let Input::Sym(coef) = input {
-        symconv(coef, cells, map, out);
-        return;
+    match input {
+        Input::Sym(coef) => return symconv(coef, cells, map, out),
+        Input::Raw => {
+            for (o, &v) in out[..cells * cells].iter_mut().zip(map) {
+                *o = if v.is_nan() { 0.0 } else { v };
+            }
+            return;
+        }
+        _ => {}
     }
     // Other modes, cell by cell.
     let at = |y: isize, x: isize| -> f32 {
@@ -619,7 +646,6 @@ fn input_layer(input: &Input, cells: usize, map: &[f32], out: &mut [f32]) {
             let v0 = if v.is_nan() { 0.0 } else { v };
             let (yi, xi) = (y as isize, x as isize);
             match input {
-                Input::Raw => o.fill(v0),
                 Input::Rawmask => {
                     o[0] = v0;
                     o[1] = v0;
@@ -641,8 +667,8 @@ fn input_layer(input: &Input, cells: usize, map: &[f32], out: &mut [f32]) {
                         *oc = s;
                     }
                 }
-                // Handled by `symconv` above.
-                Input::Sym(_) => unreachable!("symconv returns early"),
+                // Handled above.
+                Input::Sym(_) | Input::Raw => unreachable!("returned early"),
             }
         }
     }
