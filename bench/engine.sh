@@ -5,12 +5,16 @@
 # with two inputs: the thesis's symconv and the plain raw elevation. For
 # symconv TFLite runs two graphs of the same function (the layer as marsloc
 # computes it, and one masked 3 x 3 convolution) and the ratio takes its
-# faster one; each ratio takes the engine's time from a run just before
-# TFLite's. Makes a venv in target/bench-venv-tf with TensorFlow from PyPI.
-# Usage: bench/engine.sh [REPEATS]
+# faster one. Each row alternates TFLite and the engine ROUNDS times and
+# takes each side's fastest median. Makes a venv in target/bench-venv-tf
+# with TensorFlow from PyPI.
+# Usage: bench/engine.sh [REPEATS] [ROUNDS]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repeats=${1:-200}
+rounds=${2:-1}
+[[ $repeats =~ ^[1-9][0-9]*$ && $rounds =~ ^[1-9][0-9]*$ ]] \
+  || { echo "usage: bench/engine.sh [REPEATS] [ROUNDS]" >&2; exit 2; }
 venv=target/bench-venv-tf
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
@@ -24,19 +28,24 @@ for kind in symconv plain; do
   for alpha in 0.35 1.0; do
     for batch in 1 256; do
       n=$repeats; [ "$batch" = 256 ] && n=$(( repeats / 40 > 3 ? repeats / 40 : 3 ))
-      best=
-      for graph in $graphs; do
-        theirs=$("$venv/bin/python" bench/tflite_branch.py "$alpha" "$graph" "$input" "$n" "$batch" | grep '^|')
-        echo "$theirs"
-        tfl=$(echo "$theirs" | awk -F'|' '{print $6+0}')
-        best=$(python3 -c "print(min(float(x) for x in '$best $tfl'.split()))")
+      # TFLite and the engine alternate, ROUNDS times, seconds apart: this
+      # machine drifts by up to 2x within minutes, and a run slowed by
+      # other work only ever reads slower, so each side keeps its fastest
+      # round's median.
+      best=; mine=
+      for _ in $(seq "$rounds"); do
+        for graph in $graphs; do
+          theirs=$("$venv/bin/python" bench/tflite_branch.py "$alpha" "$graph" "$input" "$n" "$batch" | grep '^|')
+          echo "$theirs"
+          tfl=$(echo "$theirs" | awk -F'|' '{print $6+0}')
+          best=$(python3 -c "print(min(float(x) for x in '$best $tfl'.split()))")
+        done
+        ours_row=$(RAYON_NUM_THREADS=1 ENGINE_BENCH_ONLY="$kind:${alpha%.0}:$batch" \
+          cargo bench -q -p marsloc-core --bench engine -- "$repeats" | grep '^| marsloc')
+        echo "$ours_row"
+        t=$(echo "$ours_row" | awk -F'|' '{print $6+0}')
+        mine=$(python3 -c "print(min(float(x) for x in '$mine $t'.split()))")
       done
-      # The engine again, just before TFLite's row: this machine drifts by
-      # up to 2x over the minutes between the first table and this row.
-      mine=$(RAYON_NUM_THREADS=1 ENGINE_BENCH_ONLY="$kind:${alpha%.0}:$batch" \
-        cargo bench -q -p marsloc-core --bench engine -- "$repeats" | grep '^| marsloc')
-      echo "$mine"
-      mine=$(echo "$mine" | awk -F'|' '{print $6+0}')
       echo "ratio $kind alpha $alpha batch $batch: marsloc / best TFLite = $(python3 -c "print(f'{$mine/$best:.2f}')")"
     done
   done
