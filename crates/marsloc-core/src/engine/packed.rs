@@ -66,11 +66,6 @@ impl Packed {
         }
     }
 
-    /// Input channels (the product's inner dimension).
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
     /// Output channels.
     pub fn n(&self) -> usize {
         self.n
