@@ -3,12 +3,15 @@
 //! input and with the plain input (the raw elevation, NaN as 0, in three
 //! channels).
 //!
+//! Each row runs in f32 and in int8 arithmetic (the pointwise layers of a
+//! model with int8 weights, `engine::quant`).
+//!
 //! `cargo bench -p marsloc-core --bench engine [-- REPEATS]` prints a
 //! Markdown table and writes the simulated local maps it timed to
 //! `target/engine-bench-input.f32`, which `bench/engine.sh` hands to
 //! TensorFlow Lite so that both run on the same input.
 
-use marsloc_core::engine::{Engine, Side};
+use marsloc_core::engine::{Arithmetic, Engine, Side};
 use marsloc_core::netconfig::{InputMode, ModelConfig};
 use marsloc_core::sim::pairs::{PairGenerator, SimConfig};
 use marsloc_core::sim::terrain::{TerrainConfig, synthesize};
@@ -48,14 +51,25 @@ fn main() {
                 input,
                 ..ModelConfig::default()
             };
-            for batch in [1usize, 256] {
-                // ENGINE_BENCH_ONLY=INPUT:ALPHA:BATCH times one row (for profiling).
+            for (batch, arithmetic) in [1usize, 256]
+                .into_iter()
+                .flat_map(|b| [(b, Arithmetic::F32), (b, Arithmetic::Int8)])
+            {
+                // ENGINE_BENCH_ONLY=INPUT:ALPHA:BATCH times one f32 row,
+                // INPUT:ALPHA:BATCH:int8 its int8 row (for profiling and
+                // bench/engine.sh).
+                let key = match arithmetic {
+                    Arithmetic::F32 => format!("{name}:{alpha}:{batch}"),
+                    Arithmetic::Int8 => format!("{name}:{alpha}:{batch}:int8"),
+                };
                 if let Ok(only) = std::env::var("ENGINE_BENCH_ONLY")
-                    && only != format!("{name}:{alpha}:{batch}")
+                    && only != key
                 {
                     continue;
                 }
-                let mut engine = Engine::random(cfg.clone(), 1).expect("engine");
+                let mut engine = Engine::random(cfg.clone(), 1)
+                    .expect("engine")
+                    .with_arithmetic(arithmetic);
                 if let Some(c) = std::env::var("ENGINE_BENCH_CHUNK")
                     .ok()
                     .and_then(|c| c.parse().ok())
@@ -78,8 +92,12 @@ fn main() {
                     })
                     .collect();
                 let ms = median(times) * 1e3;
+                let path = match arithmetic {
+                    Arithmetic::F32 => "marsloc engine, 1 thread",
+                    Arithmetic::Int8 => "marsloc engine int8, 1 thread",
+                };
                 println!(
-                    "| marsloc engine, 1 thread | {name} | {alpha} | {batch} | {ms:.3} | {:.0} |",
+                    "| {path} | {name} | {alpha} | {batch} | {ms:.3} | {:.0} |",
                     batch as f64 / ms * 1e3
                 );
             }

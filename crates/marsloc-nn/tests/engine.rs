@@ -347,3 +347,122 @@ fn batches_threads_and_chunks_give_the_same_embeddings() {
     // A wrong-sized input is an error, not a panic.
     assert!(e.embed(Side::Local, &l[..100], &mut batched).is_err());
 }
+
+/// The worst error of `a` against `b` relative to `b`'s root mean square
+/// (an embedding's scale; single near-zero values make a per-value ratio
+/// meaningless).
+fn rel_rms(a: &[f32], b: &[f32]) -> f64 {
+    let rms = (b.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / b.len() as f64).sqrt();
+    let err = (a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        / a.len() as f64)
+        .sqrt();
+    err / rms.max(1e-12)
+}
+
+#[test]
+fn an_int8_file_runs_int8_arithmetic_within_its_rounding_of_f32() {
+    use marsloc_core::engine::Arithmetic;
+    use marsloc_core::model::weights::{WeightFormat, encode, read_safetensors};
+    let cfg = base(InputMode::Symconv);
+    let net = random_net(&cfg, 21);
+    let dir = saved(&net, &cfg);
+    // The same model with int8 weights, as `marsloc export --weights int8`
+    // writes it.
+    let int8 = tempfile::tempdir().unwrap();
+    let tensors = read_safetensors(&dir.path().join("model.safetensors")).unwrap();
+    std::fs::write(
+        int8.path().join("model.safetensors"),
+        encode(&tensors, WeightFormat::Int8).unwrap(),
+    )
+    .unwrap();
+    std::fs::copy(
+        dir.path().join("model.toml"),
+        int8.path().join("model.toml"),
+    )
+    .unwrap();
+
+    let mut f32_engine = Engine::load(dir.path()).unwrap();
+    let mut q = Engine::load(int8.path()).unwrap();
+    assert_eq!(f32_engine.arithmetic(), Arithmetic::F32);
+    assert_eq!(q.arithmetic(), Arithmetic::Int8);
+    // The int8 file's weights in f32 arithmetic: the activations' rounding
+    // is all that separates it from the int8 engine.
+    let mut widened = Engine::load(int8.path())
+        .unwrap()
+        .with_arithmetic(Arithmetic::F32);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let n = 4;
+    let l = maps(&mut rng, n, 40);
+    let g = maps(&mut rng, n, 40);
+    let len = q.embedding_len(Side::Local);
+    let run = |e: &mut Engine| {
+        let (mut el, mut eg) = (vec![0.0; n * len], vec![0.0; n * len]);
+        e.embed(Side::Local, &l, &mut el).unwrap();
+        e.embed(Side::Global, &g, &mut eg).unwrap();
+        (el, eg)
+    };
+    let (fl, fg) = run(&mut f32_engine);
+    let (ql, qg) = run(&mut q);
+    let (wl, wg) = run(&mut widened);
+    let (act_l, act_g) = (rel_rms(&ql, &wl), rel_rms(&qg, &wg));
+    let (all_l, all_g) = (rel_rms(&ql, &fl), rel_rms(&qg, &fg));
+    // These random networks on white noise (batch norm perturbed at
+    // random) amplify rounding far more than a trained one (about 12 %
+    // here; the test below holds models/shipped to 2 %), so this only
+    // bounds it loosely.
+    assert!(
+        act_l > 0.0 && act_g > 0.0,
+        "int8 arithmetic changed nothing"
+    );
+    assert!(act_l < 0.25 && act_g < 0.25, "{act_l} {act_g}");
+    assert!(all_l < 0.25 && all_g < 0.25, "{all_l} {all_g}");
+    // int8 -> f32 -> int8 gives the file's codes back: the same outputs.
+    let mut back = Engine::load(int8.path())
+        .unwrap()
+        .with_arithmetic(Arithmetic::F32)
+        .with_arithmetic(Arithmetic::Int8);
+    let (bl, bg) = run(&mut back);
+    assert!(max_rel(&bl, &ql) < 1e-5 && max_rel(&bg, &qg) < 1e-5);
+}
+
+#[test]
+fn the_shipped_model_in_int8_arithmetic_stays_within_two_percent_on_gale() {
+    use marsloc_core::engine::Arithmetic;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let mut f = Engine::load(&root.join("models/shipped")).unwrap();
+    let mut q = Engine::load(&root.join("models/shipped"))
+        .unwrap()
+        .with_arithmetic(Arithmetic::Int8);
+    let dem = marsloc_core::io::read_dem(
+        root.join("../shared/data/gale_hirise_1m.tif"),
+        &Default::default(),
+    )
+    .unwrap()
+    .raster;
+    let n = 12;
+    for side in [Side::Local, Side::Global] {
+        let cells = f.cells(side);
+        let mut maps = vec![0.0f32; n * cells * cells];
+        for (i, m) in maps.chunks_exact_mut(cells * cells).enumerate() {
+            for (at, v) in m.iter_mut().enumerate() {
+                *v = dem.get(20 + 17 * i + at % cells, 30 + 11 * i + at / cells);
+            }
+        }
+        let len = f.embedding_len(side);
+        let (mut a, mut b) = (vec![0.0; n * len], vec![0.0; n * len]);
+        f.embed(side, &maps, &mut a).unwrap();
+        q.embed(side, &maps, &mut b).unwrap();
+        let err = rel_rms(&b, &a);
+        assert!(err > 0.0 && err < 0.02, "{side:?}: {err}");
+        // Distances between places move by well under a metre.
+        for i in 1..n {
+            let d = f.compare(&a[..len], &a[i * len..][..len]);
+            let dq = q.compare(&b[..len], &b[i * len..][..len]);
+            assert!((d - dq).abs() < 0.5, "{side:?} {i}: {d} m, int8 {dq} m");
+        }
+    }
+}

@@ -25,8 +25,10 @@
 //! Every input processing mode, pooling, dense layers, shared or separate
 //! branches and both comparisons are supported, and the outputs equal
 //! burn's forward pass (the network crate's tests compare them option by
-//! option). Weights are held as f32; f16, bf16 and int8 files
-//! ([`crate::model::weights`]) are widened at load.
+//! option). Weights are held as f32 (f16 and bf16 files
+//! ([`crate::model::weights`]) are widened at load), except that a file of
+//! int8 weights runs its pointwise layers in int8 arithmetic ([`quant`],
+//! [`Arithmetic`]; [`Engine::with_arithmetic`] chooses either way).
 
 pub mod conv3x3;
 pub mod dense;
@@ -36,9 +38,10 @@ pub mod input;
 pub mod kernels;
 pub mod packed;
 pub mod planar;
+pub mod quant;
 
 use crate::error::{Error, Result};
-use crate::model::weights::{Tensors, read_safetensors};
+use crate::model::weights::{Tensors, holds_int8, parse_safetensors};
 use crate::model::{ModelFile, model_files};
 use crate::netconfig::{
     Activation, BLOCKS, Comparison, InputMode, ModelConfig, Pooling, block_channels,
@@ -46,6 +49,7 @@ use crate::netconfig::{
 };
 use kernels::{Geometry, depthwise_relu6, im2col3x3, matmul, pool, relu};
 use packed::Packed;
+use quant::{QPacked, QRows};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -61,11 +65,41 @@ pub enum Side {
     Global,
 }
 
+/// How the engine computes its pointwise convolutions (most of the
+/// network's multiply-adds).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arithmetic {
+    /// f32 throughout (the default for f32, f16 and bf16 weights).
+    F32,
+    /// int8 weights and activations with i32 sums ([`quant`]; the default
+    /// for int8 weights, `marsloc export --weights int8`). Depthwise layers,
+    /// the stem and dense layers stay f32.
+    Int8,
+}
+
+impl Arithmetic {
+    /// The name reports use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Arithmetic::F32 => "f32",
+            Arithmetic::Int8 => "int8",
+        }
+    }
+}
+
+/// A pointwise convolution's folded weights, in the form its arithmetic
+/// reads.
+#[derive(Debug, Clone)]
+enum PointwiseWeights {
+    F32(Packed),
+    Int8(QPacked),
+}
+
 /// A pointwise convolution with batch norm folded in, its `[cin][cout]`
 /// weights and bias packed for the fused product.
 #[derive(Debug, Clone)]
 struct Pointwise {
-    packed: Packed,
+    weights: PointwiseWeights,
     relu6: bool,
 }
 
@@ -73,24 +107,57 @@ impl Pointwise {
     /// Folded weights `w` (`[cin][cout]`) and bias `b`.
     fn new(cin: usize, cout: usize, w: &[f32], b: &[f32], relu6: bool) -> Self {
         Self {
-            packed: Packed::new(cin, cout, w, b),
+            weights: PointwiseWeights::F32(Packed::new(cin, cout, w, b)),
             relu6,
+        }
+    }
+
+    /// The same layer in `arithmetic`.
+    fn to(&self, arithmetic: Arithmetic) -> Self {
+        let weights = match (&self.weights, arithmetic) {
+            (PointwiseWeights::F32(p), Arithmetic::Int8) => {
+                PointwiseWeights::Int8(QPacked::from_packed(p))
+            }
+            (PointwiseWeights::Int8(q), Arithmetic::F32) => PointwiseWeights::F32(q.to_packed()),
+            (w, _) => w.clone(),
+        };
+        Self {
+            weights,
+            relu6: self.relu6,
         }
     }
 
     /// Output channels.
     fn cout(&self) -> usize {
-        self.packed.n()
+        match &self.weights {
+            PointwiseWeights::F32(p) => p.n(),
+            PointwiseWeights::Int8(q) => q.n(),
+        }
     }
 
-    /// `out = x W + b` over `rows` pixels, then ReLU6 where the layer has it.
-    fn apply(&self, rows: usize, x: &[f32], out: &mut [f32]) {
-        self.packed.apply(rows, x, out, self.relu6, false);
+    /// Activation codes per row the int8 form needs (0 in f32).
+    fn codes_per_row(&self) -> usize {
+        match &self.weights {
+            PointwiseWeights::F32(_) => 0,
+            PointwiseWeights::Int8(q) => q.kq(),
+        }
+    }
+
+    /// `out = x W + b` over `rows` pixels, then ReLU6 where the layer has
+    /// it; `q` holds the int8 form's activation codes.
+    fn apply(&self, rows: usize, x: &[f32], out: &mut [f32], q: &mut QRows) {
+        match &self.weights {
+            PointwiseWeights::F32(p) => p.apply(rows, x, out, self.relu6, false),
+            PointwiseWeights::Int8(w) => w.apply(rows, x, q, out, self.relu6, false),
+        }
     }
 
     /// `x += y W + b` over `rows` pixels: a projection onto its residual.
-    fn add_into(&self, rows: usize, y: &[f32], x: &mut [f32]) {
-        self.packed.apply(rows, y, x, false, true);
+    fn add_into(&self, rows: usize, y: &[f32], x: &mut [f32], q: &mut QRows) {
+        match &self.weights {
+            PointwiseWeights::F32(p) => p.apply(rows, y, x, false, true),
+            PointwiseWeights::Int8(w) => w.apply(rows, y, q, x, false, true),
+        }
     }
 }
 
@@ -162,6 +229,8 @@ struct Arena {
     feat: Vec<f32>,
     d1: Vec<f32>,
     d2: Vec<f32>,
+    /// Activation codes of the int8 pointwise layers (empty in f32).
+    q: QRows,
 }
 
 /// A branch: shared weights and this input size's plan.
@@ -191,6 +260,7 @@ pub struct Engine {
     calibration: Option<crate::model::NetCalibration>,
     /// [`crate::model::tensors_fingerprint`] of the weights.
     fingerprint: u64,
+    arithmetic: Arithmetic,
     local: Branch,
     global: Branch,
     head: Option<(Option<Dense>, Dense)>,
@@ -406,6 +476,26 @@ fn branch_weights(
     })
 }
 
+impl BranchWeights {
+    /// The same weights with the pointwise layers of the blocks and the
+    /// head in `arithmetic` (the stem's nine or 27 inputs stay f32).
+    fn to(&self, arithmetic: Arithmetic) -> Self {
+        Self {
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| Block {
+                    expand: b.expand.as_ref().map(|e| e.to(arithmetic)),
+                    project: b.project.to(arithmetic),
+                    ..b.clone()
+                })
+                .collect(),
+            head: self.head.to(arithmetic),
+            ..self.clone()
+        }
+    }
+}
+
 impl Branch {
     fn new(weights: Arc<BranchWeights>, cells: usize) -> Self {
         let stem = Geometry::same(cells, cells, 2);
@@ -455,6 +545,25 @@ impl Branch {
             n = g.oh;
         }
         big = big.max(n * n * w.head.cout());
+        // Rows x codes of the widest int8 layer input.
+        let (mut rows, mut codes) = (0, 0);
+        let mut side = self.stem.oh;
+        for (b, g) in w.blocks.iter().zip(&self.geoms) {
+            if let Some(e) = &b.expand {
+                rows = rows.max(side * side);
+                codes = codes.max(side * side * e.codes_per_row());
+            }
+            rows = rows.max(g.oh * g.ow);
+            codes = codes.max(g.oh * g.ow * b.project.codes_per_row());
+            side = g.oh;
+        }
+        rows = rows.max(side * side);
+        codes = codes.max(side * side * w.head.codes_per_row());
+        let q = if codes == 0 {
+            QRows::default()
+        } else {
+            QRows::new(chunk * rows, chunk * codes)
+        };
         let d1 = w.dense1.as_ref().map_or(0, |d| d.n_out);
         let d2 = w.dense2.as_ref().map_or(0, |d| d.n_out);
         Arena {
@@ -466,6 +575,7 @@ impl Branch {
             feat: vec![0.0; chunk * self.feat_len],
             d1: vec![0.0; chunk * d1],
             d2: vec![0.0; chunk * d2],
+            q,
         }
     }
 
@@ -494,14 +604,14 @@ impl Branch {
                 &mut a.t1[i * shw * k..][..shw * k],
             );
         }
-        w.stem.apply(n * shw, &a.t1, &mut a.x);
+        w.stem.apply(n * shw, &a.t1, &mut a.x, &mut a.q);
         let mut side = s.oh;
         for (b, g) in w.blocks.iter().zip(&self.geoms) {
             let (inp, hid, ohw) = (side * side, b.depthwise.c, g.oh * g.ow);
             // Expand into t1 (or use x directly in block 0).
             let src: &[f32] = match &b.expand {
                 Some(e) => {
-                    e.apply(n * inp, &a.x, &mut a.t1);
+                    e.apply(n * inp, &a.x, &mut a.t1, &mut a.q);
                     &a.t1
                 }
                 None => &a.x,
@@ -518,15 +628,15 @@ impl Branch {
                 );
             }
             if b.residual {
-                b.project.add_into(n * ohw, &a.t2, &mut a.x);
+                b.project.add_into(n * ohw, &a.t2, &mut a.x, &mut a.q);
             } else {
-                b.project.apply(n * ohw, &a.t2, &mut a.t1);
+                b.project.apply(n * ohw, &a.t2, &mut a.t1, &mut a.q);
                 std::mem::swap(&mut a.x, &mut a.t1);
             }
             side = g.oh;
         }
         let fhw = self.fcells * self.fcells;
-        w.head.apply(n * fhw, &a.x, &mut a.t1);
+        w.head.apply(n * fhw, &a.x, &mut a.t1, &mut a.q);
         let c = w.head.cout();
         for i in 0..n {
             let f = &a.t1[i * fhw * c..][..fhw * c];
@@ -696,12 +806,24 @@ pub fn squared_distance(a: &[f32], b: &[f32]) -> f32 {
 
 impl Engine {
     /// Loads a model directory (or its `model.safetensors`): `model.toml`
-    /// gives the architecture, the weights must match it exactly.
+    /// gives the architecture, the weights must match it exactly. Weights
+    /// stored as int8 run in [`Arithmetic::Int8`], others in f32.
     pub fn load(dir: &Path) -> Result<Self> {
         let (_, st_path) = model_files(dir);
         let file = ModelFile::read(dir)?;
         let (config, scale_m) = (file.model, file.scale_m);
-        let tensors = read_safetensors(&st_path)?;
+        let bytes = std::fs::read(&st_path).map_err(|e| Error::io(&st_path, e))?;
+        let bad = |reason| Error::Format {
+            path: st_path.clone(),
+            format: "safetensors",
+            reason,
+        };
+        let tensors = parse_safetensors(&bytes).map_err(bad)?;
+        let arithmetic = if holds_int8(&bytes) {
+            Arithmetic::Int8
+        } else {
+            Arithmetic::F32
+        };
         let engine = Self::from_tensors(config, scale_m, tensors).map_err(|e| match e {
             Error::Invalid(reason) => Error::Format {
                 path: st_path.clone(),
@@ -712,7 +834,36 @@ impl Engine {
         })?;
         Ok(engine
             .with_resolution(file.resolution)
-            .with_calibration(file.calibration))
+            .with_calibration(file.calibration)
+            .with_arithmetic(arithmetic))
+    }
+
+    /// Runs the pointwise layers in `arithmetic`: int8 quantizes the
+    /// folded f32 weights per output channel (an int8 file's codes come
+    /// back exactly), f32 widens int8 codes. Reallocates the arenas. The
+    /// fingerprint stays the weights': the two arithmetics' embeddings
+    /// differ by rounding only (about 1 % for `models/shipped`).
+    pub fn with_arithmetic(mut self, arithmetic: Arithmetic) -> Self {
+        if arithmetic == self.arithmetic {
+            return self;
+        }
+        let local = Arc::new(self.local.weights.to(arithmetic));
+        let global = if Arc::ptr_eq(&self.local.weights, &self.global.weights) {
+            local.clone()
+        } else {
+            Arc::new(self.global.weights.to(arithmetic))
+        };
+        self.local = Branch::new(local, self.local.cells);
+        self.global = Branch::new(global, self.global.cells);
+        self.arithmetic = arithmetic;
+        let threads = self.arenas.len();
+        self.arenas = (0..threads).map(|_| self.arena_pair()).collect();
+        self
+    }
+
+    /// How the pointwise layers compute.
+    pub fn arithmetic(&self) -> Arithmetic {
+        self.arithmetic
     }
 
     /// Records the cell sizes the model was trained at (what
@@ -824,6 +975,7 @@ impl Engine {
             resolution: None,
             calibration: None,
             fingerprint: 0,
+            arithmetic: Arithmetic::F32,
             local,
             global,
             head,

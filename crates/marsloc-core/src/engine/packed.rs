@@ -24,11 +24,11 @@
 //! FMA.
 
 /// Output channels per packed panel (two AVX2 vectors).
-const NR: usize = 16;
+pub(super) const NR: usize = 16;
 
 /// Rows per tile (the vector tiles split it in two where they hold two
 /// vectors per row).
-const MR: usize = 12;
+pub(super) const MR: usize = 12;
 
 /// Weight values per group of panels (128 KiB of f32).
 const GROUP_VALUES: usize = 32 * 1024;
@@ -66,9 +66,27 @@ impl Packed {
         }
     }
 
+    /// Input channels.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
     /// Output channels.
     pub fn n(&self) -> usize {
         self.n
+    }
+
+    /// The weights (`k x n`, row-major) and biases it was packed from.
+    pub fn unpack(&self) -> (Vec<f32>, Vec<f32>) {
+        let (k, n) = (self.k, self.n);
+        let mut w = vec![0.0; k * n];
+        for j in 0..n {
+            let (p, c) = (j / NR, j % NR);
+            for kk in 0..k {
+                w[kk * n + j] = self.panels[(p * k + kk) * NR + c];
+            }
+        }
+        (w, self.bias[..n].to_vec())
     }
 
     /// `c[m x n] = a[m x k] w + bias`, or with `accumulate` `c += a w +
@@ -83,37 +101,84 @@ impl Packed {
         if m == 0 || n == 0 {
             return;
         }
-        let (np, group) = (n.div_ceil(NR), (GROUP_VALUES / (k * NR).max(1)).max(1));
-        #[cfg(target_arch = "x86_64")]
-        let avx2 = super::kernels::has_avx2_fma();
-        for g0 in (0..np).step_by(group) {
-            let mut i = 0;
-            while i < m {
-                let rows = (m - i).min(MR);
-                for p in g0..(g0 + group).min(np) {
-                    let j0 = p * NR;
-                    let tile = Tile {
-                        k,
-                        a: &a[i * k..(i + rows) * k],
-                        panel: &self.panels[p * k * NR..(p + 1) * k * NR],
-                        bias: self.bias[j0..j0 + NR].try_into().expect("a whole panel"),
-                        width: (n - j0).min(NR),
-                        relu6,
-                        accumulate,
-                    };
-                    let c = &mut c[i * n + j0..(i + rows - 1) * n + n];
-                    #[cfg(target_arch = "x86_64")]
-                    if avx2 {
-                        // SAFETY: the CPU supports AVX2 and FMA (checked
-                        // above), which is all `target_feature` requires;
-                        // the body is safe code.
-                        unsafe { tile_avx2_rows(rows, &tile, c, n) };
-                        continue;
-                    }
-                    tile_portable(rows, &tile, c, n);
-                }
-                i += rows;
+        let group = (GROUP_VALUES / (k * NR).max(1)).max(1);
+        run_tiles(m, n, group, c, |i, rows, p| {
+            let j0 = p * NR;
+            Tile {
+                k,
+                a: &a[i * k..(i + rows) * k],
+                panel: &self.panels[p * k * NR..(p + 1) * k * NR],
+                bias: self.bias[j0..j0 + NR].try_into().expect("a whole panel"),
+                width: (n - j0).min(NR),
+                relu6,
+                accumulate,
             }
+        });
+    }
+}
+
+/// An output tile of a product with its two bodies: what [`run_tiles`]
+/// dispatches, for the f32 tiles here and the int8 ones of
+/// [`super::quant`].
+pub(super) trait TileBody {
+    /// Writes the tile's `rows` rows into `c` (`ldc` values a row) with
+    /// AVX2 and FMA.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx2(&self, rows: usize, c: &mut [f32], ldc: usize);
+
+    /// The same sums without vector instructions.
+    fn portable(&self, rows: usize, c: &mut [f32], ldc: usize);
+}
+
+impl TileBody for Tile<'_> {
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx2(&self, rows: usize, c: &mut [f32], ldc: usize) {
+        // SAFETY: the caller guarantees AVX2 and FMA, which is all
+        // `target_feature` requires; the body is safe code.
+        unsafe { tile_avx2_rows(rows, self, c, ldc) }
+    }
+
+    fn portable(&self, rows: usize, c: &mut [f32], ldc: usize) {
+        tile_portable(rows, self, c, ldc);
+    }
+}
+
+/// Runs an `m x n` product's output tiles in the order the f32 and the
+/// int8 kernels both use: columns in groups of `group` panels (whose
+/// weights stay in cache), rows in tiles of up to [`MR`] inside a group.
+/// `make(i, rows, p)` gives the tile of first row `i`, `rows` rows and
+/// panel `p`; it runs on AVX2 where the CPU has it.
+pub(super) fn run_tiles<T: TileBody>(
+    m: usize,
+    n: usize,
+    group: usize,
+    c: &mut [f32],
+    make: impl Fn(usize, usize, usize) -> T,
+) {
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = super::kernels::has_avx2_fma();
+    let np = n.div_ceil(NR);
+    for g0 in (0..np).step_by(group.max(1)) {
+        let mut i = 0;
+        while i < m {
+            let rows = (m - i).min(MR);
+            for p in g0..(g0 + group).min(np) {
+                let tile = make(i, rows, p);
+                let j0 = p * NR;
+                let c = &mut c[i * n + j0..(i + rows - 1) * n + n];
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked
+                    // above), which is what `avx2` requires.
+                    unsafe { tile.avx2(rows, c, n) };
+                    continue;
+                }
+                tile.portable(rows, c, n);
+            }
+            i += rows;
         }
     }
 }
@@ -269,8 +334,22 @@ fn tile_avx2<const R: usize, const V: usize>(t: &Tile, c: &mut [f32], ldc: usize
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
+
+    /// Products (m, k, n) with rows that are not a whole tile, columns
+    /// that are not a whole panel (8, 5, 1), a wide layer that makes
+    /// several panel groups (k 320 x 1280 is 80 panels), k of 0 and 1.
+    pub(in crate::engine) const AWKWARD_SHAPES: &[(usize, usize, usize)] = &[
+        (1, 27, 16),
+        (7, 16, 8),
+        (13, 24, 40),
+        (6, 9, 5),
+        (11, 320, 1280),
+        (4, 1, 24),
+        (3, 0, 16),
+        (20, 96, 17),
+    ];
 
     /// The naive product, bias, residual and clamp.
     fn naive(
@@ -297,17 +376,7 @@ mod tests {
         // Rows that are not a whole tile, columns that are not a whole
         // panel (8, 5, 1), a wide layer that makes several panel groups
         // (k 320 x 1280 is 80 panels, 6 to a group), k of 0 and 1.
-        let shapes = [
-            (1, 27, 16),
-            (7, 16, 8),
-            (13, 24, 40),
-            (6, 9, 5),
-            (11, 320, 1280),
-            (4, 1, 24),
-            (3, 0, 16),
-            (20, 96, 17),
-        ];
-        for (m, k, n) in shapes {
+        for &(m, k, n) in AWKWARD_SHAPES {
             let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin() * 2.0).collect();
             let w: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos() * 0.5).collect();
             let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.1 - 0.7).collect();

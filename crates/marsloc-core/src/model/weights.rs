@@ -89,6 +89,16 @@ pub fn parse_safetensors(bytes: &[u8]) -> std::result::Result<Tensors, String> {
     Ok(out)
 }
 
+/// Whether a safetensors file stores any tensor as int8 (what makes the
+/// engine run int8 arithmetic); false for bytes that do not parse.
+pub fn holds_int8(bytes: &[u8]) -> bool {
+    safetensors::SafeTensors::deserialize(bytes).is_ok_and(|st| {
+        st.tensors()
+            .iter()
+            .any(|(_, v)| v.dtype() == safetensors::Dtype::I8)
+    })
+}
+
 /// Suffix of the tensor that holds an int8 tensor's per-channel scales.
 pub const QSCALE_SUFFIX: &str = ".qscale";
 
