@@ -159,6 +159,13 @@ def test_model_predicts_on_generated_pairs(data):
     assert e.shape[0] == 2 and np.isfinite(e).all()
     with pytest.raises(ValueError, match="takes 80 x 80"):
         model.predict(local[0][:10, :10], global_[0])
+    # The same weights in int8 arithmetic predict within a metre.
+    assert model.arithmetic == "f32"
+    q = marsloc.Model.load(root, arithmetic="int8")
+    assert q.arithmetic == "int8"
+    assert abs(q.predict(local[0], global_[0]) - d) < 1.0
+    with pytest.raises(ValueError, match="arithmetic"):
+        marsloc.Model.load(root, arithmetic="int4")
 
 
 def test_torch_dataset_yields_tensor_batches(data):

@@ -9,14 +9,15 @@
 //! comparison, batch 1) on the fastest inference path the project has, the
 //! onboard engine ([`marsloc_core::engine`], single-threaded), and for
 //! comparison on burn's forward pass (as many threads as the caller's rayon
-//! pool has; the CLI uses 1).
+//! pool has; the CLI uses 1), and on the engine in int8 arithmetic (what
+//! it runs for a model exported with int8 weights).
 
 use crate::error::{Error, Result};
 use crate::params::branch_param_count;
 use crate::siamese::SiameseNet;
 use crate::store;
 use burn::tensor::{Device, Tensor, TensorData};
-use marsloc_core::engine::{Engine, Side};
+use marsloc_core::engine::{Arithmetic, Engine, Side};
 use marsloc_core::model::weights::WeightFormat;
 use marsloc_core::netconfig::ModelConfig;
 use std::time::Instant;
@@ -40,6 +41,9 @@ pub struct ResourceRow {
     pub latency_ms: f64,
     /// Median latency of one prediction on burn's forward pass, ms.
     pub latency_burn_ms: f64,
+    /// Median latency of one prediction on the onboard engine in int8
+    /// arithmetic, ms.
+    pub latency_int8_ms: f64,
 }
 
 /// The size in bytes of a network's weights file in `format`: the file
@@ -81,10 +85,10 @@ fn median_ms(repeats: usize, mut run: impl FnMut()) -> f64 {
 }
 
 /// Median latency, ms, of one prediction (both branches and the
-/// comparison) on the onboard engine with random weights of `cfg`'s
-/// architecture.
-pub fn engine_latency_ms(cfg: &ModelConfig, repeats: usize) -> Result<f64> {
-    let mut engine = Engine::random(cfg.clone(), 1)?;
+/// comparison) on the onboard engine in `arithmetic` with random weights
+/// of `cfg`'s architecture.
+pub fn engine_latency_ms(cfg: &ModelConfig, repeats: usize, arithmetic: Arithmetic) -> Result<f64> {
+    let mut engine = Engine::random(cfg.clone(), 1)?.with_arithmetic(arithmetic);
     let (local, global) = inputs(cfg);
     let mut el = vec![0.0; engine.embedding_len(Side::Local)];
     let mut eg = vec![0.0; engine.embedding_len(Side::Global)];
@@ -148,8 +152,9 @@ pub fn measure(
                 size_mb_f32: mb(store::weights_bytes(&net)?.len()),
                 size_mb_f16: mb(encoded_size(&net, WeightFormat::F16)?),
                 size_mb_int8: mb(encoded_size(&net, WeightFormat::Int8)?),
-                latency_ms: engine_latency_ms(&cfg, repeats)?,
+                latency_ms: engine_latency_ms(&cfg, repeats, Arithmetic::F32)?,
                 latency_burn_ms: latency_ms(&net, &cfg, repeats, device),
+                latency_int8_ms: engine_latency_ms(&cfg, repeats, Arithmetic::Int8)?,
             });
             progress(rows.len(), total);
         }
@@ -202,17 +207,22 @@ pub fn markdown(rows: &[ResourceRow], alphas: &[f64], layer_sizes: &[usize]) -> 
     s += &table("Table 4.3b: the same on burn-flex, ms (median)", &|r| {
         format!("{:.2}", r.latency_burn_ms)
     });
+    s += &table(
+        "Table 4.3c: the same on the onboard engine in int8 arithmetic (int8 weights), ms (median)",
+        &|r| format!("{:.2}", r.latency_int8_ms),
+    );
     s
 }
 
 /// The rows as CSV.
 pub fn csv(rows: &[ResourceRow]) -> String {
     let mut s = String::from(
-        "alpha,layer_size,params,size_mb_f32,size_mb_f16,size_mb_int8,latency_ms,latency_burn_ms\n",
+        "alpha,layer_size,params,size_mb_f32,size_mb_f16,size_mb_int8,latency_ms,latency_burn_ms,\
+         latency_int8_ms\n",
     );
     for r in rows {
         s += &format!(
-            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3}\n",
+            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}\n",
             r.alpha,
             r.layer_size,
             r.params,
@@ -220,7 +230,8 @@ pub fn csv(rows: &[ResourceRow]) -> String {
             r.size_mb_f16,
             r.size_mb_int8,
             r.latency_ms,
-            r.latency_burn_ms
+            r.latency_burn_ms,
+            r.latency_int8_ms
         );
     }
     s

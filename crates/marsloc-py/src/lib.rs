@@ -698,10 +698,27 @@ pub struct Model {
 
 #[pymethods]
 impl Model {
-    /// Loads a model directory written by `marsloc train`.
+    /// Loads a model directory written by `marsloc train`. `arithmetic`
+    /// ("f32" or "int8") overrides the default: int8 for a model exported
+    /// with int8 weights, f32 otherwise.
     #[staticmethod]
-    fn load(py: Python<'_>, dir: PathBuf) -> PyResult<Self> {
+    #[pyo3(signature = (dir, arithmetic=None))]
+    fn load(py: Python<'_>, dir: PathBuf, arithmetic: Option<&str>) -> PyResult<Self> {
+        let arithmetic = match arithmetic {
+            None => None,
+            Some("f32") => Some(marsloc_core::engine::Arithmetic::F32),
+            Some("int8") => Some(marsloc_core::engine::Arithmetic::Int8),
+            Some(other) => {
+                return Err(value_err(format!(
+                    "arithmetic must be \"f32\" or \"int8\", got {other:?}"
+                )));
+            }
+        };
         let engine = py.detach(|| Engine::load(&dir)).map_err(py_err)?;
+        let engine = match arithmetic {
+            Some(a) => engine.with_arithmetic(a),
+            None => engine,
+        };
         Ok(Self {
             engine: Mutex::new(engine),
             dir,
@@ -781,6 +798,12 @@ impl Model {
     #[getter]
     fn dir(&self) -> PathBuf {
         self.dir.clone()
+    }
+
+    /// How its pointwise layers compute: "f32" or "int8".
+    #[getter]
+    fn arithmetic(&self) -> &'static str {
+        self.lock().arithmetic().name()
     }
 
     /// (local cells, global cells) per side of the maps it takes.

@@ -809,6 +809,7 @@ pub fn run_export(args: ExportArgs) -> Result<()> {
                 "model": src,
                 "out": args.out,
                 "weights": args.weights.to_string(),
+                "arithmetic": copy.arithmetic().name(),
                 "size_mb_in": from_mb,
                 "size_mb_out": to_mb,
                 "check_pairs": pairs.len(),
@@ -818,11 +819,13 @@ pub fn run_export(args: ExportArgs) -> Result<()> {
         );
     } else {
         println!(
-            "{} -> {} ({}): {from_mb:.2} MB -> {to_mb:.2} MB; on {} synthesized pairs the \
-             predicted distances differ by at most {max_diff:.3} m ({:.2} % of their mean)",
+            "{} -> {} ({}, run in {} arithmetic): {from_mb:.2} MB -> {to_mb:.2} MB; on {} \
+             synthesized pairs the predicted distances differ by at most {max_diff:.3} m ({:.2} % \
+             of their mean)",
             src.display(),
             args.out.display(),
             args.weights,
+            copy.arithmetic().name(),
             pairs.len(),
             100.0 * max_rel
         );
