@@ -411,7 +411,7 @@ fn an_int8_file_runs_int8_arithmetic_within_its_rounding_of_f32() {
     let (act_l, act_g) = (rel_rms(&ql, &wl), rel_rms(&qg, &wg));
     let (all_l, all_g) = (rel_rms(&ql, &fl), rel_rms(&qg, &fg));
     // These random networks on white noise (batch norm perturbed at
-    // random) amplify rounding far more than a trained one (about 12 %
+    // random) amplify rounding far more than a trained one (11-15 %
     // here; the test below holds models/shipped to 2 %), so this only
     // bounds it loosely.
     assert!(

@@ -93,6 +93,20 @@ impl Packed {
     /// bias`; then ReLU6 when `relu6`. `a` and `c` are row-major and
     /// contiguous.
     pub fn apply(&self, m: usize, a: &[f32], c: &mut [f32], relu6: bool, accumulate: bool) {
+        self.apply_on(vector_tiles(), m, a, c, relu6, accumulate);
+    }
+
+    /// [`Packed::apply`] on the AVX2 tiles when `vector` and the CPU has
+    /// them, else on the portable ones.
+    fn apply_on(
+        &self,
+        vector: bool,
+        m: usize,
+        a: &[f32],
+        c: &mut [f32],
+        relu6: bool,
+        accumulate: bool,
+    ) {
         let (k, n) = (self.k, self.n);
         assert!(
             a.len() >= m * k && c.len() >= m * n,
@@ -102,7 +116,7 @@ impl Packed {
             return;
         }
         let group = (GROUP_VALUES / (k * NR).max(1)).max(1);
-        run_tiles(m, n, group, c, |i, rows, p| {
+        run_tiles(vector, m, n, group, c, |i, rows, p| {
             let j0 = p * NR;
             Tile {
                 k,
@@ -146,20 +160,31 @@ impl TileBody for Tile<'_> {
     }
 }
 
+/// Whether this CPU runs the AVX2 tiles (false off x86-64).
+pub(super) fn vector_tiles() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return super::kernels::has_avx2_fma();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Runs an `m x n` product's output tiles in the order the f32 and the
 /// int8 kernels both use: columns in groups of `group` panels (whose
 /// weights stay in cache), rows in tiles of up to [`MR`] inside a group.
 /// `make(i, rows, p)` gives the tile of first row `i`, `rows` rows and
-/// panel `p`; it runs on AVX2 where the CPU has it.
+/// panel `p`; it runs on AVX2 when `vector` and the CPU has it
+/// ([`vector_tiles`]), else on the portable body.
 pub(super) fn run_tiles<T: TileBody>(
+    vector: bool,
     m: usize,
     n: usize,
     group: usize,
     c: &mut [f32],
     make: impl Fn(usize, usize, usize) -> T,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = super::kernels::has_avx2_fma();
+    // A request for the vector tiles on a CPU without them runs the
+    // portable ones, so this stays sound whatever the caller passes.
+    let vector = vector && vector_tiles();
     let np = n.div_ceil(NR);
     for g0 in (0..np).step_by(group.max(1)) {
         let mut i = 0;
@@ -170,9 +195,9 @@ pub(super) fn run_tiles<T: TileBody>(
                 let j0 = p * NR;
                 let c = &mut c[i * n + j0..(i + rows - 1) * n + n];
                 #[cfg(target_arch = "x86_64")]
-                if avx2 {
-                    // SAFETY: the CPU supports AVX2 and FMA (checked
-                    // above), which is what `avx2` requires.
+                if vector {
+                    // SAFETY: `vector` implies the CPU supports AVX2 and
+                    // FMA (checked above), which is what `avx2` requires.
                     unsafe { tile.avx2(rows, c, n) };
                     continue;
                 }
@@ -385,41 +410,20 @@ pub(super) mod tests {
             for relu6 in [false, true] {
                 for accumulate in [false, true] {
                     let want = naive(m, (k, n), &a, &w, &bias, &c0, (relu6, accumulate));
-                    let mut got = c0.clone();
-                    packed.apply(m, &a, &mut got, relu6, accumulate);
-                    let worst = got
-                        .iter()
-                        .zip(&want)
-                        .map(|(g, w)| (g - w).abs() / w.abs().max(1.0))
-                        .fold(0.0f32, f32::max);
-                    assert!(
-                        worst < 1e-5,
-                        "{m}x{k}x{n} relu6 {relu6} acc {accumulate}: {worst}"
-                    );
-                    let mut portable = c0.clone();
-                    for (i, rows) in (0..m).step_by(MR).map(|i| (i, (m - i).min(MR))) {
-                        for p in 0..n.div_ceil(NR) {
-                            let j0 = p * NR;
-                            let tile = Tile {
-                                k,
-                                a: &a[i * k..(i + rows) * k],
-                                panel: &packed.panels[p * k * NR..(p + 1) * k * NR],
-                                bias: packed.bias[j0..j0 + NR].try_into().unwrap(),
-                                width: (n - j0).min(NR),
-                                relu6,
-                                accumulate,
-                            };
-                            let c = &mut portable[i * n + j0..(i + rows - 1) * n + n];
-                            tile_portable(rows, &tile, c, n);
-                        }
-                    }
-                    assert!(
-                        portable
+                    // The CPU's tiles, then the portable ones.
+                    for vector in [vector_tiles(), false] {
+                        let mut got = c0.clone();
+                        packed.apply_on(vector, m, &a, &mut got, relu6, accumulate);
+                        let worst = got
                             .iter()
                             .zip(&want)
-                            .all(|(g, w)| (g - w).abs() / w.abs().max(1.0) < 1e-5),
-                        "portable {m}x{k}x{n}"
-                    );
+                            .map(|(g, w)| (g - w).abs() / w.abs().max(1.0))
+                            .fold(0.0f32, f32::max);
+                        assert!(
+                            worst < 1e-5,
+                            "{m}x{k}x{n} relu6 {relu6} acc {accumulate} vector {vector}: {worst}"
+                        );
+                    }
                 }
             }
         }

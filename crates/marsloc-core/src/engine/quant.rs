@@ -29,7 +29,7 @@
 //! they are a small part of the multiply-adds, and the depthwise layers'
 //! per-channel weights differ by orders of magnitude.
 
-use super::packed::{NR, Packed, TileBody, run_tiles};
+use super::packed::{NR, Packed, TileBody, run_tiles, vector_tiles};
 
 /// Input channels per group of weights a 32-bit broadcast meets.
 const KQ: usize = 4;
@@ -79,22 +79,22 @@ impl QRows {
 
     /// Quantizes `m` rows of `a` (`m x k`, row-major) into rows of `kq`
     /// codes (the padding codes are 0), each over its own range.
-    fn quantize(&mut self, m: usize, k: usize, kq: usize, a: &[f32]) {
+    /// With `vector` (and a CPU that has them) on AVX2.
+    fn quantize(&mut self, vector: bool, m: usize, k: usize, kq: usize, a: &[f32]) {
         assert!(
             self.codes.len() >= m * kq && self.scale.len() >= m && a.len() >= m * k,
             "quant: the activation scratch is smaller than the layer"
         );
-        #[cfg(target_arch = "x86_64")]
-        let avx2 = super::kernels::has_avx2_fma();
+        let vector = vector && vector_tiles();
         for i in 0..m {
             let row = &a[i * k..][..k];
             let codes = &mut self.codes[i * kq..][..kq];
             codes[k..].fill(0);
             #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the CPU supports AVX2 and FMA (checked above),
-                // which is all `target_feature` requires; the body is safe
-                // code.
+            if vector {
+                // SAFETY: `vector` implies the CPU supports AVX2 and FMA
+                // (checked above), which is all `target_feature` requires;
+                // the body is safe code.
                 (self.scale[i], self.lo[i]) = unsafe { quantize_row_avx2(row, &mut codes[..k]) };
                 continue;
             }
@@ -260,11 +260,6 @@ impl QPacked {
         Packed::new(k, n, &w, &self.bias[..n])
     }
 
-    /// Input channels.
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
     /// Input channels rounded up to whole groups of four: a row's codes.
     pub fn kq(&self) -> usize {
         self.kq
@@ -287,6 +282,21 @@ impl QPacked {
         relu6: bool,
         accumulate: bool,
     ) {
+        self.apply_on(vector_tiles(), m, a, q, c, (relu6, accumulate));
+    }
+
+    /// [`QPacked::apply`] (`epilogue`: ReLU6, accumulate) with the AVX2
+    /// quantizer and tiles when `vector` and the CPU has them, else the
+    /// portable ones.
+    fn apply_on(
+        &self,
+        vector: bool,
+        m: usize,
+        a: &[f32],
+        q: &mut QRows,
+        c: &mut [f32],
+        (relu6, accumulate): (bool, bool),
+    ) {
         let (k, kq, n) = (self.k, self.kq, self.n);
         assert!(
             a.len() >= m * k && c.len() >= m * n,
@@ -295,9 +305,9 @@ impl QPacked {
         if m == 0 || n == 0 {
             return;
         }
-        q.quantize(m, k, kq, a);
+        q.quantize(vector, m, k, kq, a);
         let group = (GROUP_BYTES / (kq * NR).max(1)).max(1);
-        run_tiles(m, n, group, c, |i, rows, p| {
+        run_tiles(vector, m, n, group, c, |i, rows, p| {
             let j0 = p * NR;
             QTile {
                 kq,
@@ -542,47 +552,23 @@ mod tests {
             let q = QPacked::new(k, n, &w, &bias);
             for relu6 in [false, true] {
                 for accumulate in [false, true] {
-                    let mut rows = QRows::new(m, m * q.kq());
-                    let mut got = c0.clone();
-                    q.apply(m, &a, &mut rows, &mut got, relu6, accumulate);
-                    let want = exact(m, &q, &rows, &c0, (relu6, accumulate));
-                    let worst = got
-                        .iter()
-                        .zip(&want)
-                        .map(|(&g, &w)| (g as f64 - w).abs() / w.abs().max(1.0))
-                        .fold(0.0f64, f64::max);
-                    assert!(
-                        worst < 1e-5,
-                        "{m}x{k}x{n} relu6 {relu6} acc {accumulate}: {worst}"
-                    );
-                    let mut portable = c0.clone();
-                    for i in (0..m).step_by(super::super::packed::MR) {
-                        let r = (m - i).min(super::super::packed::MR);
-                        for p in 0..n.div_ceil(NR) {
-                            let j0 = p * NR;
-                            let tile = QTile {
-                                kq: q.kq,
-                                codes: &rows.codes[i * q.kq..(i + r) * q.kq],
-                                row_scale: &rows.scale[i..i + r],
-                                row_lo: &rows.lo[i..i + r],
-                                panel: &q.panels[p * q.kq * NR..(p + 1) * q.kq * NR],
-                                scale: q.scale[j0..j0 + NR].try_into().unwrap(),
-                                colsum: q.colsum[j0..j0 + NR].try_into().unwrap(),
-                                bias: q.bias[j0..j0 + NR].try_into().unwrap(),
-                                width: (n - j0).min(NR),
-                                relu6,
-                                accumulate,
-                            };
-                            let c = &mut portable[i * n + j0..(i + r - 1) * n + n];
-                            qtile_portable(r, &tile, c, n);
-                        }
+                    // The CPU's quantizer and tiles, then the portable ones.
+                    for vector in [vector_tiles(), false] {
+                        let mut rows = QRows::new(m, m * q.kq());
+                        let mut got = c0.clone();
+                        let epilogue = (relu6, accumulate);
+                        q.apply_on(vector, m, &a, &mut rows, &mut got, epilogue);
+                        let want = exact(m, &q, &rows, &c0, epilogue);
+                        let worst = got
+                            .iter()
+                            .zip(&want)
+                            .map(|(&g, &w)| (g as f64 - w).abs() / w.abs().max(1.0))
+                            .fold(0.0f64, f64::max);
+                        assert!(
+                            worst < 1e-5,
+                            "{m}x{k}x{n} {epilogue:?} vector {vector}: {worst}"
+                        );
                     }
-                    let worst = portable
-                        .iter()
-                        .zip(&want)
-                        .map(|(&g, &w)| (g as f64 - w).abs() / w.abs().max(1.0))
-                        .fold(0.0f64, f64::max);
-                    assert!(worst < 1e-5, "portable {m}x{k}x{n}: {worst}");
                 }
             }
         }
