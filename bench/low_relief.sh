@@ -5,7 +5,9 @@
 # SLAM's feature criterion (which census and NCC keep, and the dense
 # matcher replaces by its calibrated confidence) rejects most such maps; the
 # sweep shows what each method does there and whether dense's acceptance
-# stays free of confident wrong fixes. No model trained on these tiles
+# stays free of confident wrong fixes; census and NCC then run again
+# without the criterion (--min-feature-fraction 0), to show what they would
+# do with the maps it rejects. No model trained on these tiles
 # (terrain seed 9001, not a training seed). 1 thread; `evaluate --count N
 # --seed S`; reports go to eval/low_relief/<relief>.
 # Usage: bench/low_relief.sh COUNT SEED MODEL_DIR
@@ -31,6 +33,13 @@ for relief in 2.0 1.0 0.5 0.3 0.2 0.1; do
   rm -rf "$out"
   "$bin" --threads 1 evaluate --dem "$tif" --methods dense,census,ncc --model "$model" \
     --count "$count" --seed "$seed" -o "$out" >/dev/null 2>&1
-  awk -F'|' -v r="$relief" -v s="$span" '$2 ~ /^ (dense|census|ncc) $/ {
-    m=$2; gsub(/ /,"",m); printf "| %s | %s | %s | %s | %s | %s | %s |\n", r, s, m, $3, $5, $9, $10 }' "$out/report.md"
+  # Census and NCC again without the criterion (--min-feature-fraction 0):
+  # what they do with the maps it keeps them from trying.
+  "$bin" --threads 1 evaluate --dem "$tif" --methods census,ncc --min-feature-fraction 0 \
+    --count "$count" --seed "$seed" -o "$out/no-criterion" >/dev/null 2>&1
+  for report in "$out/report.md" "$out/no-criterion/report.md"; do
+    tag=""; [ "$report" = "$out/no-criterion/report.md" ] && tag=", no feature criterion"
+    awk -F'|' -v r="$relief" -v s="$span" -v t="$tag" '$2 ~ /^ (dense|census|ncc) $/ {
+      m=$2; gsub(/ /,"",m); printf "| %s | %s | %s%s | %s | %s | %s | %s |\n", r, s, m, t, $3, $5, $9, $10 }' "$report"
+  done
 done

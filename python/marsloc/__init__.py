@@ -71,6 +71,7 @@ def localize(
     local_resolution: Optional[float] = None,
     min_score: Optional[float] = None,
     accept_window_edge: bool = False,
+    min_feature_fraction: Optional[float] = None,
 ) -> Fix:
     """Localizes ``local`` on ``dem`` around ``prior`` (world x, y in metres).
 
@@ -80,8 +81,10 @@ def localize(
     ``resampled`` says so. ``method`` is ``ncc``, ``census``, ``dense`` or
     ``nn`` (the last two need ``model``, a model directory);
     ``embeddings`` is a cache made by ``marsloc embed``. ``search`` is
-    ``full``, ``coarse`` or ``particles``. Gives the CLI's fix for the
-    same inputs.
+    ``full``, ``coarse`` or ``particles``. ``min_score``,
+    ``accept_window_edge`` and ``min_feature_fraction`` (GA SLAM's
+    feature criterion; 0 turns it off) are the CLI's acceptance options.
+    Gives the CLI's fix for the same inputs.
     """
     dem = _as_dem(dem, None, "dem")
     local = _as_dem(local, local_resolution or dem.resolution, "local")
@@ -96,6 +99,7 @@ def localize(
         search,
         min_score,
         accept_window_edge,
+        min_feature_fraction,
     )
 
 
@@ -110,6 +114,9 @@ def evaluate(
     window: Optional[float] = None,
     sim: Union[None, str, dict] = None,
     search: str = "full",
+    min_score: Optional[float] = None,
+    accept_window_edge: bool = False,
+    min_feature_fraction: Optional[float] = None,
     as_frame: bool = False,
 ) -> Any:
     """Localizes ``count`` simulated local maps with each method.
@@ -118,7 +125,8 @@ def evaluate(
     dict: ``summary`` per method, ``fixes`` per case, the setup), or with
     ``as_frame=True`` a pandas DataFrame of the fixes (pandas must be
     installed). ``sim`` is a dict or TOML text of the simulation fields
-    evaluate uses. Ctrl-C stops it.
+    evaluate uses. The acceptance options are :func:`localize`'s. Ctrl-C
+    stops it.
     """
     import json
 
@@ -133,6 +141,9 @@ def evaluate(
         window,
         sim,
         search,
+        min_score,
+        accept_window_edge,
+        min_feature_fraction,
     )
     report = json.loads(text)
     if not as_frame:

@@ -108,6 +108,7 @@ def localize(
     search: str,
     min_score: Optional[float],
     accept_window_edge: bool,
+    min_feature_fraction: Optional[float],
 ) -> Fix: ...
 def evaluate(
     dem: Dem,
@@ -119,4 +120,7 @@ def evaluate(
     window: Optional[float],
     sim: Union[None, str, dict],
     search: str,
+    min_score: Optional[float],
+    accept_window_edge: bool,
+    min_feature_fraction: Optional[float],
 ) -> str: ...

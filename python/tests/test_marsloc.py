@@ -123,6 +123,8 @@ def test_bad_arguments_raise_with_the_clis_messages(data, tmp_path):
         marsloc.PairGenerator([dem], {"map_lenght_m": 3.0})
     with pytest.raises(ValueError, match="shift_std_m is not used by evaluate"):
         marsloc.evaluate(dem, count=2, sim={"shift_std_m": 3.0})
+    with pytest.raises(ValueError, match="min_feature_fraction must be a fraction from 0 to 1"):
+        marsloc.localize(local, dem, (x0 + 150, y0 - 150), min_feature_fraction=2.0)
     with pytest.raises(ValueError, match="2-D"):
         marsloc.localize(np.zeros(5), dem, (x0 + 150, y0 - 150))
     # Refused before any case is simulated: a million would take hours.
@@ -137,6 +139,9 @@ def test_evaluate_returns_the_report(data):
     assert census["method"] == "census" and census["fixes"] == 4
     assert census["median_m"] < 2.0
     assert len(report["fixes"]) == 4
+    lenient = marsloc.evaluate(data / GALE, methods=["census"], count=2, seed=3, min_feature_fraction=0.0)
+    assert lenient["acceptance"]["min_feature_fraction"] == 0.0
+    assert report["acceptance"]["min_feature_fraction"] == 0.05
     try:
         import pandas  # noqa: F401
     except ImportError:

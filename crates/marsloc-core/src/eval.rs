@@ -496,9 +496,18 @@ impl Evaluation {
 
     /// The Markdown report: a sentence on the setup and a table per method.
     pub fn markdown(&self, setup: &ReportSetup) -> String {
+        let changed = setup.acceptance.differences();
+        let acceptance = if changed.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "Acceptance differs from the defaults: {}.\n\n",
+                changed.join("; ")
+            )
+        };
         let mut md = format!(
             "# marsloc evaluation on {}\n\n{}; {} m window, {} search, seed {}; the local maps are a \
-             median {:.0} % observed.\n\n\
+             median {:.0} % observed.\n\n{acceptance}\
              | method | median error (m) | p90 (m) | within 2 m | within 5 m | median (cells) | within 2 cells | rejected | accepted but > {} m off | ms per fix | candidates |\n\
              |---|---|---|---|---|---|---|---|---|---|---|\n",
             setup.dem,

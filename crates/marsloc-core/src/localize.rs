@@ -82,6 +82,17 @@ impl Default for Acceptance {
     }
 }
 
+/// `v` when it is a fraction (0 to 1), else why not ("must be a fraction
+/// from 0 to 1, got ..."): the one rule for every fraction-valued
+/// acceptance rule, wherever it is given.
+pub fn check_fraction(v: f64) -> std::result::Result<f64, String> {
+    if (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("must be a fraction from 0 to 1, got {v}"))
+    }
+}
+
 /// Why a fix was rejected.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Rejection {
@@ -253,6 +264,89 @@ fn reason_and_kind<S: serde::Serializer>(
 }
 
 impl Acceptance {
+    /// Refuses rules no fix could be judged by: a fraction outside 0..1 or
+    /// a threshold that is not a number; the error names the field.
+    pub fn check(&self) -> Result<()> {
+        for (field, v) in [
+            ("min_feature_fraction", self.min_feature_fraction),
+            ("min_observed_fraction", self.min_observed_fraction),
+            ("min_orbital_coverage", self.min_orbital_coverage),
+        ] {
+            check_fraction(v).map_err(|e| Error::invalid(format!("{field} {e}")))?;
+        }
+        for (field, v) in [
+            ("min_score", self.min_score),
+            ("min_distinctiveness", self.min_distinctiveness),
+        ] {
+            if !v.is_finite() {
+                return Err(Error::invalid(format!("{field} must be a number, got {v}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Each rule that differs from [`Acceptance::default`], in words (empty
+    /// for the defaults), so that a report says when its fixes were judged
+    /// otherwise.
+    pub fn differences(&self) -> Vec<String> {
+        let d = Self::default();
+        let mut out = Vec::new();
+        if self.min_feature_fraction != d.min_feature_fraction
+            || self.feature_slope != d.feature_slope
+        {
+            out.push(if self.min_feature_fraction == 0.0 {
+                "GA SLAM's feature criterion off".to_string()
+            } else {
+                format!(
+                    "the feature criterion needs {} % of the map steeper than {} (default {} % steeper than {})",
+                    100.0 * self.min_feature_fraction,
+                    self.feature_slope,
+                    100.0 * d.min_feature_fraction,
+                    d.feature_slope
+                )
+            });
+        }
+        if self.min_score != d.min_score {
+            out.push(format!(
+                "lowest score {} (default {})",
+                self.min_score, d.min_score
+            ));
+        }
+        if self.min_distinctiveness != d.min_distinctiveness
+            || self.peak_radius_cells != d.peak_radius_cells
+        {
+            out.push(format!(
+                "lowest distinctiveness {} beyond {} cells (default {} beyond {})",
+                self.min_distinctiveness,
+                self.peak_radius_cells,
+                d.min_distinctiveness,
+                d.peak_radius_cells
+            ));
+        }
+        if self.min_observed_fraction != d.min_observed_fraction {
+            out.push(format!(
+                "{} % of the map observed (default {} %)",
+                100.0 * self.min_observed_fraction,
+                100.0 * d.min_observed_fraction
+            ));
+        }
+        if self.reject_window_edge != d.reject_window_edge {
+            out.push(if self.reject_window_edge {
+                "fixes on the window's edge rejected".to_string()
+            } else {
+                "fixes on the window's edge accepted".to_string()
+            });
+        }
+        if self.min_orbital_coverage != d.min_orbital_coverage {
+            out.push(format!(
+                "{} % of the map on orbital data (default {} %)",
+                100.0 * self.min_orbital_coverage,
+                100.0 * d.min_orbital_coverage
+            ));
+        }
+        out
+    }
+
     /// Whether the local map is worth trying: enough of it observed (every
     /// matcher), and enough relief (skipped for matchers with their own
     /// acceptance).
@@ -550,6 +644,57 @@ pub fn localize(
 mod tests {
     use super::*;
     use crate::matching::ScoreMap;
+
+    #[test]
+    fn acceptance_rules_are_checked_and_their_changes_said() {
+        let d = Acceptance::default();
+        assert!(d.check().is_ok());
+        assert!(d.differences().is_empty());
+        let off = Acceptance {
+            min_feature_fraction: 0.0,
+            reject_window_edge: false,
+            ..d
+        };
+        assert!(off.check().is_ok());
+        assert_eq!(
+            off.differences(),
+            [
+                "GA SLAM's feature criterion off",
+                "fixes on the window's edge accepted"
+            ]
+        );
+        let stricter = Acceptance {
+            min_feature_fraction: 0.1,
+            min_score: 0.5,
+            ..d
+        };
+        assert_eq!(stricter.differences().len(), 2);
+        assert!(stricter.differences()[0].contains("needs 10 %"));
+        for bad in [
+            Acceptance {
+                min_feature_fraction: 1.5,
+                ..d
+            },
+            Acceptance {
+                min_orbital_coverage: -0.1,
+                ..d
+            },
+            Acceptance {
+                min_score: f32::NAN,
+                ..d
+            },
+        ] {
+            let e = bad.check().unwrap_err().to_string();
+            assert!(
+                e.contains("min_feature_fraction must be a fraction from 0 to 1, got 1.5")
+                    || e.contains("min_orbital_coverage must be a fraction from 0 to 1, got -0.1")
+                    || e.contains("min_score must be a number, got NaN"),
+                "{e}"
+            );
+        }
+        assert_eq!(check_fraction(0.0), Ok(0.0));
+        assert!(check_fraction(f64::NAN).is_err());
+    }
 
     /// A matcher with a fixed score map and a score floor, to test the
     /// acceptance rules alone.

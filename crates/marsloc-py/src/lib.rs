@@ -538,10 +538,28 @@ fn search_named(name: &str, seed: u64) -> PyResult<Search> {
     Ok(Search::new(Strategy::named(name, seed).map_err(py_err)?))
 }
 
+/// The acceptance rules of `localize` and `evaluate`'s keywords (each
+/// `None` is the default), checked.
+fn acceptance(
+    min_score: Option<f32>,
+    accept_window_edge: bool,
+    min_feature_fraction: Option<f64>,
+) -> PyResult<Acceptance> {
+    let defaults = Acceptance::default();
+    let a = Acceptance {
+        min_score: min_score.unwrap_or(defaults.min_score),
+        reject_window_edge: !accept_window_edge,
+        min_feature_fraction: min_feature_fraction.unwrap_or(defaults.min_feature_fraction),
+        ..defaults
+    };
+    a.check().map_err(py_err)?;
+    Ok(a)
+}
+
 /// The core of `marsloc.localize` (see its docstring).
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
-#[pyo3(signature = (local, dem, prior, method, model, embeddings, window, search, min_score, accept_window_edge))]
+#[pyo3(signature = (local, dem, prior, method, model, embeddings, window, search, min_score, accept_window_edge, min_feature_fraction))]
 fn localize(
     py: Python<'_>,
     local: &Dem,
@@ -554,15 +572,12 @@ fn localize(
     search: &str,
     min_score: Option<f32>,
     accept_window_edge: bool,
+    min_feature_fraction: Option<f64>,
 ) -> PyResult<Fix> {
     let method: Method = method.parse().map_err(py_err)?;
     let search = search_named(search, 0)?;
     let (local, global) = (local.raster(py)?, dem.raster(py)?);
-    let acceptance = Acceptance {
-        min_score: min_score.unwrap_or(Acceptance::default().min_score),
-        reject_window_edge: !accept_window_edge,
-        ..Acceptance::default()
-    };
+    let acceptance = acceptance(min_score, accept_window_edge, min_feature_fraction)?;
     let (fix, map) = py
         .detach(|| {
             let m = load_matcher(method, model.as_deref(), embeddings.as_deref(), &global)?;
@@ -613,7 +628,7 @@ fn localize(
 /// The core of `marsloc.evaluate`: the report as JSON text.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
-#[pyo3(signature = (dem, methods, count, seed, model, dense_model, window, sim, search))]
+#[pyo3(signature = (dem, methods, count, seed, model, dense_model, window, sim, search, min_score, accept_window_edge, min_feature_fraction))]
 fn evaluate(
     py: Python<'_>,
     dem: &Dem,
@@ -625,10 +640,14 @@ fn evaluate(
     window: Option<f64>,
     sim: Option<&Bound<'_, PyAny>>,
     search: &str,
+    min_score: Option<f32>,
+    accept_window_edge: bool,
+    min_feature_fraction: Option<f64>,
 ) -> PyResult<String> {
     if count == 0 {
         return Err(value_err("count must be at least 1"));
     }
+    let acceptance = acceptance(min_score, accept_window_edge, min_feature_fraction)?;
     let methods: Vec<Method> = methods
         .iter()
         .map(|m| m.parse().map_err(py_err))
@@ -652,15 +671,18 @@ fn evaluate(
             .collect::<marsloc_core::Result<Vec<_>>>()?;
         let refs: Vec<&dyn marsloc_core::matching::Matcher> =
             matchers.iter().map(|m| m.as_ref()).collect();
-        let setup = ReportSetup::new(
-            "array",
-            &marsloc_core::eval::simulated_description(&sim, count),
-            search,
-            window,
-            seed,
-            Some(&sim),
-            models.infos(&methods)?,
-        )?;
+        let setup = ReportSetup {
+            acceptance,
+            ..ReportSetup::new(
+                "array",
+                &marsloc_core::eval::simulated_description(&sim, count),
+                search,
+                window,
+                seed,
+                Some(&sim),
+                models.infos(&methods)?,
+            )?
+        };
         let result = marsloc_core::eval::evaluate(
             &dem,
             &cases,

@@ -168,7 +168,14 @@ fn localize_finds_a_crop_of_the_real_dtm_and_refuses_bad_input() {
     // Flat terrain: rejected, never a confident fix.
     let flat = dir.path().join("flat.tif");
     cut_local(&g, truth.0, truth.1, &flat, true, false);
-    for method in ["ncc", "census"] {
+    // Without GA SLAM's feature criterion (`--min-feature-fraction 0`)
+    // the flat map is tried, and the score map's own rules still reject it.
+    for (method, criterion) in [
+        ("ncc", "0.05"),
+        ("census", "0.05"),
+        ("ncc", "0"),
+        ("census", "0"),
+    ] {
         let v = fix_json(&[
             "localize",
             "--global",
@@ -179,14 +186,23 @@ fn localize_finds_a_crop_of_the_real_dtm_and_refuses_bad_input() {
             &prior,
             "--method",
             method,
+            "--min-feature-fraction",
+            criterion,
             "--json",
         ]);
         assert_eq!(v["accepted"], false, "{v}");
-        assert!(
-            v["reason"].as_str().unwrap().contains("too little relief"),
-            "{v}"
-        );
+        let relief = v["reason"].as_str().unwrap().contains("too little relief");
+        assert_eq!(relief, criterion != "0", "{v}");
     }
+    marsloc()
+        .args(["localize", "--global", gs, "--local", ls, "--prior", &prior])
+        .args(["--min-feature-fraction", "1.5"])
+        .assert()
+        .failure()
+        .stderr(
+            contains("--min-feature-fraction")
+                .and(contains("must be a fraction from 0 to 1, got 1.5")),
+        );
 }
 
 #[test]
@@ -225,6 +241,36 @@ fn evaluate_reports_every_method_and_demo_runs_without_files() {
     // census localizes real HiRISE local maps to within 2 m most of the time.
     let census = &v["summary"][1];
     assert!(census["within_2m"].as_f64().unwrap() >= 0.5, "{census}");
+    // Acceptance other than the defaults is recorded and said.
+    let lenient = dir.path().join("lenient");
+    marsloc()
+        .args(["evaluate", "--dem"])
+        .arg(data("gale_hirise_1m.tif"))
+        .args([
+            "--count",
+            "2",
+            "--methods",
+            "ncc",
+            "--min-feature-fraction",
+            "0",
+            "--accept-window-edge",
+            "-o",
+        ])
+        .arg(&lenient)
+        .assert()
+        .success()
+        .stdout(contains(
+            "Acceptance differs from the defaults: GA SLAM's feature criterion off; fixes on the \
+             window's edge accepted.",
+        ));
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(lenient.join("report.json")).unwrap()).unwrap();
+    assert_eq!(v["acceptance"]["min_feature_fraction"], 0.0, "{v}");
+    assert!(
+        !std::fs::read_to_string(out.join("report.md"))
+            .unwrap()
+            .contains("Acceptance differs")
+    );
 
     // A rover log: recorded local maps around drifted poses, scored
     // against the true positions the log keeps.

@@ -252,6 +252,7 @@ pub fn run_demo(args: DemoArgs) -> Result<()> {
         &evaluated,
         &models,
         &Search::FULL,
+        &Acceptance::default(),
         WINDOW_M,
         args.seed + 1,
         marsloc_core::shard::Shard::WHOLE,

@@ -3,7 +3,7 @@
 //! ([`marsloc_core::eval`] does the work; this verb reads the flags, makes
 //! the cases and shows progress).
 
-use super::methods::{Method, Models, SearchArgs, matcher, method_parser, read};
+use super::methods::{AcceptanceArgs, Method, Models, SearchArgs, matcher, method_parser, read};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -13,6 +13,7 @@ use marsloc_core::eval::{
     simulate_cases, write_part, write_report,
 };
 use marsloc_core::io::rover_log::{MAX_GLOBAL_NAN, MAX_LOCAL_NAN};
+use marsloc_core::localize::Acceptance;
 use marsloc_core::matching::Matcher;
 use marsloc_core::search::Search;
 use marsloc_core::shard::Shard;
@@ -49,6 +50,8 @@ pub struct EvaluateArgs {
     pub methods: Vec<Method>,
     #[command(flatten)]
     pub search: SearchArgs,
+    #[command(flatten)]
+    pub acceptance: AcceptanceArgs,
     /// Side of the search window, metres (default: 100 cells of the DEM).
     #[arg(long)]
     pub window: Option<f64>,
@@ -78,7 +81,7 @@ pub struct EvaluateArgs {
     pub shards: Option<usize>,
     /// Assemble the part files in OUTPUT, written by every shard of one
     /// evaluation, into the report one unsharded run writes.
-    #[arg(long, conflicts_with_all = ["dem", "log", "shard", "shards", "model", "dense_model", "embeddings", "config"])]
+    #[arg(long, conflicts_with_all = ["dem", "log", "shard", "shards", "model", "dense_model", "embeddings", "config", "min_score", "accept_window_edge", "min_feature_fraction"])]
     pub merge: bool,
     /// Report directory (report.md, report.json, plots).
     #[arg(short, long)]
@@ -100,6 +103,7 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         eprintln!("{from}; --shard 0/1 runs the whole evaluation");
     }
     let search = args.search.search(args.seed)?;
+    let acceptance = args.acceptance.acceptance()?;
     let models = Models::of(
         args.model.as_deref(),
         args.dense_model.as_deref(),
@@ -165,6 +169,7 @@ pub fn run_evaluate(args: EvaluateArgs) -> Result<()> {
         &args.methods,
         &models,
         &search,
+        &acceptance,
         window,
         args.seed,
         shard,
@@ -180,7 +185,8 @@ const HEATMAPS_PER_METHOD: usize = 3;
 /// Localizes every case of `shard` with every method (a progress bar on
 /// stderr), writes the report into `out` (a part file when `shard` is not
 /// the whole) and returns its Markdown (a line for a part); `described`
-/// says in a sentence what the cases are, `sim` what simulated them.
+/// says in a sentence what the cases are, `sim` what simulated them,
+/// `acceptance` which fixes are trusted.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_methods(
     dem: &Raster,
@@ -191,6 +197,7 @@ pub fn evaluate_methods(
     methods: &[Method],
     models: &Models,
     search: &Search,
+    acceptance: &Acceptance,
     window: f64,
     seed: u64,
     shard: Shard,
@@ -211,15 +218,18 @@ pub fn evaluate_methods(
         .iter()
         .map(|&m| matcher(m, models, dem))
         .collect::<marsloc_core::Result<_>>()?;
-    let setup = ReportSetup::new(
-        dem_name,
-        described,
-        *search,
-        window,
-        seed,
-        sim,
-        models.infos(methods)?,
-    )?;
+    let setup = ReportSetup {
+        acceptance: *acceptance,
+        ..ReportSetup::new(
+            dem_name,
+            described,
+            *search,
+            window,
+            seed,
+            sim,
+            models.infos(methods)?,
+        )?
+    };
     // The directory is made when the report is written, so a failure
     // on the way leaves nothing.
     marsloc_core::io::check_output_dir(out)?;

@@ -7,11 +7,11 @@
 //! frame into the map frame by the manifest's offset, so no hand
 //! arithmetic is needed.
 
-use super::methods::{Method, Models, SearchArgs, matcher, method_parser, read};
+use super::methods::{AcceptanceArgs, Method, Models, SearchArgs, matcher, method_parser, read};
 use anyhow::{Context, Result};
 use clap::Args;
 use marsloc_core::io::check_output;
-use marsloc_core::localize::{Acceptance, localize};
+use marsloc_core::localize::localize;
 use marsloc_core::plot::fix_heatmap;
 use std::path::PathBuf;
 
@@ -55,13 +55,8 @@ pub struct LocalizeArgs {
     pub embeddings: Option<PathBuf>,
     #[command(flatten)]
     pub search: SearchArgs,
-    /// Lowest best score to accept.
-    #[arg(long, default_value_t = Acceptance::default().min_score)]
-    pub min_score: f32,
-    /// Accept a best candidate on the window's outer ring (rejected by
-    /// default: the true place may lie outside the window).
-    #[arg(long)]
-    pub accept_window_edge: bool,
+    #[command(flatten)]
+    pub acceptance: AcceptanceArgs,
     /// The true position X,Y, when known: marked on the heatmap, error reported.
     #[arg(long, allow_hyphen_values = true)]
     pub truth: Option<String>,
@@ -149,6 +144,7 @@ fn inputs(args: &LocalizeArgs) -> Result<Inputs> {
 /// `marsloc localize`.
 pub fn run_localize(args: LocalizeArgs) -> Result<()> {
     let search = args.search.search(0)?;
+    let acceptance = args.acceptance.acceptance()?;
     let models = Models::of(args.model.as_deref(), None, args.embeddings.as_deref());
     models.check_caches(&[args.method])?;
     let Inputs {
@@ -165,11 +161,6 @@ pub fn run_localize(args: LocalizeArgs) -> Result<()> {
     }
     let m = matcher(args.method, &models, &global)?;
     search.check_for(m.as_ref())?;
-    let acceptance = Acceptance {
-        min_score: args.min_score,
-        reject_window_edge: !args.accept_window_edge,
-        ..Acceptance::default()
-    };
     let (fix, map) = localize(
         m.as_ref(),
         &local,

@@ -6,6 +6,7 @@ use clap::builder::TypedValueParser;
 use clap::{Args, ValueEnum};
 use marsloc_core::Raster;
 use marsloc_core::io::{ReadOptions, read_dem};
+use marsloc_core::localize::{Acceptance, check_fraction};
 use marsloc_core::search::{
     DEFAULT_COARSE_STEP, DEFAULT_PARTICLES, DEFAULT_ROUNDS, Search, Strategy, YawSearch,
 };
@@ -81,6 +82,53 @@ impl SearchArgs {
         };
         Ok(Search::new(strategy).with_yaw(yaw))
     }
+}
+
+/// The acceptance options of `localize` and `evaluate`: the rules that
+/// decide whether a classical fix (ncc, census, nn) is trusted. A dense
+/// model judges its own fixes by its calibrated confidence instead.
+#[derive(Debug, Clone, Args)]
+pub struct AcceptanceArgs {
+    /// Lowest best score to accept.
+    #[arg(long, default_value_t = Acceptance::default().min_score, value_parser = finite_f32)]
+    pub min_score: f32,
+    /// Accept a best candidate on the window's outer ring (rejected by
+    /// default: the true place may lie outside the window).
+    #[arg(long)]
+    pub accept_window_edge: bool,
+    /// GA SLAM's feature criterion: the fewest local-map cells steeper than
+    /// 0.1, as a fraction of its observed cells, to try a fix at all (0
+    /// turns the criterion off, to see what a method does on flat ground).
+    #[arg(long, default_value_t = Acceptance::default().min_feature_fraction, value_parser = fraction)]
+    pub min_feature_fraction: f64,
+}
+
+impl AcceptanceArgs {
+    /// The acceptance rules these options describe.
+    pub fn acceptance(&self) -> Result<Acceptance> {
+        let a = Acceptance {
+            min_score: self.min_score,
+            reject_window_edge: !self.accept_window_edge,
+            min_feature_fraction: self.min_feature_fraction,
+            ..Acceptance::default()
+        };
+        a.check()?;
+        Ok(a)
+    }
+}
+
+/// A flag's number that must be finite.
+fn finite_f32(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() => Ok(v),
+        Ok(v) => Err(format!("must be a number, got {v}")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+/// A flag's fraction, from 0 to 1.
+fn fraction(s: &str) -> std::result::Result<f64, String> {
+    check_fraction(s.parse::<f64>().map_err(|e| e.to_string())?)
 }
 
 /// Reads a DEM, the error naming the file once: the reader's I/O and
