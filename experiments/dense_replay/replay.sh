@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Replays the shipped dense model's six training stages (the configs in
+# Replays the shipped dense model's seven training stages (the configs in
 # models/ and experiments/dense_stage3/, unchanged but for each stage's
 # start, which becomes the replay's own previous stage, and no calibration
 # between stages) on 2 threads, then calibrates the last stage as the
-# shipped model was. Prints each stage's wall time.
+# shipped model was. Prints each stage's wall time. The shipped model
+# (models/dense) is this replay's stage 7: stages 1-6 as committed in
+# ./model, then models/dense.toml from there.
 # Usage: experiments/dense_replay/replay.sh OUT_DIR
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -15,7 +17,7 @@ bin=target/release/marsloc
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 stages=(models/dense_stage1.toml models/dense_stage2.toml experiments/dense_stage3/dense_stage3.toml
-        models/dense_stage4.toml models/dense_stage5.toml models/dense.toml)
+        models/dense_stage4.toml models/dense_stage5.toml models/dense_stage6.toml models/dense.toml)
 start=$(date +%s)
 for i in "${!stages[@]}"; do
   n=$((i + 1))
@@ -27,5 +29,5 @@ for i in "${!stages[@]}"; do
   echo "stage $n: $(( $(date +%s) - s )) s, $(( $(date +%s) - start )) s in all"
 done
 s=$(date +%s)
-"$bin" --threads 2 calibrate --model "$out/stage6/model" --config models/dense.toml
+"$bin" --threads 2 calibrate --model "$out/stage7/model" --config models/dense.toml
 echo "calibration: $(( $(date +%s) - s )) s"

@@ -269,7 +269,9 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
         ),
         ("models/dense_stage4.toml", "experiments/dense_stage3/model"),
         ("models/dense_stage5.toml", "models/dense_stage4"),
-        ("models/dense.toml", "models/dense_stage5"),
+        ("models/dense_stage6.toml", "models/dense_stage5"),
+        // Stage 7 anneals the one-hour replay of stages 1-6.
+        ("models/dense.toml", "experiments/dense_replay/model"),
         (
             "experiments/dense_lean/dense_lean.toml",
             "models/dense_stage4",
@@ -284,7 +286,7 @@ fn the_shipped_dense_configs_parse_and_each_stage_starts_from_the_one_before() {
         ),
         (
             "experiments/dense_stage6_lean/dense_stage6_lean.toml",
-            "models/dense",
+            "models/dense_stage6",
         ),
     ];
     let stage1 = read("models/dense_stage1.toml");
