@@ -85,8 +85,8 @@ impl SearchArgs {
 }
 
 /// The acceptance options of `localize` and `evaluate`: the rules that
-/// decide whether a classical fix (ncc, census, nn) is trusted. A dense
-/// model judges its own fixes by its calibrated confidence instead.
+/// decide whether a fix is trusted. A dense model replaces the score
+/// threshold and the feature criterion by its calibrated confidence.
 #[derive(Debug, Clone, Args)]
 pub struct AcceptanceArgs {
     /// Lowest best score to accept.
