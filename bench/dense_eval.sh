@@ -20,6 +20,8 @@ usage() { echo "usage: bench/dense_eval.sh COUNT SEED MODEL_DIR [MODEL_DIR...]" 
 count=$1; seed=$2; shift 2
 [[ $count =~ ^[1-9][0-9]*$ && $seed =~ ^[0-9]+$ ]] || usage
 for m in "$@"; do [ -f "$m/model.toml" ] || { echo "bench/dense_eval.sh: $m: no model.toml there" >&2; exit 1; }; done
+. bench/model_label.sh
+check_labels "$@"
 bin=target/release/marsloc
 [ -x "$bin" ] || cargo build -q --release -p marsloc
 data=../shared/data
@@ -49,13 +51,13 @@ for t in "${terrains[@]}"; do
   first=1
   for model in "$@"; do
     methods=dense; [ $first = 1 ] && methods=dense,census,ncc
-    out=eval/dense/$name/$(basename "$model")
+    out=eval/dense/$name/$(model_label "$model")
     rm -rf "$out"
     n=$count; [ "$name" = rover-log-300 ] && n=300
     # shellcheck disable=SC2086
     "$bin" --threads 1 evaluate $args --methods $methods --model "$model" \
       --count "$n" --seed "$seed" -o "$out" >/dev/null 2>&1
-    awk -F'|' -v t="$name" -v m="$(basename "$model")" '$2 ~ /^ (dense|census|ncc) $/ {
+    awk -F'|' -v t="$name" -v m="$(model_label "$model")" '$2 ~ /^ (dense|census|ncc) $/ {
       meth=$2; gsub(/ /,"",meth); if (meth=="dense") meth="dense (" m ")";
       printf "| %s | %s | %s | %s | %s | %s | %s |\n", t, meth, $7, $8, $9, $10, $11 }' "$out/report.md"
     first=0

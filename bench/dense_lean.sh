@@ -15,6 +15,8 @@ usage() { echo "usage: bench/dense_lean.sh SEED MODEL_DIR [MODEL_DIR...]" >&2; e
 seed=$1; shift
 [[ $seed =~ ^[0-9]+$ ]] || usage
 for m in "$@"; do [ -f "$m/model.toml" ] || { echo "bench/dense_lean.sh: $m: no model.toml there" >&2; exit 1; }; done
+. bench/model_label.sh
+check_labels "$@"
 bin=target/release/marsloc
 [ -x "$bin" ] || cargo build -q --release -p marsloc
 in=eval/inputs
@@ -33,11 +35,11 @@ for t in "${tiles[@]}"; do
   first=1
   for model in "$@"; do
     methods=dense; [ $first = 1 ] && methods=dense,census
-    out=eval/lean/$name/$(basename "$model")
+    out=eval/lean/$name/$(model_label "$model")
     rm -rf "$out"
     "$bin" --threads 1 evaluate --dem "$tif" --config "$in/clean.toml" --methods $methods \
       --model "$model" --count 100 --seed "$seed" -o "$out" >/dev/null 2>&1
-    jq -r --arg t "$name" --arg m "$(basename "$model")" 'def r: . * 100 | round / 100 | if . == 0 then 0 else . end;
+    jq -r --arg t "$name" --arg m "$(model_label "$model")" 'def r: . * 100 | round / 100 | if . == 0 then 0 else . end;
       .summary[] | "| \($t) | \(if .method == "dense" then "dense (\($m))" else .method end) | \(.median_cells | r) | \(.offset_east_m | r) | \(.offset_north_m | r) |"' "$out/report.json"
     first=0
   done
