@@ -264,6 +264,25 @@ fn reason_and_kind<S: serde::Serializer>(
 }
 
 impl Acceptance {
+    /// The defaults with the options a user may set (`localize` and
+    /// `evaluate`, on the CLI and in Python), each `None` keeping its
+    /// default; checked by [`Acceptance::check`].
+    pub fn with_options(
+        min_score: Option<f32>,
+        accept_window_edge: bool,
+        min_feature_fraction: Option<f64>,
+    ) -> Result<Self> {
+        let d = Self::default();
+        let a = Self {
+            min_score: min_score.unwrap_or(d.min_score),
+            reject_window_edge: !accept_window_edge,
+            min_feature_fraction: min_feature_fraction.unwrap_or(d.min_feature_fraction),
+            ..d
+        };
+        a.check()?;
+        Ok(a)
+    }
+
     /// Refuses rules no fix could be judged by: a fraction outside 0..1 or
     /// a threshold that is not a number; the error names the field.
     pub fn check(&self) -> Result<()> {
@@ -650,12 +669,13 @@ mod tests {
         let d = Acceptance::default();
         assert!(d.check().is_ok());
         assert!(d.differences().is_empty());
-        let off = Acceptance {
-            min_feature_fraction: 0.0,
-            reject_window_edge: false,
-            ..d
-        };
-        assert!(off.check().is_ok());
+        assert_eq!(Acceptance::with_options(None, false, None).unwrap(), d);
+        let off = Acceptance::with_options(None, true, Some(0.0)).unwrap();
+        assert_eq!(
+            (off.min_feature_fraction, off.reject_window_edge),
+            (0.0, false)
+        );
+        assert!(Acceptance::with_options(None, false, Some(1.5)).is_err());
         assert_eq!(
             off.differences(),
             [

@@ -538,24 +538,6 @@ fn search_named(name: &str, seed: u64) -> PyResult<Search> {
     Ok(Search::new(Strategy::named(name, seed).map_err(py_err)?))
 }
 
-/// The acceptance rules of `localize` and `evaluate`'s keywords (each
-/// `None` is the default), checked.
-fn acceptance(
-    min_score: Option<f32>,
-    accept_window_edge: bool,
-    min_feature_fraction: Option<f64>,
-) -> PyResult<Acceptance> {
-    let defaults = Acceptance::default();
-    let a = Acceptance {
-        min_score: min_score.unwrap_or(defaults.min_score),
-        reject_window_edge: !accept_window_edge,
-        min_feature_fraction: min_feature_fraction.unwrap_or(defaults.min_feature_fraction),
-        ..defaults
-    };
-    a.check().map_err(py_err)?;
-    Ok(a)
-}
-
 /// The core of `marsloc.localize` (see its docstring).
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
@@ -577,7 +559,8 @@ fn localize(
     let method: Method = method.parse().map_err(py_err)?;
     let search = search_named(search, 0)?;
     let (local, global) = (local.raster(py)?, dem.raster(py)?);
-    let acceptance = acceptance(min_score, accept_window_edge, min_feature_fraction)?;
+    let acceptance = Acceptance::with_options(min_score, accept_window_edge, min_feature_fraction)
+        .map_err(py_err)?;
     let (fix, map) = py
         .detach(|| {
             let m = load_matcher(method, model.as_deref(), embeddings.as_deref(), &global)?;
@@ -647,7 +630,8 @@ fn evaluate(
     if count == 0 {
         return Err(value_err("count must be at least 1"));
     }
-    let acceptance = acceptance(min_score, accept_window_edge, min_feature_fraction)?;
+    let acceptance = Acceptance::with_options(min_score, accept_window_edge, min_feature_fraction)
+        .map_err(py_err)?;
     let methods: Vec<Method> = methods
         .iter()
         .map(|m| m.parse().map_err(py_err))

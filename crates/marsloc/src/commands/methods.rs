@@ -106,14 +106,11 @@ pub struct AcceptanceArgs {
 impl AcceptanceArgs {
     /// The acceptance rules these options describe.
     pub fn acceptance(&self) -> Result<Acceptance> {
-        let a = Acceptance {
-            min_score: self.min_score,
-            reject_window_edge: !self.accept_window_edge,
-            min_feature_fraction: self.min_feature_fraction,
-            ..Acceptance::default()
-        };
-        a.check()?;
-        Ok(a)
+        Ok(Acceptance::with_options(
+            Some(self.min_score),
+            self.accept_window_edge,
+            Some(self.min_feature_fraction),
+        )?)
     }
 }
 
