@@ -2,8 +2,8 @@
 //! second of full training steps (forward, WMSE, backward, Adam), for the
 //! thesis's chosen model at alpha 0.35 and 1.0, 80 x 80, batch 32: with
 //! the crate's own layer formulations (`marsloc_nn::ops`: depthwise
-//! convolution, 1 x 1 layers as matrix products, batch norm with ReLU6;
-//! what training uses) and, in the same run, with them replaced one by one
+//! convolution, 1 x 1 layers as matrix products, batch norm with ReLU6,
+//! the stem's full convolution; what training uses) and, in the same run, with them replaced one by one
 //! by burn's own layers.
 //!
 //! `cargo bench -p marsloc-nn --bench train_throughput [-- STEPS]` prints a
@@ -45,14 +45,16 @@ fn main() {
         (
             OwnOps {
                 norm: false,
+                full: false,
                 ..OwnOps::ALL
             },
-            "own depthwise and 1x1, burn's batch norm",
+            "own depthwise and 1x1, burn's batch norm and stem",
         ),
         (
             OwnOps {
                 norm: false,
                 pointwise: false,
+                full: false,
                 ..OwnOps::ALL
             },
             "own depthwise only",

@@ -117,7 +117,7 @@ fn convolve(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         && crate::ops::runs_here(&x.device())
     {
         let c = bias.dims()[0];
-        return crate::ops::conv3x3(x, conv.weight.val()) + bias.val().reshape([1, c, 1, 1]);
+        return crate::ops::conv3x3(x, conv.weight.val(), 1) + bias.val().reshape([1, c, 1, 1]);
     }
     conv.forward(x)
 }

@@ -111,9 +111,9 @@ impl ConvBn {
 
     /// The convolution, the same function on every path: a depthwise
     /// 3 x 3 layer runs on this crate's own operation where it can, a 1 x 1
-    /// layer as a batched matrix product (both have faster backward passes
-    /// on the CPU, [`crate::ops`], as has the batch norm in `forward`), the
-    /// stem on burn's convolution.
+    /// layer as matrix products over the batch, the stem as shifted matrix
+    /// products (all have faster backward passes on the CPU, [`crate::ops`],
+    /// as has the batch norm in `forward`).
     fn convolve(&self, x: Tensor<4>) -> Tensor<4> {
         #[cfg(feature = "flex")]
         if self.conv.groups > 1
@@ -131,6 +131,16 @@ impl ConvBn {
             && crate::ops::runs_here(&x.device())
         {
             return crate::ops::pointwise(x, self.conv.weight.val());
+        }
+        #[cfg(feature = "flex")]
+        if self.conv.kernel_size == [3, 3]
+            && self.conv.groups == 1
+            && self.conv.stride[0] == self.conv.stride[1]
+            && self.conv.bias.is_none()
+            && crate::ops::own_ops().full
+            && crate::ops::runs_here(&x.device())
+        {
+            return crate::ops::conv3x3(x, self.conv.weight.val(), self.conv.stride[0]);
         }
         self.conv.forward(x)
     }

@@ -2,9 +2,11 @@
 //! extension): a depthwise 3 x 3 convolution with "same" padding, and
 //! training-mode batch norm with ReLU6 fused, whose forward passes and
 //! gradients run on the core's planar kernels
-//! ([`marsloc_core::engine::planar`]); 1 x 1 layers as matrix products; and
-//! the dense matcher's full 3 x 3 convolution as nine shifted matrix
-//! products ([`marsloc_core::engine::conv3x3`]).
+//! ([`marsloc_core::engine::planar`]); 1 x 1 layers as matrix products
+//! over the batch's images gathered ([`pointwise`]); and
+//! full 3 x 3 convolutions (the dense matcher's layers, the thesis
+//! network's stem) as nine shifted matrix products
+//! ([`marsloc_core::engine::conv3x3`]).
 //!
 //! Why: on burn-flex a depthwise layer's weight gradient goes through
 //! burn's generic grouped-convolution path, one group at a time with a
@@ -15,7 +17,7 @@
 //! over rayon's threads, and each output value is summed in a fixed order,
 //! so a step's result does not depend on the thread count.
 //!
-//! The model stays one burn model: [`depthwise3x3`] and [`batch_norm_train`]
+//! The model stays one burn model: [`depthwise3x3`], [`conv3x3`], [`pointwise`] and [`batch_norm_train`]
 //! take and return ordinary tensors, record their own backward steps on an
 //! autodiff device, and are used only where they run (a Flex device, plain
 //! or autodiff; [`runs_here`]). Elsewhere (CUDA, wgpu) the model keeps
@@ -35,12 +37,15 @@ use burn::backend::{
 use burn::nn::BatchNorm;
 use burn::tensor::{Device, Shape, Tensor, TensorData};
 use marsloc_core::engine::conv3x3::{self, Conv3x3};
-use marsloc_core::engine::kernels::Geometry;
+use marsloc_core::engine::kernels::{Geometry, matmul_strided};
 use marsloc_core::engine::planar::{
-    ChannelNorm, batch_norm_plane, batch_norm_plane_sums, batch_norm_plane_x_grad, channel_moments,
-    depthwise_plane, depthwise_plane_w_grad, depthwise_plane_x_grad,
+    ChannelNorm, PlaneScratch, batch_norm_plane, batch_norm_plane_pass, batch_norm_plane_sums,
+    batch_norm_plane_x_grad, channel_moments, depthwise_plane, depthwise_plane_w_grad,
+    depthwise_plane_x_grad, depthwise_plane_x_grad_in_place,
 };
 use rayon::prelude::*;
+use std::borrow::Cow;
+use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The backend operations this crate adds.
@@ -54,9 +59,14 @@ pub trait TrainingOps: Backend {
         stride: usize,
     ) -> FloatTensor<Self>;
 
-    /// Full 3 x 3 convolution, no bias, stride 1, one cell of zero padding:
+    /// Full 3 x 3 convolution, no bias, "same" zero padding at `stride`:
     /// `x` is `[n, cin, h, w]`, `weight` is `[cout, cin, 3, 3]`.
-    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self>;
+    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>, stride: usize)
+    -> FloatTensor<Self>;
+
+    /// 1 x 1 convolution, no bias: `x` is `[n, cin, h, w]`, `weight` is
+    /// `[cout, cin, 1, 1]`.
+    fn pointwise(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self>;
 
     /// Training-mode batch norm of `x` (`[n, c, h, w]`) with scale `gamma`
     /// and shift `beta` (`[c]`), then ReLU6 if `relu6`: the output and the
@@ -96,10 +106,12 @@ pub fn runs_here(device: &Device) -> bool {
 pub struct OwnOps {
     /// Depthwise 3 x 3 layers on [`depthwise3x3`].
     pub depthwise: bool,
-    /// 1 x 1 layers as one batched matrix product ([`pointwise`]).
+    /// 1 x 1 layers as matrix products over gathered images ([`pointwise`]).
     pub pointwise: bool,
     /// Training-mode batch norm (and the ReLU6 after it) on [`batch_norm_train`].
     pub norm: bool,
+    /// Full 3 x 3 layers (the stem) on [`conv3x3`].
+    pub full: bool,
 }
 
 impl OwnOps {
@@ -108,18 +120,21 @@ impl OwnOps {
         depthwise: true,
         pointwise: true,
         norm: true,
+        full: true,
     };
     /// Everything off: burn's own layers only.
     pub const NONE: Self = Self {
         depthwise: false,
         pointwise: false,
         norm: false,
+        full: false,
     };
 }
 
 static DEPTHWISE: AtomicBool = AtomicBool::new(true);
 static POINTWISE: AtomicBool = AtomicBool::new(true);
 static NORM: AtomicBool = AtomicBool::new(true);
+static FULL: AtomicBool = AtomicBool::new(true);
 
 /// The formulations in use ([`set_own_ops`]).
 pub fn own_ops() -> OwnOps {
@@ -127,6 +142,7 @@ pub fn own_ops() -> OwnOps {
         depthwise: DEPTHWISE.load(Ordering::Relaxed),
         pointwise: POINTWISE.load(Ordering::Relaxed),
         norm: NORM.load(Ordering::Relaxed),
+        full: FULL.load(Ordering::Relaxed),
     }
 }
 
@@ -136,21 +152,26 @@ pub fn set_own_ops(ops: OwnOps) {
     DEPTHWISE.store(ops.depthwise, Ordering::Relaxed);
     POINTWISE.store(ops.pointwise, Ordering::Relaxed);
     NORM.store(ops.norm, Ordering::Relaxed);
+    FULL.store(ops.full, Ordering::Relaxed);
 }
 
-/// A 1 x 1 convolution without bias as one batched matrix product:
-/// `x` `[n, cin, h, w]` and `weight` `[cout, cin, 1, 1]` give
-/// `[n, cout, h, w]`. Its gradients are matrix products too, where burn's
-/// convolution path makes transposed copies of `x` and of the gradient.
-/// It runs on any device; the model uses it where [`runs_here`], as the
-/// CPU is where it helps.
+/// A 1 x 1 convolution of `x` (`[n, cin, h, w]`) with `weight` (`[cout,
+/// cin, 1, 1]`), no bias, as matrix products on the core's
+/// [`matmul_strided`]; differentiable in both. Only for a device where
+/// [`runs_here`].
+///
+/// Why not burn's `matmul` of the weight over the batch: its weight
+/// gradient is one `cout x cin` product per image, summed afterwards (a
+/// `[n, cout, cin]` intermediate, 52 MB for alpha 1.0's last layer at
+/// batch 32), and each product packs the whole weight matrix again, which
+/// for the deep layers' 3 x 3 and 5 x 5 maps costs as much as the product.
+/// Here the images of a batch are gathered into products of about
+/// [`PRODUCT_COLUMNS`] columns (one image per product where a map is that
+/// large, so no copy), and the weight gradient is one product per such
+/// group, summed in group order.
 pub fn pointwise(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
-    let [n, cin, h, w] = x.dims();
-    let [cout, ..] = weight.dims();
-    let y = weight
-        .reshape([1, cout, cin])
-        .matmul(x.reshape([n, cin, h * w]));
-    y.reshape([n, cout, h, w])
+    let out = <Dispatch as TrainingOps>::pointwise(x.into_dispatch(), weight.into_dispatch());
+    Tensor::from_dispatch(out)
 }
 
 /// Depthwise 3 x 3 convolution of `x` (`[n, c, h, w]`) with `weight`
@@ -164,12 +185,13 @@ pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4>
 }
 
 /// Full 3 x 3 convolution of `x` (`[n, cin, h, w]`) with `weight` (`[cout,
-/// cin, 3, 3]`), no bias, stride 1, one cell of zero padding (burn's
-/// `Conv2d` with `PaddingConfig2d::Explicit(1, 1, 1, 1)`), on
-/// [`marsloc_core::engine::conv3x3`]; differentiable in both. The dense
-/// matcher's layers. Only for a device where [`runs_here`].
-pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
-    let out = <Dispatch as TrainingOps>::conv3x3(x.into_dispatch(), weight.into_dispatch());
+/// cin, 3, 3]`), no bias, "same" zero padding at `stride` (burn's `Conv2d`
+/// with `PaddingConfig2d::Same`; at stride 1 that is one cell all round),
+/// on [`marsloc_core::engine::conv3x3`]; differentiable in both. The dense
+/// matcher's layers and the thesis network's stem. Only for a device where
+/// [`runs_here`].
+pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4> {
+    let out = <Dispatch as TrainingOps>::conv3x3(x.into_dispatch(), weight.into_dispatch(), stride);
     Tensor::from_dispatch(out)
 }
 
@@ -213,15 +235,17 @@ impl TrainingOps for Flex {
         out.par_chunks_mut(p.out_len().max(1))
             .with_min_len(p.min_planes())
             .enumerate()
-            .for_each(|(i, o)| depthwise_plane(&p.g, p.input(xs, i), &kernels[i % p.c], o));
+            .for_each_init(PlaneScratch::default, |scratch, (i, o)| {
+                depthwise_plane(&p.g, p.input(xs, i), &kernels[i % p.c], o, scratch)
+            });
         tensor(out, [p.n, p.c, p.g.oh, p.g.ow])
     }
 
-    fn conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
-        let (n, s) = full_shape(&x.shape(), &weight.shape());
+    fn conv3x3(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
+        let (n, s) = full_shape(&x.shape(), &weight.shape(), stride);
         let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
         let (xs, ws) = (f32s(&x), f32s(&weight));
-        let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.h * s.w);
+        let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.out_plane());
         let mut out = vec![0.0f32; n * plane_out];
         out.par_chunks_mut(plane_out.max(1))
             .enumerate()
@@ -229,7 +253,28 @@ impl TrainingOps for Flex {
                 let xp = conv3x3::pad(&s, &xs[i * plane_in..][..plane_in]);
                 conv3x3::forward(&s, &xp, ws, y);
             });
-        tensor(out, [n, s.cout, s.h, s.w])
+        let g = s.geometry();
+        tensor(out, [n, s.cout, g.oh, g.ow])
+    }
+
+    fn pointwise(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
+        let p = PointwiseShape::new(&x.shape(), &weight.shape());
+        let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
+        let (xs, ws) = (f32s(&x), f32s(&weight));
+        let mut out = vec![0.0f32; p.n * p.cout * p.hw];
+        if !out.is_empty() {
+            out.par_chunks_mut(p.group() * p.cout * p.hw)
+                .enumerate()
+                .for_each(|(k, y)| {
+                    let images = p.images(k);
+                    let xg = gather(xs, p.cin, p.hw, images.clone());
+                    let cols = images.len() * p.hw;
+                    into_gathered(y, p.cout, p.hw, images.len(), |yg| {
+                        product_rows((p.cout, cols, p.cin), (ws, p.cin, 1), (&xg, cols, 1), yg)
+                    });
+                });
+        }
+        tensor(out, [p.n, p.cout, p.h, p.w])
     }
 
     fn batch_norm_train(
@@ -305,22 +350,18 @@ fn norm_stats(norms: &[ChannelNorm], variance: Vec<f32>) -> (FlexTensor, FlexTen
 }
 
 impl<C: CheckpointStrategy> TrainingOps for Autodiff<Flex, C> {
-    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
-        match Conv3x3Backward
-            .prepare::<C>([x.node(), weight.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let x_state = prep.checkpoint(&x);
-                let w_state = prep.checkpoint(&weight);
-                let out = Flex::conv3x3(x.into_primitive(), weight.into_primitive());
-                prep.finish((x_state, w_state), out)
-            }
-            OpsKind::UnTracked(prep) => {
-                prep.finish(Flex::conv3x3(x.into_primitive(), weight.into_primitive()))
-            }
-        }
+    fn conv3x3(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+    ) -> FloatTensor<Self> {
+        tracked_pair::<C, _>(Conv3x3Backward { stride }, x, weight, |x, w| {
+            Flex::conv3x3(x, w, stride)
+        })
+    }
+
+    fn pointwise(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        tracked_pair::<C, _>(PointwiseBackward, x, weight, Flex::pointwise)
     }
 
     fn depthwise3x3(
@@ -328,23 +369,9 @@ impl<C: CheckpointStrategy> TrainingOps for Autodiff<Flex, C> {
         weight: FloatTensor<Self>,
         stride: usize,
     ) -> FloatTensor<Self> {
-        match DepthwiseBackward
-            .prepare::<C>([x.node(), weight.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let x_state = prep.checkpoint(&x);
-                let w_state = prep.checkpoint(&weight);
-                let out = Flex::depthwise3x3(x.into_primitive(), weight.into_primitive(), stride);
-                prep.finish((x_state, w_state, stride), out)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(Flex::depthwise3x3(
-                x.into_primitive(),
-                weight.into_primitive(),
-                stride,
-            )),
-        }
+        tracked_pair::<C, _>(DepthwiseBackward { stride }, x, weight, |x, w| {
+            Flex::depthwise3x3(x, w, stride)
+        })
     }
 
     fn batch_norm_train(
@@ -406,6 +433,17 @@ impl Backward<Flex, 3> for NormBackward {
         let [n, c, h, w] = dims4(&x.shape(), "input");
         let plane = h * w;
         let (xs, gs) = (f32s(&x), f32s(&gout));
+        // The output gradient passed through the activation, then each
+        // channel's two sums over it, then (in place) the input gradient.
+        let chunk = (4096 / plane.max(1)).max(1);
+        let mut gx = vec![0.0f32; n * c * plane];
+        gx.par_chunks_mut(plane.max(1))
+            .with_min_len(chunk)
+            .enumerate()
+            .for_each(|(i, o)| {
+                let at = i * plane;
+                batch_norm_plane_pass(&norms[i % c], &xs[at..][..plane], &gs[at..][..plane], o)
+            });
         let sums: Vec<[f64; 2]> = (0..c)
             .into_par_iter()
             .map(|ci| {
@@ -415,7 +453,7 @@ impl Backward<Flex, 3> for NormBackward {
                     batch_norm_plane_sums(
                         &norms[ci],
                         &xs[at..][..plane],
-                        &gs[at..][..plane],
+                        &gx[at..][..plane],
                         &mut acc,
                     );
                 }
@@ -423,9 +461,8 @@ impl Backward<Flex, 3> for NormBackward {
             })
             .collect();
         if let Some(node) = node_x {
-            let mut gx = vec![0.0f32; n * c * plane];
             gx.par_chunks_mut(plane.max(1))
-                .with_min_len((4096 / plane.max(1)).max(1))
+                .with_min_len(chunk)
                 .enumerate()
                 .for_each(|(i, o)| {
                     let at = i * plane;
@@ -434,7 +471,6 @@ impl Backward<Flex, 3> for NormBackward {
                         &sums[i % c],
                         n * plane,
                         &xs[at..][..plane],
-                        &gs[at..][..plane],
                         o,
                     )
                 });
@@ -453,82 +489,87 @@ impl Backward<Flex, 3> for NormBackward {
     }
 }
 
-/// The backward step of [`depthwise3x3`] on Flex: the input gradient plane
-/// by plane, the kernel gradient channel by channel (summed over the batch).
+/// The gradients of [`depthwise3x3`] on Flex: the kernel gradient channel
+/// by channel (summed over the batch), then the input gradient plane by
+/// plane, at stride 1 in place in the output gradient.
 #[derive(Debug)]
-struct DepthwiseBackward;
+struct DepthwiseBackward {
+    stride: usize,
+}
 
-impl Backward<Flex, 2> for DepthwiseBackward {
-    type State = (NodeId, NodeId, usize);
-
-    fn backward(
-        self,
-        ops: Ops<Self::State, 2>,
-        grads: &mut Gradients,
-        checkpointer: &mut Checkpointer,
-    ) {
-        let [node_x, node_w] = ops.parents;
-        let gout = grads.consume::<Flex>(&ops.node).to_contiguous();
-        let (x_state, w_state, stride) = ops.state;
-        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
-        let weight: FlexTensor = checkpointer.retrieve_node_output(w_state);
-        let p = Planes::new(&x.shape(), &weight.shape(), stride);
-        let gs = f32s(&gout);
-        if let Some(node) = node_x {
-            let kernels = kernels(&weight, p.c);
+impl PairGradients for DepthwiseBackward {
+    fn gradients(
+        &self,
+        gout: FlexTensor,
+        [x, weight]: [&FlexTensor; 2],
+        [want_x, want_w]: [bool; 2],
+    ) -> [Option<FlexTensor>; 2] {
+        let p = Planes::new(&x.shape(), &weight.shape(), self.stride);
+        // The kernel gradient first: at stride 1 the input gradient then
+        // overwrites the output gradient.
+        let gw = want_w.then(|| {
+            let (xs, gs) = (f32s(x), f32s(&gout));
+            let gw: Vec<f32> = (0..p.c)
+                .into_par_iter()
+                .map_init(PlaneScratch::default, |scratch, c| {
+                    let mut acc = [0.0f32; 9];
+                    for n in 0..p.n {
+                        let i = n * p.c + c;
+                        let (x, g) = (p.input(xs, i), p.output(gs, i));
+                        depthwise_plane_w_grad(&p.g, x, g, &mut acc, scratch);
+                    }
+                    acc
+                })
+                .flatten_iter()
+                .collect();
+            tensor(gw, [p.c, 1, 3, 3])
+        });
+        let gx = want_x.then(|| {
+            let kernels = kernels(weight, p.c);
+            if self.stride == 1 {
+                let mut gx = owned(gout);
+                gx.storage_mut::<f32>()
+                    .par_chunks_mut(p.in_len().max(1))
+                    .with_min_len(p.min_planes())
+                    .enumerate()
+                    .for_each_init(PlaneScratch::default, |scratch, (i, plane)| {
+                        depthwise_plane_x_grad_in_place(&p.g, &kernels[i % p.c], plane, scratch)
+                    });
+                return gx;
+            }
+            let gs = f32s(&gout);
             let mut gx = vec![0.0f32; p.n * p.c * p.in_len()];
             gx.par_chunks_mut(p.in_len().max(1))
                 .with_min_len(p.min_planes())
                 .enumerate()
-                .for_each(|(i, gx)| {
-                    depthwise_plane_x_grad(&p.g, &kernels[i % p.c], p.output(gs, i), gx)
+                .for_each_init(PlaneScratch::default, |scratch, (i, gx)| {
+                    let k = &kernels[i % p.c];
+                    depthwise_plane_x_grad(&p.g, k, p.output(gs, i), gx, scratch)
                 });
-            grads.register::<Flex>(node.id, tensor(gx, [p.n, p.c, p.g.h, p.g.w]));
-        }
-        if let Some(node) = node_w {
-            let x = x.to_contiguous();
-            let xs = f32s(&x);
-            let gw: Vec<f32> = (0..p.c)
-                .into_par_iter()
-                .flat_map_iter(|c| {
-                    let mut acc = [0.0f32; 9];
-                    for n in 0..p.n {
-                        let i = n * p.c + c;
-                        depthwise_plane_w_grad(&p.g, p.input(xs, i), p.output(gs, i), &mut acc);
-                    }
-                    acc
-                })
-                .collect();
-            grads.register::<Flex>(node.id, tensor(gw, [p.c, 1, 3, 3]));
-        }
+            tensor(gx, [p.n, p.c, p.g.h, p.g.w])
+        });
+        [gx, gw]
     }
 }
 
-/// The backward step of [`conv3x3`] on Flex: each image's input gradient
+/// The gradients of [`conv3x3`] on Flex: each image's input gradient
 /// and weight gradient in parallel, the weight gradients then summed over
 /// the batch in image order (so the sum does not depend on the threads).
 #[derive(Debug)]
-struct Conv3x3Backward;
+struct Conv3x3Backward {
+    stride: usize,
+}
 
-impl Backward<Flex, 2> for Conv3x3Backward {
-    type State = (NodeId, NodeId);
-
-    fn backward(
-        self,
-        ops: Ops<Self::State, 2>,
-        grads: &mut Gradients,
-        checkpointer: &mut Checkpointer,
-    ) {
-        let [node_x, node_w] = ops.parents;
-        let gout = grads.consume::<Flex>(&ops.node).to_contiguous();
-        let (x_state, w_state) = ops.state;
-        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
-        let weight: FlexTensor = checkpointer.retrieve_node_output(w_state);
-        let (n, s) = full_shape(&x.shape(), &weight.shape());
-        let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
-        let (xs, ws, gs) = (f32s(&x), f32s(&weight), f32s(&gout));
-        let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.h * s.w);
-        let (want_x, want_w) = (node_x.is_some(), node_w.is_some());
+impl PairGradients for Conv3x3Backward {
+    fn gradients(
+        &self,
+        gout: FlexTensor,
+        [x, weight]: [&FlexTensor; 2],
+        [want_x, want_w]: [bool; 2],
+    ) -> [Option<FlexTensor>; 2] {
+        let (n, s) = full_shape(&x.shape(), &weight.shape(), self.stride);
+        let (xs, ws, gs) = (f32s(x), f32s(weight), f32s(&gout));
+        let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.out_plane());
         // Each image's input gradient goes straight into its plane of the
         // batch's; its weight gradient comes back to be summed in image order.
         let one = |i: usize, gx: Option<&mut [f32]>| {
@@ -544,37 +585,313 @@ impl Backward<Flex, 2> for Conv3x3Backward {
             );
             gw
         };
-        let mut gx = vec![0.0f32; if want_x { n * plane_in } else { 0 }];
-        let parts: Vec<Vec<f32>> = if want_x {
-            gx.par_chunks_mut(plane_in)
-                .enumerate()
-                .map(|(i, gx)| one(i, Some(gx)))
-                .collect()
-        } else {
-            (0..n).into_par_iter().map(|i| one(i, None)).collect()
-        };
-        if let Some(node) = node_w {
-            let mut gw = vec![0.0f32; s.weight_len()];
-            for part in &parts {
-                gw.iter_mut().zip(part).for_each(|(a, b)| *a += b);
-            }
-            grads.register::<Flex>(node.id, tensor(gw, [s.cout, s.cin, 3, 3]));
+        let (gx, gw) = by_parts(
+            n,
+            (n * plane_in, plane_in),
+            want_x,
+            want_w.then_some(s.weight_len()),
+            one,
+        );
+        [
+            gx.map(|gx| tensor(gx, [n, s.cin, s.h, s.w])),
+            gw.map(|gw| tensor(gw, [s.cout, s.cin, 3, 3])),
+        ]
+    }
+}
+
+/// `forward(x, weight)` on Flex, recorded on the autodiff graph with
+/// `step`'s gradients as its backward step ([`PairBackward`]), both inputs
+/// saved.
+fn tracked_pair<C: CheckpointStrategy, K: PairGradients>(
+    step: K,
+    x: FloatTensor<Autodiff<Flex, C>>,
+    weight: FloatTensor<Autodiff<Flex, C>>,
+    forward: impl FnOnce(FlexTensor, FlexTensor) -> FlexTensor,
+) -> FloatTensor<Autodiff<Flex, C>> {
+    match PairBackward(step)
+        .prepare::<C>([x.node(), weight.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(mut prep) => {
+            let x_state = prep.checkpoint(&x);
+            let w_state = prep.checkpoint(&weight);
+            let out = forward(x.into_primitive(), weight.into_primitive());
+            prep.finish((x_state, w_state), out)
         }
-        if let Some(node) = node_x {
-            grads.register::<Flex>(node.id, tensor(gx, [n, s.cin, s.h, s.w]));
+        OpsKind::UnTracked(prep) => {
+            prep.finish(forward(x.into_primitive(), weight.into_primitive()))
         }
     }
 }
 
+/// The gradients of a two-input operation (`x` and a weight) on Flex.
+trait PairGradients: std::fmt::Debug + Send + 'static {
+    /// From the upstream gradient (the step's own, to reuse in place if it
+    /// likes) and the two saved inputs, all contiguous: the input gradient
+    /// and the weight gradient, each only where `want` asks for it.
+    fn gradients(
+        &self,
+        gout: FlexTensor,
+        inputs: [&FlexTensor; 2],
+        want: [bool; 2],
+    ) -> [Option<FlexTensor>; 2];
+}
+
+/// The backward step of a two-input operation recorded by
+/// [`tracked_pair`]: the saved inputs retrieved, its [`PairGradients`]
+/// computed where the graph asks, and registered.
+#[derive(Debug)]
+struct PairBackward<K>(K);
+
+impl<K: PairGradients> Backward<Flex, 2> for PairBackward<K> {
+    type State = (NodeId, NodeId);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let gout = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (x_state, w_state) = ops.state;
+        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
+        let weight: FlexTensor = checkpointer.retrieve_node_output(w_state);
+        let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
+        let want = ops.parents.each_ref().map(Option::is_some);
+        let got = self.0.gradients(gout, [&x, &weight], want);
+        for (node, g) in ops.parents.into_iter().zip(got) {
+            if let (Some(node), Some(g)) = (node, g) {
+                grads.register::<Flex>(node.id, g);
+            }
+        }
+    }
+}
+
+/// A backward step in `parts` independent parts on rayon's threads:
+/// `part(k, gx)` fills part `k`'s run of the `x_len`-long input gradient
+/// (`chunk` values, the last part's may be shorter; given only if
+/// `want_x`) and
+/// returns its share of the weight gradient (`w_len` values, if asked),
+/// the shares then summed in part order, so the sum does not depend on the
+/// threads. Gives the input gradient and the weight gradient, each where
+/// asked.
+fn by_parts(
+    parts: usize,
+    (x_len, chunk): (usize, usize),
+    want_x: bool,
+    w_len: Option<usize>,
+    part: impl Fn(usize, Option<&mut [f32]>) -> Vec<f32> + Sync,
+) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+    let mut gx = vec![0.0f32; if want_x { x_len } else { 0 }];
+    let shares: Vec<Vec<f32>> = if want_x && !gx.is_empty() {
+        gx.par_chunks_mut(chunk)
+            .enumerate()
+            .map(|(k, gx)| part(k, Some(gx)))
+            .collect()
+    } else {
+        (0..parts).into_par_iter().map(|k| part(k, None)).collect()
+    };
+    let gw = w_len.map(|len| {
+        let mut gw = vec![0.0f32; len];
+        for share in &shares {
+            gw.iter_mut().zip(share).for_each(|(a, b)| *a += b);
+        }
+        gw
+    });
+    (want_x.then_some(gx), gw)
+}
+
+/// The gradients of [`pointwise`] on Flex, group by group of images
+/// (as the forward pass groups them): the group's input gradient
+/// `W^T dY` straight into its images, and its share of the weight
+/// gradient `dY X^T`, the shares then summed in group order, so the sum
+/// does not depend on the threads.
+#[derive(Debug)]
+struct PointwiseBackward;
+
+impl PairGradients for PointwiseBackward {
+    fn gradients(
+        &self,
+        gout: FlexTensor,
+        [x, weight]: [&FlexTensor; 2],
+        [want_x, want_w]: [bool; 2],
+    ) -> [Option<FlexTensor>; 2] {
+        let p = PointwiseShape::new(&x.shape(), &weight.shape());
+        let (xs, ws, gs) = (f32s(x), f32s(weight), f32s(&gout));
+        // One group's input gradient (into `gx`, its images' part of the
+        // batch's) and weight-gradient share.
+        let one = |k: usize, gx: Option<&mut [f32]>| {
+            let images = p.images(k);
+            let cols = images.len() * p.hw;
+            let gyg = gather(gs, p.cout, p.hw, images.clone());
+            if let Some(gx) = gx {
+                into_gathered(gx, p.cin, p.hw, images.len(), |gxg| {
+                    product_rows((p.cin, cols, p.cout), (ws, 1, p.cin), (&gyg, cols, 1), gxg)
+                });
+            }
+            let mut gw = vec![0.0f32; if want_w { p.cout * p.cin } else { 0 }];
+            if want_w {
+                let xg = gather(xs, p.cin, p.hw, images);
+                product_rows(
+                    (p.cout, p.cin, cols),
+                    (&gyg, cols, 1),
+                    (&xg, 1, cols),
+                    &mut gw,
+                );
+            }
+            gw
+        };
+        let groups = if p.n * p.hw == 0 {
+            0
+        } else {
+            p.n.div_ceil(p.group())
+        };
+        let (gx, gw) = by_parts(
+            groups,
+            (p.n * p.cin * p.hw, p.group() * p.cin * p.hw),
+            want_x,
+            want_w.then_some(p.cout * p.cin),
+            one,
+        );
+        [
+            gx.map(|gx| tensor(gx, [p.n, p.cin, p.h, p.w])),
+            gw.map(|gw| tensor(gw, [p.cout, p.cin, 1, 1])),
+        ]
+    }
+}
+
+/// Columns a [`pointwise`] product aims for: its images are gathered
+/// until their maps hold this many cells (one image where a map holds
+/// more). Fixed, not taken from the thread count, so the grouping, and
+/// with it every sum, is the same on any machine.
+pub const PRODUCT_COLUMNS: usize = 1024;
+
+/// Output rows of one task of [`product_rows`].
+const PRODUCT_ROWS: usize = 64;
+
+/// The shape of one [`pointwise`] call.
+struct PointwiseShape {
+    n: usize,
+    cin: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+    hw: usize,
+}
+
+impl PointwiseShape {
+    fn new(x: &Shape, weight: &Shape) -> Self {
+        let [n, cin, h, w] = dims4(x, "input");
+        let [cout, wcin, kh, kw] = dims4(weight, "weight");
+        assert!(
+            wcin == cin && kh == 1 && kw == 1,
+            "pointwise: weight {weight:?} does not fit input {x:?}"
+        );
+        Self {
+            n,
+            cin,
+            cout,
+            h,
+            w,
+            hw: h * w,
+        }
+    }
+
+    /// Images per product ([`PRODUCT_COLUMNS`]).
+    fn group(&self) -> usize {
+        PRODUCT_COLUMNS
+            .div_ceil(self.hw.max(1))
+            .clamp(1, self.n.max(1))
+    }
+
+    /// The images of group `k`.
+    fn images(&self, k: usize) -> Range<usize> {
+        let g = self.group();
+        k * g..((k + 1) * g).min(self.n)
+    }
+}
+
+/// The `c` channel planes (`hw` values each) of `images` of a
+/// `[n, c, hw]` batch as one `[c, images * hw]` matrix: each channel's
+/// planes side by side. One image needs no copy.
+fn gather(xs: &[f32], c: usize, hw: usize, images: Range<usize>) -> Cow<'_, [f32]> {
+    if images.len() == 1 {
+        return Cow::Borrowed(&xs[images.start * c * hw..][..c * hw]);
+    }
+    // Appended channel by channel, so the matrix is never zeroed first.
+    let mut out = Vec::with_capacity(c * images.len() * hw);
+    for ci in 0..c {
+        for i in images.clone() {
+            out.extend_from_slice(&xs[(i * c + ci) * hw..][..hw]);
+        }
+    }
+    Cow::Owned(out)
+}
+
+/// Runs `f` on a `[c, g * hw]` matrix and leaves it in `dst`, the
+/// `[g, c, hw]` part of a batch that [`gather`] reads: `dst` itself where
+/// `g` is 1, otherwise a gathered copy, put back in place.
+fn into_gathered(dst: &mut [f32], c: usize, hw: usize, g: usize, f: impl FnOnce(&mut [f32])) {
+    if g == 1 {
+        return f(dst);
+    }
+    let mut m = vec![0.0f32; c * g * hw];
+    f(&mut m);
+    for j in 0..g {
+        for ci in 0..c {
+            dst[(j * c + ci) * hw..][..hw].copy_from_slice(&m[(ci * g + j) * hw..][..hw]);
+        }
+    }
+}
+
+/// `c = a b`, with `c` row-major `m x n` (overwritten) and `a`, `b` given
+/// as (slice, row stride, column stride), in blocks of [`PRODUCT_ROWS`]
+/// rows on rayon's threads. Each value is one product's sum, so the
+/// blocks do not change it.
+fn product_rows(
+    (m, n, k): (usize, usize, usize),
+    (a, ars, acs): (&[f32], usize, usize),
+    b: (&[f32], usize, usize),
+    c: &mut [f32],
+) {
+    if m * n == 0 {
+        return;
+    }
+    c[..m * n]
+        .par_chunks_mut(PRODUCT_ROWS * n)
+        .enumerate()
+        .for_each(|(blk, rows)| {
+            let r0 = blk * PRODUCT_ROWS;
+            matmul_strided(
+                (rows.len() / n, n, k),
+                (&a[r0 * ars..], ars, acs),
+                b,
+                (rows, n, 1),
+                false,
+            )
+        });
+}
+
 /// The batch size and per-image shape of one [`conv3x3`] call.
-fn full_shape(x: &Shape, weight: &Shape) -> (usize, Conv3x3) {
+fn full_shape(x: &Shape, weight: &Shape, stride: usize) -> (usize, Conv3x3) {
     let [n, cin, h, w] = dims4(x, "input");
     let [cout, wcin, kh, kw] = dims4(weight, "weight");
     assert!(
         wcin == cin && kh == 3 && kw == 3,
         "conv3x3: weight {weight:?} does not fit input {x:?}"
     );
-    (n, Conv3x3 { cin, cout, h, w })
+    assert!(stride >= 1, "conv3x3: stride 0");
+    (
+        n,
+        Conv3x3 {
+            cin,
+            cout,
+            h,
+            w,
+            stride,
+        },
+    )
 }
 
 /// The plane layout of one depthwise call.
@@ -628,6 +945,13 @@ fn dims4(s: &Shape, what: &str) -> [usize; 4] {
     d.try_into().unwrap_or_else(|d: Vec<usize>| {
         panic!("depthwise3x3: {what} has {} dimensions, not 4", d.len())
     })
+}
+
+/// `t` as a contiguous tensor of its own, to be written in place: `t`
+/// itself where it is contiguous and held nowhere else (a gradient the
+/// graph hands over), otherwise a copy.
+fn owned(t: FlexTensor) -> FlexTensor {
+    FlexTensor::from_data(t.into_data())
 }
 
 /// The values of a contiguous f32 tensor.
@@ -753,9 +1077,11 @@ mod tests {
         }
     }
 
-    /// The full 3 x 3 layer equals burn's `Conv2d` with one cell of
-    /// padding, values and both gradients, on random shapes (one row, one
-    /// column, more and fewer outputs than inputs).
+    /// The full 3 x 3 layer equals burn's `Conv2d` with "same" padding
+    /// (at stride 1, one cell all round, as the dense matcher configures
+    /// it), values and both gradients, on random shapes (one row, one
+    /// column, more and fewer outputs than inputs, odd and even sizes) at
+    /// strides 1 and 2.
     #[test]
     fn full_conv3x3_equals_burns_convolution() {
         let device = Device::flex().autodiff();
@@ -764,27 +1090,72 @@ mod tests {
             (2, 3, 5, 7, 6),
             (3, 4, 2, 1, 9),
             (2, 24, 16, 13, 11),
+            (2, 3, 16, 10, 8),
         ] {
-            let what = format!("{n} x {cin} -> {cout}, {h} x {w}");
-            let conv = Conv2dConfig::new([cin, cout], [3, 3])
-                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                .with_bias(false)
-                .init(&device);
-            matches_burns(&conv, [n, cin, h, w], conv3x3, &what);
+            for stride in [1, 2] {
+                let what = format!("{n} x {cin} -> {cout}, {h} x {w}, stride {stride}");
+                let padding = if stride == 1 {
+                    PaddingConfig2d::Explicit(1, 1, 1, 1)
+                } else {
+                    PaddingConfig2d::Same
+                };
+                let conv = Conv2dConfig::new([cin, cout], [3, 3])
+                    .with_stride([stride, stride])
+                    .with_padding(padding)
+                    .with_bias(false)
+                    .init(&device);
+                let ours = |x, w| conv3x3(x, w, stride);
+                matches_burns(&conv, [n, cin, h, w], ours, &what);
+            }
         }
     }
 
     /// The matrix-product form of a 1 x 1 layer equals burn's convolution,
-    /// values and both gradients.
+    /// values and both gradients: one image, images that each fill a
+    /// product, images gathered into groups (a last, smaller group too),
+    /// and more output rows than one block.
     #[test]
     fn pointwise_equals_burns_one_by_one_convolution() {
         let device = Device::flex().autodiff();
-        for &(n, cin, cout, h, w) in &[(1, 1, 1, 1, 1), (3, 5, 7, 4, 6), (2, 16, 24, 10, 10)] {
+        for &(n, cin, cout, h, w) in &[
+            (1, 1, 1, 1, 1),
+            (3, 5, 7, 4, 6),
+            (2, 16, 24, 10, 10),
+            (3, 4, 6, 40, 30),
+            (7, 12, 70, 15, 20),
+            (40, 9, 130, 3, 3),
+        ] {
             let conv = Conv2dConfig::new([cin, cout], [1, 1])
                 .with_bias(false)
                 .init(&device);
-            matches_burns(&conv, [n, cin, h, w], pointwise, "pointwise");
+            let what = format!("pointwise {n} x {cin} -> {cout}, {h} x {w}");
+            matches_burns(&conv, [n, cin, h, w], pointwise, &what);
         }
+    }
+
+    /// A 1 x 1 layer's output and both gradients are the same bits on one
+    /// thread and on three: the products' grouping and blocks do not
+    /// depend on the thread count.
+    #[test]
+    fn pointwise_is_the_same_on_any_thread_count() {
+        let device = Device::flex().autodiff();
+        let x0 = Tensor::<4>::random([9, 12, 11, 13], Distribution::Normal(0.0, 1.0), &device);
+        let w0 = Tensor::<4>::random([100, 12, 1, 1], Distribution::Normal(0.0, 1.0), &device);
+        let up = Tensor::<4>::random([9, 100, 11, 13], Distribution::Normal(0.0, 1.0), &device);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let (x, w) = (x0.clone().require_grad(), w0.clone().require_grad());
+                let y = pointwise(x.clone(), w.clone());
+                let g = (y.clone() * up.clone()).sum().backward();
+                [y, x.grad(&g).unwrap(), w.grad(&g).unwrap()]
+                    .map(|t| t.into_data().try_to_vec::<f32>().unwrap())
+            })
+        };
+        assert_eq!(run(1), run(3));
     }
 
     /// Batch norm with and without ReLU6 equals burn's `BatchNorm` (then

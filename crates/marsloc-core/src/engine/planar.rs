@@ -12,11 +12,18 @@
 //! shapes: burn computes a grouped convolution's weight gradient one group
 //! at a time, through a transposed copy of the input per group, and batch
 //! statistics through transposed copies of the activation and of its
-//! gradient (`../shared/notes/burn-on-cpu.md`). Each kernel walks a tap's rows as one
-//! contiguous run of columns, which the compiler vectorises: at stride 2
-//! the plane is first split into its even and then its odd columns, row by
-//! row ([`split_columns`]), so that a tap's every other column is one run
-//! there too. Every output value is computed by one loop in a
+//! gradient (`../shared/notes/burn-on-cpu.md`). Each depthwise kernel first
+//! lays the plane out in polyphase form, zero-padded (`Phases`): at stride
+//! `s`, `s x s` sub-planes of every `s`-th row and column, so that every tap
+//! of every output is one constant shift of a flat index. A kernel is then
+//! nine contiguous walks over the whole plane, which the compiler
+//! vectorises however narrow the rows are (the deep layers' 5 x 5 and
+//! 3 x 3 maps, where walking row by row spent its time on bounds), with no
+//! edge cases. A worker reuses its layout buffers across planes
+//! ([`PlaneScratch`]). Batch norm's backward pass maps the activation's
+//! gate over a plane first and sums afterwards, since the compiler
+//! vectorises the gate's select in a map but not inside a sum. Every
+//! output value is computed by one loop in a
 //! fixed order, so results do not depend on the thread count. Each kernel
 //! is compiled twice, portable and for AVX2 + FMA, and picks one at run
 //! time (`multiversion!`): a portable x86-64 build otherwise gets only
@@ -24,7 +31,6 @@
 //! builds compute bit-identical results.
 
 use super::kernels::Geometry;
-use std::ops::Range;
 
 /// Defines `pub fn $name` from a body written once, compiled portable and
 /// for AVX2 + FMA, the latter chosen at run time where the CPU has them.
@@ -51,214 +57,359 @@ macro_rules! multiversion {
     };
 }
 
-/// The output positions (along one axis) whose tap `t` reads inside the
-/// `n`-long input: those `o < out` with `0 <= o * stride + t - pad < n`.
-#[inline(always)]
-fn valid(t: usize, stride: usize, pad: usize, n: usize, out: usize) -> Range<usize> {
-    let first = pad.saturating_sub(t).div_ceil(stride);
-    let last = match (n + pad).checked_sub(t + 1) {
-        Some(hi) => (hi / stride + 1).min(out),
-        None => 0,
-    };
-    first..last.max(first)
+/// Reusable buffers for the depthwise kernels, so that a worker thread
+/// walking many small planes allocates once (`for_each_init`), not per plane.
+#[derive(Debug, Default)]
+pub struct PlaneScratch {
+    phases: Vec<f32>,
+    walk: Vec<f32>,
 }
 
-/// The input index of output `o`, tap `t` (callers keep `o` in [`valid`]).
-#[inline(always)]
-fn src(o: usize, t: usize, stride: usize, pad: usize) -> usize {
-    o * stride + t - pad
+/// The polyphase layout of one plane for a 3 x 3 tap walk at stride `s`:
+/// `s x s` sub-planes of `rows x cols`, sub-plane `(py, px)` holding the
+/// zero-padded plane's rows `py, py + s, ...` and columns `px, px + s, ...`.
+/// Output `(oy, ox)`'s tap `(ky, kx)` reads sub-plane `(ky % s, kx % s)` at
+/// `(oy + ky / s, ox + kx / s)`, so over the flat index `oy * cols + ox`
+/// every tap is one constant shift: the whole plane is one contiguous,
+/// vectorised walk per tap however narrow its rows (the deep layers' 5 x 5
+/// and 3 x 3 maps), with no edge cases (the padding reads zeros). The
+/// full convolution's products read the same layout
+/// ([`super::conv3x3`]).
+pub(super) struct Phases {
+    s: usize,
+    rows: usize,
+    cols: usize,
+    /// Where a row's cells go: `(ix0, offset, count)` puts columns `ix0,
+    /// ix0 + s, ...` (`count` of them) at `offset, offset + 1, ...` from
+    /// the row's start in sub-plane column phase 0. One run per column
+    /// phase a tap reads (at most 3: a 3 x 3 tap reads phases below 3).
+    runs: [(usize, usize, usize); 3],
+    nruns: usize,
 }
 
-/// Calls `f(iy, oy, x0, cols, kv)` for every tap of the 3 x 3 kernel `k`
-/// and output row `oy` whose tap reads inside the map: the tap reads input
-/// row `iy` from column `x0` (every `g.stride`-th column) for the output
-/// columns `cols`, with weight `kv`.
-#[inline(always)]
-fn for_each_tap(
-    g: &Geometry,
-    k: &[f32; 9],
-    mut f: impl FnMut(usize, usize, usize, Range<usize>, f32),
-) {
-    for ky in 0..3 {
-        for oy in valid(ky, g.stride, g.top, g.h, g.oh) {
-            let iy = src(oy, ky, g.stride, g.top);
-            for kx in 0..3 {
-                let cols = valid(kx, g.stride, g.left, g.w, g.ow);
-                if !cols.is_empty() {
-                    let x0 = src(cols.start, kx, g.stride, g.left);
-                    f(iy, oy, x0, cols, k[ky * 3 + kx]);
-                }
+impl Phases {
+    /// The layout for `g`.
+    #[inline(always)]
+    pub(super) fn new(g: &Geometry) -> Self {
+        let s = g.stride;
+        assert!(s >= 1, "3 x 3 layout: stride 0");
+        // The farthest tap reaches 2 / s cells past the last output.
+        let (rows, cols) = (g.oh + 2 / s, g.ow + 2 / s);
+        let mut runs = [(0, 0, 0); 3];
+        let mut nruns = 0;
+        for px in 0..s.min(3) {
+            // The first column whose padded index is px modulo s.
+            let ix0 = (px + s - g.left % s) % s;
+            let b0 = (ix0 + g.left) / s;
+            if ix0 < g.w && b0 < cols {
+                let count = (g.w - ix0).div_ceil(s).min(cols - b0);
+                runs[nruns] = (ix0, px * rows * cols + b0, count);
+                nruns += 1;
+            }
+        }
+        Self {
+            s,
+            rows,
+            cols,
+            runs,
+            nruns,
+        }
+    }
+
+    /// Where each input row's cells start in the layout (sub-plane column
+    /// phase 0), or `None` for a row no tap reads; add a run's offset.
+    #[inline(always)]
+    fn row_starts(&self, g: &Geometry) -> impl Iterator<Item = Option<usize>> + '_ {
+        let (mut py, mut a) = (g.top % self.s, g.top / self.s);
+        (0..g.h).map(move |_| {
+            let start =
+                (py < 3 && a < self.rows).then(|| py * self.s * self.plane() + a * self.cols);
+            py += 1;
+            if py == self.s {
+                (py, a) = (0, a + 1);
+            }
+            start
+        })
+    }
+
+    /// Values in one sub-plane.
+    #[inline(always)]
+    fn plane(&self) -> usize {
+        self.rows * self.cols
+    }
+
+    /// Values in the whole layout (every sub-plane).
+    #[inline(always)]
+    pub(super) fn len(&self) -> usize {
+        self.s * self.s * self.plane()
+    }
+
+    /// The row pitch of the layout (a sub-plane's columns).
+    #[inline(always)]
+    pub(super) fn pitch(&self) -> usize {
+        self.cols
+    }
+
+    /// Where tap `t` (row-major in the 3 x 3 kernel) starts in the buffer.
+    #[inline(always)]
+    pub(super) fn tap(&self, t: usize) -> usize {
+        let (ky, kx, s) = (t / 3, t % 3, self.s);
+        ((ky % s) * s + kx % s) * self.plane() + (ky / s) * self.cols + kx / s
+    }
+
+    /// The flat positions a walk covers: every output, and the `cols - ow`
+    /// positions between rows (discarded).
+    #[inline(always)]
+    pub(super) fn walk(&self, g: &Geometry) -> usize {
+        if g.oh * g.ow == 0 {
+            0
+        } else {
+            (g.oh - 1) * self.cols + g.ow
+        }
+    }
+
+    /// `x` (`g.h x g.w`) laid out in `buf`.
+    #[inline(always)]
+    fn split(&self, g: &Geometry, x: &[f32], buf: &mut Vec<f32>) {
+        buf.clear();
+        buf.resize(self.len(), 0.0);
+        self.split_into(g, x, buf);
+    }
+
+    /// `x` (`g.h x g.w`) laid out in `buf` ([`Self::len`] values, zero
+    /// where no cell goes: the padding).
+    #[inline(always)]
+    pub(super) fn split_into(&self, g: &Geometry, x: &[f32], buf: &mut [f32]) {
+        let rows = x[..g.h * g.w].chunks_exact(g.w.max(1));
+        for (row, start) in rows.zip(self.row_starts(g)) {
+            let Some(start) = start else { continue };
+            for &(ix0, offset, count) in &self.runs[..self.nruns] {
+                let src = row[ix0..].iter().step_by(self.s);
+                let at = start + offset;
+                buf[at..at + count]
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(d, &v)| *d = v);
+            }
+        }
+    }
+
+    /// The adjoint of [`Self::split_into`]: each cell of `x` (`g.h x g.w`,
+    /// overwritten) takes its value in the layout `buf`, 0 for a cell no
+    /// tap reads.
+    #[inline(always)]
+    pub(super) fn gather(&self, g: &Geometry, buf: &[f32], x: &mut [f32]) {
+        let rows = x[..g.h * g.w].chunks_exact_mut(g.w.max(1));
+        for (row, start) in rows.zip(self.row_starts(g)) {
+            row.fill(0.0);
+            let Some(start) = start else { continue };
+            for &(ix0, offset, count) in &self.runs[..self.nruns] {
+                let dst = row[ix0..].iter_mut().step_by(self.s);
+                let at = start + offset;
+                dst.zip(&buf[at..at + count]).for_each(|(d, &v)| *d = v);
             }
         }
     }
 }
 
-/// The index of column `c` in a `w`-wide row split into its even columns,
-/// then its odd ones.
+/// `out[i] = sum over taps t of k_t * x_t[i]` for `N` taps `(k_t, x_t)`,
+/// summed in the given order from zero (the order of the direct
+/// definition), in one pass: each output written once, every tap read
+/// beside it.
 #[inline(always)]
-fn split_index(c: usize, w: usize) -> usize {
-    if c.is_multiple_of(2) {
-        c / 2
-    } else {
-        w.div_ceil(2) + c / 2
-    }
-}
-
-/// `x` (`h x w`) with each row's even columns first, then its odd ones
-/// ([`split_index`]): the columns a stride-2 tap reads, `x0, x0 + 2, ...`,
-/// are then one contiguous run from `split_index(x0)`.
-#[inline(always)]
-fn split_columns(x: &[f32], h: usize, w: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(h * w);
-    for row in x[..h * w].chunks_exact(w) {
-        out.extend(row.iter().step_by(2));
-        out.extend(row.iter().skip(1).step_by(2));
-    }
-    out
-}
-
-/// The plane a tap walk reads contiguously, and where in a row the run of
-/// a tap starting at column `x0` begins: `x` itself at stride 1, its
-/// [`split_columns`] at stride 2. Other strides have no contiguous form and
-/// walk `x` with `step_by`.
-struct Runs<'a> {
-    plane: std::borrow::Cow<'a, [f32]>,
-    split: bool,
-    w: usize,
-}
-
-impl<'a> Runs<'a> {
-    #[inline(always)]
-    fn new(g: &Geometry, x: &'a [f32]) -> Self {
-        let split = g.stride == 2;
-        let plane = if split {
-            std::borrow::Cow::Owned(split_columns(x, g.h, g.w))
-        } else {
-            std::borrow::Cow::Borrowed(&x[..g.h * g.w])
-        };
-        Self {
-            plane,
-            split,
-            w: g.w,
+fn tap_sum<const N: usize>(taps: [(f32, &[f32]); N], out: &mut [f32]) {
+    let n = out.len();
+    let k = taps.map(|(k, _)| k);
+    let x = taps.map(|(_, x)| &x[..n]);
+    for (i, o) in out.iter_mut().enumerate() {
+        let mut acc = 0.0f32;
+        for t in 0..N {
+            acc += k[t] * x[t][i];
         }
+        *o = acc;
     }
+}
 
-    /// The run of row `iy` that starts at column `x0`: at strides 1 and 2
-    /// its consecutive values are the tap's consecutive columns; at other
-    /// strides every `stride`-th value is.
-    #[inline(always)]
-    fn row(&self, iy: usize, x0: usize) -> &[f32] {
-        let start = if self.split {
-            split_index(x0, self.w)
-        } else {
-            x0
-        };
-        &self.plane[iy * self.w + start..(iy + 1) * self.w]
+/// [`tap_sum`] for however many taps (at most nine) a sub-plane has, each
+/// count compiled with its taps unrolled.
+#[inline(always)]
+fn tap_sum_of(taps: &[(f32, &[f32])], out: &mut [f32]) {
+    fn first<'a, const N: usize>(taps: &[(f32, &'a [f32])]) -> [(f32, &'a [f32]); N] {
+        std::array::from_fn(|t| taps[t])
+    }
+    match taps.len() {
+        0 => out.fill(0.0),
+        1 => tap_sum::<1>(first(taps), out),
+        2 => tap_sum::<2>(first(taps), out),
+        3 => tap_sum::<3>(first(taps), out),
+        4 => tap_sum::<4>(first(taps), out),
+        5 => tap_sum::<5>(first(taps), out),
+        6 => tap_sum::<6>(first(taps), out),
+        7 => tap_sum::<7>(first(taps), out),
+        8 => tap_sum::<8>(first(taps), out),
+        9 => tap_sum::<9>(first(taps), out),
+        n => panic!("a 3 x 3 kernel has nine taps, not {n}"),
     }
 }
 
 multiversion! {
 /// `out = x (*) k` on one plane: `x` is `g.h x g.w`, `out` is `g.oh x g.ow`
 /// (overwritten), `k` is the 3 x 3 kernel, row-major.
-pub fn depthwise_plane(g: &Geometry, x: &[f32], k: &[f32; 9], out: &mut [f32]) {
+pub fn depthwise_plane(
+    g: &Geometry,
+    x: &[f32],
+    k: &[f32; 9],
+    out: &mut [f32],
+    scratch: &mut PlaneScratch,
+) {
     assert!(x.len() >= g.h * g.w && out.len() >= g.oh * g.ow);
-    out[..g.oh * g.ow].fill(0.0);
-    let runs = Runs::new(g, x);
-    let contiguous = g.stride <= 2;
-    for_each_tap(g, k, |iy, oy, x0, cols, kv| {
-        let (xs, o) = (runs.row(iy, x0), &mut out[oy * g.ow..][cols]);
-        // A plain zip vectorises; `step_by` does not.
-        if contiguous {
-            o.iter_mut().zip(xs).for_each(|(o, &xv)| *o += kv * xv);
-        } else {
-            o.iter_mut().zip(xs.iter().step_by(g.stride)).for_each(|(o, &xv)| *o += kv * xv);
-        }
-    });
+    let ph = Phases::new(g);
+    ph.split(g, x, &mut scratch.phases);
+    let walk = ph.walk(g);
+    scratch.walk.resize(walk, 0.0);
+    let buf = &scratch.phases;
+    let taps = std::array::from_fn(|t| (k[t], &buf[ph.tap(t)..]));
+    tap_sum::<9>(taps, &mut scratch.walk[..walk]);
+    for (oy, row) in out[..g.oh * g.ow].chunks_exact_mut(g.ow.max(1)).enumerate() {
+        row.copy_from_slice(&scratch.walk[oy * ph.cols..][..g.ow]);
+    }
 }
 }
 
 multiversion! {
 /// The input gradient of [`depthwise_plane`]: `gx` (`g.h x g.w`,
 /// overwritten) from the output gradient `gout` (`g.oh x g.ow`).
-pub fn depthwise_plane_x_grad(g: &Geometry, k: &[f32; 9], gout: &[f32], gx: &mut [f32]) {
+///
+/// The adjoint walk: each polyphase sub-plane of the padded input's
+/// gradient gathers, at a constant shift each, the output gradients of
+/// the taps that read it (`gout` set in rows of the layout's width with a
+/// margin of zeros), then every input cell takes its value from its
+/// sub-plane.
+pub fn depthwise_plane_x_grad(
+    g: &Geometry,
+    k: &[f32; 9],
+    gout: &[f32],
+    gx: &mut [f32],
+    scratch: &mut PlaneScratch,
+) {
     assert!(gout.len() >= g.oh * g.ow && gx.len() >= g.h * g.w);
-    let n = g.h * g.w;
-    if g.stride == 2 {
-        // Summed on the split columns, where each tap is one run, then put back in place.
-        let mut split = vec![0.0f32; n];
-        for_each_tap(g, k, |iy, oy, x0, cols, kv| {
-            let start = iy * g.w + split_index(x0, g.w);
-            let (xs, gr) = (&mut split[start..(iy + 1) * g.w], &gout[oy * g.ow..][cols]);
-            xs.iter_mut().zip(gr).for_each(|(xv, &gv)| *xv += kv * gv);
-        });
-        for (dst, row) in gx[..n].chunks_exact_mut(g.w).zip(split.chunks_exact(g.w)) {
-            let (e, o) = row.split_at(g.w.div_ceil(2));
-            dst.iter_mut().step_by(2).zip(e).for_each(|(d, &v)| *d = v);
-            dst.iter_mut().skip(1).step_by(2).zip(o).for_each(|(d, &v)| *d = v);
-        }
-        return;
-    }
-    gx[..n].fill(0.0);
-    for_each_tap(g, k, |iy, oy, x0, cols, kv| {
-        let (xs, gr) = (&mut gx[iy * g.w + x0..(iy + 1) * g.w], &gout[oy * g.ow..][cols]);
-        if g.stride == 1 {
-            xs.iter_mut().zip(gr).for_each(|(xv, &gv)| *xv += kv * gv);
-        } else {
-            xs.iter_mut().step_by(g.stride).zip(gr).for_each(|(xv, &gv)| *xv += kv * gv);
-        }
-    });
+    let ph = Phases::new(g);
+    x_grad_margin(g, &ph, gout, scratch);
+    x_grad_from_margin(g, &ph, k, gx, scratch);
 }
+}
+
+multiversion! {
+/// [`depthwise_plane_x_grad`] at stride 1, where the input and output
+/// planes have one shape, in place: `plane` holds the output gradient and
+/// becomes the input gradient (the gradient is copied into the walk's
+/// layout before any cell is written), so a layer's input gradient needs
+/// no buffer of its own.
+pub fn depthwise_plane_x_grad_in_place(
+    g: &Geometry,
+    k: &[f32; 9],
+    plane: &mut [f32],
+    scratch: &mut PlaneScratch,
+) {
+    assert!(g.stride == 1, "in place needs stride 1, not {}", g.stride);
+    assert!(plane.len() >= g.h * g.w);
+    let ph = Phases::new(g);
+    x_grad_margin(g, &ph, plane, scratch);
+    x_grad_from_margin(g, &ph, k, plane, scratch);
+}
+}
+
+/// `gout[oy][ox]` into `scratch.walk` at `(oy + d, ox + d)` in rows of the
+/// layout's width, `d = 2 / s`, zeros around: a read past a row's end
+/// lands in the next row's leading zeros.
+#[inline(always)]
+fn x_grad_margin(g: &Geometry, ph: &Phases, gout: &[f32], scratch: &mut PlaneScratch) {
+    let (d, cols) = (2 / ph.s, ph.cols);
+    let margin = &mut scratch.walk;
+    margin.clear();
+    margin.resize((ph.rows + d + 1) * cols + d, 0.0);
+    for (oy, row) in gout[..g.oh * g.ow].chunks_exact(g.ow.max(1)).enumerate() {
+        margin[(oy + d) * cols + d..][..g.ow].copy_from_slice(row);
+    }
+}
+
+/// The input gradient `gx` from the output gradient laid out by
+/// [`x_grad_margin`]: each sub-plane's taps summed, then each input cell
+/// taken from its sub-plane.
+#[inline(always)]
+fn x_grad_from_margin(
+    g: &Geometry,
+    ph: &Phases,
+    k: &[f32; 9],
+    gx: &mut [f32],
+    scratch: &mut PlaneScratch,
+) {
+    let (s, d, cols) = (ph.s, 2 / ph.s, ph.cols);
+    let margin = &scratch.walk;
+    // Every sub-plane is overwritten below, so a reused buffer needs no zeroing.
+    let phases = &mut scratch.phases;
+    let len = ph.len();
+    if phases.len() < len {
+        phases.resize(len, 0.0);
+    }
+    let phases = &mut phases[..len];
+    for (p, sub) in phases.chunks_exact_mut(ph.plane().max(1)).enumerate() {
+        let (py, px) = (p / s, p % s);
+        // The taps reading this sub-plane, in kernel order, at their shifts.
+        let mut taps: [(f32, &[f32]); 9] = [(0.0, &[]); 9];
+        let mut count = 0;
+        for (t, &kv) in k.iter().enumerate() {
+            let (ky, kx) = (t / 3, t % 3);
+            if ky % s == py && kx % s == px {
+                taps[count] = (kv, &margin[(d - ky / s) * cols + (d - kx / s)..]);
+                count += 1;
+            }
+        }
+        tap_sum_of(&taps[..count], sub);
+    }
+    ph.gather(g, phases, gx);
 }
 
 multiversion! {
 /// The kernel gradient of [`depthwise_plane`] for one plane, added to
 /// `acc` (row-major 3 x 3): `acc[t] += sum over outputs of gout * x at tap t`.
-pub fn depthwise_plane_w_grad(g: &Geometry, x: &[f32], gout: &[f32], acc: &mut [f32; 9]) {
+/// One pass over the plane for all nine taps, each summed in eight lanes
+/// (`gout` set in rows of the layout's width, zeros between).
+pub fn depthwise_plane_w_grad(
+    g: &Geometry,
+    x: &[f32],
+    gout: &[f32],
+    acc: &mut [f32; 9],
+    scratch: &mut PlaneScratch,
+) {
     assert!(x.len() >= g.h * g.w && gout.len() >= g.oh * g.ow);
-    let runs = Runs::new(g, x);
-    let contiguous = g.stride <= 2;
-    for ky in 0..3 {
-        for kx in 0..3 {
-            let cols = valid(kx, g.stride, g.left, g.w, g.ow);
-            if cols.is_empty() {
-                continue;
+    let ph = Phases::new(g);
+    ph.split(g, x, &mut scratch.phases);
+    let walk = ph.walk(g);
+    let wide = &mut scratch.walk;
+    wide.clear();
+    wide.resize(walk, 0.0);
+    for (oy, row) in gout[..g.oh * g.ow].chunks_exact(g.ow.max(1)).enumerate() {
+        wide[oy * ph.cols..][..g.ow].copy_from_slice(row);
+    }
+    let buf = &scratch.phases;
+    let taps: [&[f32]; 9] = std::array::from_fn(|t| &buf[ph.tap(t)..][..walk]);
+    let mut lanes = [[0.0f32; 8]; 9];
+    let (chunks, rest) = wide.as_chunks::<8>();
+    for (c, gv) in chunks.iter().enumerate() {
+        for t in 0..9 {
+            let xv = &taps[t][c * 8..][..8];
+            for l in 0..8 {
+                lanes[t][l] += gv[l] * xv[l];
             }
-            let x0 = src(cols.start, kx, g.stride, g.left);
-            let mut sum = 0.0f32;
-            for oy in valid(ky, g.stride, g.top, g.h, g.oh) {
-                let xrow = runs.row(src(oy, ky, g.stride, g.top), x0);
-                let gr = &gout[oy * g.ow..][cols.clone()];
-                sum += if contiguous {
-                    dot(gr, xrow)
-                } else {
-                    gr.iter()
-                        .zip(xrow.iter().step_by(g.stride))
-                        .map(|(a, b)| a * b)
-                        .sum::<f32>()
-                };
-            }
-            acc[ky * 3 + kx] += sum;
         }
     }
-}
-}
-
-/// A dot product in eight independent partial sums, so the compiler can
-/// keep them in one vector register (a single running sum is a serial chain).
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut lanes = [0.0f32; 8];
-    let (ac, ar) = a.as_chunks::<8>();
-    let (bc, br) = b.as_chunks::<8>();
-    for (x, y) in ac.iter().zip(bc) {
-        for i in 0..8 {
-            lanes[i] += x[i] * y[i];
-        }
+    let tail = chunks.len() * 8;
+    for t in 0..9 {
+        let rest_sum: f32 = rest.iter().zip(&taps[t][tail..]).map(|(a, b)| a * b).sum();
+        acc[t] += lanes[t].iter().sum::<f32>() + rest_sum;
     }
-    let tail: f32 = ar.iter().zip(br).map(|(x, y)| x * y).sum();
-    lanes.iter().sum::<f32>() + tail
+}
 }
 
 /// One channel's training-mode batch norm: its batch statistics and
@@ -286,21 +437,22 @@ impl ChannelNorm {
         (scale, self.beta - self.mean * scale)
     }
 
-    /// The activation's gradient at input `x` as a multiplier, 0 or 1:
-    /// ReLU6 passes it strictly inside (0, 6) of the normalised value,
-    /// no activation everywhere. A multiply, not a branch, so the loops
-    /// that use it vectorise.
+    /// The activation's gradient applied: `pass(x, g)` is the output
+    /// gradient `g` where the activation passes it at input `x` (ReLU6
+    /// strictly inside (0, 6) of the normalised value; no activation
+    /// everywhere) and 0 where it does not. A select, not a branch or an
+    /// integer conversion, so a map over it vectorises ([`batch_norm_plane_pass`]).
     #[inline(always)]
-    fn gate(&self) -> impl Fn(f32) -> f32 {
+    fn pass(&self) -> impl Fn(f32, f32) -> f32 {
         let (scale, shift) = self.affine();
         let (lo, hi) = if self.relu6 {
             (0.0, 6.0)
         } else {
             (f32::NEG_INFINITY, f32::INFINITY)
         };
-        move |x| {
+        move |x, g| {
             let p = x * scale + shift;
-            ((p > lo) & (p < hi)) as u8 as f32
+            if (p > lo) & (p < hi) { g } else { 0.0 }
         }
     }
 }
@@ -347,29 +499,39 @@ pub fn batch_norm_plane(n: &ChannelNorm, x: &[f32], out: &mut [f32]) {
 }
 
 multiversion! {
+/// The output gradient of one plane of [`batch_norm_plane`] passed back
+/// through its activation: `gout` where the activation passes it at `x`,
+/// 0 elsewhere, into `out`. A map of its own, since the compiler
+/// vectorises the activation's select in a map but not inside a sum.
+pub fn batch_norm_plane_pass(n: &ChannelNorm, x: &[f32], gout: &[f32], out: &mut [f32]) {
+    let passed = n.pass();
+    for ((o, &v), &g) in out.iter_mut().zip(x).zip(gout) {
+        *o = passed(v, g);
+    }
+}
+}
+
+multiversion! {
 /// Adds one plane's share of the parameter gradients of [`batch_norm_plane`]
 /// to `acc`: `acc[0] += sum of g` (beta's gradient) and `acc[1] += sum of
 /// g * x_hat` (gamma's), where `g` is the output gradient passed by the
-/// activation and `x_hat` the normalised input. The plane is summed in
-/// eight f32 lanes without branches (the activation's mask is a select).
-pub fn batch_norm_plane_sums(n: &ChannelNorm, x: &[f32], gout: &[f32], acc: &mut [f64; 2]) {
-    let len = x.len().min(gout.len());
-    let (x, gout) = (&x[..len], &gout[..len]);
-    let gate = n.gate();
-    let passed = |v: f32, g: f32| g * gate(v);
+/// activation ([`batch_norm_plane_pass`]) and `x_hat` the normalised input.
+/// The plane is summed in eight f32 lanes.
+pub fn batch_norm_plane_sums(n: &ChannelNorm, x: &[f32], passed: &[f32], acc: &mut [f64; 2]) {
+    let len = x.len().min(passed.len());
+    let (x, passed) = (&x[..len], &passed[..len]);
+    let mean = n.mean;
     let (mut sg, mut sgd) = ([0.0f32; 8], [0.0f32; 8]);
-    let ((xc, xr), (gc, gr)) = (x.as_chunks::<8>(), gout.as_chunks::<8>());
+    let ((xc, xr), (gc, gr)) = (x.as_chunks::<8>(), passed.as_chunks::<8>());
     let (mut tg, mut tgd) = (0.0f32, 0.0f32);
     for (&v, &g) in xr.iter().zip(gr) {
-        let g = passed(v, g);
         tg += g;
-        tgd += g * (v - n.mean);
+        tgd += g * (v - mean);
     }
     for (xv, gv) in xc.iter().zip(gc) {
         for i in 0..8 {
-            let g = passed(xv[i], gv[i]);
-            sg[i] += g;
-            sgd[i] += g * (xv[i] - n.mean);
+            sg[i] += gv[i];
+            sgd[i] += gv[i] * (xv[i] - mean);
         }
     }
     acc[0] += (sg.iter().sum::<f32>() + tg) as f64;
@@ -378,28 +540,27 @@ pub fn batch_norm_plane_sums(n: &ChannelNorm, x: &[f32], gout: &[f32], acc: &mut
 }
 
 multiversion! {
-/// The input gradient of [`batch_norm_plane`] on one plane, from the
-/// channel's sums ([`batch_norm_plane_sums`] over all its planes) and its
-/// number of values `count`: `gx = gamma inv_std (g - (sum g + x_hat sum g
-/// x_hat) / count)`.
+/// The input gradient of [`batch_norm_plane`] on one plane, in place:
+/// `g` holds the passed output gradient ([`batch_norm_plane_pass`]) and
+/// becomes `gamma inv_std (g - (sum g + x_hat sum g x_hat) / count)`,
+/// from the channel's sums ([`batch_norm_plane_sums`] over all its
+/// planes) and its number of values `count`.
 pub fn batch_norm_plane_x_grad(
     n: &ChannelNorm,
     sums: &[f64; 2],
     count: usize,
     x: &[f32],
-    gout: &[f32],
-    gx: &mut [f32],
+    g: &mut [f32],
 ) {
     let k = n.gamma * n.inv_std;
-    let gate = n.gate();
+    let (mean, inv_std) = (n.mean, n.inv_std);
     let (mg, mgx) = (
         (sums[0] / count as f64) as f32,
         (sums[1] / count as f64) as f32,
     );
-    for ((o, &v), &g) in gx.iter_mut().zip(x).zip(gout) {
-        let g = g * gate(v);
-        let xhat = (v - n.mean) * n.inv_std;
-        *o = k * (g - mg - xhat * mgx);
+    for (o, &v) in g.iter_mut().zip(x) {
+        let xhat = (v - mean) * inv_std;
+        *o = k * (*o - mg - xhat * mgx);
     }
 }
 }
@@ -435,21 +596,25 @@ mod tests {
 
     fn shapes() -> Vec<Geometry> {
         let mut v = Vec::new();
-        for (h, w) in [(1, 1), (2, 3), (5, 5), (6, 9), (10, 7), (40, 40)] {
-            for stride in [1, 2] {
+        for (h, w) in [(1, 1), (2, 3), (3, 1), (5, 5), (6, 9), (10, 7), (40, 40)] {
+            for stride in [1, 2, 3] {
                 v.push(Geometry::same(h, w, stride));
             }
         }
         v
     }
 
+    /// Against the direct sum, with one scratch carried across every shape
+    /// and each shape run twice on different inputs, so a value the layout
+    /// kept from an earlier plane would show.
     #[test]
     fn the_forward_pass_is_the_direct_sum() {
         let k: [f32; 9] = std::array::from_fn(|i| (i as f32 * 0.7).cos());
-        for g in shapes() {
-            let x = values(g.h * g.w, 0.37);
+        let mut scratch = PlaneScratch::default();
+        for (g, seed) in shapes().into_iter().flat_map(|g| [(g, 0.37), (g, 0.53)]) {
+            let x = values(g.h * g.w, seed);
             let mut out = vec![f32::NAN; g.oh * g.ow];
-            depthwise_plane(&g, &x, &k, &mut out);
+            depthwise_plane(&g, &x, &k, &mut out, &mut scratch);
             let want = direct(&g, &x, &k);
             for (a, b) in out.iter().zip(&want) {
                 assert!((a - b).abs() < 1e-5, "{g:?}: {a} against {b}");
@@ -464,13 +629,14 @@ mod tests {
     #[test]
     fn the_gradients_are_the_adjoints_of_the_direct_sum() {
         let k: [f32; 9] = std::array::from_fn(|i| (i as f32 * 0.3).sin() - 0.2);
-        for g in shapes() {
-            let x = values(g.h * g.w, 0.41);
-            let gout = values(g.oh * g.ow, 0.23);
+        let (mut sx, mut sw) = (PlaneScratch::default(), PlaneScratch::default());
+        for (g, seed) in shapes().into_iter().flat_map(|g| [(g, 0.23), (g, 0.29)]) {
+            let x = values(g.h * g.w, 0.41 + seed);
+            let gout = values(g.oh * g.ow, seed);
             let fx = direct(&g, &x, &k);
             let lhs: f32 = gout.iter().zip(&fx).map(|(a, b)| a * b).sum();
             let mut gx = vec![f32::NAN; g.h * g.w];
-            depthwise_plane_x_grad(&g, &k, &gout, &mut gx);
+            depthwise_plane_x_grad(&g, &k, &gout, &mut gx, &mut sx);
             let via_x: f32 = gx.iter().zip(&x).map(|(a, b)| a * b).sum();
             assert!(
                 (lhs - via_x).abs() < 1e-3,
@@ -484,8 +650,13 @@ mod tests {
                 let want: f32 = gout.iter().zip(&fe).map(|(a, b)| a * b).sum();
                 assert!((gi - want).abs() < 1e-4, "{g:?} cell {i}");
             }
+            if g.stride == 1 {
+                let mut plane = gout.clone();
+                depthwise_plane_x_grad_in_place(&g, &k, &mut plane, &mut sx);
+                assert_eq!(plane, gx, "{g:?}: in place");
+            }
             let mut acc = [1.0f32; 9];
-            depthwise_plane_w_grad(&g, &x, &gout, &mut acc);
+            depthwise_plane_w_grad(&g, &x, &gout, &mut acc, &mut sw);
             for t in 0..9 {
                 let mut e = [0.0; 9];
                 e[t] = 1.0;
@@ -496,22 +667,6 @@ mod tests {
                     "{g:?} tap {t}: {} against {want}",
                     acc[t]
                 );
-            }
-        }
-    }
-
-    #[test]
-    fn tap_ranges_stay_inside_the_input() {
-        for n in 1..12 {
-            for stride in [1, 2] {
-                let g = Geometry::same(n, n, stride);
-                for t in 0..3 {
-                    let r = valid(t, stride, g.top, n, g.oh);
-                    for o in 0..g.oh {
-                        let inside = (o * stride + t).checked_sub(g.top).is_some_and(|i| i < n);
-                        assert_eq!(r.contains(&o), inside, "n {n} s {stride} t {t} o {o}");
-                    }
-                }
             }
         }
     }
@@ -554,13 +709,16 @@ mod tests {
             };
             let loss = |x: &[f32]| weighted(&norm_of(x, gamma, beta), x);
             let n = norm_of(&x, gamma, beta);
-            let mut sums = [0.0f64; 2];
-            for (p, rp) in x.chunks(len).zip(r.chunks(len)) {
-                batch_norm_plane_sums(&n, p, rp, &mut sums);
-            }
-            let mut gx = vec![0.0; planes * len];
+            let mut gx = vec![f32::NAN; planes * len];
             for ((p, rp), g) in x.chunks(len).zip(r.chunks(len)).zip(gx.chunks_mut(len)) {
-                batch_norm_plane_x_grad(&n, &sums, planes * len, p, rp, g);
+                batch_norm_plane_pass(&n, p, rp, g);
+            }
+            let mut sums = [0.0f64; 2];
+            for (p, g) in x.chunks(len).zip(gx.chunks(len)) {
+                batch_norm_plane_sums(&n, p, g, &mut sums);
+            }
+            for (p, g) in x.chunks(len).zip(gx.chunks_mut(len)) {
+                batch_norm_plane_x_grad(&n, &sums, planes * len, p, g);
             }
             let h = 2e-3f32;
             for i in 0..x.len() {
