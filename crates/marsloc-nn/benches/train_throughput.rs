@@ -7,7 +7,7 @@
 //! by burn's own layers.
 //!
 //! `cargo bench -p marsloc-nn --bench train_throughput [-- STEPS]` prints a
-//! Markdown table; `bench/train.sh` runs it beside Keras on TensorFlow.
+//! Markdown table (`--alpha A` keeps one width, `--own-only` the first row); `bench/train.sh` runs it beside Keras on TensorFlow.
 //! Inputs are real pairs from the simulation (synthesized terrain), made
 //! before timing so the table is the network's cost alone.
 
@@ -22,9 +22,19 @@ use marsloc_nn::train::batch_tensors;
 use std::time::Instant;
 
 fn main() {
-    let steps: usize = std::env::args()
-        .skip(1)
-        .find_map(|a| a.parse().ok())
+    // `train_throughput [STEPS] [--alpha A] [--own-only]`: the two flags
+    // keep one width or the own-operations row alone, for paired runs.
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let flag = |name: &str| args.iter().position(|a| a == name);
+    let alpha_only: Option<f64> = flag("--alpha").map(|i| {
+        args.get(i + 1)
+            .and_then(|a| a.parse().ok())
+            .expect("--alpha takes a width, such as 1.0")
+    });
+    let own_only = flag("--own-only").is_some();
+    let steps: usize = (0..args.len())
+        .filter(|&i| i == 0 || args[i - 1] != "--alpha")
+        .find_map(|i| args[i].parse().ok())
         .unwrap_or(8);
     let batch = 32;
     let dem = synthesize(&TerrainConfig {
@@ -61,8 +71,14 @@ fn main() {
         ),
         (OwnOps::NONE, "burn's layers"),
     ];
-    for alpha in [0.35, 1.0] {
-        for (ops, layers) in variants {
+    let alphas = [0.35, 1.0]
+        .into_iter()
+        .filter(|a| alpha_only.is_none_or(|o| o == *a));
+    for alpha in alphas {
+        for (ops, layers) in variants
+            .into_iter()
+            .take(if own_only { 1 } else { variants.len() })
+        {
             marsloc_nn::ops::set_own_ops(ops);
             let cfg = ModelConfig {
                 alpha,
