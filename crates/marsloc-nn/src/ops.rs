@@ -426,24 +426,22 @@ impl Backward<Flex, 3> for NormBackward {
         checkpointer: &mut Checkpointer,
     ) {
         let [node_x, node_gamma, node_beta] = ops.parents;
-        let gout = grads.consume::<Flex>(&ops.node).to_contiguous();
+        // The output gradient's buffer becomes the input gradient.
+        let mut gx = owned(grads.consume::<Flex>(&ops.node));
         let (x_state, norms) = ops.state;
         let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
         let x = x.to_contiguous();
         let [n, c, h, w] = dims4(&x.shape(), "input");
         let plane = h * w;
-        let (xs, gs) = (f32s(&x), f32s(&gout));
+        let xs = f32s(&x);
         // The output gradient passed through the activation, then each
-        // channel's two sums over it, then (in place) the input gradient.
+        // channel's two sums over it, then the input gradient, all in place.
         let chunk = (4096 / plane.max(1)).max(1);
-        let mut gx = vec![0.0f32; n * c * plane];
-        gx.par_chunks_mut(plane.max(1))
+        let gxs = gx.storage_mut::<f32>();
+        gxs.par_chunks_mut(plane.max(1))
             .with_min_len(chunk)
             .enumerate()
-            .for_each(|(i, o)| {
-                let at = i * plane;
-                batch_norm_plane_pass(&norms[i % c], &xs[at..][..plane], &gs[at..][..plane], o)
-            });
+            .for_each(|(i, o)| batch_norm_plane_pass(&norms[i % c], &xs[i * plane..][..plane], o));
         let sums: Vec<[f64; 2]> = (0..c)
             .into_par_iter()
             .map(|ci| {
@@ -453,7 +451,7 @@ impl Backward<Flex, 3> for NormBackward {
                     batch_norm_plane_sums(
                         &norms[ci],
                         &xs[at..][..plane],
-                        &gx[at..][..plane],
+                        &gxs[at..][..plane],
                         &mut acc,
                     );
                 }
@@ -461,7 +459,7 @@ impl Backward<Flex, 3> for NormBackward {
             })
             .collect();
         if let Some(node) = node_x {
-            gx.par_chunks_mut(plane.max(1))
+            gxs.par_chunks_mut(plane.max(1))
                 .with_min_len(chunk)
                 .enumerate()
                 .for_each(|(i, o)| {
@@ -474,7 +472,7 @@ impl Backward<Flex, 3> for NormBackward {
                         o,
                     )
                 });
-            grads.register::<Flex>(node.id, tensor(gx, [n, c, h, w]));
+            grads.register::<Flex>(node.id, gx);
         }
         let per_channel = |k: usize| {
             let v: Vec<f32> = sums.iter().map(|s| s[k] as f32).collect();

@@ -184,12 +184,15 @@ impl Phases {
         for (row, start) in rows.zip(self.row_starts(g)) {
             let Some(start) = start else { continue };
             for &(ix0, offset, count) in &self.runs[..self.nruns] {
-                let src = row[ix0..].iter().step_by(self.s);
-                let at = start + offset;
-                buf[at..at + count]
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(d, &v)| *d = v);
+                let dst = &mut buf[start + offset..][..count];
+                if self.s == 1 {
+                    // One run of contiguous cells: a copy (a stride of 1
+                    // through `step_by` is a scalar loop).
+                    dst.copy_from_slice(&row[ix0..][..count]);
+                } else {
+                    let src = row[ix0..].iter().step_by(self.s);
+                    dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v);
+                }
             }
         }
     }
@@ -204,9 +207,13 @@ impl Phases {
             row.fill(0.0);
             let Some(start) = start else { continue };
             for &(ix0, offset, count) in &self.runs[..self.nruns] {
-                let dst = row[ix0..].iter_mut().step_by(self.s);
-                let at = start + offset;
-                dst.zip(&buf[at..at + count]).for_each(|(d, &v)| *d = v);
+                let src = &buf[start + offset..][..count];
+                if self.s == 1 {
+                    row[ix0..][..count].copy_from_slice(src);
+                } else {
+                    let dst = row[ix0..].iter_mut().step_by(self.s);
+                    dst.zip(src).for_each(|(d, &v)| *d = v);
+                }
             }
         }
     }
@@ -437,22 +444,24 @@ impl ChannelNorm {
         (scale, self.beta - self.mean * scale)
     }
 
-    /// The activation's gradient applied: `pass(x, g)` is the output
-    /// gradient `g` where the activation passes it at input `x` (ReLU6
-    /// strictly inside (0, 6) of the normalised value; no activation
-    /// everywhere) and 0 where it does not. A select, not a branch or an
-    /// integer conversion, so a map over it vectorises ([`batch_norm_plane_pass`]).
+    /// The activation's gradient as a factor: `gate(x)` is 1 where the
+    /// activation passes the output gradient at input `x` (ReLU6 strictly
+    /// inside (0, 6) of the normalised value; no activation everywhere) and
+    /// 0 where it does not. A factor, not a select of the gradient itself,
+    /// so applying it in place ([`batch_norm_plane_pass`]) compiles to plain
+    /// vector stores: a select between a value and itself becomes a
+    /// conditional store, which AVX2 runs as a masked store, slow on AMD.
     #[inline(always)]
-    fn pass(&self) -> impl Fn(f32, f32) -> f32 {
+    fn gate(&self) -> impl Fn(f32) -> f32 {
         let (scale, shift) = self.affine();
         let (lo, hi) = if self.relu6 {
             (0.0, 6.0)
         } else {
             (f32::NEG_INFINITY, f32::INFINITY)
         };
-        move |x, g| {
+        move |x| {
             let p = x * scale + shift;
-            if (p > lo) & (p < hi) { g } else { 0.0 }
+            if (p > lo) & (p < hi) { 1.0 } else { 0.0 }
         }
     }
 }
@@ -500,13 +509,15 @@ pub fn batch_norm_plane(n: &ChannelNorm, x: &[f32], out: &mut [f32]) {
 
 multiversion! {
 /// The output gradient of one plane of [`batch_norm_plane`] passed back
-/// through its activation: `gout` where the activation passes it at `x`,
-/// 0 elsewhere, into `out`. A map of its own, since the compiler
-/// vectorises the activation's select in a map but not inside a sum.
-pub fn batch_norm_plane_pass(n: &ChannelNorm, x: &[f32], gout: &[f32], out: &mut [f32]) {
-    let passed = n.pass();
-    for ((o, &v), &g) in out.iter_mut().zip(x).zip(gout) {
-        *o = passed(v, g);
+/// through its activation, in place: `g` (the output gradient) becomes
+/// `g` where the activation passes it at `x` and 0 elsewhere (a zero may
+/// carry `g`'s sign, and a non-finite `g` stays non-finite). A map of its own, since the compiler
+/// vectorises the activation's gate in a map but not inside a sum; in
+/// place, so the layer's input gradient needs no buffer of its own.
+pub fn batch_norm_plane_pass(n: &ChannelNorm, x: &[f32], g: &mut [f32]) {
+    let gate = n.gate();
+    for (o, &v) in g.iter_mut().zip(x) {
+        *o *= gate(v);
     }
 }
 }
@@ -709,9 +720,9 @@ mod tests {
             };
             let loss = |x: &[f32]| weighted(&norm_of(x, gamma, beta), x);
             let n = norm_of(&x, gamma, beta);
-            let mut gx = vec![f32::NAN; planes * len];
-            for ((p, rp), g) in x.chunks(len).zip(r.chunks(len)).zip(gx.chunks_mut(len)) {
-                batch_norm_plane_pass(&n, p, rp, g);
+            let mut gx = r.clone();
+            for (p, g) in x.chunks(len).zip(gx.chunks_mut(len)) {
+                batch_norm_plane_pass(&n, p, g);
             }
             let mut sums = [0.0f64; 2];
             for (p, g) in x.chunks(len).zip(gx.chunks(len)) {
