@@ -26,11 +26,17 @@ fn main() {
     // keep one width or the own-operations row alone, for paired runs.
     let args: Vec<String> = std::env::args().skip(1).collect();
     let flag = |name: &str| args.iter().position(|a| a == name);
-    let alpha_only: Option<f64> = flag("--alpha").map(|i| {
-        args.get(i + 1)
-            .and_then(|a| a.parse().ok())
-            .expect("--alpha takes a width, such as 1.0")
-    });
+    const WIDTHS: [f64; 2] = [0.35, 1.0];
+    let alpha_only: Option<f64> =
+        flag("--alpha").map(|i| match args.get(i + 1).and_then(|a| a.parse().ok()) {
+            Some(a) if WIDTHS.contains(&a) => a,
+            _ => {
+                eprintln!(
+                    "train_throughput: --alpha takes one of the benchmark's widths, 0.35 or 1.0"
+                );
+                std::process::exit(2);
+            }
+        });
     let own_only = flag("--own-only").is_some();
     let steps: usize = (0..args.len())
         .filter(|&i| i == 0 || args[i - 1] != "--alpha")
@@ -71,7 +77,7 @@ fn main() {
         ),
         (OwnOps::NONE, "burn's layers"),
     ];
-    let alphas = [0.35, 1.0]
+    let alphas = WIDTHS
         .into_iter()
         .filter(|a| alpha_only.is_none_or(|o| o == *a));
     for alpha in alphas {

@@ -20,9 +20,9 @@
 //! vectorises however narrow the rows are (the deep layers' 5 x 5 and
 //! 3 x 3 maps, where walking row by row spent its time on bounds), with no
 //! edge cases. A worker reuses its layout buffers across planes
-//! ([`PlaneScratch`]). Batch norm's backward pass maps the activation's
-//! gate over a plane first and sums afterwards, since the compiler
-//! vectorises the gate's select in a map but not inside a sum. Every
+//! ([`PlaneScratch`]). Batch norm's backward pass applies the activation's
+//! gate (a 0/1 factor) to a plane in place first and sums afterwards,
+//! since the compiler vectorises the gate in a map but not inside a sum. Every
 //! output value is computed by one loop in a
 //! fixed order, so results do not depend on the thread count. Each kernel
 //! is compiled twice, portable and for AVX2 + FMA, and picks one at run
