@@ -27,8 +27,9 @@
 
 use crate::error::{Error, Result};
 use crate::train::{
-    CheckpointState, DataConfig, OptimizerKind, Shaping, Start, TrainOptions, epoch_bar,
-    load_checkpoint_state, load_dem, make_optimizer_of, resolve_path, save_checkpoint_state,
+    CheckpointState, DataConfig, LrSchedule, OptimizerKind, Shaping, Start, TrainOptions,
+    epoch_bar, load_checkpoint_state, load_dem, make_optimizer_of, resolve_path,
+    save_checkpoint_state,
 };
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -171,6 +172,10 @@ pub struct DenseTrainSettings {
     pub optimizer: OptimizerKind,
     /// Learning rate.
     pub learning_rate: f64,
+    /// How the rate moves over the steps: warm-up and cosine decay
+    /// (`lr_schedule = { warmup_steps = 200, cosine_epochs = 40, final_rate
+    /// = 1e-6 }`); by default constant.
+    pub lr_schedule: LrSchedule,
     /// Pairs per step.
     pub batch_size: usize,
     /// Most epochs.
@@ -243,6 +248,7 @@ impl Default for DenseTrainSettings {
         Self {
             optimizer: OptimizerKind::Adam,
             learning_rate: 1e-3,
+            lr_schedule: LrSchedule::default(),
             batch_size: 16,
             epochs: 40,
             steps_per_epoch: 50,
@@ -405,6 +411,7 @@ impl Validate for DenseTrainConfig {
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate must be positive");
         }
+        t.lr_schedule.check(t.learning_rate)?;
         t.start.validate()?;
         match &t.start {
             Start::Backbone(_) => {
@@ -958,7 +965,10 @@ pub fn train_dense(
             }
             let surrogate = surrogate.expect("training pass gives a surrogate");
             let grads = GradientsParams::from_grads(surrogate.backward(), &net);
-            net = optim.step(t.learning_rate, net, grads);
+            let lr = t
+                .lr_schedule
+                .rate(t.learning_rate, index as usize, t.steps_per_epoch);
+            net = optim.step(lr, net, grads);
             loss_sum += loss;
             let rate =
                 ((step + 1) * t.batch_size) as f64 / started.elapsed().as_secs_f64().max(1e-9);

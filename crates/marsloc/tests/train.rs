@@ -684,7 +684,16 @@ fn grouped_pairs_train_reproducibly_and_differ_from_independent_ones() {
 #[test]
 fn a_finished_run_extends_to_the_run_it_would_have_been() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_start_config(dir.path(), 1, 3);
+    let plain = tiny_start_config(dir.path(), 1, 3);
+    // With a warm-up and a cosine decay longer than the first run: the
+    // rate of a step depends on its number alone, so the extended run
+    // takes the steps the longer one takes.
+    let cfg = dir.path().join("scheduled.toml");
+    let text = std::fs::read_to_string(&plain).unwrap().replace(
+        "[train]\n",
+        "[train]\nlr_schedule = { warmup_steps = 2, cosine_epochs = 2, final_rate = 1e-5 }\n",
+    );
+    std::fs::write(&cfg, text).unwrap();
     let run = dir.path().join("run");
     train_at_one_thread(&cfg, &run, &[]);
     let extend = |epochs: &str| {
@@ -714,6 +723,13 @@ fn a_finished_run_extends_to_the_run_it_would_have_been() {
     assert_eq!(learned_metrics(&run).len(), 3);
     assert_eq!(learned_metrics(&run), learned_metrics(&whole));
     assert!(weights(&run) == weights(&whole), "extended weights differ");
+    // The schedule is applied: the constant rate trains other weights.
+    let constant = dir.path().join("constant");
+    train_at_one_thread(&plain, &constant, &["--epochs", "3"]);
+    assert!(
+        weights(&constant) != weights(&whole),
+        "the schedule changed nothing"
+    );
     // Not fewer epochs than it has, and no other override.
     let out = extend("2");
     assert!(!out.status.success());

@@ -3,6 +3,7 @@
 
 use crate::error::{Error, Result};
 use crate::loss::{Loss, LossKind};
+use crate::train::schedule::LrSchedule;
 use crate::train::start::{Start, migrate_legacy_start};
 use burn::optim::momentum::MomentumConfig;
 use burn::optim::{AdamConfig, ModuleOptimizer, SgdConfig};
@@ -41,6 +42,10 @@ pub struct TrainSettings {
     pub optimizer: OptimizerKind,
     /// Learning rate (thesis: "low"; no value given).
     pub learning_rate: f64,
+    /// How the rate moves over the steps: warm-up and cosine decay
+    /// (`lr_schedule = { warmup_steps = 200, cosine_epochs = 40, final_rate
+    /// = 1e-6 }`); by default constant.
+    pub lr_schedule: LrSchedule,
     /// SGD momentum, 0 for none.
     pub momentum: f64,
     /// Pairs per step.
@@ -99,6 +104,7 @@ impl Default for TrainSettings {
         Self {
             optimizer: OptimizerKind::Sgd,
             learning_rate: 1e-3,
+            lr_schedule: LrSchedule::default(),
             momentum: 0.0,
             batch_size: 32,
             epochs: 100,
@@ -264,6 +270,7 @@ impl Validate for TrainConfig {
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate must be positive");
         }
+        t.lr_schedule.check(t.learning_rate)?;
         if !(0.0..1.0).contains(&t.momentum) {
             return bad("train.momentum must be in [0, 1)");
         }

@@ -32,6 +32,7 @@
 mod checkpoint;
 mod config;
 mod report;
+mod schedule;
 mod start;
 
 pub(crate) use checkpoint::{CheckpointState, load_checkpoint_state, save_checkpoint_state};
@@ -40,6 +41,7 @@ pub(crate) use config::resolve_path;
 pub use config::{DataConfig, OptimizerKind, TrainConfig, TrainSettings, load_dem};
 pub(crate) use report::epoch_bar;
 pub use report::{EpochMetrics, correlation};
+pub use schedule::LrSchedule;
 pub use start::{
     Shaping, Start, blur_depthwise, load_backbone, mirror_global, zero_residual_gammas,
 };
@@ -527,7 +529,12 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
                 )));
             }
             let grads = GradientsParams::from_grads(loss.backward(), &net);
-            net = optim.step(t.learning_rate, net, grads);
+            let lr = t.lr_schedule.rate(
+                t.learning_rate,
+                state.epoch * t.steps_per_epoch + state.step,
+                t.steps_per_epoch,
+            );
+            net = optim.step(lr, net, grads);
             state.step += 1;
             state.loss_sum += value;
             let secs = started.elapsed().as_secs_f64();
