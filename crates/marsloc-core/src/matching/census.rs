@@ -12,8 +12,8 @@
 //!
 //! The Hamming sums take one of two ways, whichever a cost model expects to
 //! be cheaper: for a well-observed map, 24 bit-plane correlations by FFT
-//! (the NCC plan's `realfft`/`rustfft` transforms), rounded back to exact
-//! integers ([`fft_sums`]); for a sparse one, SIMD kernels chosen at run
+//! (the NCC plan's `rustfft` transforms, two planes per complex map),
+//! rounded back to exact integers ([`fft_sums`]); for a sparse one, SIMD kernels chosen at run
 //! time, written here by hand because no crate correlates bit codes over a
 //! window and a per-cell popcount library call would cost more than the
 //! sums themselves. Both ways and every kernel give the same integers as
@@ -202,9 +202,13 @@ impl SumsBy {
     /// 2-core AMD EPYC (AVX2) machines on 2026-12-18: 17.5 ms summing
     /// directly for 5,776 cells over 100 x 100 placements, 6.5 ms by FFT on
     /// a 192 x 192 plan. A CPU with AVX-512 sums directly about twice as
-    /// fast; the choice then costs only time, never a score.
+    /// fast; the choice then costs only time, never a score. Since the bit
+    /// planes are correlated in complex pairs, the FFT takes 0.76 of that
+    /// time (the bench's grid, 2.5-2.6 ms against 3.3-3.4 ms in two
+    /// alternating runs of each on 2026-12-22), so its constant is 0.76 of
+    /// the 3.5 measured then.
     const DIRECT_NS: f64 = 0.30;
-    const FFT_NS: f64 = 3.5;
+    const FFT_NS: f64 = 2.7;
 
     /// The way expected to be cheaper for `cells` valid template cells over
     /// `ow x oh` placements, with a `(w, h)` FFT plan.
@@ -272,16 +276,18 @@ fn fft_sums(
         height: th,
         width: tw,
     };
-    // Groups of bits correlated side by side on the pool's threads; the
-    // rounding below makes the sums the same integers for any grouping.
-    let per_group = 24usize.div_ceil(rayon::current_num_threads().clamp(1, 24));
+    // Groups of bits correlated side by side on the pool's threads, each an
+    // even number of bits, correlated two at a time as the real and
+    // imaginary parts of one complex map; the rounding below makes the sums
+    // the same integers for any grouping.
+    let per_group = 2 * 12usize.div_ceil(rayon::current_num_threads().clamp(1, 12));
     let partial: Vec<Vec<f32>> = (0..24)
         .step_by(per_group)
         .collect::<Vec<_>>()
         .into_par_iter()
         .map(|first| {
             let bits = per_group.min(24 - first);
-            plan.ccorr_channels_by_rows(
+            plan.ccorr_channel_pairs_by_rows(
                 shape(bits),
                 &bit_row(image, iw, first),
                 &bit_row(templ, tw, first),

@@ -223,6 +223,34 @@ mod tests {
             assert!((a - b).abs() < 1e-3, "{a} {b}");
         }
         assert!(plan.ccorr_channels(&gv[1..], &tv, t).is_err());
+        // Channels in complex pairs, by rows: the same sums, for an odd
+        // count (the last pair's imaginary part empty) and an even one.
+        for channels in [3, 4] {
+            let t = MapShape { channels, ..t };
+            let g = MapShape { channels, ..g };
+            let (tv, gv) = (random(t.len(), 10), random(g.len(), 11));
+            let direct = correlate_valid(&tv, t, &gv, g).unwrap();
+            let paired = plan
+                .ccorr_channel_pairs_by_rows(
+                    t,
+                    &|c, r, row| {
+                        row.copy_from_slice(&gv[(c * g.height + r) * g.width..][..g.width])
+                    },
+                    &|c, r, row| {
+                        row.copy_from_slice(&tv[(c * t.height + r) * t.width..][..t.width])
+                    },
+                )
+                .unwrap();
+            assert_eq!(paired.len(), direct.len());
+            for (a, b) in paired.iter().zip(&direct) {
+                assert!((a - b).abs() < 1e-3, "{channels} channels: {a} {b}");
+            }
+        }
+        let too_wide = MapShape { width: 24, ..t };
+        assert!(
+            plan.ccorr_channel_pairs_by_rows(too_wide, &|_, _, _| (), &|_, _, _| ())
+                .is_err()
+        );
         // The kept spectra give the same scores and both adjoints.
         let spectra = plan.channel_spectra(&gv, &tv, t).unwrap();
         let close = |a: &[f32], b: &[f32], what: &str| {

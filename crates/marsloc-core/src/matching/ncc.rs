@@ -16,7 +16,7 @@ use crate::raster::Raster;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 /// Row-major 2-D data: `width x height` values.
 #[derive(Debug, Clone, Copy)]
@@ -135,7 +135,13 @@ pub struct CcorrPlan {
     row_inv: Arc<dyn ComplexToReal<f32>>,
     col_fwd: Arc<dyn rustfft::Fft<f32>>,
     col_inv: Arc<dyn rustfft::Fft<f32>>,
+    /// Complex transforms along rows (forward, inverse), planned on first
+    /// use: only [`CcorrPlan::ccorr_channel_pairs_by_rows`] needs them.
+    complex_rows: OnceLock<ComplexRows>,
 }
+
+/// Forward and inverse complex transforms of a plan's row length.
+type ComplexRows = (Arc<dyn rustfft::Fft<f32>>, Arc<dyn rustfft::Fft<f32>>);
 
 impl std::fmt::Debug for CcorrPlan {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -160,7 +166,19 @@ impl CcorrPlan {
             row_inv: real.plan_fft_inverse(w),
             col_fwd: complex.plan_fft_forward(h),
             col_inv: complex.plan_fft_inverse(h),
+            complex_rows: OnceLock::new(),
         }
+    }
+
+    /// The complex row transforms, planned on first use.
+    fn complex_rows(&self) -> &ComplexRows {
+        self.complex_rows.get_or_init(|| {
+            let mut planner = FftPlanner::<f32>::new();
+            (
+                planner.plan_fft_forward(self.w),
+                planner.plan_fft_inverse(self.w),
+            )
+        })
     }
 
     /// The image size the plan was built for (width, height).
@@ -367,6 +385,97 @@ impl CcorrPlan {
         image_row: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
         templ_row: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
     ) -> Result<Vec<f32>> {
+        let placements = self.row_template_placements(t)?;
+        Ok(self.ccorr_channel_rows(t, image_row, templ_row, placements))
+    }
+
+    /// The same sums as [`CcorrPlan::ccorr_channels_by_rows`] (within f32
+    /// rounding), by complex transforms of channel pairs: channels `2p`
+    /// and `2p + 1` are the real and imaginary parts of one complex map on
+    /// each side, and the real part of the two maps' correlation (the
+    /// template's conjugated) is the sum of the two channels' correlations.
+    /// So `c` channels take `ceil(c / 2)` complex transforms a side and no
+    /// spectrum is split. A complex transform costs about two real ones,
+    /// but the rows go through rustfft's batched transforms without
+    /// realfft's per-row pre- and post-processing, which was the largest
+    /// single cost of census's sums (13 % of a census evaluation in `perf`).
+    pub fn ccorr_channel_pairs_by_rows(
+        &self,
+        t: super::correlate::MapShape,
+        image_row: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
+        templ_row: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
+    ) -> Result<Vec<f32>> {
+        let (ow, oh) = self.row_template_placements(t)?;
+        let (iw, ih) = self.image;
+        let (fwd, inv) = self.complex_rows();
+        let (w, h) = (self.w, self.h);
+        let zero = Complex::new(0.0f32, 0.0);
+        let mut scratch = vec![
+            zero;
+            [
+                fwd.get_inplace_scratch_len(),
+                inv.get_inplace_scratch_len(),
+                self.col_fwd.get_inplace_scratch_len(),
+                self.col_inv.get_inplace_scratch_len()
+            ]
+            .into_iter()
+            .max()
+            .unwrap_or(0)
+        ];
+        let mut rows = vec![zero; w * h];
+        let (mut re, mut im) = (vec![0.0f32; iw], vec![0.0f32; iw]);
+        // The 2-D spectrum of channels `first` and `first + 1` (zero where
+        // past the last channel) of a `width x height` source, left
+        // transposed (`w` rows of `h`) in `out`.
+        let mut spectrum = |first: usize,
+                            width: usize,
+                            height: usize,
+                            fill: &dyn Fn(usize, usize, &mut [f32]),
+                            out: &mut [Complex<f32>]| {
+            for r in 0..height {
+                fill(first, r, &mut re[..width]);
+                if first + 1 < t.channels {
+                    fill(first + 1, r, &mut im[..width]);
+                } else {
+                    im[..width].fill(0.0);
+                }
+                let row = &mut rows[r * w..(r + 1) * w];
+                for ((z, &a), &b) in row.iter_mut().zip(&re[..width]).zip(&im[..width]) {
+                    *z = Complex::new(a, b);
+                }
+                row[width..].fill(zero);
+            }
+            // Rows past the source are zero, and so are their transforms.
+            rows[height * w..].fill(zero);
+            fwd.process_with_scratch(&mut rows[..height * w], &mut scratch);
+            transpose::transpose(&rows, out, w, h);
+            self.col_fwd.process_with_scratch(out, &mut scratch);
+        };
+        let mut acc = vec![zero; w * h];
+        let (mut fi, mut ft) = (vec![zero; w * h], vec![zero; w * h]);
+        for first in (0..t.channels).step_by(2) {
+            spectrum(first, iw, ih, image_row, &mut fi);
+            spectrum(first, t.width, t.height, templ_row, &mut ft);
+            for ((a, x), y) in acc.iter_mut().zip(&fi).zip(&ft) {
+                *a += x * y.conj();
+            }
+        }
+        self.col_inv.process_with_scratch(&mut acc, &mut scratch);
+        transpose::transpose(&acc, &mut rows, h, w);
+        inv.process_with_scratch(&mut rows[..oh * w], &mut scratch);
+        let scale = 1.0 / (w * h) as f32;
+        let mut out = vec![0.0f32; ow * oh];
+        for (o, row) in out.chunks_mut(ow).zip(rows.chunks(w)) {
+            for (v, z) in o.iter_mut().zip(row) {
+                *v = z.re * scale;
+            }
+        }
+        Ok(out)
+    }
+
+    /// Checks that a template of shape `t` fits the plan's image and gives
+    /// the valid placements (width, height).
+    fn row_template_placements(&self, t: super::correlate::MapShape) -> Result<(usize, usize)> {
         let (iw, ih) = self.image;
         if t.channels == 0 || t.is_empty() || t.width > iw || t.height > ih {
             return Err(Error::invalid(format!(
@@ -374,12 +483,7 @@ impl CcorrPlan {
                 t.channels, t.width, t.height
             )));
         }
-        Ok(self.ccorr_channel_rows(
-            t,
-            image_row,
-            templ_row,
-            (iw - t.width + 1, ih - t.height + 1),
-        ))
+        Ok((iw - t.width + 1, ih - t.height + 1))
     }
 
     /// The body of the two channel correlations, for checked shapes.
