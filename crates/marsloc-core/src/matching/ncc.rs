@@ -335,7 +335,9 @@ impl CcorrPlan {
     /// template over a channel-major image of the plan's size, summed over
     /// channels: the same scores as
     /// [`correlate_valid`](super::correlate::correlate_valid), by FFT (one
-    /// inverse transform for all channels).
+    /// inverse transform for all channels; two channels per complex
+    /// transform, [`CcorrPlan::ccorr_channel_pairs_by_rows`], where there
+    /// are several).
     pub fn ccorr_channels(
         &self,
         image: &[f32],
@@ -366,12 +368,17 @@ impl CcorrPlan {
             },
         )?;
         let plane_t = t.width * t.height;
-        Ok(self.ccorr_channel_rows(
-            t,
-            &|c, r, row| row.copy_from_slice(&image[c * iw * ih + r * iw..][..iw]),
-            &|c, r, row| row.copy_from_slice(&templ[c * plane_t + r * t.width..][..t.width]),
-            (ow, oh),
-        ))
+        let image_row = |c: usize, r: usize, row: &mut [f32]| {
+            row.copy_from_slice(&image[c * iw * ih + r * iw..][..iw])
+        };
+        let templ_row = |c: usize, r: usize, row: &mut [f32]| {
+            row.copy_from_slice(&templ[c * plane_t + r * t.width..][..t.width])
+        };
+        if t.channels >= 2 {
+            // Two channels per complex transform (see the method).
+            return self.ccorr_channel_pairs_by_rows(t, &image_row, &templ_row);
+        }
+        Ok(self.ccorr_channel_rows(t, &image_row, &templ_row, (ow, oh)))
     }
 
     /// [`CcorrPlan::ccorr_channels`] of channels whose rows the callbacks
