@@ -89,9 +89,26 @@ pub fn sobel_magnitude(raster: &Raster) -> Result<Raster> {
         g.gx.data()
             .iter()
             .zip(g.gy.data())
-            .map(|(x, y)| x.hypot(*y))
+            .map(|(&x, &y)| magnitude(x, y))
             .collect();
     raster.with_data(mag)
+}
+
+/// `x.hypot(y)`, bit for bit where libm is glibc's (whose `hypotf` is this
+/// computation in double precision: exact squares, one rounded sum, a
+/// correctly rounded square root; a test holds them equal), but inline, so
+/// that a map of magnitudes vectorises instead of calling libm per cell
+/// (`hypotf` was 3 % of a census evaluation in `perf`). An infinite
+/// component gives infinity even beside NaN, as `hypot` does.
+#[inline]
+pub fn magnitude(x: f32, y: f32) -> f32 {
+    let (a, b) = (f64::from(x), f64::from(y));
+    let m = (a * a + b * b).sqrt() as f32;
+    if x.is_infinite() || y.is_infinite() {
+        f32::INFINITY
+    } else {
+        m
+    }
 }
 
 /// Slope as rise over run (metres per metre): the Sobel gradient divided by
@@ -105,7 +122,7 @@ pub fn slope(raster: &Raster) -> Result<Raster> {
         g.gx.data()
             .iter()
             .zip(g.gy.data())
-            .map(|(x, y)| (x * kx).hypot(y * ky))
+            .map(|(x, y)| magnitude(x * kx, y * ky))
             .collect();
     raster.with_data(s)
 }
@@ -114,6 +131,56 @@ pub fn slope(raster: &Raster) -> Result<Raster> {
 mod tests {
     use super::*;
     use crate::raster::GeoTransform;
+
+    #[test]
+    fn magnitude_is_hypot_bit_for_bit() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let special = [
+            0.0,
+            -0.0,
+            1.0,
+            f32::MIN_POSITIVE,
+            1e-45,
+            f32::MAX,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        let mut pairs: Vec<(f32, f32)> = special
+            .iter()
+            .flat_map(|&x| special.iter().map(move |&y| (x, y)))
+            .collect();
+        for k in 0..200_000 {
+            let bits = next();
+            let (x, y) = if k % 2 == 0 {
+                // Any bit pattern: every exponent, subnormals, NaN.
+                (
+                    f32::from_bits(bits as u32),
+                    f32::from_bits((bits >> 32) as u32),
+                )
+            } else {
+                // Gradient-like values.
+                (
+                    (bits as i32) as f32 * 1e-6,
+                    ((bits >> 32) as i32) as f32 * 1e-7,
+                )
+            };
+            pairs.push((x, y));
+        }
+        for (x, y) in pairs {
+            let (want, got) = (x.hypot(y), magnitude(x, y));
+            assert!(
+                want.to_bits() == got.to_bits() || (want.is_nan() && got.is_nan()),
+                "hypot({x:e}, {y:e}) = {want:e}, magnitude {got:e}"
+            );
+        }
+    }
 
     #[test]
     fn plane_has_constant_gradient() {

@@ -144,13 +144,23 @@ impl ScoreMap {
     pub fn distinctiveness(&self, radius_m: f64) -> f32 {
         let (bi, bj, best) = self.best();
         let r = radius_m / self.step_m;
+        let r2 = r * r;
         let other = (0..self.scores.len())
             .filter(|k| {
                 let (di, dj) = (
                     (k % self.size) as f64 - bi as f64,
                     (k / self.size) as f64 - bj as f64,
                 );
-                di.hypot(dj) > r
+                // The squared distance is an exact integer, so comparing
+                // it with r^2 is `hypot > r` but where r^2's rounding could
+                // matter, which asks hypot itself (a libm call per
+                // candidate was 1.4 % of a census evaluation).
+                let d2 = di * di + dj * dj;
+                if (d2 - r2).abs() > 1e-9 * r2 {
+                    d2 > r2
+                } else {
+                    di.hypot(dj) > r
+                }
             })
             .map(|k| self.scores[k])
             .fold(f32::NEG_INFINITY, f32::max);
