@@ -26,6 +26,7 @@ use crate::error::{Error, Result};
 use crate::gradient::sobel_magnitude;
 use crate::raster::Raster;
 use rayon::prelude::*;
+use rustfft::num_complex::Complex;
 
 /// Code of a cell whose window holds no data.
 pub const INVALID: u32 = u32::MAX;
@@ -249,18 +250,20 @@ fn fft_sums(
 ) -> Option<(Vec<u32>, Vec<u32>)> {
     let (iw, ih) = plan.image_size();
     let (ow, oh) = (iw - tw + 1, ih - th + 1);
-    // Row `r` of bit `first + c` of every code as +1 / -1 (0 for no code),
-    // and of the validity mask (1 / 0).
-    fn bit_row(
+    // Row `r` of bits `first + 2p` (real) and `first + 2p + 1` (imaginary)
+    // of every code as +1 / -1 (0 for no code), and of the validity mask
+    // (1 / 0).
+    fn bit_pair_row(
         codes: &[u32],
         width: usize,
         first: usize,
-    ) -> impl Fn(usize, usize, &mut [f32]) + Sync + '_ {
-        move |c, r, row| {
-            let b = first + c;
-            for (d, &code) in row.iter_mut().zip(&codes[r * width..(r + 1) * width]) {
+    ) -> impl Fn(usize, usize, &mut [Complex<f32>]) + Sync + '_ {
+        move |p, r, row| {
+            let b = first + 2 * p;
+            for (z, &code) in row.iter_mut().zip(&codes[r * width..(r + 1) * width]) {
                 let valid = f32::from(u8::from(code != INVALID));
-                *d = valid * (2.0 * ((code >> b) & 1) as f32 - 1.0);
+                let pm = |bit: u32| valid * (2.0 * bit as f32 - 1.0);
+                *z = Complex::new(pm((code >> b) & 1), pm((code >> (b + 1)) & 1));
             }
         }
     }
@@ -287,10 +290,12 @@ fn fft_sums(
         .into_par_iter()
         .map(|first| {
             let bits = per_group.min(24 - first);
+            // Even, so every pair holds two of the group's own bits.
+            debug_assert!(bits.is_multiple_of(2));
             plan.ccorr_channel_pairs_by_rows(
                 shape(bits),
-                &bit_row(image, iw, first),
-                &bit_row(templ, tw, first),
+                &bit_pair_row(image, iw, first),
+                &bit_pair_row(templ, tw, first),
             )
         })
         .collect::<Result<_>>()

@@ -202,6 +202,27 @@ mod tests {
         assert!(correlate_valid(&random(wrong.len(), 3), wrong, &gv, g).is_err());
     }
 
+    /// Row `r` of channels `2p` (real) and `2p + 1` (imaginary, 0 past the
+    /// last) of a channel-major map.
+    fn pair_row(
+        v: &[f32],
+        s: MapShape,
+        p: usize,
+        r: usize,
+        row: &mut [rustfft::num_complex::Complex<f32>],
+    ) {
+        let at = |c: usize, x: usize| {
+            if c < s.channels {
+                v[(c * s.height + r) * s.width + x]
+            } else {
+                0.0
+            }
+        };
+        for (x, z) in row.iter_mut().enumerate() {
+            *z = rustfft::num_complex::Complex::new(at(2 * p, x), at(2 * p + 1, x));
+        }
+    }
+
     #[test]
     fn the_fft_path_gives_the_direct_scores() {
         let t = MapShape {
@@ -233,12 +254,8 @@ mod tests {
             let paired = plan
                 .ccorr_channel_pairs_by_rows(
                     t,
-                    &|c, r, row| {
-                        row.copy_from_slice(&gv[(c * g.height + r) * g.width..][..g.width])
-                    },
-                    &|c, r, row| {
-                        row.copy_from_slice(&tv[(c * t.height + r) * t.width..][..t.width])
-                    },
+                    &|p, r, row| pair_row(&gv, g, p, r, row),
+                    &|p, r, row| pair_row(&tv, t, p, r, row),
                 )
                 .unwrap();
             assert_eq!(paired.len(), direct.len());
@@ -251,6 +268,14 @@ mod tests {
             plan.ccorr_channel_pairs_by_rows(too_wide, &|_, _, _| (), &|_, _, _| ())
                 .is_err()
         );
+        // The library's own pair rows for channel-major maps read the same.
+        let mut a = vec![rustfft::num_complex::Complex::new(0.0f32, 0.0); g.width];
+        let mut b = a.clone();
+        for p in 0..2 {
+            crate::matching::ncc::channel_pairs(&gv, g.width, g.height, 3)(p, 4, &mut a);
+            pair_row(&gv, g, p, 4, &mut b);
+            assert_eq!(a, b);
+        }
         // The kept spectra give the same scores and both adjoints.
         let spectra = plan.channel_spectra(&gv, &tv, t).unwrap();
         let close = |a: &[f32], b: &[f32], what: &str| {

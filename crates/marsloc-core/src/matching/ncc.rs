@@ -143,6 +143,35 @@ pub struct CcorrPlan {
 /// Forward and inverse complex transforms of a plan's row length.
 type ComplexRows = (Arc<dyn rustfft::Fft<f32>>, Arc<dyn rustfft::Fft<f32>>);
 
+/// What writes a map's rows by channel pair for
+/// [`CcorrPlan::ccorr_channel_pairs_by_rows`]: `(pair, row, values)`.
+pub type PairRows<'a> = dyn Fn(usize, usize, &mut [Complex<f32>]) + Sync + 'a;
+
+/// Row `r` of channel pair `p` of channel-major `width x height` maps, as
+/// [`CcorrPlan::ccorr_channel_pairs_by_rows`] reads it: channel `2p` the
+/// real parts, `2p + 1` the imaginary ones (zero past the last channel).
+pub fn channel_pairs(
+    data: &[f32],
+    width: usize,
+    height: usize,
+    channels: usize,
+) -> impl Fn(usize, usize, &mut [Complex<f32>]) + Sync + '_ {
+    let plane = width * height;
+    move |p, r, row| {
+        let re = &data[2 * p * plane + r * width..][..width];
+        if 2 * p + 1 < channels {
+            let im = &data[(2 * p + 1) * plane + r * width..][..width];
+            for ((z, &a), &b) in row.iter_mut().zip(re).zip(im) {
+                *z = Complex::new(a, b);
+            }
+        } else {
+            for (z, &a) in row.iter_mut().zip(re) {
+                *z = Complex::new(a, 0.0);
+            }
+        }
+    }
+}
+
 impl std::fmt::Debug for CcorrPlan {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("CcorrPlan")
@@ -368,17 +397,20 @@ impl CcorrPlan {
             },
         )?;
         let plane_t = t.width * t.height;
-        let image_row = |c: usize, r: usize, row: &mut [f32]| {
-            row.copy_from_slice(&image[c * iw * ih + r * iw..][..iw])
-        };
-        let templ_row = |c: usize, r: usize, row: &mut [f32]| {
-            row.copy_from_slice(&templ[c * plane_t + r * t.width..][..t.width])
-        };
         if t.channels >= 2 {
             // Two channels per complex transform (see the method).
-            return self.ccorr_channel_pairs_by_rows(t, &image_row, &templ_row);
+            return self.ccorr_channel_pairs_by_rows(
+                t,
+                &channel_pairs(image, iw, ih, t.channels),
+                &channel_pairs(templ, t.width, t.height, t.channels),
+            );
         }
-        Ok(self.ccorr_channel_rows(t, &image_row, &templ_row, (ow, oh)))
+        Ok(self.ccorr_channel_rows(
+            t,
+            &|c, r, row| row.copy_from_slice(&image[c * iw * ih + r * iw..][..iw]),
+            &|c, r, row| row.copy_from_slice(&templ[c * plane_t + r * t.width..][..t.width]),
+            (ow, oh),
+        ))
     }
 
     /// [`CcorrPlan::ccorr_channels`] of channels whose rows the callbacks
@@ -406,11 +438,17 @@ impl CcorrPlan {
     /// but the rows go through rustfft's batched transforms without
     /// realfft's per-row pre- and post-processing, which was the largest
     /// single cost of census's sums (13 % of a census evaluation in `perf`).
+    ///
+    /// `image_pair(p, r, row)` writes row `r` of the image's pair `p`, channel
+    /// `2p` as the real parts and `2p + 1` as the imaginary ones (zero past
+    /// the last channel), the plan's width long; `templ_pair` the
+    /// template's, `t.width` long. The callers write each pair straight from
+    /// their own data (census: two bits of each code at once).
     pub fn ccorr_channel_pairs_by_rows(
         &self,
         t: super::correlate::MapShape,
-        image_row: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
-        templ_row: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
+        image_pair: &PairRows,
+        templ_pair: &PairRows,
     ) -> Result<Vec<f32>> {
         let (ow, oh) = self.row_template_placements(t)?;
         let (iw, ih) = self.image;
@@ -430,39 +468,26 @@ impl CcorrPlan {
             .unwrap_or(0)
         ];
         let mut rows = vec![zero; w * h];
-        let (mut re, mut im) = (vec![0.0f32; iw], vec![0.0f32; iw]);
-        // The 2-D spectrum of channels `first` and `first + 1` (zero where
-        // past the last channel) of a `width x height` source, left
+        // The 2-D spectrum of pair `p` of a `width x height` source, left
         // transposed (`w` rows of `h`) in `out`.
-        let mut spectrum = |first: usize,
-                            width: usize,
-                            height: usize,
-                            fill: &dyn Fn(usize, usize, &mut [f32]),
-                            out: &mut [Complex<f32>]| {
-            for r in 0..height {
-                fill(first, r, &mut re[..width]);
-                if first + 1 < t.channels {
-                    fill(first + 1, r, &mut im[..width]);
-                } else {
-                    im[..width].fill(0.0);
+        let mut spectrum =
+            |p: usize, width: usize, height: usize, fill: &PairRows, out: &mut [Complex<f32>]| {
+                for r in 0..height {
+                    let row = &mut rows[r * w..(r + 1) * w];
+                    fill(p, r, &mut row[..width]);
+                    row[width..].fill(zero);
                 }
-                let row = &mut rows[r * w..(r + 1) * w];
-                for ((z, &a), &b) in row.iter_mut().zip(&re[..width]).zip(&im[..width]) {
-                    *z = Complex::new(a, b);
-                }
-                row[width..].fill(zero);
-            }
-            // Rows past the source are zero, and so are their transforms.
-            rows[height * w..].fill(zero);
-            fwd.process_with_scratch(&mut rows[..height * w], &mut scratch);
-            transpose::transpose(&rows, out, w, h);
-            self.col_fwd.process_with_scratch(out, &mut scratch);
-        };
+                // Rows past the source are zero, and so are their transforms.
+                rows[height * w..].fill(zero);
+                fwd.process_with_scratch(&mut rows[..height * w], &mut scratch);
+                transpose::transpose(&rows, out, w, h);
+                self.col_fwd.process_with_scratch(out, &mut scratch);
+            };
         let mut acc = vec![zero; w * h];
         let (mut fi, mut ft) = (vec![zero; w * h], vec![zero; w * h]);
-        for first in (0..t.channels).step_by(2) {
-            spectrum(first, iw, ih, image_row, &mut fi);
-            spectrum(first, t.width, t.height, templ_row, &mut ft);
+        for p in 0..t.channels.div_ceil(2) {
+            spectrum(p, iw, ih, image_pair, &mut fi);
+            spectrum(p, t.width, t.height, templ_pair, &mut ft);
             for ((a, x), y) in acc.iter_mut().zip(&fi).zip(&ft) {
                 *a += x * y.conj();
             }
