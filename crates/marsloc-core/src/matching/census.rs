@@ -13,10 +13,10 @@
 //! The Hamming sums take one of two ways, whichever a cost model expects to
 //! be cheaper: for a well-observed map, 24 bit-plane correlations by FFT
 //! (the NCC plan's `rustfft` transforms, two planes per complex map),
-//! rounded back to exact integers ([`fft_sums`]); for a sparse one, SIMD kernels chosen at run
-//! time, written here by hand because no crate correlates bit codes over a
-//! window and a per-cell popcount library call would cost more than the
-//! sums themselves. Both ways and every kernel give the same integers as
+//! rounded back to exact integers ([`fft_sums`]); for a sparse one, SIMD
+//! kernels chosen at run time, written here by hand because no crate
+//! correlates bit codes over a window and a per-cell popcount library call
+//! would cost more than the sums themselves. Both ways and every kernel give the same integers as
 //! the cell-by-cell definition (tested).
 
 use super::correlate::MapShape;
