@@ -1005,14 +1005,16 @@ pub fn train_dense(
             seconds,
         };
         let line = format!(
-            "epoch {epoch}: train CE {:.4}, validation CE {:.4}, median error {:.2} cells, within 2 cells {:.1} %, peak mass {:.2}, T {:.1}, {:.1} pairs/s",
+            "epoch {epoch}: train CE {:.4}, validation CE {:.4}, median error {:.2} cells, within 2 cells {:.1} %, peak mass {:.2}, T {:.1}, {:.1} pairs/s{}",
             m.train_loss,
             m.val_loss,
             m.val_median_cells,
             100.0 * m.val_within_2,
             m.val_peak_mass,
             m.temperature,
-            m.pairs_per_s
+            m.pairs_per_s,
+            t.lr_schedule
+                .log_suffix(t.learning_rate, epoch, t.steps_per_epoch)
         );
         if log_lines {
             eprintln!("{line}");

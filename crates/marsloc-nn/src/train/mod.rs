@@ -584,8 +584,10 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
             train_corr,
         };
         let line = format!(
-            "epoch {epoch}: train {loss_name} {train_loss:.4} (r {train_corr:.3}), validation {val_loss:.4}, MAE {val_mae_m:.2} m, r {val_corr:.3}, {:.0} pairs/s",
-            m.pairs_per_s
+            "epoch {epoch}: train {loss_name} {train_loss:.4} (r {train_corr:.3}), validation {val_loss:.4}, MAE {val_mae_m:.2} m, r {val_corr:.3}, {:.0} pairs/s{}",
+            m.pairs_per_s,
+            t.lr_schedule
+                .log_suffix(t.learning_rate, epoch, t.steps_per_epoch)
         );
         if log_lines {
             eprintln!("{line}");

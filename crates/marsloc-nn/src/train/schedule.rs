@@ -50,6 +50,17 @@ impl LrSchedule {
         }
     }
 
+    /// `", lr R"` with the rate of the last step of epoch `epoch` (1-based)
+    /// for an epoch's log line, or nothing for a constant rate, whose lines
+    /// stay as they were.
+    pub fn log_suffix(&self, base: f64, epoch: usize, steps_per_epoch: usize) -> String {
+        if self.warmup_steps == 0 && self.cosine_epochs == 0 {
+            return String::new();
+        }
+        let last = (epoch * steps_per_epoch).saturating_sub(1);
+        format!(", lr {:.2e}", self.rate(base, last, steps_per_epoch))
+    }
+
     /// Checks the schedule against the base rate it scales.
     pub fn check(&self, base: f64) -> Result<()> {
         let f = self.final_rate;
@@ -91,6 +102,22 @@ mod tests {
         assert_eq!(r(20), r(500));
         // Monotone after the warm-up.
         assert!((4..20).all(|k| r(k + 1) < r(k)));
+    }
+
+    #[test]
+    fn the_log_names_the_rate_only_for_a_schedule() {
+        assert_eq!(LrSchedule::default().log_suffix(1e-4, 3, 10), "");
+        let s = LrSchedule {
+            cosine_epochs: 2,
+            final_rate: 1e-6,
+            ..LrSchedule::default()
+        };
+        // Epoch 2's last step is the decay's last but one.
+        assert_eq!(
+            s.log_suffix(1e-4, 2, 10),
+            format!(", lr {:.2e}", s.rate(1e-4, 19, 10))
+        );
+        assert_eq!(s.log_suffix(1e-4, 5, 10), ", lr 1.00e-6");
     }
 
     #[test]
