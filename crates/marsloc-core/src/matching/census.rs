@@ -205,7 +205,7 @@ impl SumsBy {
     /// a 192 x 192 plan. A CPU with AVX-512 sums directly about twice as
     /// fast; the choice then costs only time, never a score. Since the bit
     /// planes are correlated in complex pairs, the FFT takes 0.76 of that
-    /// time (the bench's grid, 2.5-2.6 ms against 3.3-3.4 ms in two
+    /// time (the bench's grid, 2.5-2.6 ms against 3.2-3.4 ms in four
     /// alternating runs of each on 2026-12-22), so its constant is 0.76 of
     /// the 3.5 measured then.
     const DIRECT_NS: f64 = 0.30;

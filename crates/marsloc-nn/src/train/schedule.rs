@@ -38,7 +38,7 @@ impl LrSchedule {
         let decayed = if self.cosine_epochs == 0 {
             base
         } else {
-            let horizon = (self.cosine_epochs * steps_per_epoch).max(1);
+            let horizon = self.cosine_epochs.saturating_mul(steps_per_epoch).max(1);
             let progress = step.min(horizon) as f64 / horizon as f64;
             let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
             self.final_rate + (base - self.final_rate) * cosine
@@ -57,16 +57,23 @@ impl LrSchedule {
         if self.warmup_steps == 0 && self.cosine_epochs == 0 {
             return String::new();
         }
-        let last = (epoch * steps_per_epoch).saturating_sub(1);
+        let last = epoch.saturating_mul(steps_per_epoch).saturating_sub(1);
         format!(", lr {:.2e}", self.rate(base, last, steps_per_epoch))
     }
 
-    /// Checks the schedule against the base rate it scales.
+    /// Checks the schedule against the base rate it scales: a final rate
+    /// in `[0, base]`, and none without a decay to reach it (it would be
+    /// ignored).
     pub fn check(&self, base: f64) -> Result<()> {
         let f = self.final_rate;
         if !(f.is_finite() && f >= 0.0 && f <= base) {
             return Err(Error::Config(format!(
                 "train.lr_schedule.final_rate = {f} must be between 0 and train.learning_rate = {base}"
+            )));
+        }
+        if f > 0.0 && self.cosine_epochs == 0 {
+            return Err(Error::Config(format!(
+                "train.lr_schedule.final_rate = {f} needs cosine_epochs of at least 1 to decay over"
             )));
         }
         Ok(())
@@ -131,5 +138,30 @@ mod tests {
             let e = s.check(1e-4).unwrap_err().to_string();
             assert!(e.contains("train.lr_schedule.final_rate"), "{e}");
         }
+        // A final rate with no decay to reach it.
+        let s = LrSchedule {
+            final_rate: 1e-6,
+            ..LrSchedule::default()
+        };
+        let e = s.check(1e-4).unwrap_err().to_string();
+        assert!(e.contains("needs cosine_epochs"), "{e}");
+    }
+
+    #[test]
+    fn a_decay_too_long_to_count_stays_at_the_base_rate() {
+        let s = LrSchedule {
+            warmup_steps: 0,
+            cosine_epochs: usize::MAX,
+            final_rate: 0.0,
+        };
+        assert!(s.check(1e-4).is_ok());
+        for step in [0, 1_000_000, usize::MAX] {
+            let r = s.rate(1e-4, step, 100);
+            assert!(
+                r.is_finite() && r <= 1e-4 && (step > 1_000_000 || r > 0.999e-4),
+                "{step}: {r}"
+            );
+        }
+        assert!(s.log_suffix(1e-4, usize::MAX, 100).starts_with(", lr "));
     }
 }
