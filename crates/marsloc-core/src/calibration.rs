@@ -7,8 +7,9 @@
 //! [`localize_cases`] runs them and [`worst_wrong`] finds the bar. The
 //! dense matcher's training calibrates its confidence so
 //! (`marsloc_nn::dense::calibrate`); [`calibrate_net`] does it for the
-//! thesis's network, whose bar is a predicted distance
-//! ([`crate::model::NetCalibration`]).
+//! thesis's network, whose bars are a predicted distance and, where it lets
+//! more through, a distinctiveness ([`choose_net_bars`],
+//! [`crate::model::NetCalibration`]).
 
 use crate::engine::Engine;
 use crate::engine::descriptors::Precision;
@@ -125,6 +126,81 @@ pub fn worst_wrong<'a>(seen: impl IntoIterator<Item = &'a Seen>, wrong_cells: f6
 /// fix to give the network's bar, metres.
 pub const NET_CALIBRATION_MARGIN_M: f64 = 0.25;
 
+/// Added to the distinctiveness of a wrong calibration fix to give a
+/// distinctiveness bar above it (a score gap; 0.005 is about 0.2 m of
+/// predicted distance near the thesis's 15 m scale).
+pub const NET_CALIBRATION_GAP_MARGIN: f32 = 0.005;
+
+/// One calibration fix as the thesis's network's bars see it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NetSeen {
+    /// The predicted distance of its best candidate, metres.
+    pub distance_m: f64,
+    /// Its distinctiveness: the best score minus the best beyond the peak
+    /// radius (NaN when no rival was scored, which no bar can pass).
+    pub distinctiveness: f32,
+    /// Farther off than the evaluation's wrong distance.
+    pub wrong: bool,
+}
+
+/// The network's bars as [`choose_net_bars`] chose them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NetBars {
+    /// The largest accepted predicted distance, metres.
+    pub max_distance_m: f64,
+    /// The lowest accepted distinctiveness, when one is needed.
+    pub min_distinctiveness: Option<f32>,
+    /// The fixes both bars accept (none of them wrong).
+    pub accepted: usize,
+}
+
+/// The bars that accept the most of `seen` with no wrong fix among them.
+/// Without a distinctiveness bar, the distance bar lies
+/// [`NET_CALIBRATION_MARGIN_M`] below the closest wrong fix's predicted
+/// distance. With one just above a wrong fix's distinctiveness (plus
+/// [`NET_CALIBRATION_GAP_MARGIN`]), only the wrong fixes at least as
+/// distinctive bound the distance. Every wrong fix's distinctiveness is
+/// tried; the distance bar never exceeds `ceiling_m`. Of bars accepting
+/// as many, the one with the lowest distinctiveness (none first) wins.
+pub fn choose_net_bars(seen: &[NetSeen], ceiling_m: f64) -> NetBars {
+    let bars = |gap: Option<f32>| {
+        let passes = |s: &&NetSeen| gap.is_none_or(|g| s.distinctiveness >= g);
+        let closest_wrong = seen
+            .iter()
+            .filter(|s| s.wrong)
+            .filter(passes)
+            .map(|s| s.distance_m)
+            .reduce(f64::min);
+        let max_distance_m = closest_wrong.map_or(ceiling_m, |d| {
+            (d - NET_CALIBRATION_MARGIN_M).clamp(0.0, ceiling_m)
+        });
+        let accepted = seen
+            .iter()
+            .filter(|s| !s.wrong && s.distance_m <= max_distance_m)
+            .filter(passes)
+            .count();
+        NetBars {
+            max_distance_m,
+            min_distinctiveness: gap,
+            accepted,
+        }
+    };
+    let mut gaps: Vec<f32> = seen
+        .iter()
+        .filter(|s| s.wrong && s.distinctiveness.is_finite())
+        .map(|s| s.distinctiveness + NET_CALIBRATION_GAP_MARGIN)
+        .collect();
+    gaps.sort_by(f32::total_cmp);
+    let mut best = bars(None);
+    for g in gaps {
+        let b = bars(Some(g.min(1.0)));
+        if b.accepted > best.accepted {
+            best = b;
+        }
+    }
+    best
+}
+
 /// The thesis's network's default calibration DEMs: eight synthesized
 /// tiles of four styles (the names `marsloc train` and `marsloc calibrate`
 /// read), on seeds no shipped config trains on.
@@ -179,10 +255,10 @@ impl NetCalibrationPlan {
 /// Chooses the thesis's network's acceptance on `dems` (name, DEM; terrain
 /// it never trained on, at the model's orbital cell size): on each, the
 /// global branch embeds every cell once (as `marsloc embed` does, stored
-/// as f16), the plan's fixes are localized with the cache, and the bar is
-/// the predicted distance of the closest wrong fix less
-/// [`NET_CALIBRATION_MARGIN_M`], never above [`MAX_PREDICTED_DISTANCE_M`].
-/// A fix is wrong as the evaluation counts it ([`wrong_threshold_m`]).
+/// as f16), the plan's fixes are localized with the cache, and the bars
+/// are those of [`choose_net_bars`]: the most fixes accepted with none
+/// wrong, the distance never above [`MAX_PREDICTED_DISTANCE_M`]. A fix is
+/// wrong as the evaluation counts it ([`wrong_threshold_m`]).
 /// Only fixes that pass every other rule of [`Acceptance::default`] (the
 /// feature criterion, distinctiveness, the window's edge, coverage) count:
 /// a wrong fix those rules reject is never confident.
@@ -241,9 +317,11 @@ pub fn calibrate_net(
         .map_err(named)?;
         // No distance bar while calibrating, so that each fix is judged by
         // every other rule; the bar is what this chooses.
-        let matcher = NetMatcher::new(engine)
-            .with_max_distance_m(f64::INFINITY)
-            .with_cache(cache, &orbital, Path::new(name))?;
+        let matcher = NetMatcher::new(engine).for_calibration().with_cache(
+            cache,
+            &orbital,
+            Path::new(name),
+        )?;
         let total = plan.fixes;
         seen.extend(localize_cases(
             &matcher,
@@ -260,23 +338,24 @@ pub fn calibrate_net(
     }
     let res = first_res.map_or(1.0, |(r, _)| r);
     let wrong_m = wrong_threshold_m(res);
-    // Accepted but for the distance bar.
-    let judged: Vec<&Seen> = seen.iter().filter(|s| s.fix.accepted).collect();
-    let max_distance_m = match worst_wrong(judged.iter().copied(), wrong_m / res) {
-        Some(score) => (score_distance(score, scale) - NET_CALIBRATION_MARGIN_M)
-            .clamp(0.0, MAX_PREDICTED_DISTANCE_M),
-        None => MAX_PREDICTED_DISTANCE_M,
-    };
-    let accepted = judged
+    // Accepted but for the calibrated bars.
+    let judged: Vec<NetSeen> = seen
         .iter()
-        .filter(|s| score_distance(s.value, scale) <= max_distance_m)
-        .count();
+        .filter(|s| s.fix.accepted)
+        .map(|s| NetSeen {
+            distance_m: score_distance(s.value, scale),
+            distinctiveness: s.fix.distinctiveness,
+            wrong: s.error_cells > wrong_m / res,
+        })
+        .collect();
+    let bars = choose_net_bars(&judged, MAX_PREDICTED_DISTANCE_M);
     Ok(NetCalibration {
-        max_distance_m,
+        max_distance_m: bars.max_distance_m,
+        min_distinctiveness: bars.min_distinctiveness,
+        accepted: bars.accepted,
         window_cells: plan.window_cells,
         wrong_m,
         fixes: seen.len(),
-        accepted,
         dems: dems.iter().map(|(n, _)| n.clone()).collect(),
     })
 }

@@ -392,8 +392,8 @@ impl Acceptance {
 
     /// The one acceptance rule for what a search found: the matcher's own
     /// confidence for matchers that judge their own fixes; otherwise the
-    /// score threshold (never under the matcher's floor), then the
-    /// distinctiveness. Returns the confidence (when the matcher gives one)
+    /// score threshold, then the distinctiveness (each never under the
+    /// matcher's floor). Returns the confidence (when the matcher gives one)
     /// and the rejection, if any.
     pub fn judge(&self, matcher: &dyn Matcher, found: &Found) -> (Option<f32>, Option<Rejection>) {
         if matcher.has_own_acceptance() {
@@ -414,7 +414,16 @@ impl Acceptance {
             };
         }
         let min = self.min_score.max(matcher.min_score_floor());
+        let floor = matcher.min_distinctiveness_floor();
+        let min_gap = self.min_distinctiveness.max(floor);
+        // A search that scored no rival has no distinctiveness: GA SLAM's
+        // rule lets it pass, a calibrated floor cannot be shown to be met.
         let d = found.distinctiveness;
+        let unsure = if d.is_nan() {
+            floor.is_finite()
+        } else {
+            d < min_gap
+        };
         let rejection = if found.score.is_nan() || found.score < min {
             let distance = |s: f32| matcher.predicted_distance_m(s).filter(|d| d.is_finite());
             Some(Rejection::LowScore {
@@ -422,10 +431,10 @@ impl Acceptance {
                 min,
                 distance_m: distance(found.score).zip(distance(min)),
             })
-        } else if d.is_finite() && d < self.min_distinctiveness {
+        } else if unsure {
             Some(Rejection::NotDistinctive {
                 distinctiveness: d,
-                min: self.min_distinctiveness,
+                min: min_gap,
             })
         } else {
             None
@@ -858,6 +867,90 @@ mod tests {
             json["reject"].is_null() && json["reason"].is_null(),
             "{json}"
         );
+    }
+
+    /// [`Fixed`] with a distinctiveness floor as well.
+    struct Gapped(Fixed, f32);
+
+    impl Matcher for Gapped {
+        fn name(&self) -> &str {
+            "gapped"
+        }
+        fn score_map(&self, l: &Raster, g: &Raster, p: (f64, f64), w: f64) -> Result<ScoreMap> {
+            self.0.score_map(l, g, p, w)
+        }
+        fn min_distinctiveness_floor(&self) -> f32 {
+            self.1
+        }
+    }
+
+    #[test]
+    fn a_matchers_distinctiveness_floor_outranks_a_lower_rule_and_needs_a_rival() {
+        let (local, global) = maps(|k| (k % 10) as f32);
+        // Best 0.6 at the centre, a rival 0.5 in a corner: 0.1 distinctive.
+        let mut scores = vec![0.0; 11 * 11];
+        scores[60] = 0.6;
+        scores[0] = 0.5;
+        let map = ScoreMap {
+            size: 11,
+            step_m: 1.0,
+            prior: (20.0, 20.0),
+            scores,
+        };
+        let rules = Acceptance {
+            min_score: 0.0,
+            ..Acceptance::default()
+        };
+        let run = |floor: f32| {
+            let m = Gapped(
+                Fixed {
+                    map: map.clone(),
+                    floor: f32::NEG_INFINITY,
+                },
+                floor,
+            );
+            localize(
+                &m,
+                &local,
+                &global,
+                (20.0, 20.0),
+                11.0,
+                &Search::FULL,
+                &rules,
+            )
+            .unwrap()
+            .0
+        };
+        let fix = run(0.2);
+        assert!(!fix.accepted);
+        assert_eq!(
+            fix.reason.as_ref().map(Rejection::kind),
+            Some("distinctiveness")
+        );
+        assert!(fix.reason.unwrap().to_string().contains("(needs 0.2)"));
+        assert!(run(0.05).accepted);
+        assert!(run(f32::NEG_INFINITY).accepted);
+        // A search that scored no rival passes GA SLAM's rule, never a floor.
+        let found = crate::search::Found {
+            at: (20.0, 20.0),
+            score: 0.6,
+            distinctiveness: f32::NAN,
+            evaluations: 1,
+            map: None,
+            yaw_deg: None,
+        };
+        let judged = |floor| {
+            let m = Gapped(
+                Fixed {
+                    map: map.clone(),
+                    floor: f32::NEG_INFINITY,
+                },
+                floor,
+            );
+            rules.judge(&m, &found).1.map(|r| r.kind())
+        };
+        assert_eq!(judged(f32::NEG_INFINITY), None);
+        assert_eq!(judged(0.05), Some("distinctiveness"));
     }
 
     #[test]

@@ -55,7 +55,7 @@ enum Command {
     Predict(commands::train::PredictArgs),
     /// How often a Siamese model predicts a shifted orbital patch farther than the aligned one, on a DEM.
     Rank(commands::train::RankArgs),
-    /// Choose a trained model's acceptance on simulated fixes of terrain it never saw (dense: its confidence threshold; Siamese: the largest predicted distance it accepts).
+    /// Choose a trained model's acceptance on simulated fixes of terrain it never saw (dense: its confidence threshold; Siamese: the largest predicted distance it accepts and, where that lets more through, the lowest distinctiveness).
     Calibrate(commands::train::CalibrateArgs),
     /// Re-encode a trained model's weights (f16, bf16, int8 with per-channel scales) for a rover.
     Export(commands::train::ExportArgs),

@@ -84,6 +84,13 @@ pub trait Matcher {
         f32::NEG_INFINITY
     }
 
+    /// The lowest distinctiveness that can mean a fix with this matcher,
+    /// whatever [`crate::localize::Acceptance::min_distinctiveness`] says
+    /// (a bar calibrated for a model). The default sets no floor.
+    fn min_distinctiveness_floor(&self) -> f32 {
+        f32::NEG_INFINITY
+    }
+
     /// For a matcher whose score stands for a predicted distance (the
     /// thesis's network), that distance in metres, so that a rejection can
     /// say it so. The default is None.

@@ -8,10 +8,11 @@
 //! candidate.) It runs on the onboard [`Engine`], so a flight-software
 //! build localizes with the network without burn.
 //!
-//! A fix is accepted when the best candidate is predicted close enough:
-//! within the bar `marsloc calibrate` chose on terrain the model never saw
-//! (`[calibration]` in `model.toml`), or within
-//! [`MAX_PREDICTED_DISTANCE_M`] for a model not calibrated.
+//! A fix is accepted when the best candidate is predicted close enough
+//! and stands out enough from its rivals: within the bars `marsloc
+//! calibrate` chose on terrain the model never saw (`[calibration]` in
+//! `model.toml`: a distance, and a distinctiveness where one helped), or
+//! within [`MAX_PREDICTED_DISTANCE_M`] for a model not calibrated.
 
 use super::{Matcher, ScoreMap};
 use crate::Raster;
@@ -25,8 +26,8 @@ use std::sync::Mutex;
 pub struct NetMatcher {
     engine: Mutex<Engine>,
     cache: Option<EmbeddingMap>,
-    /// The distance bar, when set instead of the model's.
-    max_distance_m: Option<f64>,
+    /// True while calibrating: no calibrated bar applies.
+    calibrating: bool,
     /// Orbital patches per engine call.
     pub batch: usize,
 }
@@ -37,7 +38,7 @@ impl NetMatcher {
         Self {
             engine: Mutex::new(engine),
             cache: None,
-            max_distance_m: None,
+            calibrating: false,
             batch: 256,
         }
     }
@@ -61,24 +62,24 @@ impl NetMatcher {
         self.engine.into_inner().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Accepts fixes whose best candidate is predicted at most `d_m` from
-    /// the local map instead of the model's bar (calibration judges with
-    /// none, `f64::INFINITY`).
-    pub fn with_max_distance_m(mut self, d_m: f64) -> Self {
-        self.max_distance_m = Some(d_m);
+    /// Judges fixes with neither a distance bar nor a calibrated
+    /// distinctiveness, only the acceptance's own rules: what calibration
+    /// does to choose those bars.
+    pub fn for_calibration(mut self) -> Self {
+        self.calibrating = true;
         self
     }
 
     /// The largest predicted distance of a best candidate that is accepted,
-    /// metres: the one set ([`NetMatcher::with_max_distance_m`]), else the
-    /// calibrated one (`model.toml`'s `[calibration]`), else
-    /// [`MAX_PREDICTED_DISTANCE_M`].
+    /// metres: the calibrated one (`model.toml`'s `[calibration]`), else
+    /// [`MAX_PREDICTED_DISTANCE_M`]; infinite while calibrating.
     pub fn max_distance_m(&self) -> f64 {
-        self.max_distance_m.unwrap_or_else(|| {
-            self.lock()
-                .calibration()
-                .map_or(MAX_PREDICTED_DISTANCE_M, |c| c.max_distance_m)
-        })
+        if self.calibrating {
+            return f64::INFINITY;
+        }
+        self.lock()
+            .calibration()
+            .map_or(MAX_PREDICTED_DISTANCE_M, |c| c.max_distance_m)
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Engine> {
@@ -144,6 +145,19 @@ impl Matcher for NetMatcher {
     /// however its scores rank (0.68 for 5 m at the thesis's 15 m scale).
     fn min_score_floor(&self) -> f32 {
         distance_score(self.max_distance_m(), self.lock().scale_m())
+    }
+
+    /// The calibrated distinctiveness, when the model has one and this
+    /// matcher is not calibrating.
+    fn min_distinctiveness_floor(&self) -> f32 {
+        let calibrated = self
+            .lock()
+            .calibration()
+            .and_then(|c| c.min_distinctiveness);
+        match calibrated {
+            Some(g) if !self.calibrating => g,
+            _ => f32::NEG_INFINITY,
+        }
     }
 
     /// `scale * atanh(1 - score)` ([`score_distance`]).

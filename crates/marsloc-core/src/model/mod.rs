@@ -80,14 +80,22 @@ pub struct ModelFile {
 
 /// What calibration chose for the thesis's network (`[calibration]` in
 /// `model.toml`): the largest predicted distance of a best candidate that
-/// is accepted, lower than that of every wrong fix on terrain the model
-/// never saw ([`crate::calibration`]).
+/// is accepted and, where it helps, the lowest distinctiveness, so that no
+/// wrong fix on terrain the model never saw clears both
+/// ([`crate::calibration`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NetCalibration {
     /// A fix is accepted when its best candidate is predicted at most this
     /// far from the local map, metres.
     pub max_distance_m: f64,
+    /// The lowest distinctiveness (best score minus the best score beyond
+    /// the peak radius) a fix also needs, when calibration found that a bar
+    /// on it lets more calibration fixes through than the distance bar
+    /// alone; absent otherwise, and in models calibrated before it was
+    /// chosen, which need only the acceptance's own distinctiveness.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_distinctiveness: Option<f32>,
     /// Search window the calibration fixes used, orbital cells a side.
     pub window_cells: usize,
     /// Error beyond which a calibration fix counted as wrong, metres (the
@@ -99,6 +107,22 @@ pub struct NetCalibration {
     pub accepted: usize,
     /// The DEMs the fixes were made on.
     pub dems: Vec<String>,
+}
+
+impl NetCalibration {
+    /// The accepted fixes in words, for a report: "a best candidate
+    /// predicted within 3.27 m" and, with a distinctiveness bar, "whose
+    /// score beats every rival's by at least 0.052".
+    pub fn rule(&self) -> String {
+        let within = format!(
+            "a best candidate predicted within {:.2} m",
+            self.max_distance_m
+        );
+        match self.min_distinctiveness {
+            Some(g) => format!("{within} whose score beats every rival's by at least {g:.3}"),
+            None => within,
+        }
+    }
 }
 
 /// The cell sizes a network was trained at (`[resolution]` in
@@ -165,6 +189,16 @@ impl ModelFile {
             return Err(bad(format!(
                 "calibration.max_distance_m must be a distance of at least 0 m, got {}",
                 c.max_distance_m
+            )));
+        }
+        if let Some(g) = file
+            .calibration
+            .as_ref()
+            .and_then(|c| c.min_distinctiveness)
+            && !(g.is_finite() && (0.0..=1.0).contains(&g))
+        {
+            return Err(bad(format!(
+                "calibration.min_distinctiveness must be a score gap from 0 to 1, got {g}"
             )));
         }
         Ok(file)

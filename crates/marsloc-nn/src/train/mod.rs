@@ -651,8 +651,10 @@ pub fn train(config: &Valid<TrainConfig>, out: &Path, opts: &TrainOptions) -> Re
         let cal = calibrate_model(&model_dir, &cfg, &names, t.calibration_fixes, opts.quiet)?;
         if !opts.quiet {
             println!(
-                "calibrated: accepts a best candidate predicted within {:.2} m ({} of {} calibration fixes)",
-                cal.max_distance_m, cal.accepted, cal.fixes
+                "calibrated: accepts {} ({} of {} calibration fixes)",
+                cal.rule(),
+                cal.accepted,
+                cal.fixes
             );
         }
     }

@@ -394,9 +394,9 @@ fn calibrate_siamese(args: &CalibrateArgs, text: &str) -> Result<()> {
     let cal = marsloc_nn::train::calibrate_model(&args.model, &cfg, &names, fixes, false)?;
     let (toml_path, _) = marsloc_core::model::model_files(&args.model);
     println!(
-        "{}: accepts a best candidate predicted within {:.2} m ({} of {} fixes on {}, none more than {} m off)",
+        "{}: accepts {} ({} of {} fixes on {}, none more than {} m off)",
         toml_path.display(),
-        cal.max_distance_m,
+        cal.rule(),
         cal.accepted,
         cal.fixes,
         cal.dems.join(", "),
