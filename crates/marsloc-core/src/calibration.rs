@@ -315,8 +315,8 @@ pub fn calibrate_net(
         })
         .and_then(|c| c.compacted(Precision::F16, None, engine.config()))
         .map_err(named)?;
-        // No distance bar while calibrating, so that each fix is judged by
-        // every other rule; the bar is what this chooses.
+        // No calibrated bar while calibrating, so that each fix is judged
+        // by every other rule; the bars are what this chooses.
         let matcher = NetMatcher::new(engine).for_calibration().with_cache(
             cache,
             &orbital,
