@@ -195,7 +195,7 @@ impl ModelFile {
             .calibration
             .as_ref()
             .and_then(|c| c.min_distinctiveness)
-            && !(g.is_finite() && (0.0..=1.0).contains(&g))
+            && !(0.0..=1.0).contains(&g)
         {
             return Err(bad(format!(
                 "calibration.min_distinctiveness must be a score gap from 0 to 1, got {g}"
@@ -341,6 +341,34 @@ mod tests {
         let e = ModelFile::read(dir.path()).unwrap_err().to_string();
         assert!(e.contains("scale_m must be positive, got -1"), "{e}");
         assert!(e.contains("model.toml"), "{e}");
+    }
+
+    #[test]
+    fn a_calibrated_distinctiveness_outside_0_to_1_is_refused_and_one_inside_reads() {
+        let dir = tempfile::tempdir().unwrap();
+        let with = |gap: &str| {
+            let toml = format!(
+                "format = \"{MODEL_FORMAT}\"\nscale_m = 15.0\n[model]\nalpha = 0.35\n\
+                 [calibration]\nmax_distance_m = 3.0\nmin_distinctiveness = {gap}\n\
+                 window_cells = 100\nwrong_m = 5.0\nfixes = 10\naccepted = 1\ndems = [\"a\"]\n"
+            );
+            std::fs::write(dir.path().join(CONFIG_FILE), toml).unwrap();
+            ModelFile::read(dir.path())
+        };
+        for bad in ["2.0", "-0.1", "nan"] {
+            let e = with(bad).unwrap_err().to_string();
+            assert!(
+                e.contains("calibration.min_distinctiveness must be a score gap from 0 to 1"),
+                "{bad}: {e}"
+            );
+        }
+        let c = with("0.05").unwrap().calibration.unwrap();
+        assert_eq!(c.min_distinctiveness, Some(0.05));
+        assert!(
+            c.rule().ends_with("beats every rival's by at least 0.050"),
+            "{}",
+            c.rule()
+        );
     }
 
     #[test]
