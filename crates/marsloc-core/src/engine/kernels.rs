@@ -195,6 +195,19 @@ pub(crate) fn has_avx2_fma() -> bool {
     *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
 }
 
+/// Whether this CPU runs the AVX-512 product tiles: F and BW with VNNI
+/// (`vpdpbusd`, the int8 tiles' multiply-add).
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn has_avx512_vnni() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512bw")
+            && is_x86_feature_detected!("avx512vnni")
+    })
+}
+
 /// Depthwise 3 x 3 convolution with folded bias, then ReLU6: `x` is
 /// `h x w x c`, `out` is `oh x ow x c`, `wt` is `[9][c]` (tap-major).
 /// `pad` is scratch of at least `(h + 2) * (w + 2) * c` values.
@@ -264,7 +277,7 @@ fn pad_one(h: usize, w: usize, c: usize, x: &[f32], pad: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx512f")]
-fn load16(v: &[f32; 16]) -> std::arch::x86_64::__m512 {
+pub(super) fn load16(v: &[f32; 16]) -> std::arch::x86_64::__m512 {
     // SAFETY: `v` is a valid, readable array of exactly 16 f32 (the type
     // says so); the unaligned load has no alignment requirement.
     unsafe { std::arch::x86_64::_mm512_loadu_ps(v.as_ptr()) }
@@ -274,7 +287,7 @@ fn load16(v: &[f32; 16]) -> std::arch::x86_64::__m512 {
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx512f")]
-fn store16(v: &mut [f32; 16], x: std::arch::x86_64::__m512) {
+pub(super) fn store16(v: &mut [f32; 16], x: std::arch::x86_64::__m512) {
     // SAFETY: `v` is a valid, writable array of exactly 16 f32, borrowed
     // mutably so nothing else aliases it; the store is unaligned.
     unsafe { std::arch::x86_64::_mm512_storeu_ps(v.as_mut_ptr(), x) }

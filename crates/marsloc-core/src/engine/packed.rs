@@ -16,7 +16,13 @@
 //!
 //! The AVX2 + FMA tile is 6 rows by 16 columns (12 by 8 where a layer's
 //! last panel has 8 real columns): twelve accumulators, the weight vectors
-//! and one broadcast, within the sixteen vector registers.
+//! and one broadcast, within the sixteen vector registers. On CPUs with
+//! AVX-512 (F, BW and VNNI: the tier [`Tiles::Avx512`] names, which the
+//! int8 tiles of [`super::quant`] need too) the tile is 12 rows by one
+//! 16-lane vector: twice the columns per instruction, which is twice the
+//! multiply-adds per cycle on a core with full-width AVX-512 units (AMD
+//! Zen 5, Intel server cores), and the same sums in the same order as the
+//! AVX2 tile, so both give bit-identical outputs.
 //! Columns go in groups of panels whose weights fit in about 128 KiB (the
 //! L2 cache), rows inside a group, so a wide layer (the 1,280-channel head)
 //! reads its weights from cache once per six rows rather than from memory.
@@ -93,14 +99,14 @@ impl Packed {
     /// bias`; then ReLU6 when `relu6`. `a` and `c` are row-major and
     /// contiguous.
     pub fn apply(&self, m: usize, a: &[f32], c: &mut [f32], relu6: bool, accumulate: bool) {
-        self.apply_on(vector_tiles(), m, a, c, relu6, accumulate);
+        self.apply_on(Tiles::best(), m, a, c, relu6, accumulate);
     }
 
-    /// [`Packed::apply`] on the AVX2 tiles when `vector` and the CPU has
-    /// them, else on the portable ones.
+    /// [`Packed::apply`] on the tiles of `tiles` (or the best this CPU
+    /// runs, where it runs no such tiles).
     fn apply_on(
         &self,
-        vector: bool,
+        tiles: Tiles,
         m: usize,
         a: &[f32],
         c: &mut [f32],
@@ -116,7 +122,7 @@ impl Packed {
             return;
         }
         let group = (GROUP_VALUES / (k * NR).max(1)).max(1);
-        run_tiles(vector, m, n, group, c, |i, rows, p| {
+        run_tiles(tiles, m, n, group, c, |i, rows, p| {
             let j0 = p * NR;
             Tile {
                 k,
@@ -131,10 +137,18 @@ impl Packed {
     }
 }
 
-/// An output tile of a product with its two bodies: what [`run_tiles`]
+/// An output tile of a product with its three bodies: what [`run_tiles`]
 /// dispatches, for the f32 tiles here and the int8 ones of
 /// [`super::quant`].
 pub(super) trait TileBody {
+    /// Writes the tile's `rows` rows into `c` (`ldc` values a row) with
+    /// AVX-512 (F, BW and VNNI).
+    ///
+    /// # Safety
+    /// The CPU must support what [`Tiles::Avx512`] names.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx512(&self, rows: usize, c: &mut [f32], ldc: usize);
+
     /// Writes the tile's `rows` rows into `c` (`ldc` values a row) with
     /// AVX2 and FMA.
     ///
@@ -149,6 +163,13 @@ pub(super) trait TileBody {
 
 impl TileBody for Tile<'_> {
     #[cfg(target_arch = "x86_64")]
+    unsafe fn avx512(&self, rows: usize, c: &mut [f32], ldc: usize) {
+        // SAFETY: the caller guarantees AVX-512F, which is all
+        // `target_feature` requires; the body is safe code.
+        unsafe { tile_avx512_rows(rows, self, c, ldc) }
+    }
+
+    #[cfg(target_arch = "x86_64")]
     unsafe fn avx2(&self, rows: usize, c: &mut [f32], ldc: usize) {
         // SAFETY: the caller guarantees AVX2 and FMA, which is all
         // `target_feature` requires; the body is safe code.
@@ -160,31 +181,69 @@ impl TileBody for Tile<'_> {
     }
 }
 
-/// Whether this CPU runs the AVX2 tiles (false off x86-64).
-pub(super) fn vector_tiles() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return super::kernels::has_avx2_fma();
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+/// Which bodies a product's tiles run on, from the narrowest instruction
+/// set to the widest: every kind gives the same sums (the vector kinds
+/// bit-identical ones), so the choice changes only the time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub(super) enum Tiles {
+    /// No vector instructions (any CPU).
+    Portable,
+    /// AVX2 and FMA.
+    Avx2,
+    /// AVX-512 F and BW with VNNI (and AVX2 and FMA): Intel Ice Lake and
+    /// later server cores, AMD Zen 4 and later. The f32 tiles need only F;
+    /// one tier for both keeps the f32 and int8 products on the same kind.
+    Avx512,
+}
+
+impl Tiles {
+    /// The widest kind this CPU runs (detected once).
+    pub(super) fn best() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if super::kernels::has_avx2_fma() {
+                if super::kernels::has_avx512_vnni() {
+                    return Self::Avx512;
+                }
+                return Self::Avx2;
+            }
+        }
+        Self::Portable
+    }
+
+    /// `self`, or the widest kind this CPU runs where it does not run
+    /// `self`: what keeps a request for wider tiles sound.
+    pub(super) fn supported(self) -> Self {
+        self.min(Self::best())
+    }
+
+    /// Every kind this CPU runs, widest first (what the tests compare).
+    #[cfg(test)]
+    pub(super) fn available() -> Vec<Self> {
+        [Self::Avx512, Self::Avx2, Self::Portable]
+            .into_iter()
+            .filter(|&t| t <= Self::best())
+            .collect()
+    }
 }
 
 /// Runs an `m x n` product's output tiles in the order the f32 and the
 /// int8 kernels both use: columns in groups of `group` panels (whose
 /// weights stay in cache), rows in tiles of up to [`MR`] inside a group.
 /// `make(i, rows, p)` gives the tile of first row `i`, `rows` rows and
-/// panel `p`; it runs on AVX2 when `vector` and the CPU has it
-/// ([`vector_tiles`]), else on the portable body.
+/// panel `p`; it runs on the bodies of `tiles`, or of the widest kind this
+/// CPU runs where it does not run those ([`Tiles::supported`]).
 pub(super) fn run_tiles<T: TileBody>(
-    vector: bool,
+    tiles: Tiles,
     m: usize,
     n: usize,
     group: usize,
     c: &mut [f32],
     make: impl Fn(usize, usize, usize) -> T,
 ) {
-    // A request for the vector tiles on a CPU without them runs the
-    // portable ones, so this stays sound whatever the caller passes.
-    let vector = vector && vector_tiles();
+    // A request for tiles this CPU lacks runs narrower ones, so this stays
+    // sound whatever the caller passes.
+    let tiles = tiles.supported();
     let np = n.div_ceil(NR);
     for g0 in (0..np).step_by(group.max(1)) {
         let mut i = 0;
@@ -195,11 +254,22 @@ pub(super) fn run_tiles<T: TileBody>(
                 let j0 = p * NR;
                 let c = &mut c[i * n + j0..(i + rows - 1) * n + n];
                 #[cfg(target_arch = "x86_64")]
-                if vector {
-                    // SAFETY: `vector` implies the CPU supports AVX2 and
-                    // FMA (checked above), which is what `avx2` requires.
-                    unsafe { tile.avx2(rows, c, n) };
-                    continue;
+                match tiles {
+                    Tiles::Avx512 => {
+                        // SAFETY: `supported` keeps this kind only where
+                        // the CPU has AVX-512 F, BW and VNNI, which is
+                        // what `avx512` requires.
+                        unsafe { tile.avx512(rows, c, n) };
+                        continue;
+                    }
+                    Tiles::Avx2 => {
+                        // SAFETY: `supported` keeps this kind only where
+                        // the CPU has AVX2 and FMA, which is what `avx2`
+                        // requires.
+                        unsafe { tile.avx2(rows, c, n) };
+                        continue;
+                    }
+                    Tiles::Portable => {}
                 }
                 tile.portable(rows, c, n);
             }
@@ -358,6 +428,89 @@ fn tile_avx2<const R: usize, const V: usize>(t: &Tile, c: &mut [f32], ldc: usize
     }
 }
 
+/// Dispatches a tile of `rows` (1 to [`MR`]) rows to its unrolled body:
+/// one 16-lane vector per row, all rows in one block (twelve
+/// accumulators of the 32 vector registers).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn tile_avx512_rows(rows: usize, t: &Tile, c: &mut [f32], ldc: usize) {
+    match rows {
+        1 => tile_avx512::<1>(t, c, ldc),
+        2 => tile_avx512::<2>(t, c, ldc),
+        3 => tile_avx512::<3>(t, c, ldc),
+        4 => tile_avx512::<4>(t, c, ldc),
+        5 => tile_avx512::<5>(t, c, ldc),
+        6 => tile_avx512::<6>(t, c, ldc),
+        7 => tile_avx512::<7>(t, c, ldc),
+        8 => tile_avx512::<8>(t, c, ldc),
+        9 => tile_avx512::<9>(t, c, ldc),
+        10 => tile_avx512::<10>(t, c, ldc),
+        11 => tile_avx512::<11>(t, c, ldc),
+        _ => tile_avx512::<12>(t, c, ldc),
+    }
+}
+
+/// `R` rows by the panel's 16 columns in registers: each step over `k`
+/// loads the panel row once and broadcasts one value of each row. The
+/// bias, then the residual, then the products in `k` order: the AVX2
+/// tile's sums, lane for lane.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn tile_avx512<const R: usize>(t: &Tile, c: &mut [f32], ldc: usize) {
+    use super::kernels::{load16, store16};
+    use std::arch::x86_64::*;
+    let k = t.k;
+    assert!(
+        t.a.len() >= R * k && t.panel.len() >= k * NR,
+        "packed: tile shapes"
+    );
+    assert!(t.width <= NR, "packed: tile width");
+    let mut acc = [load16(t.bias); R];
+    if t.accumulate {
+        for (r, a) in acc.iter_mut().enumerate() {
+            let held = &c[r * ldc..][..t.width];
+            let held = match <&[f32; NR]>::try_from(held) {
+                Ok(whole) => load16(whole),
+                // The last panel, narrower than 16: a padded copy.
+                Err(_) => {
+                    let mut row = [0.0f32; NR];
+                    row[..t.width].copy_from_slice(held);
+                    load16(&row)
+                }
+            };
+            *a = _mm512_add_ps(*a, held);
+        }
+    }
+    let (a, w) = (t.a.as_ptr(), t.panel.as_ptr());
+    for kk in 0..k {
+        // SAFETY: kk < k, so panel row kk (16 values from kk * 16) ends at
+        // most at k * 16 <= panel.len(), and row r's value (r * k + kk,
+        // r < R) lies below R * k <= a.len(): both asserted above. The
+        // loads are unaligned and only read.
+        unsafe {
+            let wv = _mm512_loadu_ps(w.add(kk * NR));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                *acc = _mm512_fmadd_ps(_mm512_set1_ps(*a.add(r * k + kk)), wv, *acc);
+            }
+        }
+    }
+    let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
+    for (r, mut v) in acc.into_iter().enumerate() {
+        if t.relu6 {
+            v = _mm512_min_ps(_mm512_max_ps(v, zero), six);
+        }
+        let out = &mut c[r * ldc..][..t.width];
+        match out.try_into() {
+            Ok(whole) => store16(whole, v),
+            Err(_) => {
+                let mut buf = [0.0f32; NR];
+                store16(&mut buf, v);
+                out.copy_from_slice(&buf[..t.width]);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 pub(super) mod tests {
     use super::*;
@@ -410,10 +563,10 @@ pub(super) mod tests {
             for relu6 in [false, true] {
                 for accumulate in [false, true] {
                     let want = naive(m, (k, n), &a, &w, &bias, &c0, (relu6, accumulate));
-                    // The CPU's tiles, then the portable ones.
-                    for vector in [vector_tiles(), false] {
+                    // Every kind of tile this CPU runs.
+                    for tiles in Tiles::available() {
                         let mut got = c0.clone();
-                        packed.apply_on(vector, m, &a, &mut got, relu6, accumulate);
+                        packed.apply_on(tiles, m, &a, &mut got, relu6, accumulate);
                         let worst = got
                             .iter()
                             .zip(&want)
@@ -421,12 +574,49 @@ pub(super) mod tests {
                             .fold(0.0f32, f32::max);
                         assert!(
                             worst < 1e-5,
-                            "{m}x{k}x{n} relu6 {relu6} acc {accumulate} vector {vector}: {worst}"
+                            "{m}x{k}x{n} relu6 {relu6} acc {accumulate} {tiles:?}: {worst}"
                         );
                     }
                 }
             }
         }
+    }
+
+    #[test]
+    fn every_vector_tile_gives_the_avx2_tiles_bits() {
+        // The same sums in the same order, so the same bits, on every
+        // awkward shape and epilogue.
+        let tiles = Tiles::available();
+        if !tiles.contains(&Tiles::Avx2) {
+            return;
+        }
+        for &(m, k, n) in AWKWARD_SHAPES {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.29).cos() * 3.0).collect();
+            let w: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.13).sin() * 0.7).collect();
+            let bias: Vec<f32> = (0..n).map(|j| 0.4 - j as f32 * 0.05).collect();
+            let c0: Vec<f32> = (0..m * n).map(|i| (i as f32 * 0.07).cos()).collect();
+            let packed = Packed::new(k, n, &w, &bias);
+            for relu6 in [false, true] {
+                for accumulate in [false, true] {
+                    let run = |t| {
+                        let mut got = c0.clone();
+                        packed.apply_on(t, m, &a, &mut got, relu6, accumulate);
+                        got.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                    };
+                    let want = run(Tiles::Avx2);
+                    for &t in tiles.iter().filter(|&&t| t > Tiles::Avx2) {
+                        assert_eq!(run(t), want, "{m}x{k}x{n} {relu6} {accumulate} {t:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_request_for_tiles_the_cpu_lacks_runs_the_widest_it_has() {
+        assert_eq!(Tiles::Avx512.supported(), Tiles::best());
+        assert_eq!(Tiles::Portable.supported(), Tiles::Portable);
+        assert!(Tiles::available().contains(&Tiles::Portable));
     }
 
     #[test]

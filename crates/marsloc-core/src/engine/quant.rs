@@ -21,15 +21,22 @@
 //! sixteen output channels, with four consecutive input channels of a
 //! column side by side: one 32-bit broadcast of four activation codes
 //! meets eight columns' four weights in one `vpmaddubsw`. The AVX2 tile is
-//! 6 rows by 16 columns (12 by 8 for a narrow last panel); the portable one
-//! computes the same integer sums. Written here because no Rust crate does
+//! 6 rows by 16 columns (12 by 8 for a narrow last panel). On CPUs with
+//! AVX-512 VNNI the tile is 12 rows by 16 columns, and a group of four
+//! channels is one `vpdpbusd` per row: the 64 weight bytes of a group are
+//! one register, and the instruction multiplies, sums the four products of
+//! each column and adds them to its i32 sum, where AVX2 takes three
+//! instructions for half as many. The codes' seven bits keep AVX2's pair
+//! sums unsaturated, so both give the same integers, and the same epilogue
+//! makes their outputs bit-identical. The portable tile computes the same
+//! integer sums. Written here because no Rust crate does
 //! an int8 product with this epilogue, and the model's layout is ours.
 //!
 //! Depthwise convolutions, the stem and dense layers stay in f32: together
 //! they are a small part of the multiply-adds, and the depthwise layers'
 //! per-channel weights differ by orders of magnitude.
 
-use super::packed::{NR, Packed, TileBody, run_tiles, vector_tiles};
+use super::packed::{NR, Packed, TileBody, Tiles, run_tiles};
 
 /// Input channels per group of weights a 32-bit broadcast meets.
 const KQ: usize = 4;
@@ -79,13 +86,13 @@ impl QRows {
 
     /// Quantizes `m` rows of `a` (`m x k`, row-major) into rows of `kq`
     /// codes (the padding codes are 0), each over its own range.
-    /// With `vector` (and a CPU that has them) on AVX2.
-    fn quantize(&mut self, vector: bool, m: usize, k: usize, kq: usize, a: &[f32]) {
+    /// On AVX2 with any vector `tiles` this CPU runs.
+    fn quantize(&mut self, tiles: Tiles, m: usize, k: usize, kq: usize, a: &[f32]) {
         assert!(
             self.codes.len() >= m * kq && self.scale.len() >= m && a.len() >= m * k,
             "quant: the activation scratch is smaller than the layer"
         );
-        let vector = vector && vector_tiles();
+        let vector = tiles.supported() >= Tiles::Avx2;
         for i in 0..m {
             let row = &a[i * k..][..k];
             let codes = &mut self.codes[i * kq..][..kq];
@@ -282,15 +289,14 @@ impl QPacked {
         relu6: bool,
         accumulate: bool,
     ) {
-        self.apply_on(vector_tiles(), m, a, q, c, (relu6, accumulate));
+        self.apply_on(Tiles::best(), m, a, q, c, (relu6, accumulate));
     }
 
-    /// [`QPacked::apply`] (`epilogue`: ReLU6, accumulate) with the AVX2
-    /// quantizer and tiles when `vector` and the CPU has them, else the
-    /// portable ones.
+    /// [`QPacked::apply`] (`epilogue`: ReLU6, accumulate) on the tiles of
+    /// `tiles` (or the widest this CPU runs, where it runs no such tiles).
     fn apply_on(
         &self,
-        vector: bool,
+        tiles: Tiles,
         m: usize,
         a: &[f32],
         q: &mut QRows,
@@ -305,9 +311,9 @@ impl QPacked {
         if m == 0 || n == 0 {
             return;
         }
-        q.quantize(vector, m, k, kq, a);
+        q.quantize(tiles, m, k, kq, a);
         let group = (GROUP_BYTES / (kq * NR).max(1)).max(1);
-        run_tiles(vector, m, n, group, c, |i, rows, p| {
+        run_tiles(tiles, m, n, group, c, |i, rows, p| {
             let j0 = p * NR;
             QTile {
                 kq,
@@ -345,6 +351,13 @@ struct QTile<'a> {
 }
 
 impl TileBody for QTile<'_> {
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx512(&self, rows: usize, c: &mut [f32], ldc: usize) {
+        // SAFETY: the caller guarantees AVX-512 F, BW and VNNI, which is all
+        // `target_feature` requires; the body is safe code.
+        unsafe { qtile_avx512_rows(rows, self, c, ldc) }
+    }
+
     #[cfg(target_arch = "x86_64")]
     unsafe fn avx2(&self, rows: usize, c: &mut [f32], ldc: usize) {
         // SAFETY: the caller guarantees AVX2 and FMA, which is all
@@ -510,6 +523,94 @@ fn qtile_avx2<const R: usize, const V: usize>(t: &QTile, c: &mut [f32], ldc: usi
     }
 }
 
+/// Dispatches a tile of `rows` (1 to [`super::packed::MR`]) rows to its
+/// unrolled body: one 16-lane vector of sums per row, all rows in one
+/// block (twelve accumulators of the 32 vector registers).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+fn qtile_avx512_rows(rows: usize, t: &QTile, c: &mut [f32], ldc: usize) {
+    match rows {
+        1 => qtile_avx512::<1>(t, c, ldc),
+        2 => qtile_avx512::<2>(t, c, ldc),
+        3 => qtile_avx512::<3>(t, c, ldc),
+        4 => qtile_avx512::<4>(t, c, ldc),
+        5 => qtile_avx512::<5>(t, c, ldc),
+        6 => qtile_avx512::<6>(t, c, ldc),
+        7 => qtile_avx512::<7>(t, c, ldc),
+        8 => qtile_avx512::<8>(t, c, ldc),
+        9 => qtile_avx512::<9>(t, c, ldc),
+        10 => qtile_avx512::<10>(t, c, ldc),
+        11 => qtile_avx512::<11>(t, c, ldc),
+        _ => qtile_avx512::<12>(t, c, ldc),
+    }
+}
+
+/// `R` rows by the panel's 16 columns of i32 sums in registers: each
+/// group of four input channels loads the panel's 64 weight bytes once
+/// and meets four codes of each row in one `vpdpbusd`. The epilogue is
+/// the AVX2 tile's, operation for operation.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+fn qtile_avx512<const R: usize>(t: &QTile, c: &mut [f32], ldc: usize) {
+    use super::kernels::{load16, store16};
+    use std::arch::x86_64::*;
+    let kq = t.kq;
+    assert!(
+        t.codes.len() >= R * kq && t.panel.len() >= kq * NR && t.row_scale.len() >= R,
+        "quant: tile shapes"
+    );
+    assert!(t.width <= NR, "quant: tile width");
+    let mut acc = [_mm512_setzero_si512(); R];
+    let (a, w) = (t.codes.as_ptr(), t.panel.as_ptr());
+    for g in 0..kq / KQ {
+        // SAFETY: g < kq / 4, so the group's 64 weight bytes (from g * 64)
+        // end at most at kq * 16 <= panel.len(), and row r's four codes
+        // (from r * kq + 4 g, r < R) end at most at R * kq <= codes.len():
+        // both asserted above. The loads are unaligned and only read.
+        unsafe {
+            let wv = _mm512_loadu_si512(w.add(g * NR * KQ).cast());
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm512_set1_epi32(a.add(r * kq + g * KQ).cast::<i32>().read_unaligned());
+                *acc = _mm512_dpbusd_epi32(*acc, x, wv);
+            }
+        }
+    }
+    let (scale, colsum, bias) = (load16(t.scale), load16(t.colsum), load16(t.bias));
+    let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
+    for (r, sums) in acc.into_iter().enumerate() {
+        let (s, lo) = (_mm512_set1_ps(t.row_scale[r]), _mm512_set1_ps(t.row_lo[r]));
+        let out = &mut c[r * ldc..][..t.width];
+        let x = _mm512_mul_ps(lo, colsum);
+        let x = _mm512_fmadd_ps(s, _mm512_cvtepi32_ps(sums), x);
+        let mut v = _mm512_fmadd_ps(scale, x, bias);
+        match <&mut [f32; NR]>::try_from(&mut *out) {
+            // A whole panel (the common case) loads and stores in place.
+            Ok(whole) => {
+                if t.accumulate {
+                    v = _mm512_add_ps(v, load16(whole));
+                }
+                if t.relu6 {
+                    v = _mm512_min_ps(_mm512_max_ps(v, zero), six);
+                }
+                store16(whole, v);
+            }
+            // The last, narrower panel goes through a padded copy.
+            Err(_) => {
+                let mut buf = [0.0f32; NR];
+                buf[..t.width].copy_from_slice(out);
+                if t.accumulate {
+                    v = _mm512_add_ps(v, load16(&buf));
+                }
+                if t.relu6 {
+                    v = _mm512_min_ps(_mm512_max_ps(v, zero), six);
+                }
+                store16(&mut buf, v);
+                out.copy_from_slice(&buf[..t.width]);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -552,22 +653,19 @@ mod tests {
             let q = QPacked::new(k, n, &w, &bias);
             for relu6 in [false, true] {
                 for accumulate in [false, true] {
-                    // The CPU's quantizer and tiles, then the portable ones.
-                    for vector in [vector_tiles(), false] {
+                    // Every kind of tile (and its quantizer) this CPU runs.
+                    for tiles in Tiles::available() {
                         let mut rows = QRows::new(m, m * q.kq());
                         let mut got = c0.clone();
                         let epilogue = (relu6, accumulate);
-                        q.apply_on(vector, m, &a, &mut rows, &mut got, epilogue);
+                        q.apply_on(tiles, m, &a, &mut rows, &mut got, epilogue);
                         let want = exact(m, &q, &rows, &c0, epilogue);
                         let worst = got
                             .iter()
                             .zip(&want)
                             .map(|(&g, &w)| (g as f64 - w).abs() / w.abs().max(1.0))
                             .fold(0.0f64, f64::max);
-                        assert!(
-                            worst < 1e-5,
-                            "{m}x{k}x{n} {epilogue:?} vector {vector}: {worst}"
-                        );
+                        assert!(worst < 1e-5, "{m}x{k}x{n} {epilogue:?} {tiles:?}: {worst}");
                     }
                 }
             }
@@ -646,6 +744,44 @@ mod tests {
                     assert!(got.iter().all(|&q| q <= QMAX));
                     let ties = got.iter().zip(&want).filter(|(g, w)| g != w).count();
                     assert!(ties * 20 <= len.max(20), "len {len}: {ties} differ");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_vnni_tiles_give_the_avx2_tiles_bits() {
+        // The same integer sums (seven-bit codes never saturate AVX2's
+        // pairs) and the same epilogue: the same bits, on every shape.
+        let tiles = Tiles::available();
+        if !tiles.contains(&Tiles::Avx512) {
+            return;
+        }
+        let awkward = crate::engine::packed::tests::AWKWARD_SHAPES;
+        for &(m, k, n) in awkward.iter().chain(&[(20, 98, 17), (12, 960, 160)]) {
+            // Codes at both ends of 0..=127 and weights at +-127: the
+            // largest pair sums AVX2 meets.
+            let (mut a, mut w, bias, c0) = data(m, k, n);
+            for (i, v) in a.iter_mut().enumerate().filter(|(i, _)| i % 7 == 0) {
+                *v = if i % 2 == 0 { 40.0 } else { -40.0 };
+            }
+            for (i, v) in w.iter_mut().enumerate().filter(|(i, _)| i % 5 == 0) {
+                *v = if i % 2 == 0 { 3.0 } else { -3.0 };
+            }
+            let q = QPacked::new(k, n, &w, &bias);
+            for relu6 in [false, true] {
+                for accumulate in [false, true] {
+                    let run = |t| {
+                        let mut rows = QRows::new(m, m * q.kq());
+                        let mut got = c0.clone();
+                        q.apply_on(t, m, &a, &mut rows, &mut got, (relu6, accumulate));
+                        got.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                    };
+                    assert_eq!(
+                        run(Tiles::Avx512),
+                        run(Tiles::Avx2),
+                        "{m}x{k}x{n} {relu6} {accumulate}"
+                    );
                 }
             }
         }
