@@ -12,8 +12,10 @@
 //!
 //! The Hamming sums take one of two ways, whichever a cost model expects to
 //! be cheaper: for a well-observed map, 24 bit-plane correlations by FFT
-//! (the NCC plan's `rustfft` transforms, two planes per complex map),
-//! rounded back to exact integers ([`fft_sums`]); for a sparse one, SIMD
+//! (the NCC plan's `rustfft` transforms, two planes per complex map), or,
+//! where the image window has no holes, 12 to 24 correlations that pair
+//! each bit with its opposite neighbour's ([`Term::Order`]), rounded back
+//! to exact integers ([`fft_sums`]); for a sparse one, SIMD
 //! kernels chosen at run time, written here by hand because no crate
 //! correlates bit codes over a window and a per-cell popcount library call
 //! would cost more than the sums themselves. Both ways and every kernel give the same integers as
@@ -111,19 +113,15 @@ pub fn census_scores(
         .map(|k| (k / tw, k % tw, templ[k]))
         .collect();
     let clean = CleanRows::new(image, iw, ih, &cells, ow);
-    let by = SumsBy::cheaper(cells.len(), ow, oh, CcorrPlan::fft_size_for(iw, ih));
-    let sums = match by {
-        SumsBy::Fft => fft_sums(
-            &CcorrPlan::new(iw, ih),
-            image,
-            templ,
-            tw,
-            th,
-            cells.len(),
-            &clean,
-        ),
-        SumsBy::Direct => None,
-    };
+    let fft_size = CcorrPlan::fft_size_for(iw, ih);
+    let cheaper = |transforms| SumsBy::cheaper(cells.len(), ow, oh, fft_size, transforms);
+    // The correlations to sum by FFT, where even the fewest could be
+    // cheaper than summing directly.
+    let input = (cheaper(FftInput::FEWEST_TRANSFORMS) == SumsBy::Fft)
+        .then(|| FftInput::new(image, (iw, ih), templ, (tw, th), &clean))
+        .filter(|input| cheaper(input.transforms()) == SumsBy::Fft);
+    let sums =
+        input.and_then(|input| fft_sums(&CcorrPlan::new(iw, ih), &input, tw, th, cells.len()));
     let (agree, n) = sums.unwrap_or_else(|| direct_sums(&cells, image, iw, ow, oh, &clean));
     let total = cells.len() as f32;
     Ok(agree
@@ -196,10 +194,11 @@ enum SumsBy {
 impl SumsBy {
     /// Nanoseconds per template cell and placement of the direct sums (the
     /// AVX2 kernel over rows of valid codes), and per value of the FFT plan
-    /// and transform of the correlations (about 50 transforms: 24 bit
+    /// and transform of one real plane (about 50 transforms for the 24 bit
     /// planes of each side and the inverse, and the overlap counts' three
-    /// where the image has invalid codes). Both measured with `cargo bench
-    /// -p marsloc-core --bench matching` on one thread of this project's
+    /// where the image has invalid codes: [`FftInput::transforms`]). Both
+    /// measured with `cargo bench -p marsloc-core --bench matching` on one
+    /// thread of this project's
     /// 2-core AMD EPYC (AVX2) machines on 2026-12-18: 17.5 ms summing
     /// directly for 5,776 cells over 100 x 100 placements, 6.5 ms by FFT on
     /// a 192 x 192 plan. A CPU with AVX-512 sums directly about twice as
@@ -212,10 +211,17 @@ impl SumsBy {
     const FFT_NS: f64 = 2.7;
 
     /// The way expected to be cheaper for `cells` valid template cells over
-    /// `ow x oh` placements, with a `(w, h)` FFT plan.
-    fn cheaper(cells: usize, ow: usize, oh: usize, (w, h): (usize, usize)) -> Self {
+    /// `ow x oh` placements, with a `(w, h)` FFT plan and `transforms` real
+    /// planes to transform by FFT.
+    fn cheaper(
+        cells: usize,
+        ow: usize,
+        oh: usize,
+        (w, h): (usize, usize),
+        transforms: usize,
+    ) -> Self {
         let direct = (cells * ow * oh) as f64 * Self::DIRECT_NS;
-        let fft = (50 * w * h) as f64 * Self::FFT_NS;
+        let fft = (transforms * w * h) as f64 * Self::FFT_NS;
         if fft < direct {
             Self::Fft
         } else {
@@ -239,70 +245,83 @@ impl SumsBy {
 /// template). A sum that lands farther than 0.5 from an even integer (or a
 /// count farther than 0.25 from an integer) means that bound may not hold,
 /// and the function gives `None`, so that the caller sums directly.
+///
+/// Where every placement meets valid image codes only (the common case:
+/// an orbital window without holes), the 24 planes are summed as 12 to 24
+/// correlations instead ([`fft_terms`]), which is the same `S`.
 fn fft_sums(
     plan: &CcorrPlan,
-    image: &[u32],
-    templ: &[u32],
+    input: &FftInput,
     tw: usize,
     th: usize,
     cells: usize,
-    clean: &CleanRows,
 ) -> Option<(Vec<u32>, Vec<u32>)> {
     let (iw, ih) = plan.image_size();
     let (ow, oh) = (iw - tw + 1, ih - th + 1);
-    // Row `r` of bits `first + 2p` (real) and `first + 2p + 1` (imaginary)
-    // of every code as +1 / -1 (0 for no code), and of the validity mask
-    // (1 / 0).
-    fn bit_pair_row(
-        codes: &[u32],
-        width: usize,
-        first: usize,
-    ) -> impl Fn(usize, usize, &mut [Complex<f32>]) + Sync + '_ {
-        move |p, r, row| {
-            let b = first + 2 * p;
-            for (z, &code) in row.iter_mut().zip(&codes[r * width..(r + 1) * width]) {
-                let valid = f32::from(u8::from(code != INVALID));
-                let pm = |bit: u32| valid * (2.0 * bit as f32 - 1.0);
-                *z = Complex::new(pm((code >> b) & 1), pm((code >> (b + 1)) & 1));
-            }
-        }
-    }
-    fn mask_row(codes: &[u32], width: usize) -> impl Fn(usize, usize, &mut [f32]) + Sync + '_ {
-        move |_, r, row| {
-            for (d, &code) in row.iter_mut().zip(&codes[r * width..(r + 1) * width]) {
-                *d = f32::from(u8::from(code != INVALID));
-            }
-        }
-    }
+    let (image_codes, templ_codes, terms) = (&input.image, &input.templ, &input.terms);
+    let clean_everywhere = input.clean_everywhere;
     let shape = |channels| MapShape {
         channels,
         height: th,
         width: tw,
     };
-    // Groups of bits correlated side by side on the pool's threads, each an
-    // even number of bits, correlated two at a time as the real and
-    // imaginary parts of one complex map; the rounding below makes the sums
-    // the same integers for any grouping.
-    let per_group = 2 * 12usize.div_ceil(rayon::current_num_threads().clamp(1, 12));
-    let partial: Vec<Vec<f32>> = (0..24)
-        .step_by(per_group)
+    // Groups of terms correlated side by side on the pool's threads, each
+    // correlated two at a time as the real and imaginary parts of one
+    // complex map (a group of odd length ends in a zero plane); the
+    // rounding below makes the sums the same integers for any grouping.
+    let per_group = terms
+        .len()
+        .div_ceil(2 * rayon::current_num_threads().clamp(1, 12))
+        .max(1)
+        * 2;
+    let partial: Vec<Vec<f32>> = terms
+        .chunks(per_group)
         .collect::<Vec<_>>()
         .into_par_iter()
-        .map(|first| {
-            let bits = per_group.min(24 - first);
-            // Even, so every pair holds two of the group's own bits.
-            debug_assert!(bits.is_multiple_of(2));
+        .map(|group| {
             plan.ccorr_channel_pairs_by_rows(
-                shape(bits),
-                &bit_pair_row(image, iw, first),
-                &bit_pair_row(templ, tw, first),
+                shape(group.len().div_ceil(2) * 2),
+                &pair_row(group, image_codes, true),
+                &pair_row(group, templ_codes, false),
             )
         })
         .collect::<Result<_>>()
         .ok()?;
-    let overlap = if (0..oh).all(|y| clean.row(y)) {
+    // Row `r` of terms `2p` (real) and `2p + 1` (imaginary) of a group, on
+    // one side.
+    fn pair_row<'a>(
+        group: &'a [Term],
+        codes: &'a Bordered,
+        image_side: bool,
+    ) -> impl Fn(usize, usize, &mut [Complex<f32>]) + Sync + 'a {
+        move |p, r, row| {
+            let term = |i: usize| group.get(i).copied().unwrap_or(Term::Zero);
+            let (re, im) = (term(2 * p), term(2 * p + 1));
+            // In chunks through two buffers on the stack, so that each
+            // plane's row is filled contiguously.
+            const CHUNK: usize = 128;
+            let (mut a, mut b) = ([0.0f32; CHUNK], [0.0f32; CHUNK]);
+            for (c, z) in row.chunks_mut(CHUNK).enumerate() {
+                let n = z.len();
+                re.fill_row(codes, image_side, r, c * CHUNK, &mut a[..n]);
+                im.fill_row(codes, image_side, r, c * CHUNK, &mut b[..n]);
+                for ((z, &x), &y) in z.iter_mut().zip(&a[..n]).zip(&b[..n]) {
+                    *z = Complex::new(x, y);
+                }
+            }
+        }
+    }
+    fn mask_row(codes: &Bordered, width: usize) -> impl Fn(usize, usize, &mut [f32]) + Sync + '_ {
+        move |_, r, row| {
+            for (d, &code) in row.iter_mut().zip(&codes.row(r, (0, 0))[..width]) {
+                *d = f32::from(u8::from(code != INVALID));
+            }
+        }
+    }
+    let overlap = if clean_everywhere {
         vec![cells as f32; ow * oh]
     } else {
+        let (image, templ) = (&input.image, &input.templ);
         plan.ccorr_channels_by_rows(shape(1), &mask_row(image, iw), &mask_row(templ, tw))
             .ok()?
     };
@@ -310,8 +329,8 @@ fn fft_sums(
     let mut n = vec![0u32; ow * oh];
     for (p, (a, k)) in agree.iter_mut().zip(n.iter_mut()).enumerate() {
         let s: f32 = partial.iter().map(|part| part[p]).sum();
-        let even = 2.0 * (s / 2.0).round();
-        let count = overlap[p].round();
+        let even = 2.0 * round_small(s / 2.0);
+        let count = round_small(overlap[p]);
         if (s - even).abs() > 0.5 || (overlap[p] - count).abs() > 0.25 {
             return None;
         }
@@ -325,43 +344,323 @@ fn fft_sums(
     Some((agree, n))
 }
 
+/// `x` rounded to an integer, for `|x| < 2^22` (adding and removing
+/// `1.5 x 2^23` leaves no fraction bits): two additions, where
+/// `f32::round` is a library call on baseline x86-64. A value halfway
+/// between integers may go either way, which the callers' checks refuse
+/// either way; a larger `x` comes back unchanged or off by its own
+/// rounding, which they refuse too.
+fn round_small(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    if x.abs() < 4_194_304.0 {
+        (x + MAGIC) - MAGIC
+    } else {
+        x
+    }
+}
+
+/// The 24 neighbour offsets (row, column) in code order: bit `23 - i` of a
+/// code compares the centre with offset `i` ([`census_transform`]'s
+/// raster order), and offsets `i` and `23 - i` are opposite.
+fn neighbour(i: usize) -> (isize, isize) {
+    let j = if i < 12 { i } else { i + 1 };
+    (j as isize / 5 - 2, j as isize % 5 - 2)
+}
+
+/// Codes with a border of [`INVALID`] two cells wide, so that a cell's
+/// neighbour at any census offset is a lookup without bounds checks.
+struct Bordered {
+    codes: Vec<u32>,
+    width: usize,
+}
+
+impl Bordered {
+    fn new(codes: &[u32], w: usize, h: usize) -> Self {
+        let width = w + 4;
+        let mut out = vec![INVALID; width * (h + 4)];
+        for r in 0..h {
+            out[(r + 2) * width + 2..][..w].copy_from_slice(&codes[r * w..][..w]);
+        }
+        Self { codes: out, width }
+    }
+
+    /// The code of cell (`r`, `x`) moved by `(dr, dc)`, `r` and `x` inside
+    /// the grid and the offset within two cells.
+    fn at(&self, r: usize, x: usize, (dr, dc): (isize, isize)) -> u32 {
+        self.codes[(r as isize + 2 + dr) as usize * self.width + (x as isize + 2 + dc) as usize]
+    }
+
+    /// Row `r`'s codes moved by `(dr, dc)`: the grid's width of codes.
+    fn row(&self, r: usize, (dr, dc): (isize, isize)) -> &[u32] {
+        let start = (r as isize + 2 + dr) as usize * self.width + (2 + dc) as usize;
+        &self.codes[start..start + self.width - 4]
+    }
+
+    /// The grid's height.
+    fn height(&self) -> usize {
+        self.codes.len() / self.width - 4
+    }
+}
+
+/// One correlation of [`fft_sums`]: a real plane on each side, whose
+/// correlations summed over a list of terms give `S = agree - disagree`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Term {
+    /// Code bit `b` on both sides: +1 set, -1 clear, 0 no code. The 24
+    /// bits are one list.
+    Bit(u32),
+    /// Opposite offsets `o` (`neighbour(k)`, `k < 12`) and `-o` together,
+    /// for a placement that meets valid image codes only. With `e` the
+    /// +1 / -1 of a bit (0 without a code), a cell's bit for `o` is
+    /// `ea = e(bit 23 - k of code(y))` and its neighbour's bit for `-o` is
+    /// `eb = e(bit k of code(y + o))`: two comparisons of the same pair of
+    /// values. The template cell at `y + o` meets the image cell at
+    /// `y + o + l` at placement `l`, so moving its `-o` plane by `-o` on
+    /// both sides puts both bits at `y` without changing any correlation.
+    /// Their sum `ta ea + tb eb` is then `U c + W z` with the template's
+    /// `U = ta - tb`, `W = -(ta + tb)` and the image's
+    /// `c = (ea - eb) / 2`, `z = -(ea + eb) / 2` where both codes are valid
+    /// (`c = ea - eb`, `z = 0` where one is, since the template meets it
+    /// with a zero then). This term is `U` against `c`.
+    Order(usize),
+    /// The same offsets' `W` against `z`. A census of real values gives
+    /// `z = 1` where the two values tie and 0 elsewhere, so this term is
+    /// needed only for offsets where the image has a tie.
+    Tie(usize),
+    /// Zero on both sides (pads a group to whole complex pairs).
+    Zero,
+}
+
+impl Term {
+    /// Cells `x0 .. x0 + out.len()` of row `r` of the term's plane on the
+    /// image or the template side. Branch-free over contiguous codes and
+    /// their neighbours, so that it vectorises.
+    fn fill_row(self, codes: &Bordered, image_side: bool, r: usize, x0: usize, out: &mut [f32]) {
+        let n = out.len();
+        let here = &codes.row(r, (0, 0))[x0..x0 + n];
+        match self {
+            Self::Bit(b) => {
+                for (o, &a) in out.iter_mut().zip(here) {
+                    *o = sign_of_bit(a, b) as f32;
+                }
+            }
+            Self::Order(k) | Self::Tie(k) => {
+                let there = &codes.row(r, neighbour(k))[x0..x0 + n];
+                let bits = (23 - k as u32, k as u32);
+                // One loop per case, so that none branches inside.
+                match (matches!(self, Self::Tie(_)), image_side) {
+                    (false, false) => pair_row_on_cpu::<false, false>(here, there, bits, out),
+                    (true, false) => pair_row_on_cpu::<true, false>(here, there, bits, out),
+                    (false, true) => pair_row_on_cpu::<false, true>(here, there, bits, out),
+                    (true, true) => pair_row_on_cpu::<true, true>(here, there, bits, out),
+                }
+            }
+            Self::Zero => out.fill(0.0),
+        }
+    }
+}
+
+/// +1 or -1 for bit `bit` of a valid code, 0 for no code.
+#[inline(always)]
+fn sign_of_bit(code: u32, bit: u32) -> i32 {
+    let valid = i32::from(code != INVALID);
+    valid * (2 * ((code >> bit) & 1) as i32 - 1)
+}
+
+/// [`pair_row`] compiled for AVX2 where the CPU has it (chosen at run
+/// time; eight lanes where baseline x86-64 has four), else portably: the
+/// same arithmetic either way.
+fn pair_row_on_cpu<const TIE: bool, const IMAGE: bool>(
+    here: &[u32],
+    there: &[u32],
+    bits: (u32, u32),
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        fn avx2<const TIE: bool, const IMAGE: bool>(
+            here: &[u32],
+            there: &[u32],
+            bits: (u32, u32),
+            out: &mut [f32],
+        ) {
+            pair_row::<TIE, IMAGE>(here, there, bits, out)
+        }
+        // SAFETY: the CPU supports AVX2 (just detected), which is all
+        // `target_feature` requires; the body is safe code.
+        unsafe { avx2::<TIE, IMAGE>(here, there, bits, out) };
+        return;
+    }
+    pair_row::<TIE, IMAGE>(here, there, bits, out)
+}
+
+/// A row of [`Term::Order`] (or with `TIE` [`Term::Tie`]) on the image
+/// (`IMAGE`) or the template side, from the row's codes `here`, their
+/// neighbours `there` and the two bits `(bit of here, bit of there)`.
+#[inline(always)]
+fn pair_row<const TIE: bool, const IMAGE: bool>(
+    here: &[u32],
+    there: &[u32],
+    (bit_a, bit_b): (u32, u32),
+    out: &mut [f32],
+) {
+    for (o, (&a, &b)) in out.iter_mut().zip(here.iter().zip(there)) {
+        let (ea, eb) = (sign_of_bit(a, bit_a), sign_of_bit(b, bit_b));
+        let (diff, sum) = ((ea - eb) as f32, -(ea + eb) as f32);
+        // Both codes valid: halved (exactly: the sums are even then). A
+        // product rather than a shift by a per-cell amount, which SSE2
+        // lacks.
+        let both = f32::from(u8::from(a != INVALID) & u8::from(b != INVALID));
+        *o = match (TIE, IMAGE) {
+            (false, false) => diff,
+            (true, false) => sum,
+            (false, true) => diff * (1.0 - 0.5 * both),
+            (true, true) => sum * (0.5 * both),
+        };
+    }
+}
+
+/// Whether the image has a tie at opposite offsets `k` (`neighbour(k)`)
+/// and `23 - k`: a cell and its neighbour, both with codes, whose two bits
+/// comparing them agree ([`Term::Tie`]'s image plane is not zero). One
+/// integer pass a row, without branches, compiled for AVX2 where the CPU
+/// has it (chosen at run time) as [`pair_row_on_cpu`] is.
+fn ties_at(image: &Bordered, k: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        fn avx2(image: &Bordered, k: usize) -> bool {
+            ties_in_rows(image, k)
+        }
+        // SAFETY: the CPU supports AVX2 (just detected), which is all
+        // `target_feature` requires; the body is safe code.
+        return unsafe { avx2(image, k) };
+    }
+    ties_in_rows(image, k)
+}
+
+/// The body of [`ties_at`].
+#[inline(always)]
+fn ties_in_rows(image: &Bordered, k: usize) -> bool {
+    let (bit_a, bit_b) = (23 - k as u32, k as u32);
+    (0..image.height()).any(|r| {
+        let (here, there) = (image.row(r, (0, 0)), image.row(r, neighbour(k)));
+        let ties = here.iter().zip(there).fold(0u32, |acc, (&a, &b)| {
+            let both = u32::from(a != INVALID) & u32::from(b != INVALID);
+            acc | (both & !((a >> bit_a) ^ (b >> bit_b)))
+        });
+        ties & 1 != 0
+    })
+}
+
+/// What [`fft_sums`] correlates: both sides' codes with their borders,
+/// whether every placement meets valid image codes only, and the terms.
+struct FftInput {
+    image: Bordered,
+    templ: Bordered,
+    clean_everywhere: bool,
+    terms: Vec<Term>,
+}
+
+impl FftInput {
+    /// The fewest real planes [`FftInput::transforms`] counts: 12 terms a
+    /// side and the inverse.
+    const FEWEST_TRANSFORMS: usize = 2 * 12 + 2;
+
+    fn new(
+        image: &[u32],
+        (iw, ih): (usize, usize),
+        templ: &[u32],
+        (tw, th): (usize, usize),
+        clean: &CleanRows,
+    ) -> Self {
+        let clean_everywhere = (0..ih - th + 1).all(|y| clean.row(y));
+        let (image, templ) = (Bordered::new(image, iw, ih), Bordered::new(templ, tw, th));
+        let terms = fft_terms(clean_everywhere, &image, &templ);
+        Self {
+            image,
+            templ,
+            clean_everywhere,
+            terms,
+        }
+    }
+
+    /// Real planes of the plan's size transformed, counting a complex map
+    /// as two: each term on both sides, the inverse (two), and where some
+    /// placement meets an invalid image code the overlap counts' three.
+    fn transforms(&self) -> usize {
+        2 * self.terms.len() + 2 + if self.clean_everywhere { 0 } else { 3 }
+    }
+}
+
+/// The correlations whose sum is `S` ([`fft_sums`]): the 24 bit planes,
+/// or, where every placement meets valid image codes only
+/// (`clean_everywhere`) and every valid template cell lies within the
+/// rows and columns that the moves of [`Term::Order`] keep inside the
+/// template (which a census transform's 2-cell border of no codes
+/// ensures), one [`Term::Order`] per pair of opposite offsets and a
+/// [`Term::Tie`] for each pair where the image has a tie: 12 to 24 planes
+/// a side instead of 24.
+fn fft_terms(clean_everywhere: bool, image: &Bordered, templ: &Bordered) -> Vec<Term> {
+    let bits = || (0..24).map(Term::Bit).collect();
+    if !clean_everywhere {
+        return bits();
+    }
+    let (tw, th) = (templ.width - 4, templ.height());
+    // A move by -o (o = neighbour(k), k < 12: up to two rows down and two
+    // columns either way) keeps the cell inside the template.
+    let inside = (0..th).all(|r| {
+        (0..tw).all(|x| {
+            let edge = r + 2 >= th || x < 2 || x + 2 >= tw;
+            !edge || templ.at(r, x, (0, 0)) == INVALID
+        })
+    });
+    if !inside {
+        return bits();
+    }
+    let mut terms = Vec::with_capacity(24);
+    for k in 0..12 {
+        terms.push(Term::Order(k));
+        if ties_at(image, k) {
+            terms.push(Term::Tie(k));
+        }
+    }
+    terms
+}
+
 /// Which output rows meet only valid image codes: those whose placements
 /// read no [`INVALID`] code in the rectangle the template's valid cells
-/// sweep. Answered from a summed-area table of invalid codes, so each row
-/// costs four lookups.
+/// sweep. Answered from running counts of the image rows that hold an
+/// invalid code in the columns the template sweeps, so each row costs two
+/// lookups.
 struct CleanRows {
-    /// Invalid codes above and left of each corner, `(ih + 1) x (iw + 1)`.
-    table: Vec<u32>,
-    iw: usize,
-    /// The template's valid cells' rows and columns, as half-open ranges
-    /// (empty when it has none).
+    /// Image rows holding an invalid code in the swept columns, counted
+    /// from the top: `ih + 1` running counts.
+    bad_rows: Vec<u32>,
+    /// The template's valid cells' rows, as a half-open range (empty when
+    /// it has none).
     rows: (usize, usize),
-    cols: (usize, usize),
-    ow: usize,
 }
 
 impl CleanRows {
     fn new(image: &[u32], iw: usize, ih: usize, cells: &[(usize, usize, u32)], ow: usize) -> Self {
-        let mut table = vec![0u32; (iw + 1) * (ih + 1)];
-        for r in 0..ih {
-            let mut line = 0u32;
-            for c in 0..iw {
-                line += u32::from(image[r * iw + c] == INVALID);
-                table[(r + 1) * (iw + 1) + c + 1] = table[r * (iw + 1) + c + 1] + line;
-            }
-        }
         let span = |key: fn(&(usize, usize, u32)) -> usize| {
             let lo = cells.iter().map(key).min().unwrap_or(0);
             let hi = cells.iter().map(key).max().map_or(0, |m| m + 1);
             (lo, hi)
         };
-        Self {
-            table,
-            iw,
-            rows: span(|c| c.0),
-            cols: span(|c| c.1),
-            ow,
+        let (rows, cols) = (span(|c| c.0), span(|c| c.1));
+        // The columns any placement's valid template cells reach.
+        let (c0, c1) = (cols.0, (cols.1 + ow - 1).min(iw));
+        let mut bad_rows = vec![0u32; ih + 1];
+        for r in 0..ih {
+            let line = &image[r * iw..(r + 1) * iw][c0.min(c1)..c1];
+            // A fold rather than `any`, so that it vectorises.
+            let bad = line.iter().fold(false, |b, &code| b | (code == INVALID));
+            bad_rows[r + 1] = bad_rows[r] + u32::from(bad);
         }
+        Self { bad_rows, rows }
     }
 
     /// Whether output row `y` meets no invalid image code.
@@ -369,10 +668,7 @@ impl CleanRows {
         if self.rows.0 >= self.rows.1 {
             return false;
         }
-        let (r0, r1) = (y + self.rows.0, y + self.rows.1);
-        let (c0, c1) = (self.cols.0, self.cols.1 + self.ow - 1);
-        let at = |r: usize, c: usize| self.table[r * (self.iw + 1) + c];
-        at(r1, c1) + at(r0, c0) == at(r0, c1) + at(r1, c0)
+        self.bad_rows[y + self.rows.1] == self.bad_rows[y + self.rows.0]
     }
 }
 
@@ -1038,29 +1334,126 @@ mod tests {
         ] {
             let image = random_codes(&mut next, iw, ih, image_holes);
             let templ = random_codes(&mut next, tw, th, templ_holes);
-            let cells: Vec<(usize, usize, u32)> = (0..tw * th)
-                .filter(|&k| templ[k] != INVALID)
-                .map(|k| (k / tw, k % tw, templ[k]))
-                .collect();
-            let (ow, oh) = (iw - tw + 1, ih - th + 1);
-            let clean = CleanRows::new(&image, iw, ih, &cells, ow);
-            let plan = CcorrPlan::new(iw, ih);
-            let (agree, n) = fft_sums(&plan, &image, &templ, tw, th, cells.len(), &clean)
-                .expect("the FFT's rounding stays far under 1");
-            let mut want_agree = vec![0u32; ow];
-            let mut want_n = vec![0u32; ow];
-            for y in 0..oh {
-                want_agree.fill(0);
-                want_n.fill(0);
-                row_sums_portable(&cells, &image, iw, y, &mut want_agree, &mut want_n);
-                assert_eq!(
-                    &agree[y * ow..(y + 1) * ow],
-                    &want_agree[..],
-                    "{iw}x{ih} row {y}"
-                );
-                assert_eq!(&n[y * ow..(y + 1) * ow], &want_n[..], "{iw}x{ih} row {y}");
-            }
+            fft_sums_equal_the_direct_ones(
+                &image,
+                (iw, ih),
+                &templ,
+                (tw, th),
+                &format!("{iw}x{ih}"),
+            );
         }
+    }
+
+    /// Asserts that [`fft_sums`] gives the direct sums, row by row, and
+    /// gives what it correlated.
+    fn fft_sums_equal_the_direct_ones(
+        image: &[u32],
+        (iw, ih): (usize, usize),
+        templ: &[u32],
+        (tw, th): (usize, usize),
+        what: &str,
+    ) -> FftInput {
+        let cells: Vec<(usize, usize, u32)> = (0..tw * th)
+            .filter(|&k| templ[k] != INVALID)
+            .map(|k| (k / tw, k % tw, templ[k]))
+            .collect();
+        let (ow, oh) = (iw - tw + 1, ih - th + 1);
+        let clean = CleanRows::new(image, iw, ih, &cells, ow);
+        let plan = CcorrPlan::new(iw, ih);
+        let input = FftInput::new(image, (iw, ih), templ, (tw, th), &clean);
+        let (agree, n) = fft_sums(&plan, &input, tw, th, cells.len())
+            .expect("the FFT's rounding stays far under 1");
+        let mut want_agree = vec![0u32; ow];
+        let mut want_n = vec![0u32; ow];
+        for y in 0..oh {
+            want_agree.fill(0);
+            want_n.fill(0);
+            row_sums_portable(&cells, image, iw, y, &mut want_agree, &mut want_n);
+            assert_eq!(
+                &agree[y * ow..(y + 1) * ow],
+                &want_agree[..],
+                "{what} row {y}"
+            );
+            assert_eq!(&n[y * ow..(y + 1) * ow], &want_n[..], "{what} row {y}");
+        }
+        input
+    }
+
+    #[test]
+    fn census_codes_sum_by_fft_in_their_fewest_terms_and_exactly() {
+        // Real grids' codes, the template a holed window of the image:
+        // distinct values (12 terms), one tie across (13), few levels
+        // (ties at every offset: 24), and an image with a hole (the 24 bit
+        // planes). Every way sums to the direct sums.
+        let mut next = xorshift(0x7e57_c0deu32);
+        let (iw, ih, tw, th) = (121, 97, 41, 37);
+        for (case, want) in [
+            ("distinct", 12),
+            ("one tie", 13),
+            ("levels", 24),
+            ("hole", 24),
+        ] {
+            let mut grid: Vec<f32> = (0..iw * ih)
+                .map(|_| match case {
+                    "levels" => (next() % 6) as f32,
+                    // 24-bit integers are exact in f32, so none tie here.
+                    _ => (next() >> 8) as f32,
+                })
+                .collect();
+            if case == "one tie" {
+                grid[50 * iw + 61] = grid[50 * iw + 60];
+            }
+            if case == "hole" {
+                grid[60 * iw + 70] = f32::NAN;
+            }
+            let image = census_transform(&Grid {
+                data: &grid,
+                width: iw,
+                height: ih,
+            });
+            let (x0, y0) = (30, 20);
+            let local: Vec<f32> = (0..tw * th)
+                .map(|k| {
+                    if next().is_multiple_of(11) {
+                        f32::NAN
+                    } else {
+                        grid[(y0 + k / tw) * iw + x0 + k % tw]
+                    }
+                })
+                .collect();
+            let templ = census_transform(&Grid {
+                data: &local,
+                width: tw,
+                height: th,
+            });
+            let input = fft_sums_equal_the_direct_ones(&image, (iw, ih), &templ, (tw, th), case);
+            assert_eq!(input.clean_everywhere, case != "hole", "{case}");
+            assert_eq!(input.terms.len(), want, "{case}: {:?}", input.terms);
+            let bits = input.terms.iter().all(|t| matches!(t, Term::Bit(_)));
+            assert_eq!(bits, case == "hole", "{case}");
+            let (ow, oh) = (iw - tw + 1, ih - th + 1);
+            let scores = census_scores(&image, iw, ih, &templ, tw, th).unwrap();
+            assert_eq!(
+                scores,
+                reference_scores(&image, iw, &templ, tw, ow, oh),
+                "{case}"
+            );
+            // The true placement agrees on every bit of its valid cells.
+            assert_eq!(scores[y0 * ow + x0], 1.0, "{case}");
+        }
+    }
+
+    #[test]
+    fn opposite_neighbours_are_opposite_offsets_in_code_order() {
+        for i in 0..24 {
+            let (a, b) = (neighbour(i), neighbour(23 - i));
+            assert_eq!((a.0 + b.0, a.1 + b.1), (0, 0), "{i}");
+            assert_ne!(a, (0, 0));
+        }
+        // The first offset is the top left, which census_transform shifts in
+        // first (bit 23).
+        assert_eq!(neighbour(0), (-2, -2));
+        assert_eq!(neighbour(11), (0, -1));
     }
 
     #[test]
@@ -1068,8 +1461,8 @@ mod tests {
         let mut next = xorshift(0xfeed_beefu32);
         let (iw, ih, tw, th) = (179, 179, 80, 80);
         let fft = CcorrPlan::fft_size_for(iw, ih);
-        assert_eq!(SumsBy::cheaper(76 * 76, 100, 100, fft), SumsBy::Fft);
-        assert_eq!(SumsBy::cheaper(600, 100, 100, fft), SumsBy::Direct);
+        assert_eq!(SumsBy::cheaper(76 * 76, 100, 100, fft, 50), SumsBy::Fft);
+        assert_eq!(SumsBy::cheaper(600, 100, 100, fft, 50), SumsBy::Direct);
         let image = random_codes(&mut next, iw, ih, 50);
         for holes in [0, 2] {
             let mut templ = random_codes(&mut next, tw, th, holes);
