@@ -59,6 +59,7 @@ pub mod search;
 pub mod shard;
 #[cfg(feature = "sim")]
 pub mod sim;
+mod simd;
 pub mod window;
 
 pub use error::{Error, Result};

@@ -26,36 +26,12 @@
 //! output value is computed by one loop in a
 //! fixed order, so results do not depend on the thread count. Each kernel
 //! is compiled twice, portable and for AVX2 + FMA, and picks one at run
-//! time (`multiversion!`): a portable x86-64 build otherwise gets only
+//! time (`crate::simd::multiversion!`): a portable x86-64 build otherwise gets only
 //! SSE2. Rust never contracts `a * b + c` into an FMA on its own, so both
 //! builds compute bit-identical results.
 
 use super::kernels::Geometry;
-
-/// Defines `pub fn $name` from a body written once, compiled portable and
-/// for AVX2 + FMA, the latter chosen at run time where the CPU has them.
-macro_rules! multiversion {
-    ($(#[$meta:meta])* pub fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$meta])*
-        pub fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            fn imp($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            if super::kernels::has_avx2_fma() {
-                #[target_feature(enable = "avx2,fma")]
-                fn avx2($($arg: $ty),*) {
-                    imp($($arg),*)
-                }
-                // SAFETY: the CPU supports AVX2 and FMA (checked just
-                // above), which is all `target_feature` requires; the body
-                // is safe code.
-                unsafe { avx2($($arg),*) };
-                return;
-            }
-            imp($($arg),*)
-        }
-    };
-}
+use crate::simd::multiversion;
 
 /// Reusable buffers for the depthwise kernels, so that a worker thread
 /// walking many small planes allocates once (`for_each_init`), not per plane.

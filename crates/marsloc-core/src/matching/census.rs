@@ -27,6 +27,7 @@ use super::{Matcher, ScoreMap, score_point_regions, search_region};
 use crate::error::{Error, Result};
 use crate::gradient::sobel_magnitude;
 use crate::raster::Raster;
+use crate::simd::multiversion;
 use rayon::prelude::*;
 use rustfft::num_complex::Complex;
 
@@ -39,53 +40,85 @@ const CODE_MASK: u32 = 0x00ff_ffff;
 /// The 5 x 5 census transform of a grid (NaN = no data); border cells and
 /// cells with NaN in their window get [`INVALID`].
 ///
-/// Row by row, one neighbour offset at a time over the whole row, so that
-/// each comparison runs over contiguous slices and vectorises; a NaN
-/// compares false, and the cells whose window holds one are found from
-/// 5-wide running counts of NaN (across, then down) and marked invalid.
+/// Row by row, [`LANES`] cells at a time: each cell's 24 comparisons and
+/// its window's NaN test accumulate in registers ([`census_lanes`]), in
+/// AVX2 where the CPU has it, so that a code is written once rather than
+/// read and written back for each of its 24 bits.
 pub fn census_transform(g: &Grid) -> Vec<u32> {
     let (w, h) = (g.width, g.height);
     let mut out = vec![INVALID; w * h];
     if w < 5 || h < 5 {
         return out;
     }
-    // NaN in the 5 cells centred on each cell of a row (columns 2..w-2).
-    let across: Vec<u8> = g
-        .data
-        .chunks(w)
-        .flat_map(|row| {
-            row.windows(5)
-                .map(|v| v.iter().map(|x| u8::from(x.is_nan())).sum::<u8>())
-        })
-        .collect();
-    let inner = w - 4;
     out.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
-        if r < 2 || r + 2 >= h {
-            return;
-        }
-        let centre = &g.data[r * w + 2..r * w + 2 + inner];
-        let mut codes = vec![0u32; inner];
-        for dr in 0..5 {
-            for dc in 0..5 {
-                if dr == 2 && dc == 2 {
-                    continue;
-                }
-                let start = (r + dr - 2) * w + dc;
-                let neighbour = &g.data[start..start + inner];
-                for ((code, &v), &c) in codes.iter_mut().zip(neighbour).zip(centre) {
-                    *code = (*code << 1) | u32::from(v > c);
-                }
-            }
-        }
-        let nan_rows = &across[(r - 2) * inner..(r + 3) * inner];
-        for (k, (slot, &code)) in row[2..w - 2].iter_mut().zip(&codes).enumerate() {
-            let nans: u32 = (0..5).map(|j| u32::from(nan_rows[j * inner + k])).sum();
-            if nans == 0 {
-                *slot = code;
-            }
+        if r >= 2 && r + 2 < h {
+            census_row(g.data, w, r, &mut row[2..w - 2]);
         }
     });
     out
+}
+
+/// Cells a step of [`census_row`] codes together: one AVX2 vector of f32.
+const LANES: usize = 8;
+
+multiversion! {
+/// The codes of row `r`'s inner cells (columns `2 .. w - 2`) of a
+/// `w`-wide grid into `codes`: [`LANES`] cells a step, the last step
+/// moved back to end at the row's end (it recomputes a few codes, the same
+/// way), and cell by cell for a row narrower than a step.
+fn census_row(data: &[f32], w: usize, r: usize, codes: &mut [u32]) {
+    let inner = codes.len();
+    if inner < LANES {
+        for (x, code) in codes.iter_mut().enumerate() {
+            *code = census_lanes::<1>(data, w, r, x)[0];
+        }
+        return;
+    }
+    let mut x = 0;
+    loop {
+        let x0 = x.min(inner - LANES);
+        codes[x0..x0 + LANES].copy_from_slice(&census_lanes::<LANES>(data, w, r, x0));
+        if x0 + LANES == inner {
+            break;
+        }
+        x += LANES;
+    }
+}
+}
+
+/// The codes of the `L` cells of row `r` from column `x + 2` on: bit
+/// `23 - i` set where neighbour `i` (raster order over the 5 x 5 window,
+/// the centre skipped) exceeds the centre, and [`INVALID`] where the
+/// window holds a NaN (a NaN compares false, so its bits would be clear).
+#[inline(always)]
+fn census_lanes<const L: usize>(data: &[f32], w: usize, r: usize, x: usize) -> [u32; L] {
+    let at = |dr: usize, dc: usize| -> [f32; L] {
+        let start = (r + dr - 2) * w + x + dc;
+        let mut v = [0.0f32; L];
+        v.copy_from_slice(&data[start..start + L]);
+        v
+    };
+    let centre = at(2, 2);
+    let (mut code, mut nan) = ([0u32; L], [0u32; L]);
+    for dr in 0..5 {
+        for dc in 0..5 {
+            let v = at(dr, dc);
+            for (n, &v) in nan.iter_mut().zip(&v) {
+                *n |= u32::from(v.is_nan());
+            }
+            if (dr, dc) == (2, 2) {
+                continue;
+            }
+            for ((c, &v), &m) in code.iter_mut().zip(&v).zip(&centre) {
+                *c = (*c << 1) | u32::from(v > m);
+            }
+        }
+    }
+    for (c, &n) in code.iter_mut().zip(&nan) {
+        // `0 - n` is all ones for a window with a NaN: INVALID.
+        *c |= 0u32.wrapping_sub(n);
+    }
+    code
 }
 
 /// Census similarity of `templ` over every placement inside `image`, both
@@ -447,13 +480,8 @@ impl Term {
             Self::Order(k) | Self::Tie(k) => {
                 let there = &codes.row(r, neighbour(k))[x0..x0 + n];
                 let bits = (23 - k as u32, k as u32);
-                // One loop per case, so that none branches inside.
-                match (matches!(self, Self::Tie(_)), image_side) {
-                    (false, false) => pair_row_on_cpu::<false, false>(here, there, bits, out),
-                    (true, false) => pair_row_on_cpu::<true, false>(here, there, bits, out),
-                    (false, true) => pair_row_on_cpu::<false, true>(here, there, bits, out),
-                    (true, true) => pair_row_on_cpu::<true, true>(here, there, bits, out),
-                }
+                let case = (matches!(self, Self::Tie(_)), image_side);
+                pair_row_on_cpu(here, there, bits, case, out);
             }
             Self::Zero => out.fill(0.0),
         }
@@ -467,32 +495,24 @@ fn sign_of_bit(code: u32, bit: u32) -> i32 {
     valid * (2 * ((code >> bit) & 1) as i32 - 1)
 }
 
-/// [`pair_row`] compiled for AVX2 where the CPU has it (chosen at run
-/// time; eight lanes where baseline x86-64 has four), else portably: the
-/// same arithmetic either way.
-fn pair_row_on_cpu<const TIE: bool, const IMAGE: bool>(
+multiversion! {
+/// [`pair_row`] for `case`, `(TIE, IMAGE)`: one loop per case, so that none
+/// branches inside, in AVX2 where the CPU has it (eight lanes where
+/// baseline x86-64 has four).
+fn pair_row_on_cpu(
     here: &[u32],
     there: &[u32],
     bits: (u32, u32),
+    case: (bool, bool),
     out: &mut [f32],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        #[target_feature(enable = "avx2")]
-        fn avx2<const TIE: bool, const IMAGE: bool>(
-            here: &[u32],
-            there: &[u32],
-            bits: (u32, u32),
-            out: &mut [f32],
-        ) {
-            pair_row::<TIE, IMAGE>(here, there, bits, out)
-        }
-        // SAFETY: the CPU supports AVX2 (just detected), which is all
-        // `target_feature` requires; the body is safe code.
-        unsafe { avx2::<TIE, IMAGE>(here, there, bits, out) };
-        return;
+    match case {
+        (false, false) => pair_row::<false, false>(here, there, bits, out),
+        (true, false) => pair_row::<true, false>(here, there, bits, out),
+        (false, true) => pair_row::<false, true>(here, there, bits, out),
+        (true, true) => pair_row::<true, true>(here, there, bits, out),
     }
-    pair_row::<TIE, IMAGE>(here, there, bits, out)
+}
 }
 
 /// A row of [`Term::Order`] (or with `TIE` [`Term::Tie`]) on the image
@@ -521,28 +541,12 @@ fn pair_row<const TIE: bool, const IMAGE: bool>(
     }
 }
 
+multiversion! {
 /// Whether the image has a tie at opposite offsets `k` (`neighbour(k)`)
 /// and `23 - k`: a cell and its neighbour, both with codes, whose two bits
 /// comparing them agree ([`Term::Tie`]'s image plane is not zero). One
-/// integer pass a row, without branches, compiled for AVX2 where the CPU
-/// has it (chosen at run time) as [`pair_row_on_cpu`] is.
+/// integer pass a row, without branches.
 fn ties_at(image: &Bordered, k: usize) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        #[target_feature(enable = "avx2")]
-        fn avx2(image: &Bordered, k: usize) -> bool {
-            ties_in_rows(image, k)
-        }
-        // SAFETY: the CPU supports AVX2 (just detected), which is all
-        // `target_feature` requires; the body is safe code.
-        return unsafe { avx2(image, k) };
-    }
-    ties_in_rows(image, k)
-}
-
-/// The body of [`ties_at`].
-#[inline(always)]
-fn ties_in_rows(image: &Bordered, k: usize) -> bool {
     let (bit_a, bit_b) = (23 - k as u32, k as u32);
     (0..image.height()).any(|r| {
         let (here, there) = (image.row(r, (0, 0)), image.row(r, neighbour(k)));
@@ -552,6 +556,7 @@ fn ties_in_rows(image: &Bordered, k: usize) -> bool {
         });
         ties & 1 != 0
     })
+}
 }
 
 /// What [`fft_sums`] correlates: both sides' codes with their borders,
@@ -916,32 +921,15 @@ fn row_disagreements_avx512(
     }
 }
 
+multiversion! {
 /// The sums of output row `y`: for each placement, the agreeing bits of
 /// every template cell whose image code is valid, and how many such cells
 /// there are. This is the hot spot of census matching; on x86-64 CPUs with
 /// AVX2 it runs as a copy compiled for AVX2 (eight lanes, the popcount by
-/// nibble lookup), chosen at run time, elsewhere as the portable code. Both
-/// are the same integer arithmetic, so the scores are identical.
+/// nibble lookup), chosen at run time, elsewhere as the portable code
+/// (`multiversion!`). Both are the same integer arithmetic, so the
+/// scores are identical.
 fn row_sums(
-    cells: &[(usize, usize, u32)],
-    image: &[u32],
-    iw: usize,
-    y: usize,
-    agree: &mut [u32],
-    n: &mut [u32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: `row_sums_avx2` only requires the CPU to support AVX2,
-        // which was just detected; its body is the safe portable loop.
-        unsafe { row_sums_avx2(cells, image, iw, y, agree, n) };
-        return;
-    }
-    row_sums_portable(cells, image, iw, y, agree, n);
-}
-
-#[inline(always)]
-fn row_sums_portable(
     cells: &[(usize, usize, u32)],
     image: &[u32],
     iw: usize,
@@ -962,19 +950,6 @@ fn row_sums_portable(
         }
     }
 }
-
-/// [`row_sums_portable`] compiled for AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn row_sums_avx2(
-    cells: &[(usize, usize, u32)],
-    image: &[u32],
-    iw: usize,
-    y: usize,
-    agree: &mut [u32],
-    n: &mut [u32],
-) {
-    row_sums_portable(cells, image, iw, y, agree, n);
 }
 
 /// Census-transform score map over the same candidates as [`super::ncc_score_map`]:
@@ -1134,7 +1109,9 @@ mod tests {
             out
         }
         let mut next = xorshift(0x0c0f_fee5u32);
-        for (w, h) in [(5, 5), (6, 9), (37, 23), (80, 80)] {
+        // Rows narrower than a step of lanes, exactly one step, one step and
+        // a cell, and steps with a tail.
+        for (w, h) in [(5, 5), (6, 9), (12, 7), (13, 8), (37, 23), (80, 80)] {
             // Few distinct values (so ties occur) and about one NaN in 40.
             let data: Vec<f32> = (0..w * h)
                 .map(|_| {
@@ -1368,7 +1345,7 @@ mod tests {
         for y in 0..oh {
             want_agree.fill(0);
             want_n.fill(0);
-            row_sums_portable(&cells, image, iw, y, &mut want_agree, &mut want_n);
+            row_sums(&cells, image, iw, y, &mut want_agree, &mut want_n);
             assert_eq!(
                 &agree[y * ow..(y + 1) * ow],
                 &want_agree[..],
