@@ -7,7 +7,7 @@
 //! thread so the numbers are per core.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use marsloc_core::gradient::{slope, sobel};
+use marsloc_core::gradient::{slope, sobel, sobel_magnitude};
 use marsloc_core::io::{ReadOptions, read_dem};
 use marsloc_core::resample::resample_area;
 use marsloc_core::{GeoTransform, Raster};
@@ -66,6 +66,9 @@ fn raster_ops(c: &mut Criterion) {
         );
     }
     g.bench_function("sobel", |b| b.iter(|| black_box(sobel(&r).unwrap())));
+    g.bench_function("sobel_magnitude", |b| {
+        b.iter(|| black_box(sobel_magnitude(&r).unwrap()))
+    });
     g.bench_function("slope", |b| b.iter(|| black_box(slope(&r).unwrap())));
     g.finish();
 }

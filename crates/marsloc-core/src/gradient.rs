@@ -39,59 +39,56 @@ fn reflect101(i: isize, n: usize) -> usize {
 
 /// Sobel gradients of `raster`.
 pub fn sobel(raster: &Raster) -> Result<Gradients> {
+    Ok(Gradients {
+        gx: sobel_with(raster, |x, _| x)?,
+        gy: sobel_with(raster, |_, y| y)?,
+    })
+}
+
+/// A raster of `f(gx, gy)` for the Sobel responses of each cell of
+/// `raster`: one pass, so that a map derived from both (magnitude, slope)
+/// is written once, without rasters of the responses.
+fn sobel_with(raster: &Raster, f: impl Fn(f32, f32) -> f32 + Sync) -> Result<Raster> {
     let w = raster.width();
     let h = raster.height();
     let data = raster.data();
-    let mut gx = vec![0.0f32; w * h];
-    let mut gy = vec![0.0f32; w * h];
+    let mut out = vec![0.0f32; w * h];
     let cols: Vec<(usize, usize)> = (0..w as isize)
         .map(|c| (reflect101(c - 1, w), reflect101(c + 1, w)))
         .collect();
-    gx.par_chunks_mut(w)
-        .zip(gy.par_chunks_mut(w))
-        .enumerate()
-        .for_each(|(r, (gxr, gyr))| {
-            let up = &data[reflect101(r as isize - 1, h) * w..][..w];
-            let mid = &data[r * w..][..w];
-            let down = &data[reflect101(r as isize + 1, h) * w..][..w];
-            let cell = |c: usize, l: usize, rt: usize| {
-                (
-                    (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]),
-                    (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]),
-                )
-            };
-            // Interior columns in straight-line slices the compiler vectorises.
-            if w >= 3 {
-                for c in 1..w - 1 {
-                    let (x, y) = cell(c, c - 1, c + 1);
-                    gxr[c] = x;
-                    gyr[c] = y;
-                }
+    out.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+        let up = &data[reflect101(r as isize - 1, h) * w..][..w];
+        let mid = &data[r * w..][..w];
+        let down = &data[reflect101(r as isize + 1, h) * w..][..w];
+        let cell = |c: usize, l: usize, rt: usize| {
+            f(
+                (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]),
+                (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]),
+            )
+        };
+        // Interior columns over windows of the three rows, which the
+        // compiler vectorises (indexing them cell by cell it did not).
+        if w >= 3 {
+            let windows = up.windows(3).zip(mid.windows(3)).zip(down.windows(3));
+            for (v, ((u, m), d)) in row[1..w - 1].iter_mut().zip(windows) {
+                *v = f(
+                    (u[2] - u[0]) + 2.0 * (m[2] - m[0]) + (d[2] - d[0]),
+                    (d[0] - u[0]) + 2.0 * (d[1] - u[1]) + (d[2] - u[2]),
+                );
             }
-            for c in [0, w - 1] {
-                let (l, rt) = cols[c];
-                let (x, y) = cell(c, l, rt);
-                gxr[c] = x;
-                gyr[c] = y;
-            }
-        });
-    Ok(Gradients {
-        gx: raster.with_data(gx)?,
-        gy: raster.with_data(gy)?,
-    })
+        }
+        for c in [0, w - 1] {
+            let (l, rt) = cols[c];
+            row[c] = cell(c, l, rt);
+        }
+    });
+    raster.with_data(out)
 }
 
 /// Gradient magnitude `sqrt(gx^2 + gy^2)` of the raw Sobel responses: the
 /// image GA SLAM correlates.
 pub fn sobel_magnitude(raster: &Raster) -> Result<Raster> {
-    let g = sobel(raster)?;
-    let mag =
-        g.gx.data()
-            .iter()
-            .zip(g.gy.data())
-            .map(|(&x, &y)| magnitude(x, y))
-            .collect();
-    raster.with_data(mag)
+    sobel_with(raster, magnitude)
 }
 
 /// `x.hypot(y)`, bit for bit where libm is glibc's (whose `hypotf` is this
@@ -104,7 +101,8 @@ pub fn sobel_magnitude(raster: &Raster) -> Result<Raster> {
 pub fn magnitude(x: f32, y: f32) -> f32 {
     let (a, b) = (f64::from(x), f64::from(y));
     let m = (a * a + b * b).sqrt() as f32;
-    if x.is_infinite() || y.is_infinite() {
+    // `|`, not `||`: a select without a branch, so that maps vectorise.
+    if x.is_infinite() | y.is_infinite() {
         f32::INFINITY
     } else {
         m
@@ -114,17 +112,10 @@ pub fn magnitude(x: f32, y: f32) -> f32 {
 /// Slope as rise over run (metres per metre): the Sobel gradient divided by
 /// `8 * pixel size`, which is Horn's finite difference.
 pub fn slope(raster: &Raster) -> Result<Raster> {
-    let g = sobel(raster)?;
     let t = raster.transform();
     let kx = 1.0 / (8.0 * t.pixel_width()) as f32;
     let ky = 1.0 / (8.0 * t.pixel_height()) as f32;
-    let s =
-        g.gx.data()
-            .iter()
-            .zip(g.gy.data())
-            .map(|(x, y)| magnitude(x * kx, y * ky))
-            .collect();
-    raster.with_data(s)
+    sobel_with(raster, |x, y| magnitude(x * kx, y * ky))
 }
 
 #[cfg(test)]

@@ -262,8 +262,9 @@ impl Raster {
                 data.len()
             )));
         }
-        for v in data.iter_mut().filter(|v| v.is_infinite()) {
-            *v = f32::NAN;
+        // A select rather than a filter, so that the pass vectorises.
+        for v in data.iter_mut() {
+            *v = if v.is_infinite() { f32::NAN } else { *v };
         }
         Ok(Self {
             width,
