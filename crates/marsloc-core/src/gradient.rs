@@ -8,6 +8,7 @@
 
 use crate::error::Result;
 use crate::raster::Raster;
+use crate::simd::multiversion;
 use rayon::prelude::*;
 
 /// Horizontal and vertical Sobel responses of a raster (unnormalised kernel
@@ -40,55 +41,107 @@ fn reflect101(i: isize, n: usize) -> usize {
 /// Sobel gradients of `raster`.
 pub fn sobel(raster: &Raster) -> Result<Gradients> {
     Ok(Gradients {
-        gx: sobel_with(raster, |x, _| x)?,
-        gy: sobel_with(raster, |_, y| y)?,
+        gx: sobel_with(raster, Response::X)?,
+        gy: sobel_with(raster, Response::Y)?,
     })
 }
 
-/// A raster of `f(gx, gy)` for the Sobel responses of each cell of
-/// `raster`: one pass, so that a map derived from both (magnitude, slope)
-/// is written once, without rasters of the responses.
-fn sobel_with(raster: &Raster, f: impl Fn(f32, f32) -> f32 + Sync) -> Result<Raster> {
+/// What [`sobel_with`] writes for a cell's Sobel responses `(gx, gy)`.
+#[derive(Debug, Clone, Copy)]
+enum Response {
+    /// `gx`.
+    X,
+    /// `gy`.
+    Y,
+    /// `magnitude(gx, gy)`.
+    Magnitude,
+    /// `magnitude(gx * kx, gy * ky)`.
+    Scaled(f32, f32),
+}
+
+/// A raster of `what` for each cell of `raster`: one pass, so that a map
+/// derived from both responses (magnitude, slope) is written once, without
+/// rasters of the responses.
+fn sobel_with(raster: &Raster, what: Response) -> Result<Raster> {
     let w = raster.width();
     let h = raster.height();
     let data = raster.data();
     let mut out = vec![0.0f32; w * h];
-    let cols: Vec<(usize, usize)> = (0..w as isize)
-        .map(|c| (reflect101(c - 1, w), reflect101(c + 1, w)))
-        .collect();
+    let edges = [0, w - 1].map(|c| {
+        (
+            c,
+            reflect101(c as isize - 1, w),
+            reflect101(c as isize + 1, w),
+        )
+    });
     out.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
         let up = &data[reflect101(r as isize - 1, h) * w..][..w];
         let mid = &data[r * w..][..w];
         let down = &data[reflect101(r as isize + 1, h) * w..][..w];
-        let cell = |c: usize, l: usize, rt: usize| {
-            f(
-                (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]),
-                (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]),
-            )
-        };
-        // Interior columns over windows of the three rows, which the
-        // compiler vectorises (indexing them cell by cell it did not).
-        if w >= 3 {
-            let windows = up.windows(3).zip(mid.windows(3)).zip(down.windows(3));
-            for (v, ((u, m), d)) in row[1..w - 1].iter_mut().zip(windows) {
-                *v = f(
-                    (u[2] - u[0]) + 2.0 * (m[2] - m[0]) + (d[2] - d[0]),
-                    (d[0] - u[0]) + 2.0 * (d[1] - u[1]) + (d[2] - u[2]),
-                );
-            }
-        }
-        for c in [0, w - 1] {
-            let (l, rt) = cols[c];
-            row[c] = cell(c, l, rt);
-        }
+        sobel_row(up, mid, down, edges, what, row);
     });
     raster.with_data(out)
+}
+
+multiversion! {
+/// One output row of [`sobel_with`] from the rows above, at and below it
+/// (reflected at the raster's edges); `edges` are the first and last
+/// columns with their reflected left and right neighbours. One loop per
+/// kind of response, so that none branches inside, in AVX2 where the CPU
+/// has it (four f64 square roots an instruction where baseline x86-64 has
+/// two).
+fn sobel_row(
+    up: &[f32],
+    mid: &[f32],
+    down: &[f32],
+    edges: [(usize, usize, usize); 2],
+    what: Response,
+    row: &mut [f32],
+) {
+    let rows = (up, mid, down);
+    match what {
+        Response::X => sobel_cells(rows, edges, row, |x, _| x),
+        Response::Y => sobel_cells(rows, edges, row, |_, y| y),
+        Response::Magnitude => sobel_cells(rows, edges, row, magnitude),
+        Response::Scaled(kx, ky) => {
+            sobel_cells(rows, edges, row, |x, y| magnitude(x * kx, y * ky))
+        }
+    }
+}
+}
+
+/// The body of [`sobel_row`] for one kind of response `f`.
+#[inline(always)]
+fn sobel_cells(
+    (up, mid, down): (&[f32], &[f32], &[f32]),
+    edges: [(usize, usize, usize); 2],
+    row: &mut [f32],
+    f: impl Fn(f32, f32) -> f32,
+) {
+    let w = row.len();
+    // Interior columns over windows of the three rows, which the compiler
+    // vectorises (indexing them cell by cell it did not).
+    if w >= 3 {
+        let windows = up.windows(3).zip(mid.windows(3)).zip(down.windows(3));
+        for (v, ((u, m), d)) in row[1..w - 1].iter_mut().zip(windows) {
+            *v = f(
+                (u[2] - u[0]) + 2.0 * (m[2] - m[0]) + (d[2] - d[0]),
+                (d[0] - u[0]) + 2.0 * (d[1] - u[1]) + (d[2] - u[2]),
+            );
+        }
+    }
+    for (c, l, rt) in edges {
+        row[c] = f(
+            (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]),
+            (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]),
+        );
+    }
 }
 
 /// Gradient magnitude `sqrt(gx^2 + gy^2)` of the raw Sobel responses: the
 /// image GA SLAM correlates.
 pub fn sobel_magnitude(raster: &Raster) -> Result<Raster> {
-    sobel_with(raster, magnitude)
+    sobel_with(raster, Response::Magnitude)
 }
 
 /// `x.hypot(y)`, bit for bit where libm is glibc's (whose `hypotf` is this
@@ -115,7 +168,7 @@ pub fn slope(raster: &Raster) -> Result<Raster> {
     let t = raster.transform();
     let kx = 1.0 / (8.0 * t.pixel_width()) as f32;
     let ky = 1.0 / (8.0 * t.pixel_height()) as f32;
-    sobel_with(raster, |x, y| magnitude(x * kx, y * ky))
+    sobel_with(raster, Response::Scaled(kx, ky))
 }
 
 #[cfg(test)]
