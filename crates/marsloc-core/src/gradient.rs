@@ -120,22 +120,31 @@ fn sobel_cells(
 ) {
     let w = row.len();
     // Interior columns over windows of the three rows, which the compiler
-    // vectorises (indexing them cell by cell it did not).
+    // vectorises (indexing the whole rows cell by cell it did not).
     if w >= 3 {
         let windows = up.windows(3).zip(mid.windows(3)).zip(down.windows(3));
         for (v, ((u, m), d)) in row[1..w - 1].iter_mut().zip(windows) {
-            *v = f(
-                (u[2] - u[0]) + 2.0 * (m[2] - m[0]) + (d[2] - d[0]),
-                (d[0] - u[0]) + 2.0 * (d[1] - u[1]) + (d[2] - u[2]),
-            );
+            let (x, y) = responses((u, m, d), (0, 1, 2));
+            *v = f(x, y);
         }
     }
     for (c, l, rt) in edges {
-        row[c] = f(
-            (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]),
-            (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]),
-        );
+        let (x, y) = responses((up, mid, down), (l, c, rt));
+        row[c] = f(x, y);
     }
+}
+
+/// The Sobel responses `(gx, gy)` of column `c` of the middle of three
+/// rows, whose left and right neighbours are columns `l` and `rt`.
+#[inline(always)]
+fn responses(
+    (up, mid, down): (&[f32], &[f32], &[f32]),
+    (l, c, rt): (usize, usize, usize),
+) -> (f32, f32) {
+    (
+        (up[rt] - up[l]) + 2.0 * (mid[rt] - mid[l]) + (down[rt] - down[l]),
+        (down[l] - up[l]) + 2.0 * (down[c] - up[c]) + (down[rt] - up[rt]),
+    )
 }
 
 /// Gradient magnitude `sqrt(gx^2 + gy^2)` of the raw Sobel responses: the
@@ -223,6 +232,68 @@ mod tests {
                 want.to_bits() == got.to_bits() || (want.is_nan() && got.is_nan()),
                 "hypot({x:e}, {y:e}) = {want:e}, magnitude {got:e}"
             );
+        }
+    }
+
+    #[test]
+    fn every_response_equals_the_cell_by_cell_kernels() {
+        // Each cell's kernels read by reflect-101 indices, as first
+        // written; narrow rasters (one and two columns: every cell an edge),
+        // rows shorter and longer than a vector, NaN and infinity.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let t = GeoTransform::new(0.0, 0.0, 2.0, 0.5).unwrap();
+        for (w, h) in [(1, 1), (1, 4), (2, 3), (3, 3), (9, 5), (17, 6)] {
+            let r = Raster::from_fn(w, h, t, |_, _| match next() % 50 {
+                0 => f32::NAN,
+                1 => f32::INFINITY,
+                k => (k as f32 - 25.0) * 0.37,
+            })
+            .unwrap();
+            let z = |c: isize, row: isize| r.data()[reflect101(row, h) * w + reflect101(c, w)];
+            let (g, m, s) = (
+                sobel(&r).unwrap(),
+                sobel_magnitude(&r).unwrap(),
+                slope(&r).unwrap(),
+            );
+            let (kx, ky) = (1.0 / 16.0f32, 1.0 / 4.0f32);
+            let same = |a: f32, b: f32| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
+            for row in 0..h as isize {
+                for c in 0..w as isize {
+                    let x = (z(c + 1, row - 1) - z(c - 1, row - 1))
+                        + 2.0 * (z(c + 1, row) - z(c - 1, row))
+                        + (z(c + 1, row + 1) - z(c - 1, row + 1));
+                    let y = (z(c - 1, row + 1) - z(c - 1, row - 1))
+                        + 2.0 * (z(c, row + 1) - z(c, row - 1))
+                        + (z(c + 1, row + 1) - z(c + 1, row - 1));
+                    let (col, rw) = (c as usize, row as usize);
+                    // Rasters hold no infinity (it becomes NaN).
+                    let held = |v: f32| if v.is_infinite() { f32::NAN } else { v };
+                    let want = [
+                        held(x),
+                        held(y),
+                        held(magnitude(x, y)),
+                        held(magnitude(x * kx, y * ky)),
+                    ];
+                    let got = [
+                        g.gx.get(col, rw),
+                        g.gy.get(col, rw),
+                        m.get(col, rw),
+                        s.get(col, rw),
+                    ];
+                    for (k, (&a, &b)) in want.iter().zip(&got).enumerate() {
+                        assert!(
+                            same(a, b),
+                            "{w} x {h} ({c}, {row}) response {k}: {a} against {b}"
+                        );
+                    }
+                }
+            }
         }
     }
 

@@ -1,8 +1,8 @@
 //! Run-time choice of instruction set for the crate's hand-vectorised
 //! loops: a portable x86-64 build gets only SSE2 (four f32 lanes), so each
 //! such kernel is written once and compiled twice, and the AVX2 + FMA copy
-//! runs where the CPU has it. The `multiversioned` crate does the same with
-//! a procedural macro and a dependency tree of its own; this is twenty
+//! runs where the CPU has it. The `multiversion` crate does the same with a
+//! procedural macro and a dependency tree of its own; this is twenty
 //! lines.
 
 /// Defines `$vis fn $name` from a body written once, compiled portable
