@@ -45,7 +45,14 @@ fn main() {
         }
         start.elapsed().as_secs_f64() * 1e3 / reps as f64
     };
-    let fft_ms = time(&|| ccorr_normed(&image, &templ).unwrap(), 200);
+    let fft_ms = time(
+        &|| {
+            CcorrPlan::new(179, 179)
+                .ccorr_normed(&image, &templ)
+                .unwrap()
+        },
+        200,
+    );
     let plan = CcorrPlan::new(179, 179);
     let planned_ms = time(&|| plan.ccorr_normed(&image, &templ).unwrap(), 500);
     let direct_ms = time(&|| ccorr_normed_direct(&image, &templ).unwrap(), 5);
@@ -59,7 +66,7 @@ fn main() {
         },
         100,
     );
-    let census_ms = time(&|| census_scores(&ci, 179, 179, &ct, 80, 80).unwrap(), 40);
+    let census_ms = time(&|| census_scores(&ci, 179, 179, &ct, 80, 80).unwrap(), 200);
     // A rover's partial map: only its top-left 40 x 40 cells observed.
     let sparse: Vec<u32> = (0..80 * 80)
         .map(|k| {
@@ -81,7 +88,13 @@ fn main() {
     println!("| marsloc FFT, plan reused (a rover's repeated fixes) | {planned_ms:.2} |");
     println!("| marsloc FFT, planned per call | {fft_ms:.2} |");
     println!("| marsloc direct sum (f64) | {direct_ms:.1} |");
-    println!("| marsloc census (5 x 5 codes, Hamming), codes precomputed | {census_ms:.1} |");
+    println!(
+        "| marsloc census (5 x 5 codes, Hamming), codes precomputed, plan shared | {census_ms:.2} |"
+    );
+    println!(
+        "| census over NCC (plan reused), this run | {:.1}x |",
+        census_ms / planned_ms
+    );
     println!(
         "| marsloc census, a quarter of the map observed (summed directly) | {sparse_ms:.1} |"
     );

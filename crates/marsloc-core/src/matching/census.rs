@@ -154,24 +154,23 @@ pub fn census_scores(
         .then(|| FftInput::new(image, (iw, ih), templ, (tw, th), &clean))
         .filter(|input| cheaper(input.transforms()) == SumsBy::Fft);
     let sums =
-        input.and_then(|input| fft_sums(&CcorrPlan::new(iw, ih), &input, tw, th, cells.len()));
+        input.and_then(|input| fft_sums(&CcorrPlan::shared(iw, ih), &input, tw, th, cells.len()));
     let (agree, n) = sums.unwrap_or_else(|| direct_sums(&cells, image, iw, ow, oh, &clean));
     let total = cells.len() as f32;
+    // Shrunk toward chance (1/2) by the fraction of the template's valid
+    // cells that overlap valid image cells: a placement reaching past the
+    // orbital map's edge is judged on fewer cells, so without this its
+    // agreement is noisier and it wins by chance. With full overlap the
+    // score is the plain agreement. Branch-free, so that it vectorises;
+    // the counts are below 2^24, so every conversion is exact.
     Ok(agree
         .iter()
         .zip(&n)
         .map(|(&a, &k)| {
-            // Shrunk toward chance (1/2) by the fraction of the template's
-            // valid cells that overlap valid image cells: a placement
-            // reaching past the orbital map's edge is judged on fewer cells,
-            // so without this its agreement is noisier and it wins by
-            // chance. With full overlap the score is the plain agreement.
-            if k == 0 {
-                0.5
-            } else {
-                let agreement = a as f32 / (24 * k) as f32;
-                0.5 + (agreement - 0.5) * (k as f32 / total)
-            }
+            let (a, k) = (a as i32 as f32, k as i32 as f32);
+            let agreement = a / (24.0 * k.max(1.0));
+            let score = 0.5 + (agreement - 0.5) * (k / total);
+            if k == 0.0 { 0.5 } else { score }
         })
         .collect())
 }
@@ -328,20 +327,8 @@ fn fft_sums(
         image_side: bool,
     ) -> impl Fn(usize, usize, &mut [Complex<f32>]) + Sync + 'a {
         move |p, r, row| {
-            let term = |i: usize| group.get(i).copied().unwrap_or(Term::Zero);
-            let (re, im) = (term(2 * p), term(2 * p + 1));
-            // In chunks through two buffers on the stack, so that each
-            // plane's row is filled contiguously.
-            const CHUNK: usize = 128;
-            let (mut a, mut b) = ([0.0f32; CHUNK], [0.0f32; CHUNK]);
-            for (c, z) in row.chunks_mut(CHUNK).enumerate() {
-                let n = z.len();
-                re.fill_row(codes, image_side, r, c * CHUNK, &mut a[..n]);
-                im.fill_row(codes, image_side, r, c * CHUNK, &mut b[..n]);
-                for ((z, &x), &y) in z.iter_mut().zip(&a[..n]).zip(&b[..n]) {
-                    *z = Complex::new(x, y);
-                }
-            }
+            let rule = |i: usize| group.get(i).copied().unwrap_or(Term::Zero).rule(image_side);
+            fill_pair_row(codes, (rule(2 * p), rule(2 * p + 1)), r, row);
         }
     }
     fn mask_row(codes: &Bordered, width: usize) -> impl Fn(usize, usize, &mut [f32]) + Sync + '_ {
@@ -358,23 +345,34 @@ fn fft_sums(
         plan.ccorr_channels_by_rows(shape(1), &mask_row(image, iw), &mask_row(templ, tw))
             .ok()?
     };
+    let mut parts = partial.into_iter();
+    let mut total = parts.next()?;
+    for part in parts {
+        for (s, &v) in total.iter_mut().zip(&part) {
+            *s += v;
+        }
+    }
+    // Branch-free over the placements, so that it vectorises: any sum or
+    // count off its integer (NaN included) makes the whole map unsure.
     let mut agree = vec![0u32; ow * oh];
     let mut n = vec![0u32; ow * oh];
-    for (p, (a, k)) in agree.iter_mut().zip(n.iter_mut()).enumerate() {
-        let s: f32 = partial.iter().map(|part| part[p]).sum();
+    let limit = cells as f32;
+    let mut sure = true;
+    for (((a, k), &s), &o) in agree.iter_mut().zip(n.iter_mut()).zip(&total).zip(&overlap) {
         let even = 2.0 * round_small(s / 2.0);
-        let count = round_small(overlap[p]);
-        if (s - even).abs() > 0.5 || (overlap[p] - count).abs() > 0.25 {
-            return None;
-        }
-        let (count, even) = (count as i64, even as i64);
-        let sum = 24 * count + even;
-        if count < 0 || count > cells as i64 || sum < 0 || sum > 48 * count {
-            return None;
-        }
-        (*a, *k) = ((sum / 2) as u32, count as u32);
+        let count = round_small(o);
+        // Exact: integers below 2^24.
+        let sum = 24.0 * count + even;
+        // Every comparison fails on NaN.
+        sure &= ((s - even).abs() <= 0.5)
+            & ((o - count).abs() <= 0.25)
+            & (count >= 0.0)
+            & (count <= limit)
+            & (sum >= 0.0)
+            & (sum <= 48.0 * count);
+        (*a, *k) = ((sum / 2.0) as u32, count as u32);
     }
-    Some((agree, n))
+    sure.then_some((agree, n))
 }
 
 /// `x` rounded to an integer, for `|x| < 2^22` (adding and removing
@@ -383,13 +381,11 @@ fn fft_sums(
 /// between integers may go either way, which the callers' checks refuse
 /// either way; a larger `x` comes back unchanged or off by its own
 /// rounding, which they refuse too.
+#[inline(always)]
 fn round_small(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0;
-    if x.abs() < 4_194_304.0 {
-        (x + MAGIC) - MAGIC
-    } else {
-        x
-    }
+    let rounded = (x + MAGIC) - MAGIC;
+    if x.abs() < 4_194_304.0 { rounded } else { x }
 }
 
 /// The 24 neighbour offsets (row, column) in code order: bit `23 - i` of a
@@ -465,26 +461,59 @@ enum Term {
 }
 
 impl Term {
-    /// Cells `x0 .. x0 + out.len()` of row `r` of the term's plane on the
-    /// image or the template side. Branch-free over contiguous codes and
-    /// their neighbours, so that it vectorises.
-    fn fill_row(self, codes: &Bordered, image_side: bool, r: usize, x0: usize, out: &mut [f32]) {
-        let n = out.len();
-        let here = &codes.row(r, (0, 0))[x0..x0 + n];
-        match self {
-            Self::Bit(b) => {
-                for (o, &a) in out.iter_mut().zip(here) {
-                    *o = sign_of_bit(a, b) as f32;
-                }
+    /// How the term's plane on the image or the template side is read off
+    /// each cell's code and one neighbour's.
+    fn rule(self, image_side: bool) -> PlaneRule {
+        let (offset, bits, diff, sum, base, both) = match (self, image_side) {
+            // Bit `b` of the cell against itself: `-(e + e) / 2` is `e`.
+            (Self::Bit(b), _) => ((0, 0), (b, b), 0.0, -0.5, 1.0, 0.0),
+            (Self::Order(k), false) => {
+                (neighbour(k), (23 - k as u32, k as u32), 1.0, 0.0, 1.0, 0.0)
             }
-            Self::Order(k) | Self::Tie(k) => {
-                let there = &codes.row(r, neighbour(k))[x0..x0 + n];
-                let bits = (23 - k as u32, k as u32);
-                let case = (matches!(self, Self::Tie(_)), image_side);
-                pair_row_on_cpu(here, there, bits, case, out);
+            (Self::Tie(k), false) => (neighbour(k), (23 - k as u32, k as u32), 0.0, 1.0, 1.0, 0.0),
+            // Both codes valid: halved (exactly: the sums are even then).
+            (Self::Order(k), true) => {
+                (neighbour(k), (23 - k as u32, k as u32), 1.0, 0.0, 1.0, -0.5)
             }
-            Self::Zero => out.fill(0.0),
+            (Self::Tie(k), true) => (neighbour(k), (23 - k as u32, k as u32), 0.0, 1.0, 0.0, 0.5),
+            (Self::Zero, _) => ((0, 0), (0, 0), 0.0, 0.0, 0.0, 0.0),
+        };
+        PlaneRule {
+            offset,
+            bits,
+            diff,
+            sum,
+            base,
+            both,
         }
+    }
+}
+
+/// A term's plane as arithmetic on a cell's code `a` and its neighbour's
+/// `b` at `offset`: with `ea`, `eb` the +1 / -1 of their `bits` (0 without
+/// a code), the value is `(diff (ea - eb) - sum (ea + eb)) (base + both v)`,
+/// `v` 1 where both codes are valid. Every [`Term`] is one set of these
+/// small, exactly representable factors, so that one loop without
+/// branches fills any pair of terms.
+#[derive(Debug, Clone, Copy)]
+struct PlaneRule {
+    offset: (isize, isize),
+    bits: (u32, u32),
+    diff: f32,
+    sum: f32,
+    base: f32,
+    both: f32,
+}
+
+impl PlaneRule {
+    #[inline(always)]
+    fn value(&self, a: u32, b: u32) -> f32 {
+        let (ea, eb) = (sign_of_bit(a, self.bits.0), sign_of_bit(b, self.bits.1));
+        let (diff, sum) = ((ea - eb) as f32, -(ea + eb) as f32);
+        // A product rather than a shift by a per-cell amount, which SSE2
+        // lacks.
+        let both = f32::from(u8::from(a != INVALID) & u8::from(b != INVALID));
+        (diff * self.diff + sum * self.sum) * (self.base + self.both * both)
     }
 }
 
@@ -495,67 +524,56 @@ fn sign_of_bit(code: u32, bit: u32) -> i32 {
     valid * (2 * ((code >> bit) & 1) as i32 - 1)
 }
 
-multiversion! {
-/// [`pair_row`] for `case`, `(TIE, IMAGE)`: one loop per case, so that none
-/// branches inside, in AVX2 where the CPU has it (eight lanes where
-/// baseline x86-64 has four).
-fn pair_row_on_cpu(
-    here: &[u32],
-    there: &[u32],
-    bits: (u32, u32),
-    case: (bool, bool),
-    out: &mut [f32],
+/// Row `r` of a pair of terms' planes on one side, the real parts the
+/// first term's and the imaginary parts the second's, `out.len()` cells.
+fn fill_pair_row(
+    codes: &Bordered,
+    (re, im): (PlaneRule, PlaneRule),
+    r: usize,
+    out: &mut [Complex<f32>],
 ) {
-    match case {
-        (false, false) => pair_row::<false, false>(here, there, bits, out),
-        (true, false) => pair_row::<true, false>(here, there, bits, out),
-        (false, true) => pair_row::<false, true>(here, there, bits, out),
-        (true, true) => pair_row::<true, true>(here, there, bits, out),
-    }
-}
+    let n = out.len();
+    let here = &codes.row(r, (0, 0))[..n];
+    let (there_re, there_im) = (&codes.row(r, re.offset)[..n], &codes.row(r, im.offset)[..n]);
+    pair_plane_row(here, (there_re, there_im), (re, im), out);
 }
 
-/// A row of [`Term::Order`] (or with `TIE` [`Term::Tie`]) on the image
-/// (`IMAGE`) or the template side, from the row's codes `here`, their
-/// neighbours `there` and the two bits `(bit of here, bit of there)`.
-#[inline(always)]
-fn pair_row<const TIE: bool, const IMAGE: bool>(
+multiversion! {
+/// [`fill_pair_row`]'s loop, in AVX2 where the CPU has it (eight lanes
+/// where baseline x86-64 has four).
+fn pair_plane_row(
     here: &[u32],
-    there: &[u32],
-    (bit_a, bit_b): (u32, u32),
-    out: &mut [f32],
+    there: (&[u32], &[u32]),
+    rules: (PlaneRule, PlaneRule),
+    out: &mut [Complex<f32>],
 ) {
-    for (o, (&a, &b)) in out.iter_mut().zip(here.iter().zip(there)) {
-        let (ea, eb) = (sign_of_bit(a, bit_a), sign_of_bit(b, bit_b));
-        let (diff, sum) = ((ea - eb) as f32, -(ea + eb) as f32);
-        // Both codes valid: halved (exactly: the sums are even then). A
-        // product rather than a shift by a per-cell amount, which SSE2
-        // lacks.
-        let both = f32::from(u8::from(a != INVALID) & u8::from(b != INVALID));
-        *o = match (TIE, IMAGE) {
-            (false, false) => diff,
-            (true, false) => sum,
-            (false, true) => diff * (1.0 - 0.5 * both),
-            (true, true) => sum * (0.5 * both),
-        };
+    let cells = out.iter_mut().zip(here).zip(there.0).zip(there.1);
+    for (((z, &a), &b), &c) in cells {
+        *z = Complex::new(rules.0.value(a, b), rules.1.value(a, c));
     }
+}
 }
 
 multiversion! {
 /// Whether the image has a tie at opposite offsets `k` (`neighbour(k)`)
 /// and `23 - k`: a cell and its neighbour, both with codes, whose two bits
 /// comparing them agree ([`Term::Tie`]'s image plane is not zero). One
-/// integer pass a row, without branches.
+/// integer pass over the bordered codes as a single slice, without
+/// branches: a cell of the border, or a neighbour across a row's end,
+/// holds [`INVALID`] and so never counts.
 fn ties_at(image: &Bordered, k: usize) -> bool {
     let (bit_a, bit_b) = (23 - k as u32, k as u32);
-    (0..image.height()).any(|r| {
-        let (here, there) = (image.row(r, (0, 0)), image.row(r, neighbour(k)));
-        let ties = here.iter().zip(there).fold(0u32, |acc, (&a, &b)| {
-            let both = u32::from(a != INVALID) & u32::from(b != INVALID);
-            acc | (both & !((a >> bit_a) ^ (b >> bit_b)))
-        });
-        ties & 1 != 0
-    })
+    let (dr, dc) = neighbour(k);
+    let first = 2 * image.width + 2;
+    let len = (image.height() - 1) * image.width + image.width - 4;
+    let here = &image.codes[first..first + len];
+    let start = (first as isize + dr * image.width as isize + dc) as usize;
+    let there = &image.codes[start..start + len];
+    let ties = here.iter().zip(there).fold(0u32, |acc, (&a, &b)| {
+        let both = u32::from(a != INVALID) & u32::from(b != INVALID);
+        acc | (both & !((a >> bit_a) ^ (b >> bit_b)))
+    });
+    ties & 1 != 0
 }
 }
 

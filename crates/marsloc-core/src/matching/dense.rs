@@ -28,27 +28,19 @@ use crate::engine::dense::{DenseModel, centre_descriptors, dense_input};
 use crate::engine::descriptors::DescriptorMap;
 use crate::error::{Error, Result};
 use crate::raster::Raster;
-use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Mutex;
 
 /// A trained dense model as a [`Matcher`].
 pub struct DenseMatcher {
     model: DenseModel,
     /// The orbital map's descriptors, precomputed (`marsloc embed`).
     cache: Option<DescriptorMap>,
-    /// FFT plans by region size, reused across fixes.
-    plans: Mutex<HashMap<(usize, usize), std::sync::Arc<CcorrPlan>>>,
 }
 
 impl DenseMatcher {
     /// Wraps a loaded model.
     pub fn new(model: DenseModel) -> Self {
-        Self {
-            model,
-            cache: None,
-            plans: Mutex::new(HashMap::new()),
-        }
+        Self { model, cache: None }
     }
 
     /// Takes the orbital map's descriptors from `cache` (made by
@@ -69,14 +61,6 @@ impl DenseMatcher {
     /// The model.
     pub fn model(&self) -> &DenseModel {
         &self.model
-    }
-
-    fn plan(&self, w: usize, h: usize) -> std::sync::Arc<CcorrPlan> {
-        let mut plans = self.plans.lock().unwrap_or_else(|e| e.into_inner());
-        plans
-            .entry((w, h))
-            .or_insert_with(|| std::sync::Arc::new(CcorrPlan::new(w, h)))
-            .clone()
     }
 
     /// The local map's descriptors and its observed cell count.
@@ -173,7 +157,7 @@ impl Matcher for DenseMatcher {
             height: local.height(),
             width: local.width(),
         };
-        let mut scores = self.plan(rw, rh).ccorr_channels(&gd, &ld, shape)?;
+        let mut scores = CcorrPlan::shared(rw, rh).ccorr_channels(&gd, &ld, shape)?;
         let inv = 1.0 / observed as f32;
         scores.iter_mut().for_each(|s| *s *= inv);
         Ok(ScoreMap {

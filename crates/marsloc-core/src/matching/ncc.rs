@@ -13,10 +13,12 @@
 use super::{Matcher, ScoreMap, gradient_zero_nan, score_point_regions, search_region};
 use crate::error::{Error, Result};
 use crate::raster::Raster;
+use crate::simd::multiversion;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
-use std::sync::{Arc, OnceLock};
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// Row-major 2-D data: `width x height` values.
 #[derive(Debug, Clone, Copy)]
@@ -112,6 +114,17 @@ fn normalise(num: f64, energy: f64, templ_energy: f64, floor: f64) -> f32 {
     }
 }
 
+multiversion! {
+/// `acc += x * conj(y)`, element by element: a product of spectra summed
+/// over channels, in AVX2 where the CPU has it (the same products: Rust
+/// contracts no multiply and add into an FMA).
+fn add_product_conj(acc: &mut [Complex<f32>], x: &[Complex<f32>], y: &[Complex<f32>]) {
+    for ((a, x), y) in acc.iter_mut().zip(x).zip(y) {
+        *a += x * y.conj();
+    }
+}
+}
+
 /// The buffers of [`CcorrPlan::spectrum_transposed`], reused across the
 /// channels of one correlation.
 struct SpectrumBuffers {
@@ -181,7 +194,31 @@ impl std::fmt::Debug for CcorrPlan {
     }
 }
 
+/// Plans kept by [`CcorrPlan::shared`]: a rover's fixes use a handful of
+/// window sizes.
+const SHARED_PLANS: usize = 16;
+
 impl CcorrPlan {
+    /// The plan for `width x height` images, shared across calls and
+    /// threads: planning (rustfft's twiddle tables, several plans a size)
+    /// costs about a tenth of a correlation of a 179 x 179 window, and a
+    /// plan is never changed once made. The [`SHARED_PLANS`] sizes used
+    /// last are kept, the oldest dropped first.
+    pub fn shared(width: usize, height: usize) -> Arc<CcorrPlan> {
+        static PLANS: Mutex<VecDeque<Arc<CcorrPlan>>> = Mutex::new(VecDeque::new());
+        // A poisoned lock still holds whole plans: each is pushed made.
+        let mut plans = PLANS.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(plan) = plans.iter().find(|p| p.image == (width, height)) {
+            return Arc::clone(plan);
+        }
+        let plan = Arc::new(CcorrPlan::new(width, height));
+        if plans.len() == SHARED_PLANS {
+            plans.pop_front();
+        }
+        plans.push_back(Arc::clone(&plan));
+        plan
+    }
+
     /// Plans for `width x height` images.
     pub fn new(width: usize, height: usize) -> Self {
         let (w, h) = Self::fft_size_for(width, height);
@@ -488,9 +525,7 @@ impl CcorrPlan {
         for p in 0..t.channels.div_ceil(2) {
             spectrum(p, iw, ih, image_pair, &mut fi);
             spectrum(p, t.width, t.height, templ_pair, &mut ft);
-            for ((a, x), y) in acc.iter_mut().zip(&fi).zip(&ft) {
-                *a += x * y.conj();
-            }
+            add_product_conj(&mut acc, &fi, &ft);
         }
         self.col_inv.process_with_scratch(&mut acc, &mut scratch);
         transpose::transpose(&acc, &mut rows, h, w);
@@ -545,9 +580,7 @@ impl CcorrPlan {
                 &mut ft,
                 &mut bufs,
             );
-            for ((a, x), y) in acc.iter_mut().zip(&fi).zip(&ft) {
-                *a += x * y.conj();
-            }
+            add_product_conj(&mut acc, &fi, &ft);
         }
         let mut out = vec![0.0f32; ow * oh];
         self.inverse_crop(&mut acc, &mut bufs, ow, oh, &mut out);
@@ -676,9 +709,7 @@ impl ChannelSpectra<'_> {
         let n = self.spectrum_len();
         let mut acc = vec![Complex::new(0.0f32, 0.0); n];
         for (x, y) in self.image.chunks(n).zip(self.templ.chunks(n)) {
-            for ((a, x), y) in acc.iter_mut().zip(x).zip(y) {
-                *a += x * y.conj();
-            }
+            add_product_conj(&mut acc, x, y);
         }
         let (ow, oh) = self.placements();
         let mut out = vec![0.0f32; ow * oh];
@@ -743,11 +774,11 @@ impl ChannelSpectra<'_> {
 }
 
 /// `TM_CCORR_NORMED` of `templ` over `image` by FFT: a
-/// `(iw - tw + 1) x (ih - th + 1)` score map, row-major. Plans the FFTs on
-/// each call; reuse a [`CcorrPlan`] when correlating many times.
+/// `(iw - tw + 1) x (ih - th + 1)` score map, row-major, with the plan
+/// for the image's size ([`CcorrPlan::shared`]).
 pub fn ccorr_normed(image: &Grid, templ: &Grid) -> Result<Vec<f32>> {
     check(image, templ)?;
-    CcorrPlan::new(image.width, image.height).ccorr_normed(image, templ)
+    CcorrPlan::shared(image.width, image.height).ccorr_normed(image, templ)
 }
 
 /// Divides each placement's correlation `numerator(x, y)` by the energies.
@@ -865,7 +896,7 @@ impl Matcher for NccMatcher {
             width: lw,
             height: lh,
         };
-        let plan = CcorrPlan::new(lw, lh);
+        let plan = CcorrPlan::shared(lw, lh);
         score_point_regions(local, global, points, |region| {
             let image = gradient_zero_nan(region)?;
             let image = Grid {
@@ -956,6 +987,37 @@ mod tests {
         assert_eq!(smooth_size(193), 216);
         assert_eq!(smooth_size(230), 256);
         assert_eq!(smooth_size(1), 4);
+    }
+
+    #[test]
+    fn a_shared_plan_is_the_plan_of_its_size_and_scores_as_a_new_one() {
+        let img = pseudo_random(41 * 33, 5);
+        let tpl = pseudo_random(9 * 7, 6);
+        let (i, t) = (
+            Grid {
+                data: &img,
+                width: 41,
+                height: 33,
+            },
+            Grid {
+                data: &tpl,
+                width: 9,
+                height: 7,
+            },
+        );
+        let want = CcorrPlan::new(41, 33).ccorr_normed(&i, &t).unwrap();
+        // More sizes than are kept, then this one again: made anew if it
+        // was dropped, the same scores either way.
+        for round in 0..2 {
+            let plan = CcorrPlan::shared(41, 33);
+            assert_eq!(plan.image_size(), (41, 33));
+            assert_eq!(plan.ccorr_normed(&i, &t).unwrap(), want, "round {round}");
+            for k in 0..SHARED_PLANS + 1 {
+                assert_eq!(CcorrPlan::shared(12 + k, 10).image_size(), (12 + k, 10));
+            }
+        }
+        // A plan of another size refuses this image.
+        assert!(CcorrPlan::shared(40, 33).ccorr_normed(&i, &t).is_err());
     }
 
     #[test]
