@@ -327,8 +327,15 @@ fn fft_sums(
         image_side: bool,
     ) -> impl Fn(usize, usize, &mut [Complex<f32>]) + Sync + 'a {
         move |p, r, row| {
-            let rule = |i: usize| group.get(i).copied().unwrap_or(Term::Zero).rule(image_side);
-            fill_pair_row(codes, (rule(2 * p), rule(2 * p + 1)), r, row);
+            let term = |i: usize| group.get(i).copied().unwrap_or(Term::Zero);
+            match (term(2 * p), term(2 * p + 1)) {
+                (Term::Order(a), Term::Order(b)) => {
+                    fill_order_pair_row(codes, (a, b), image_side, r, row);
+                }
+                (re, im) => {
+                    fill_pair_row(codes, (re.rule(image_side), im.rule(image_side)), r, row);
+                }
+            }
         }
     }
     fn mask_row(codes: &Bordered, width: usize) -> impl Fn(usize, usize, &mut [f32]) + Sync + '_ {
@@ -520,8 +527,9 @@ impl PlaneRule {
 /// +1 or -1 for bit `bit` of a valid code, 0 for no code.
 #[inline(always)]
 fn sign_of_bit(code: u32, bit: u32) -> i32 {
-    let valid = i32::from(code != INVALID);
-    valid * (2 * ((code >> bit) & 1) as i32 - 1)
+    // All ones for a valid code, so that the mask keeps the sign.
+    let valid = -i32::from(code != INVALID);
+    (2 * ((code >> bit) & 1) as i32 - 1) & valid
 }
 
 /// Row `r` of a pair of terms' planes on one side, the real parts the
@@ -536,6 +544,66 @@ fn fill_pair_row(
     let here = &codes.row(r, (0, 0))[..n];
     let (there_re, there_im) = (&codes.row(r, re.offset)[..n], &codes.row(r, im.offset)[..n]);
     pair_plane_row(here, (there_re, there_im), (re, im), out);
+}
+
+/// [`fill_pair_row`] for two [`Term::Order`] planes, the common pair (a
+/// window without ties has no other), in integers: `ea - eb`, on the image
+/// side halved by a shift where both codes are valid, the same values as
+/// their [`PlaneRule`]s give.
+fn fill_order_pair_row(
+    codes: &Bordered,
+    (k_re, k_im): (usize, usize),
+    image_side: bool,
+    r: usize,
+    out: &mut [Complex<f32>],
+) {
+    let n = out.len();
+    let here = &codes.row(r, (0, 0))[..n];
+    let there = (
+        &codes.row(r, neighbour(k_re))[..n],
+        &codes.row(r, neighbour(k_im))[..n],
+    );
+    let bits = |k: usize| (23 - k as u32, k as u32);
+    order_pair_row(here, there, (bits(k_re), bits(k_im)), image_side, out);
+}
+
+multiversion! {
+/// [`fill_order_pair_row`]'s loop, one per side, in AVX2 where the CPU has
+/// it.
+fn order_pair_row(
+    here: &[u32],
+    there: (&[u32], &[u32]),
+    bits: ((u32, u32), (u32, u32)),
+    image_side: bool,
+    out: &mut [Complex<f32>],
+) {
+    if image_side {
+        order_pair_loop::<true>(here, there, bits, out);
+    } else {
+        order_pair_loop::<false>(here, there, bits, out);
+    }
+}
+}
+
+/// The body of [`order_pair_row`] for one side.
+#[inline(always)]
+fn order_pair_loop<const IMAGE: bool>(
+    here: &[u32],
+    there: (&[u32], &[u32]),
+    (bits_re, bits_im): ((u32, u32), (u32, u32)),
+    out: &mut [Complex<f32>],
+) {
+    #[inline(always)]
+    fn value<const IMAGE: bool>(a: u32, b: u32, (bit_a, bit_b): (u32, u32)) -> f32 {
+        let diff = sign_of_bit(a, bit_a) - sign_of_bit(b, bit_b);
+        // Even where both codes are valid, so the shift halves it exactly.
+        let both = u32::from(IMAGE) & u32::from(a != INVALID) & u32::from(b != INVALID);
+        (diff >> both) as f32
+    }
+    let cells = out.iter_mut().zip(here).zip(there.0).zip(there.1);
+    for (((z, &a), &b), &c) in cells {
+        *z = Complex::new(value::<IMAGE>(a, b, bits_re), value::<IMAGE>(a, c, bits_im));
+    }
 }
 
 multiversion! {
