@@ -299,11 +299,14 @@ fn lanes<const N: usize>(s: &[f32], at: usize) -> &[f32; N] {
     s[at..at + N].try_into().expect("a full vector")
 }
 
-/// The weight-stationary depthwise kernel on a zero-bordered input, for
-/// one vector width: `$lanes` channels per block, the intrinsics given.
+/// The depthwise kernel on a zero-bordered input, for one vector width:
+/// `$lanes` channels per block, the intrinsics given. A group of output
+/// pixels takes every block of channels in turn, eight accumulators at a
+/// time (pixels times blocks), with its taps loaded unchecked after one
+/// check that every window fits the padded map.
 macro_rules! depthwise_simd {
-    ($name:ident, $feature:literal, $lanes:literal, $vec:ty, $load:ident, $store:ident,
-     $fmadd:ident, $max:ident, $min:ident, $set1:ident, $zero:ident) => {
+    ($name:ident, $feature:literal, $lanes:literal, $vec:ty, $load:ident, $loadu:ident,
+     $store:ident, $fmadd:ident, $max:ident, $min:ident, $set1:ident, $zero:ident) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $feature)]
         #[allow(clippy::too_many_arguments)]
@@ -327,61 +330,93 @@ macro_rules! depthwise_simd {
             // Offsets of the nine taps from the window's top-left pixel.
             let offs: [usize; 9] = std::array::from_fn(|t| ((t / 3) * pw + t % 3) * c);
             let step = g.stride * c;
+            // Every tap of every window lies inside the padded map, checked
+            // once here (a `Geometry` is plain data): the bottom-right tap of
+            // the last window is at padded row `(oh - 1) stride + 3 - top`,
+            // column likewise, at most `h + 1` and `w + 1`; the caller
+            // checked `c` a whole number of blocks and `pad` of
+            // `(h + 2)(w + 2) c` values.
+            assert!(
+                g.oh > 0
+                    && g.ow > 0
+                    && g.top <= 1
+                    && g.left <= 1
+                    && (g.oh - 1) * g.stride + 2 <= g.h + g.top
+                    && (g.ow - 1) * g.stride + 2 <= g.w + g.left
+                    && c % $lanes == 0
+                    && x.len() >= (g.h + 2) * pw * c,
+                "depthwise: the windows do not fit the padded map"
+            );
+            let tap = |at: usize| -> $vec {
+                debug_assert!(at + $lanes <= x.len());
+                // SAFETY: `at` is a tap of a window inside the padded map
+                // (asserted above) at a block of whole lanes, so
+                // `at + $lanes <= (h + 2)(w + 2) c <= x.len()`: the unaligned
+                // load reads only initialised values of `x`.
+                unsafe { $loadu(x.as_ptr().add(at)) }
+            };
             let put = |out: &mut [f32], o: usize, v: $vec| {
                 $store(
                     (&mut out[o..o + $lanes]).try_into().expect("a full vector"),
                     $min($max(v, zero), six),
                 );
             };
-            // Weight-stationary: one block's nine weights and bias stay in
-            // registers while the block sweeps every output pixel.
-            for blk in 0..c / $lanes {
-                let base = blk * $lanes;
-                let w9: [$vec; 9] = std::array::from_fn(|t| $load(lanes(wt, t * c + base)));
-                let b = $load(lanes(bias, base));
-                for oy in 0..g.oh {
-                    // Padded row of the window's top: oy * stride - top + 1 >= 0.
-                    let row = (oy * g.stride + 1 - g.top) * pw;
-                    let first = (row + 1 - g.left) * c + base;
-                    let mut ox = 0;
-                    // Eight output pixels at a time, then four: eight
-                    // independent FMA chains keep both FMA units busy
-                    // where four left them waiting on latency.
-                    while ox + 8 <= g.ow {
-                        let tl = first + ox * step;
-                        let mut acc = [b; 8];
+            // A group of output pixels takes every block of channels in
+            // turn, so the input rows under it stay in L1 across the blocks;
+            // each tap's weights are loaded once for the group. `$n` output
+            // pixels times `$blocks` blocks of channels at a
+            // time, eight accumulators in all: eight independent FMA chains
+            // keep both FMA units busy, where a late layer's 3- or 5-pixel
+            // rows left one or four chains waiting on latency.
+            macro_rules! pixels {
+                ($oy:expr, $ox:expr, $first:expr, $n:literal, $blocks:literal, $base0:expr) => {{
+                    let (oy, ox) = ($oy, $ox);
+                    let tl = $first + ox * step;
+                    let mut base = $base0;
+                    while base + $blocks * $lanes <= c {
+                        let mut acc = [[zero; $n]; $blocks];
+                        for (q, acc) in acc.iter_mut().enumerate() {
+                            *acc = [$load(lanes(bias, base + q * $lanes)); $n];
+                        }
                         for t in 0..9 {
-                            for (p, a) in acc.iter_mut().enumerate() {
-                                *a = $fmadd($load(lanes(x, tl + p * step + offs[t])), w9[t], *a);
+                            for (q, acc) in acc.iter_mut().enumerate() {
+                                let ch = base + q * $lanes;
+                                let w = $load(lanes(wt, t * c + ch));
+                                let at = tl + ch + offs[t];
+                                for (p, a) in acc.iter_mut().enumerate() {
+                                    *a = $fmadd(tap(at + p * step), w, *a);
+                                }
                             }
                         }
-                        for (p, a) in acc.into_iter().enumerate() {
-                            put(out, (oy * g.ow + ox + p) * c + base, a);
-                        }
-                        ox += 8;
-                    }
-                    while ox + 4 <= g.ow {
-                        let tl = first + ox * step;
-                        let mut acc = [b; 4];
-                        for t in 0..9 {
-                            for (p, a) in acc.iter_mut().enumerate() {
-                                *a = $fmadd($load(lanes(x, tl + p * step + offs[t])), w9[t], *a);
+                        for (q, acc) in acc.into_iter().enumerate() {
+                            for (p, a) in acc.into_iter().enumerate() {
+                                put(out, (oy * g.ow + ox + p) * c + base + q * $lanes, a);
                             }
                         }
-                        for (p, a) in acc.into_iter().enumerate() {
-                            put(out, (oy * g.ow + ox + p) * c + base, a);
-                        }
-                        ox += 4;
+                        base += $blocks * $lanes;
                     }
-                    while ox < g.ow {
-                        let tl = first + ox * step;
-                        let mut a = b;
-                        for t in 0..9 {
-                            a = $fmadd($load(lanes(x, tl + offs[t])), w9[t], a);
-                        }
-                        put(out, (oy * g.ow + ox) * c + base, a);
-                        ox += 1;
-                    }
+                    base
+                }};
+            }
+            for oy in 0..g.oh {
+                // Padded row of the window's top: oy * stride - top + 1 >= 0.
+                let row = (oy * g.stride + 1 - g.top) * pw;
+                let first = (row + 1 - g.left) * c;
+                let mut ox = 0;
+                while ox + 8 <= g.ow {
+                    pixels!(oy, ox, first, 8, 1, 0);
+                    ox += 8;
+                }
+                while ox + 4 <= g.ow {
+                    let rest = pixels!(oy, ox, first, 4, 2, 0);
+                    pixels!(oy, ox, first, 4, 1, rest);
+                    ox += 4;
+                }
+                while ox < g.ow {
+                    let rest = pixels!(oy, ox, first, 1, 8, 0);
+                    let rest = pixels!(oy, ox, first, 1, 4, rest);
+                    pixels!(oy, ox, first, 1, 1, rest);
+                    ox += 1;
                 }
             }
         }
@@ -394,6 +429,7 @@ depthwise_simd!(
     8,
     __m256,
     load8,
+    _mm256_loadu_ps,
     store8,
     _mm256_fmadd_ps,
     _mm256_max_ps,
@@ -407,6 +443,7 @@ depthwise_simd!(
     16,
     __m512,
     load16,
+    _mm512_loadu_ps,
     store16,
     _mm512_fmadd_ps,
     _mm512_max_ps,
