@@ -223,21 +223,59 @@ pub fn depthwise_relu6(
 ) {
     assert!(x.len() >= g.h * g.w * c && out.len() >= g.oh * g.ow * c);
     assert!(wt.len() >= 9 * c && bias.len() >= c);
-    #[cfg(target_arch = "x86_64")]
-    if has_avx512() && c.is_multiple_of(16) && pad.len() >= (g.h + 2) * (g.w + 2) * c {
-        // SAFETY: the CPU supports AVX-512F (checked just above), which is
-        // all `target_feature` requires; the body is safe code.
-        unsafe { depthwise_avx512(g, c, x, wt, bias, out, pad) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2_fma() && c.is_multiple_of(8) && pad.len() >= (g.h + 2) * (g.w + 2) * c {
-        // SAFETY: the CPU supports AVX2 and FMA (checked just above), which
-        // is all `target_feature` requires; the body is safe code.
-        unsafe { depthwise_avx2(g, c, x, wt, bias, out, pad) };
+    if reads_padded(c) && pad.len() >= (g.h + 2) * (g.w + 2) * c {
+        pad_one(g.h, g.w, c, x, pad);
+        depthwise_relu6_padded(g, c, pad, wt, bias, out);
         return;
     }
     depthwise_portable(g, c, x, wt, bias, out);
+}
+
+/// Whether this CPU's depthwise kernel for `c` channels reads its input
+/// with a zero border ([`depthwise_relu6_padded`]): the vector kernels,
+/// for whole vectors of channels.
+pub fn reads_padded(c: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if (has_avx512() && c.is_multiple_of(16)) || (has_avx2_fma() && c.is_multiple_of(8)) {
+        return true;
+    }
+    let _ = c;
+    false
+}
+
+/// [`depthwise_relu6`] of an input already in the middle of a zero border
+/// one pixel wide (`padded` is `(h + 2) x (w + 2) x c`, as
+/// [`zero_border`] leaves the border), so that a layer that writes its
+/// output there (the engine's expansions) saves the copy. Only where
+/// [`reads_padded`] holds for `c`.
+pub fn depthwise_relu6_padded(
+    g: &Geometry,
+    c: usize,
+    padded: &[f32],
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    assert!(
+        reads_padded(c),
+        "depthwise: no vector kernel for {c} channels"
+    );
+    assert!(padded.len() >= (g.h + 2) * (g.w + 2) * c && out.len() >= g.oh * g.ow * c);
+    assert!(wt.len() >= 9 * c && bias.len() >= c);
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() && c.is_multiple_of(16) {
+        // SAFETY: the CPU supports AVX-512F (checked just above), which is
+        // all `target_feature` requires; the body checks its own bounds.
+        unsafe { depthwise_avx512(g, c, padded, wt, bias, out) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: `reads_padded` holds, so the CPU supports AVX2 and FMA,
+        // which is all `target_feature` requires; the body checks its own
+        // bounds.
+        unsafe { depthwise_avx2(g, c, padded, wt, bias, out) };
+    }
 }
 
 /// Eight lanes from an array of eight.
@@ -262,6 +300,16 @@ pub(super) fn store8(v: &mut [f32; 8], x: std::arch::x86_64::__m256) {
 
 /// Copies `h x w x c` into the middle of a zero border one pixel wide.
 fn pad_one(h: usize, w: usize, c: usize, x: &[f32], pad: &mut [f32]) {
+    zero_border(h, w, c, pad);
+    let pw = (w + 2) * c;
+    for y in 0..h {
+        pad[(y + 1) * pw + c..][..w * c].copy_from_slice(&x[y * w * c..(y + 1) * w * c]);
+    }
+}
+
+/// Zeroes the border one pixel wide around the middle `h x w x c` of
+/// `pad` (`(h + 2) x (w + 2) x c`), leaving the middle as it is.
+pub fn zero_border(h: usize, w: usize, c: usize, pad: &mut [f32]) {
     let pw = (w + 2) * c;
     pad[..pw].fill(0.0);
     pad[(h + 1) * pw..(h + 2) * pw].fill(0.0);
@@ -269,7 +317,6 @@ fn pad_one(h: usize, w: usize, c: usize, x: &[f32], pad: &mut [f32]) {
         let row = &mut pad[(y + 1) * pw..(y + 2) * pw];
         row[..c].fill(0.0);
         row[(w + 1) * c..].fill(0.0);
-        row[c..(w + 1) * c].copy_from_slice(&x[y * w * c..(y + 1) * w * c]);
     }
 }
 
@@ -310,21 +357,11 @@ macro_rules! depthwise_simd {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $feature)]
         #[allow(clippy::too_many_arguments)]
-        fn $name(
-            g: &Geometry,
-            c: usize,
-            x: &[f32],
-            wt: &[f32],
-            bias: &[f32],
-            out: &mut [f32],
-            pad: &mut [f32],
-        ) {
+        fn $name(g: &Geometry, c: usize, x: &[f32], wt: &[f32], bias: &[f32], out: &mut [f32]) {
             use std::arch::x86_64::*;
-            // With a one-pixel zero border every window lies inside: no
-            // edge cases (same padding never pads more than one pixel on a
-            // side for k = 3).
-            pad_one(g.h, g.w, c, x, pad);
-            let x: &[f32] = pad;
+            // `x` is the input with a one-pixel zero border, so every window
+            // lies inside: no edge cases (same padding never pads more than
+            // one pixel on a side for k = 3).
             let pw = g.w + 2;
             let (zero, six): ($vec, $vec) = ($zero(), $set1(6.0));
             // Offsets of the nine taps from the window's top-left pixel.
@@ -651,11 +688,14 @@ mod tests {
             let n = g.oh * g.ow * c;
             let mut want = vec![0.0; n];
             depthwise_portable(&g, c, &x, &wt, &bias, &mut want);
-            let mut pad = vec![0.0; (side + 2) * (side + 2) * c];
+            // Garbage in the middle before the copy: the border alone must
+            // be what pad_one zeroes, and the copy fills the rest.
+            let mut pad = vec![f32::NAN; (side + 2) * (side + 2) * c];
+            pad_one(side, side, c, &x, &mut pad);
             let mut got = vec![0.0; n];
             if has_avx2_fma() {
                 // SAFETY: the CPU has AVX2 and FMA (checked on this line).
-                unsafe { depthwise_avx2(&g, c, &x, &wt, &bias, &mut got, &mut pad) };
+                unsafe { depthwise_avx2(&g, c, &pad, &wt, &bias, &mut got) };
                 assert!(
                     got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
                     "avx2 {side}/{stride}"
@@ -663,12 +703,47 @@ mod tests {
             }
             if has_avx512() {
                 // SAFETY: the CPU has AVX-512F (checked on this line).
-                unsafe { depthwise_avx512(&g, c, &x, &wt, &bias, &mut got, &mut pad) };
+                unsafe { depthwise_avx512(&g, c, &pad, &wt, &bias, &mut got) };
                 assert!(
                     got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
                     "avx512 {side}/{stride}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn a_padded_input_gives_what_the_copying_kernel_gives() {
+        // The engine's expansions write into the middle of the padded map
+        // and zero its border; the result must be the copying kernel's,
+        // bit for bit, whatever the middle held before.
+        for (side, stride, c) in [(10, 1, 16), (9, 2, 24), (40, 2, 32), (5, 1, 48)] {
+            if !reads_padded(c) {
+                continue;
+            }
+            let g = Geometry::same(side, side, stride);
+            let x: Vec<f32> = (0..side * side * c)
+                .map(|i| (i as f32 * 0.29).sin() * 3.0)
+                .collect();
+            let wt: Vec<f32> = (0..9 * c).map(|i| (i as f32 * 0.05).cos()).collect();
+            let bias: Vec<f32> = (0..c).map(|i| i as f32 * 0.02 - 0.1).collect();
+            let n = g.oh * g.ow * c;
+            let (mut want, mut got) = (vec![0.0; n], vec![1.0; n]);
+            let mut pad = vec![0.0; (side + 2) * (side + 2) * c];
+            depthwise_relu6(&g, c, &x, &wt, &bias, &mut want, &mut pad);
+            let mut padded = vec![f32::NAN; (side + 2) * (side + 2) * c];
+            zero_border(side, side, c, &mut padded);
+            let pw = (side + 2) * c;
+            for y in 0..side {
+                padded[(y + 1) * pw + c..][..side * c]
+                    .copy_from_slice(&x[y * side * c..(y + 1) * side * c]);
+            }
+            depthwise_relu6_padded(&g, c, &padded, &wt, &bias, &mut got);
+            assert_eq!(
+                got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "{side} / {stride}, {c} channels"
+            );
         }
     }
 

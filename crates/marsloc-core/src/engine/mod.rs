@@ -47,7 +47,10 @@ use crate::netconfig::{
     Activation, BLOCKS, Comparison, InputMode, ModelConfig, Pooling, block_channels,
     first_channels, last_channels,
 };
-use kernels::{Geometry, depthwise_relu6, im2col3x3, matmul, pool, relu};
+use kernels::{
+    Geometry, depthwise_relu6, depthwise_relu6_padded, im2col3x3, matmul, pool, reads_padded, relu,
+    zero_border,
+};
 use packed::Packed;
 use quant::{QPacked, QRows};
 use rand::{RngExt, SeedableRng};
@@ -55,6 +58,11 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::path::Path;
 use std::sync::Arc;
+
+/// The smallest map side whose expansion writes straight into the
+/// depthwise kernel's padded map: below it, a product per row of a few
+/// pixels costs more than the copy it saves.
+const PADDED_SIDE: usize = 10;
 
 /// Which branch of the Siamese network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -124,6 +132,14 @@ impl Pointwise {
         Self {
             weights,
             relu6: self.relu6,
+        }
+    }
+
+    /// Input channels.
+    fn cin(&self) -> usize {
+        match &self.weights {
+            PointwiseWeights::F32(p) => p.k(),
+            PointwiseWeights::Int8(q) => q.k(),
         }
     }
 
@@ -608,24 +624,55 @@ impl Branch {
         let mut side = s.oh;
         for (b, g) in w.blocks.iter().zip(&self.geoms) {
             let (inp, hid, ohw) = (side * side, b.depthwise.c, g.oh * g.ow);
-            // Expand into t1 (or use x directly in block 0).
-            let src: &[f32] = match &b.expand {
-                Some(e) => {
-                    e.apply(n * inp, &a.x, &mut a.t1, &mut a.q);
-                    &a.t1
+            match &b.expand {
+                // A large map's expansion is written image by image, row by
+                // row, into the middle of the depthwise kernel's padded map,
+                // which then reads it without the copy (about a tenth of a
+                // batch-1 branch at alpha 0.35); the same sums, since each
+                // output value's sum does not depend on the rows beside it.
+                Some(e) if side >= PADDED_SIDE && reads_padded(hid) => {
+                    let (cin, pw) = (e.cin(), (side + 2) * hid);
+                    for i in 0..n {
+                        for y in 0..side {
+                            e.apply(
+                                side,
+                                &a.x[(i * inp + y * side) * cin..],
+                                &mut a.pad[(y + 1) * pw + hid..],
+                                &mut a.q,
+                            );
+                        }
+                        zero_border(side, side, hid, &mut a.pad);
+                        depthwise_relu6_padded(
+                            g,
+                            hid,
+                            &a.pad,
+                            &b.depthwise.w,
+                            &b.depthwise.b,
+                            &mut a.t2[i * ohw * hid..][..ohw * hid],
+                        );
+                    }
                 }
-                None => &a.x,
-            };
-            for i in 0..n {
-                depthwise_relu6(
-                    g,
-                    hid,
-                    &src[i * inp * hid..][..inp * hid],
-                    &b.depthwise.w,
-                    &b.depthwise.b,
-                    &mut a.t2[i * ohw * hid..][..ohw * hid],
-                    &mut a.pad,
-                );
+                expand => {
+                    // Expand into t1 (or use x directly in block 0).
+                    let src: &[f32] = match expand {
+                        Some(e) => {
+                            e.apply(n * inp, &a.x, &mut a.t1, &mut a.q);
+                            &a.t1
+                        }
+                        None => &a.x,
+                    };
+                    for i in 0..n {
+                        depthwise_relu6(
+                            g,
+                            hid,
+                            &src[i * inp * hid..][..inp * hid],
+                            &b.depthwise.w,
+                            &b.depthwise.b,
+                            &mut a.t2[i * ohw * hid..][..ohw * hid],
+                            &mut a.pad,
+                        );
+                    }
+                }
             }
             if b.residual {
                 b.project.add_into(n * ohw, &a.t2, &mut a.x, &mut a.q);

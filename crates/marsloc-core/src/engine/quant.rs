@@ -267,6 +267,11 @@ impl QPacked {
         Packed::new(k, n, &w, &self.bias[..n])
     }
 
+    /// Input channels.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
     /// Input channels rounded up to whole groups of four: a row's codes.
     pub fn kq(&self) -> usize {
         self.kq
