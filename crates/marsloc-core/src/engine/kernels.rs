@@ -370,9 +370,8 @@ macro_rules! depthwise_simd {
             // Every tap of every window lies inside the padded map, checked
             // once here (a `Geometry` is plain data): the bottom-right tap of
             // the last window is at padded row `(oh - 1) stride + 3 - top`,
-            // column likewise, at most `h + 1` and `w + 1`; the caller
-            // checked `c` a whole number of blocks and `pad` of
-            // `(h + 2)(w + 2) c` values.
+            // column likewise, at most `h + 1` and `w + 1`; `c` is a whole
+            // number of blocks and `x` holds `(h + 2)(w + 2) c` values.
             assert!(
                 g.oh > 0
                     && g.ow > 0

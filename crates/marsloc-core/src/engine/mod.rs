@@ -60,8 +60,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// The smallest map side whose expansion writes straight into the
-/// depthwise kernel's padded map: below it, a product per row of a few
-/// pixels costs more than the copy it saves.
+/// depthwise kernel's padded map: below it a row is too few pixels to
+/// fill the product's tiles, and copying so small a map costs little.
 const PADDED_SIDE: usize = 10;
 
 /// Which branch of the Siamese network.

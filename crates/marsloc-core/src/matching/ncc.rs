@@ -201,8 +201,8 @@ const SHARED_PLANS: usize = 16;
 impl CcorrPlan {
     /// The plan for `width x height` images, shared across calls and
     /// threads: planning (rustfft's twiddle tables, several plans a size)
-    /// costs about a tenth of a correlation of a 179 x 179 window, and a
-    /// plan is never changed once made. The [`SHARED_PLANS`] sizes used
+    /// costs up to a tenth of an NCC correlation of a 179 x 179 window
+    /// (the matching bench), and a plan is never changed once made. The [`SHARED_PLANS`] sizes used
     /// last are kept, the oldest dropped first.
     pub fn shared(width: usize, height: usize) -> Arc<CcorrPlan> {
         static PLANS: Mutex<VecDeque<Arc<CcorrPlan>>> = Mutex::new(VecDeque::new());
