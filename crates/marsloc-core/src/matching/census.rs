@@ -403,6 +403,14 @@ fn neighbour(i: usize) -> (isize, isize) {
     (j as isize / 5 - 2, j as isize % 5 - 2)
 }
 
+/// The two bits that compare a cell with its neighbour at offset `k`
+/// (`neighbour(k)`, `k < 12`) from either side: bit `23 - k` of the
+/// cell's code and bit `k` of the neighbour's (its offset `23 - k` points
+/// back).
+fn opposite_bits(k: usize) -> (u32, u32) {
+    (23 - k as u32, k as u32)
+}
+
 /// Codes with a border of [`INVALID`] two cells wide, so that a cell's
 /// neighbour at any census offset is a lookup without bounds checks.
 struct Bordered {
@@ -471,19 +479,16 @@ impl Term {
     /// How the term's plane on the image or the template side is read off
     /// each cell's code and one neighbour's.
     fn rule(self, image_side: bool) -> PlaneRule {
-        let (offset, bits, diff, sum, base, both) = match (self, image_side) {
+        let pair = |k: usize| (neighbour(k), opposite_bits(k));
+        let ((offset, bits), diff, sum, base, both) = match (self, image_side) {
             // Bit `b` of the cell against itself: `-(e + e) / 2` is `e`.
-            (Self::Bit(b), _) => ((0, 0), (b, b), 0.0, -0.5, 1.0, 0.0),
-            (Self::Order(k), false) => {
-                (neighbour(k), (23 - k as u32, k as u32), 1.0, 0.0, 1.0, 0.0)
-            }
-            (Self::Tie(k), false) => (neighbour(k), (23 - k as u32, k as u32), 0.0, 1.0, 1.0, 0.0),
+            (Self::Bit(b), _) => (((0, 0), (b, b)), 0.0, -0.5, 1.0, 0.0),
+            (Self::Order(k), false) => (pair(k), 1.0, 0.0, 1.0, 0.0),
+            (Self::Tie(k), false) => (pair(k), 0.0, 1.0, 1.0, 0.0),
             // Both codes valid: halved (exactly: the sums are even then).
-            (Self::Order(k), true) => {
-                (neighbour(k), (23 - k as u32, k as u32), 1.0, 0.0, 1.0, -0.5)
-            }
-            (Self::Tie(k), true) => (neighbour(k), (23 - k as u32, k as u32), 0.0, 1.0, 0.0, 0.5),
-            (Self::Zero, _) => ((0, 0), (0, 0), 0.0, 0.0, 0.0, 0.0),
+            (Self::Order(k), true) => (pair(k), 1.0, 0.0, 1.0, -0.5),
+            (Self::Tie(k), true) => (pair(k), 0.0, 1.0, 0.0, 0.5),
+            (Self::Zero, _) => (((0, 0), (0, 0)), 0.0, 0.0, 0.0, 0.0),
         };
         PlaneRule {
             offset,
@@ -563,8 +568,8 @@ fn fill_order_pair_row(
         &codes.row(r, neighbour(k_re))[..n],
         &codes.row(r, neighbour(k_im))[..n],
     );
-    let bits = |k: usize| (23 - k as u32, k as u32);
-    order_pair_row(here, there, (bits(k_re), bits(k_im)), image_side, out);
+    let bits = (opposite_bits(k_re), opposite_bits(k_im));
+    order_pair_row(here, there, bits, image_side, out);
 }
 
 multiversion! {
@@ -630,7 +635,7 @@ multiversion! {
 /// branches: a cell of the border, or a neighbour across a row's end,
 /// holds [`INVALID`] and so never counts.
 fn ties_at(image: &Bordered, k: usize) -> bool {
-    let (bit_a, bit_b) = (23 - k as u32, k as u32);
+    let (bit_a, bit_b) = opposite_bits(k);
     let (dr, dc) = neighbour(k);
     let first = 2 * image.width + 2;
     let len = (image.height() - 1) * image.width + image.width - 4;
