@@ -340,120 +340,220 @@ pub(super) fn store16(v: &mut [f32; 16], x: std::arch::x86_64::__m512) {
     unsafe { std::arch::x86_64::_mm512_storeu_ps(v.as_mut_ptr(), x) }
 }
 
-/// The `N` values of `s` at `at`.
-#[inline(always)]
-fn lanes<const N: usize>(s: &[f32], at: usize) -> &[f32; N] {
-    s[at..at + N].try_into().expect("a full vector")
-}
-
 /// The depthwise kernel on a zero-bordered input, for one vector width:
-/// `$lanes` channels per block, the intrinsics given. A group of output
-/// pixels takes every block of channels in turn, eight accumulators at a
-/// time (pixels times blocks), with its taps loaded unchecked after one
-/// check that every window fits the padded map.
+/// `$lanes` channels per block, the intrinsics given. A group of `N`
+/// neighbouring output pixels of a row takes `B` blocks of channels at a
+/// time: each of the three tap rows loads its three weights per block once,
+/// then walks the input pixels under the group left to right, loading each
+/// once and adding it into every output whose window holds it. So a group
+/// of eight pixels at stride 1 loads 30 input vectors for its 72
+/// multiply-adds, where loading every tap of every window took 72 (and
+/// their 72 addresses, computed from the run-time channel count, did not
+/// fit the registers: `perf` showed them reloaded from the stack before
+/// each load). Each output is still its bias, then its nine taps in order
+/// by fused multiply-adds, so the sums are the same, bit for bit.
 macro_rules! depthwise_simd {
-    ($name:ident, $feature:literal, $lanes:literal, $vec:ty, $load:ident, $loadu:ident,
-     $store:ident, $fmadd:ident, $max:ident, $min:ident, $set1:ident, $zero:ident) => {
+    ($name:ident, $feature:literal, $lanes:literal, $vec:ty, $loadu:ident, $storeu:ident,
+     $fmadd:ident, $max:ident, $min:ident, $set1:ident, $zero:ident) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $feature)]
-        #[allow(clippy::too_many_arguments)]
         fn $name(g: &Geometry, c: usize, x: &[f32], wt: &[f32], bias: &[f32], out: &mut [f32]) {
             use std::arch::x86_64::*;
+
+            /// Where a group reads and writes: raw pointers to the padded
+            /// input, the weights (`[tap][c]`), the biases and the output,
+            /// the channel count and the padded row's length.
+            #[derive(Clone, Copy)]
+            struct At {
+                x: *const f32,
+                wt: *const f32,
+                bias: *const f32,
+                out: *mut f32,
+                c: usize,
+                pw: usize,
+            }
+
+            /// `N` output pixels (`S` apart in the input) times `B` blocks
+            /// of channels from `base`: the first window's top-left input
+            /// value is at `tl`, the first output value at `o`.
+            ///
+            /// # Safety
+            /// Every window of the `N` pixels must lie inside the padded
+            /// input, the `N` outputs inside the output, and `base + B
+            /// $lanes <= c`, with `wt` holding `9 c` values and `bias` `c`.
+            #[inline]
+            #[target_feature(enable = $feature)]
+            unsafe fn group<const N: usize, const B: usize, const S: usize>(
+                at: At,
+                tl: usize,
+                o: usize,
+                base: usize,
+            ) {
+                let c = at.c;
+                let (zero, six): ($vec, $vec) = ($zero(), $set1(6.0));
+                let mut acc = [[zero; N]; B];
+                // SAFETY (every access below): the caller guarantees the
+                // windows, outputs, weights and biases lie inside their
+                // buffers. Input reads are at `tl + dy pw c + i c + base
+                // + b $lanes` for `i < (N - 1) S + 3`, the values of the
+                // group's windows (the walking pointer moves by
+                // `wrapping_add`, since after the last read it may point
+                // past the map, where it is never read); weight reads at `(3 dy + dx) c + base +
+                // b $lanes < 9 c`; bias reads below `c`; writes at `o + j c
+                // + base + b $lanes` for `j < N`. All are unaligned.
+                unsafe {
+                    for (b, acc) in acc.iter_mut().enumerate() {
+                        *acc = [$loadu(at.bias.add(base + b * $lanes)); N];
+                    }
+                    for dy in 0..3 {
+                        let mut w = [[zero; 3]; B];
+                        for (b, w) in w.iter_mut().enumerate() {
+                            let p = at.wt.add(3 * dy * c + base + b * $lanes);
+                            *w = [$loadu(p), $loadu(p.add(c)), $loadu(p.add(2 * c))];
+                        }
+                        let row = at.x.add(tl + dy * at.pw * c + base);
+                        if S == 1 {
+                            // Input pixel i is tap dx of output i - dx.
+                            let mut p = row;
+                            for i in 0..N + 2 {
+                                for (acc, w) in acc.iter_mut().zip(&w) {
+                                    let v = $loadu(p);
+                                    for (dx, &w) in w.iter().enumerate() {
+                                        if i >= dx && i - dx < N {
+                                            acc[i - dx] = $fmadd(v, w, acc[i - dx]);
+                                        }
+                                    }
+                                    p = p.wrapping_add($lanes);
+                                }
+                                p = p.wrapping_add(c - B * $lanes);
+                            }
+                        } else {
+                            // Stride 2: output j's taps are input pixels 2j,
+                            // 2j + 1 and 2j + 2, and the last is the next
+                            // output's first. (A loop over input pixels with
+                            // a test per tap, as at stride 1, was not
+                            // unrolled at this length: its accumulators
+                            // went to the stack.)
+                            for (b, (acc, w)) in acc.iter_mut().zip(&w).enumerate() {
+                                let mut p = row.add(b * $lanes);
+                                let mut v0 = $loadu(p);
+                                for a in acc.iter_mut() {
+                                    let (v1, v2) = ($loadu(p.add(c)), $loadu(p.add(2 * c)));
+                                    *a = $fmadd(v0, w[0], *a);
+                                    *a = $fmadd(v1, w[1], *a);
+                                    *a = $fmadd(v2, w[2], *a);
+                                    v0 = v2;
+                                    p = p.wrapping_add(2 * c);
+                                }
+                            }
+                        }
+                    }
+                    for (b, acc) in acc.into_iter().enumerate() {
+                        for (j, a) in acc.into_iter().enumerate() {
+                            $storeu(
+                                at.out.add(o + j * c + base + b * $lanes),
+                                $min($max(a, zero), six),
+                            );
+                        }
+                    }
+                }
+            }
+
+            /// The `n` pixels of one row from `ox` (`n` at most 3 after the
+            /// groups of 8 and 4), every block of channels.
+            ///
+            /// # Safety
+            /// As [`group`], for the pixels `ox..ox + n` of the row.
+            #[inline]
+            #[target_feature(enable = $feature)]
+            unsafe fn pixels<const N: usize, const B: usize, const S: usize>(
+                at: At,
+                tl: usize,
+                o: usize,
+            ) {
+                let mut base = 0;
+                // SAFETY: the caller's guarantee, for blocks inside `c`.
+                unsafe {
+                    while base + B * $lanes <= at.c {
+                        group::<N, B, S>(at, tl, o, base);
+                        base += B * $lanes;
+                    }
+                    while base < at.c {
+                        group::<N, 1, S>(at, tl, o, base);
+                        base += $lanes;
+                    }
+                }
+            }
+
+            /// Every output row at stride `S`.
+            #[inline]
+            #[target_feature(enable = $feature)]
+            fn rows<const S: usize>(g: &Geometry, at: At) {
+                let c = at.c;
+                for oy in 0..g.oh {
+                    // Padded row of the window's top: oy * stride - top + 1 >= 0.
+                    let first = ((oy * S + 1 - g.top) * at.pw + 1 - g.left) * c;
+                    let (mut ox, row) = (0, oy * g.ow);
+                    // SAFETY: pixels `ox..ox + N` are outputs of this row
+                    // (`ox + N <= ow`), so their windows lie inside the padded
+                    // map and their outputs inside `out`, as the caller
+                    // asserted for every window; blocks stay inside `c`.
+                    unsafe {
+                        while ox + 8 <= g.ow {
+                            pixels::<8, 1, S>(at, first + ox * S * c, (row + ox) * c);
+                            ox += 8;
+                        }
+                        while ox + 4 <= g.ow {
+                            pixels::<4, 2, S>(at, first + ox * S * c, (row + ox) * c);
+                            ox += 4;
+                        }
+                        let (tl, o) = (first + ox * S * c, (row + ox) * c);
+                        match g.ow - ox {
+                            3 => pixels::<3, 2, S>(at, tl, o),
+                            2 => pixels::<2, 2, S>(at, tl, o),
+                            1 => pixels::<1, 3, S>(at, tl, o),
+                            _ => {}
+                        }
+                    }
+                }
+            }
+
             // `x` is the input with a one-pixel zero border, so every window
             // lies inside: no edge cases (same padding never pads more than
-            // one pixel on a side for k = 3).
+            // one pixel on a side for k = 3). Every tap of every window lies
+            // inside the padded map, checked once here (a `Geometry` is
+            // plain data): the bottom-right tap of the last window is at
+            // padded row `(oh - 1) stride + 3 - top`, column likewise, at
+            // most `h + 1` and `w + 1`; `c` is a whole number of blocks and
+            // `x` holds `(h + 2)(w + 2) c` values.
             let pw = g.w + 2;
-            let (zero, six): ($vec, $vec) = ($zero(), $set1(6.0));
-            // Offsets of the nine taps from the window's top-left pixel.
-            let offs: [usize; 9] = std::array::from_fn(|t| ((t / 3) * pw + t % 3) * c);
-            let step = g.stride * c;
-            // Every tap of every window lies inside the padded map, checked
-            // once here (a `Geometry` is plain data): the bottom-right tap of
-            // the last window is at padded row `(oh - 1) stride + 3 - top`,
-            // column likewise, at most `h + 1` and `w + 1`; `c` is a whole
-            // number of blocks and `x` holds `(h + 2)(w + 2) c` values.
             assert!(
                 g.oh > 0
                     && g.ow > 0
                     && g.top <= 1
                     && g.left <= 1
+                    && (g.stride == 1 || g.stride == 2)
                     && (g.oh - 1) * g.stride + 2 <= g.h + g.top
                     && (g.ow - 1) * g.stride + 2 <= g.w + g.left
                     && c % $lanes == 0
-                    && x.len() >= (g.h + 2) * pw * c,
+                    && x.len() >= (g.h + 2) * pw * c
+                    && out.len() >= g.oh * g.ow * c
+                    && wt.len() >= 9 * c
+                    && bias.len() >= c,
                 "depthwise: the windows do not fit the padded map"
             );
-            let tap = |at: usize| -> $vec {
-                debug_assert!(at + $lanes <= x.len());
-                // SAFETY: `at` is a tap of a window inside the padded map
-                // (asserted above) at a block of whole lanes, so
-                // `at + $lanes <= (h + 2)(w + 2) c <= x.len()`: the unaligned
-                // load reads only initialised values of `x`.
-                unsafe { $loadu(x.as_ptr().add(at)) }
+            let at = At {
+                x: x.as_ptr(),
+                wt: wt.as_ptr(),
+                bias: bias.as_ptr(),
+                out: out.as_mut_ptr(),
+                c,
+                pw,
             };
-            let put = |out: &mut [f32], o: usize, v: $vec| {
-                $store(
-                    (&mut out[o..o + $lanes]).try_into().expect("a full vector"),
-                    $min($max(v, zero), six),
-                );
-            };
-            // A group of output pixels takes every block of channels in
-            // turn, so the input rows under it stay in L1 across the blocks;
-            // each tap's weights are loaded once for the group. `$n` output
-            // pixels times `$blocks` blocks of channels at a
-            // time, eight accumulators in all: eight independent FMA chains
-            // keep both FMA units busy, where a late layer's 3- or 5-pixel
-            // rows left one or four chains waiting on latency.
-            macro_rules! pixels {
-                ($oy:expr, $ox:expr, $first:expr, $n:literal, $blocks:literal, $base0:expr) => {{
-                    let (oy, ox) = ($oy, $ox);
-                    let tl = $first + ox * step;
-                    let mut base = $base0;
-                    while base + $blocks * $lanes <= c {
-                        let mut acc = [[zero; $n]; $blocks];
-                        for (q, acc) in acc.iter_mut().enumerate() {
-                            *acc = [$load(lanes(bias, base + q * $lanes)); $n];
-                        }
-                        for t in 0..9 {
-                            for (q, acc) in acc.iter_mut().enumerate() {
-                                let ch = base + q * $lanes;
-                                let w = $load(lanes(wt, t * c + ch));
-                                let at = tl + ch + offs[t];
-                                for (p, a) in acc.iter_mut().enumerate() {
-                                    *a = $fmadd(tap(at + p * step), w, *a);
-                                }
-                            }
-                        }
-                        for (q, acc) in acc.into_iter().enumerate() {
-                            for (p, a) in acc.into_iter().enumerate() {
-                                put(out, (oy * g.ow + ox + p) * c + base + q * $lanes, a);
-                            }
-                        }
-                        base += $blocks * $lanes;
-                    }
-                    base
-                }};
-            }
-            for oy in 0..g.oh {
-                // Padded row of the window's top: oy * stride - top + 1 >= 0.
-                let row = (oy * g.stride + 1 - g.top) * pw;
-                let first = (row + 1 - g.left) * c;
-                let mut ox = 0;
-                while ox + 8 <= g.ow {
-                    pixels!(oy, ox, first, 8, 1, 0);
-                    ox += 8;
-                }
-                while ox + 4 <= g.ow {
-                    let rest = pixels!(oy, ox, first, 4, 2, 0);
-                    pixels!(oy, ox, first, 4, 1, rest);
-                    ox += 4;
-                }
-                while ox < g.ow {
-                    let rest = pixels!(oy, ox, first, 1, 8, 0);
-                    let rest = pixels!(oy, ox, first, 1, 4, rest);
-                    pixels!(oy, ox, first, 1, 1, rest);
-                    ox += 1;
-                }
+            if g.stride == 1 {
+                rows::<1>(g, at);
+            } else {
+                rows::<2>(g, at);
             }
         }
     };
@@ -464,9 +564,8 @@ depthwise_simd!(
     "avx2,fma",
     8,
     __m256,
-    load8,
     _mm256_loadu_ps,
-    store8,
+    _mm256_storeu_ps,
     _mm256_fmadd_ps,
     _mm256_max_ps,
     _mm256_min_ps,
@@ -478,9 +577,8 @@ depthwise_simd!(
     "avx512f",
     16,
     __m512,
-    load16,
     _mm512_loadu_ps,
-    store16,
+    _mm512_storeu_ps,
     _mm512_fmadd_ps,
     _mm512_max_ps,
     _mm512_min_ps,
@@ -676,9 +774,24 @@ mod tests {
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn every_depthwise_variant_equals_the_portable_one() {
-        for (side, stride) in [(9, 1), (10, 2), (5, 2), (3, 1), (21, 1), (40, 2)] {
+        // Rows of every width the kernel splits differently (groups of 8,
+        // of 4, and 1 to 3 left over, at both strides), and channel counts
+        // of 1 to 5 blocks (so groups of 2 and 3 blocks leave 0 to 2 over).
+        let cases = [
+            (9, 1),
+            (10, 2),
+            (5, 2),
+            (3, 1),
+            (21, 1),
+            (40, 2),
+            (6, 1),
+            (7, 1),
+        ];
+        let cases = cases
+            .into_iter()
+            .chain([(2, 1), (1, 1), (14, 2), (12, 2), (4, 2)]);
+        for ((side, stride), c) in cases.flat_map(|g| [8, 16, 24, 32, 40].map(|c| (g, c))) {
             let g = Geometry::same(side, side, stride);
-            let c = 32;
             let x: Vec<f32> = (0..side * side * c)
                 .map(|i| (i as f32 * 0.13).sin())
                 .collect();
@@ -697,15 +810,15 @@ mod tests {
                 unsafe { depthwise_avx2(&g, c, &pad, &wt, &bias, &mut got) };
                 assert!(
                     got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
-                    "avx2 {side}/{stride}"
+                    "avx2 {side}/{stride}/{c}"
                 );
             }
-            if has_avx512() {
+            if has_avx512() && c % 16 == 0 {
                 // SAFETY: the CPU has AVX-512F (checked on this line).
                 unsafe { depthwise_avx512(&g, c, &pad, &wt, &bias, &mut got) };
                 assert!(
                     got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
-                    "avx512 {side}/{stride}"
+                    "avx512 {side}/{stride}/{c}"
                 );
             }
         }
