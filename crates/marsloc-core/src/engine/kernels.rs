@@ -210,7 +210,8 @@ pub(crate) fn has_avx512_vnni() -> bool {
 
 /// Depthwise 3 x 3 convolution with folded bias, then ReLU6: `x` is
 /// `h x w x c`, `out` is `oh x ow x c`, `wt` is `[9][c]` (tap-major).
-/// `pad` is scratch of at least `(h + 2) * (w + 2) * c` values.
+/// `pad` is scratch of at least `(h + 2) * (w + 2) * c` values. Strides 1
+/// and 2 (MobileNetV2's) run the vector kernels; any other the portable one.
 #[allow(clippy::too_many_arguments)]
 pub fn depthwise_relu6(
     g: &Geometry,
@@ -223,7 +224,7 @@ pub fn depthwise_relu6(
 ) {
     assert!(x.len() >= g.h * g.w * c && out.len() >= g.oh * g.ow * c);
     assert!(wt.len() >= 9 * c && bias.len() >= c);
-    if reads_padded(c) && pad.len() >= (g.h + 2) * (g.w + 2) * c {
+    if reads_padded(c) && g.stride <= 2 && pad.len() >= (g.h + 2) * (g.w + 2) * c {
         pad_one(g.h, g.w, c, x, pad);
         depthwise_relu6_padded(g, c, pad, wt, bias, out);
         return;
@@ -247,7 +248,7 @@ pub fn reads_padded(c: usize) -> bool {
 /// one pixel wide (`padded` is `(h + 2) x (w + 2) x c`, as
 /// [`zero_border`] leaves the border), so that a layer that writes its
 /// output there (the engine's expansions) saves the copy. Only where
-/// [`reads_padded`] holds for `c`.
+/// [`reads_padded`] holds for `c`, at stride 1 or 2.
 pub fn depthwise_relu6_padded(
     g: &Geometry,
     c: usize,
@@ -398,9 +399,10 @@ macro_rules! depthwise_simd {
                 // + b $lanes` for `i < (N - 1) S + 3`, the values of the
                 // group's windows (the walking pointer moves by
                 // `wrapping_add`, since after the last read it may point
-                // past the map, where it is never read); weight reads at `(3 dy + dx) c + base +
-                // b $lanes < 9 c`; bias reads below `c`; writes at `o + j c
-                // + base + b $lanes` for `j < N`. All are unaligned.
+                // past the map, where it is never read); weight reads at
+                // `(3 dy + dx) c + base + b $lanes < 9 c`; bias reads below
+                // `c`; writes at `o + j c + base + b $lanes` for `j < N`.
+                // All are unaligned.
                 unsafe {
                     for (b, acc) in acc.iter_mut().enumerate() {
                         *acc = [$loadu(at.bias.add(base + b * $lanes)); N];
@@ -459,11 +461,11 @@ macro_rules! depthwise_simd {
                 }
             }
 
-            /// The `n` pixels of one row from `ox` (`n` at most 3 after the
-            /// groups of 8 and 4), every block of channels.
+            /// `N` pixels of a row over every block of channels: groups of
+            /// `B` blocks, then one block at a time for what is left.
             ///
             /// # Safety
-            /// As [`group`], for the pixels `ox..ox + n` of the row.
+            /// As [`group`], for the `N` pixels from `tl` and `o`.
             #[inline]
             #[target_feature(enable = $feature)]
             unsafe fn pixels<const N: usize, const B: usize, const S: usize>(
@@ -857,6 +859,22 @@ mod tests {
                 "{side} / {stride}, {c} channels"
             );
         }
+    }
+
+    #[test]
+    fn a_stride_the_vector_kernels_lack_runs_the_portable_one() {
+        // Stride 3 on whole vectors of channels: the entry falls back to
+        // the portable kernel rather than failing the vector kernel's check.
+        let (g, c) = (Geometry::same(10, 10, 3), 16);
+        let x: Vec<f32> = (0..100 * c).map(|i| (i as f32 * 0.21).sin()).collect();
+        let wt: Vec<f32> = (0..9 * c).map(|i| (i as f32 * 0.09).cos()).collect();
+        let bias = vec![0.05; c];
+        let n = g.oh * g.ow * c;
+        let (mut want, mut got) = (vec![0.0; n], vec![0.0; n]);
+        depthwise_portable(&g, c, &x, &wt, &bias, &mut want);
+        let mut pad = vec![0.0; 12 * 12 * c];
+        depthwise_relu6(&g, c, &x, &wt, &bias, &mut got, &mut pad);
+        assert_eq!(got, want);
     }
 
     #[test]
