@@ -67,6 +67,13 @@ pub enum Comparison {
     /// A learned head (Wu et al.): concatenation, an optional dense layer of
     /// `learn_size` with ReLU, then a dense layer of 1.
     Learned,
+    /// Cross-correlation of the two feature maps (not pooled) over every
+    /// offset up to half their side, a softmax over the offsets, and the
+    /// expected length of the offset as the distance: the comparison keeps
+    /// where each feature lies, which pooling throws away. Two learned
+    /// scalars: the softmax's sharpness and the metres per offset cell.
+    /// Needs `pooling = "none"`, no dense layers and equal sides.
+    Correlation,
 }
 
 /// The Siamese network of thesis figure 3.1, one field per option.
@@ -94,6 +101,11 @@ pub struct ModelConfig {
     pub comparison: Comparison,
     /// Units of the learned head's hidden layer; 0 removes it.
     pub learn_size: usize,
+    /// MobileNetV2 blocks kept, 1-17 (thesis: all 17, then the last 1 x 1
+    /// convolution). Fewer keep a finer feature map (stride 4 after 3
+    /// blocks, 8 after 6) and drop the last convolution: the branch ends at
+    /// its last block's linear projection.
+    pub depth: usize,
     /// Side of the local map in cells (thesis: 80).
     pub local_cells: usize,
     /// Side of the global patch in cells (thesis: 80).
@@ -117,6 +129,7 @@ impl Default for ModelConfig {
             shared: false,
             comparison: Comparison::Euclidean,
             learn_size: 0,
+            depth: BLOCKS.len(),
             local_cells: 80,
             global_cells: 80,
             bn_momentum: 0.999,
@@ -169,6 +182,25 @@ impl ModelConfig {
                     .into(),
             );
         }
+        if !(1..=BLOCKS.len()).contains(&self.depth) {
+            return bad(format!(
+                "model.depth = {} must be between 1 and {}",
+                self.depth,
+                BLOCKS.len()
+            ));
+        }
+        if self.comparison == Comparison::Correlation
+            && (self.pooling != Pooling::None
+                || self.dense1 > 0
+                || self.dense2 > 0
+                || self.local_cells != self.global_cells)
+        {
+            return bad(
+                "model.comparison = \"correlation\" correlates the two feature maps, so it \
+                 needs pooling = \"none\", dense1 = dense2 = 0 and local_cells = global_cells"
+                    .into(),
+            );
+        }
         if !(0.0..1.0).contains(&self.bn_momentum)
             || self.bn_epsilon.is_nan()
             || self.bn_epsilon <= 0.0
@@ -197,9 +229,34 @@ impl ModelConfig {
     }
 
     /// The side, in cells, of the backbone's last feature map for an input
-    /// of `cells` (five stride-2 stages with "same" padding).
-    pub fn feature_cells(cells: usize) -> usize {
-        (0..5).fold(cells, |n, _| n.div_ceil(2))
+    /// of `cells`: the stem's and the kept blocks' stride-2 stages, each
+    /// with "same" padding.
+    pub fn feature_cells(&self, cells: usize) -> usize {
+        let halvings = 1 + BLOCKS[..self.depth]
+            .iter()
+            .filter(|b| b.stride == 2)
+            .count();
+        (0..halvings).fold(cells, |n, _| n.div_ceil(2))
+    }
+
+    /// Channels of the backbone's last feature map: the last convolution's
+    /// with every block kept, else the last kept block's.
+    pub fn feature_channels(&self) -> usize {
+        if self.depth == BLOCKS.len() {
+            last_channels(self.alpha)
+        } else {
+            block_channels(self.alpha, &BLOCKS[self.depth - 1])
+        }
+    }
+
+    /// Length of one branch's features after pooling (before any dense
+    /// layer) for an input of `cells`.
+    pub fn feature_len(&self, cells: usize) -> usize {
+        let c = self.feature_channels();
+        match self.pooling {
+            Pooling::Avg | Pooling::Max => c,
+            Pooling::None => c * self.feature_cells(cells).pow(2),
+        }
     }
 
     /// Length of one branch's embedding for an input of `cells`.
@@ -210,11 +267,7 @@ impl ModelConfig {
         if self.dense1 > 0 {
             return self.dense1;
         }
-        let c = last_channels(self.alpha);
-        match self.pooling {
-            Pooling::Avg | Pooling::Max => c,
-            Pooling::None => c * Self::feature_cells(cells).pow(2),
-        }
+        self.feature_len(cells)
     }
 }
 
@@ -316,10 +369,16 @@ pub fn residual_blocks(alpha: f64) -> Vec<usize> {
 /// Parameters of the backbone as Keras counts them (batch-norm moving mean
 /// and variance included), from the architecture alone.
 pub fn keras_param_count(alpha: f64) -> usize {
+    keras_param_count_to(alpha, BLOCKS.len())
+}
+
+/// [`keras_param_count`] of a backbone cut after its first `depth` blocks
+/// (`ModelConfig::depth`; the last convolution only with all 17).
+pub fn keras_param_count_to(alpha: f64, depth: usize) -> usize {
     let bn = |c: usize| 4 * c;
     let mut cin = first_channels(alpha);
     let mut n = 3 * 3 * 3 * cin + bn(cin);
-    for (id, spec) in BLOCKS.iter().enumerate() {
+    for (id, spec) in BLOCKS.iter().enumerate().take(depth) {
         let cout = block_channels(alpha, spec);
         let hidden = cin * spec.expansion;
         if id > 0 {
@@ -328,6 +387,9 @@ pub fn keras_param_count(alpha: f64) -> usize {
         n += 9 * hidden + bn(hidden);
         n += hidden * cout + bn(cout);
         cin = cout;
+    }
+    if depth < BLOCKS.len() {
+        return n;
     }
     let last = last_channels(alpha);
     n + cin * last + bn(last)
@@ -372,9 +434,18 @@ mod tests {
 
     #[test]
     fn feature_map_sizes_follow_same_padding() {
-        assert_eq!(ModelConfig::feature_cells(80), 3);
-        assert_eq!(ModelConfig::feature_cells(224), 7);
-        assert_eq!(ModelConfig::feature_cells(100), 4);
+        let full = ModelConfig::default();
+        assert_eq!(full.feature_cells(80), 3);
+        assert_eq!(full.feature_cells(224), 7);
+        assert_eq!(full.feature_cells(100), 4);
+        let stride4 = ModelConfig {
+            depth: 3,
+            alpha: 0.35,
+            ..ModelConfig::default()
+        };
+        assert_eq!(stride4.feature_cells(80), 20);
+        assert_eq!(stride4.feature_channels(), 8);
+        assert_eq!(full.feature_channels(), 1280);
     }
 
     #[test]

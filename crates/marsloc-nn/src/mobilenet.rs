@@ -17,8 +17,8 @@ use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 pub use marsloc_core::netconfig::{
-    BLOCKS, BlockSpec, block_channels, first_channels, keras_param_count, last_channels,
-    make_divisible, residual_blocks,
+    BLOCKS, BlockSpec, block_channels, first_channels, keras_param_count, keras_param_count_to,
+    last_channels, make_divisible, residual_blocks,
 };
 
 /// ReLU6 as `relu(x) - relu(x - 6)`.
@@ -171,24 +171,27 @@ impl InvertedResidual {
 }
 
 /// The backbone: stem, 17 inverted residual blocks, last 1 x 1 convolution.
-/// Input `[batch, 3, h, w]`, output `[batch, last_channels, h/32, w/32]`.
+/// Input `[batch, 3, h, w]`, output `[batch, last_channels, h/32, w/32]`;
+/// cut after fewer blocks (`ModelConfig::depth`), it ends at the last kept
+/// block's projection, without the last convolution.
 #[derive(Module, Debug)]
 pub struct MobileNetV2 {
     /// `Conv1` + `bn_Conv1` + ReLU6, stride 2.
     pub stem: ConvBn,
     /// `block_0` to `block_16`.
     pub blocks: Vec<InvertedResidual>,
-    /// `Conv_1` + `Conv_1_bn` + ReLU6.
-    pub head: ConvBn,
+    /// `Conv_1` + `Conv_1_bn` + ReLU6; absent in a cut backbone.
+    pub head: Option<ConvBn>,
 }
 
 impl MobileNetV2 {
-    /// A randomly initialised backbone of width `alpha`.
-    pub fn new(alpha: f64, bn: &BnSettings, device: &Device) -> Self {
+    /// A randomly initialised backbone of width `alpha` with its first
+    /// `depth` blocks (all 17 and the last convolution at 17).
+    pub fn new(alpha: f64, depth: usize, bn: &BnSettings, device: &Device) -> Self {
         let mut cin = first_channels(alpha);
         let stem = ConvBn::new([3, cin], 3, 2, 1, true, bn, device);
         let mut blocks = Vec::with_capacity(BLOCKS.len());
-        for (id, spec) in BLOCKS.iter().enumerate() {
+        for (id, spec) in BLOCKS.iter().enumerate().take(depth) {
             let cout = block_channels(alpha, spec);
             let hidden = cin * spec.expansion;
             let expand = (id > 0).then(|| ConvBn::new([cin, hidden], 1, 1, 1, true, bn, device));
@@ -202,7 +205,8 @@ impl MobileNetV2 {
             });
             cin = cout;
         }
-        let head = ConvBn::new([cin, last_channels(alpha)], 1, 1, 1, true, bn, device);
+        let head = (depth >= BLOCKS.len())
+            .then(|| ConvBn::new([cin, last_channels(alpha)], 1, 1, 1, true, bn, device));
         Self { stem, blocks, head }
     }
 
@@ -212,6 +216,9 @@ impl MobileNetV2 {
         for block in &self.blocks {
             y = block.forward(y);
         }
-        self.head.forward(y)
+        match &self.head {
+            Some(head) => head.forward(y),
+            None => y,
+        }
     }
 }

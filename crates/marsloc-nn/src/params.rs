@@ -2,8 +2,8 @@
 //! (batch-norm running statistics included), for the resource tables
 //! (thesis Table 4.1) without building a network.
 
-use crate::mobilenet::{keras_param_count, last_channels};
-use marsloc_core::netconfig::{ALPHAS, Comparison, InputMode, ModelConfig, Pooling};
+use crate::mobilenet::keras_param_count_to;
+use marsloc_core::netconfig::{ALPHAS, Comparison, InputMode, ModelConfig};
 
 /// Parameters of the input layer of a mode.
 pub fn input_param_count(mode: InputMode) -> usize {
@@ -16,11 +16,8 @@ pub fn input_param_count(mode: InputMode) -> usize {
 
 /// Parameters of one branch for inputs of `cells` x `cells`.
 pub fn branch_param_count(config: &ModelConfig, cells: usize) -> usize {
-    let mut features = last_channels(config.alpha);
-    if config.pooling == Pooling::None {
-        features *= ModelConfig::feature_cells(cells).pow(2);
-    }
-    let mut n = input_param_count(config.input) + keras_param_count(config.alpha);
+    let mut features = config.feature_len(cells);
+    let mut n = input_param_count(config.input) + keras_param_count_to(config.alpha, config.depth);
     for size in [config.dense1, config.dense2] {
         if size > 0 {
             n += features * size + size;
@@ -35,6 +32,9 @@ pub fn network_param_count(config: &ModelConfig) -> usize {
     let mut n = branch_param_count(config, config.local_cells);
     if !config.shared {
         n += branch_param_count(config, config.global_cells);
+    }
+    if config.comparison == Comparison::Correlation {
+        n += 2;
     }
     if config.comparison == Comparison::Learned {
         let e = 2 * config.embedding_len(config.local_cells);

@@ -8,11 +8,14 @@
 //! orbital map.
 
 use crate::input::InputLayer;
-use crate::mobilenet::{BnSettings, MobileNetV2, glorot, last_channels};
-use burn::module::Module;
+use crate::mobilenet::{BnSettings, MobileNetV2, glorot};
+use burn::module::{Module, Param};
 use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
-use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::activation::{relu, softmax};
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Device, Tensor, TensorData};
+use marsloc_core::engine::correlate::offsets;
 use marsloc_core::netconfig::{Activation, Comparison, ModelConfig, Pooling};
 
 fn dense(cin: usize, cout: usize, device: &Device) -> Linear {
@@ -47,10 +50,7 @@ impl Branch {
             momentum: config.bn_momentum,
             epsilon: config.bn_epsilon,
         };
-        let features = match config.pooling {
-            Pooling::Avg | Pooling::Max => last_channels(config.alpha),
-            Pooling::None => last_channels(config.alpha) * ModelConfig::feature_cells(cells).pow(2),
-        };
+        let features = config.feature_len(cells);
         let dense1 = (config.dense1 > 0).then(|| dense(features, config.dense1, device));
         let after1 = if config.dense1 > 0 {
             config.dense1
@@ -60,7 +60,7 @@ impl Branch {
         let dense2 = (config.dense2 > 0).then(|| dense(after1, config.dense2, device));
         Self {
             input: InputLayer::new(config.input, device),
-            backbone: MobileNetV2::new(config.alpha, &bn, device),
+            backbone: MobileNetV2::new(config.alpha, config.depth, &bn, device),
             dense1,
             dropout: DropoutConfig::new(config.dropout).init(),
             dense2,
@@ -107,6 +107,74 @@ pub struct LearnedHead {
     pub out: Linear,
 }
 
+/// The correlation comparison's two learned scalars (see
+/// [`Comparison::Correlation`]), `[ln sharpness, ln metres per offset
+/// cell]`: the softmax runs over `exp(v[0])` times the mean product of the
+/// overlapping cells, and the distance is `exp(v[1])` times the expected
+/// offset length in feature cells.
+#[derive(Module, Debug)]
+pub struct CorrelationHead {
+    /// `[ln sharpness, ln metres per offset cell]`.
+    pub log_scales: Param<Tensor<1>>,
+    #[module(skip)]
+    side: usize,
+    #[module(skip)]
+    channels: usize,
+}
+
+impl CorrelationHead {
+    fn new(config: &ModelConfig, device: &Device) -> Self {
+        let side = config.feature_cells(config.local_cells);
+        // The feature map's stride in input cells, the metres per offset
+        // cell of a map of 1 m cells; training adapts it to the data's.
+        let stride = config.local_cells as f32 / side as f32;
+        let init = [1.0f32.ln(), stride.ln()];
+        Self {
+            log_scales: Param::from_tensor(Tensor::from_data(
+                TensorData::new(init.to_vec(), [2]),
+                device,
+            )),
+            side,
+            channels: config.feature_channels(),
+        }
+    }
+
+    /// The offsets compared along each axis: `-radius..=radius` cells.
+    pub fn radius(&self) -> usize {
+        marsloc_core::engine::correlate::radius(self.side)
+    }
+
+    /// Predicted distances `[b]` from flattened `[b, c * side * side]`
+    /// feature maps (channel-major, as [`Branch::forward`] flattens them).
+    pub fn compare(&self, el: Tensor<2>, eg: Tensor<2>) -> Tensor<1> {
+        let [b, _] = el.dims();
+        let (n, c, r) = (self.side, self.channels, self.radius());
+        let device = el.device();
+        // One grouped convolution correlates every pair at once: group k's
+        // kernel is local map k, its input global patch k, zero-padded by
+        // the radius, so output (oy, ox) is the sum of the products of the
+        // cells that overlap when the global map is moved by (oy - r, ox - r).
+        let kernel = el.reshape([b, c, n, n]);
+        let input = eg.reshape([1, b * c, n, n]);
+        let raw = conv2d(
+            input,
+            kernel,
+            None,
+            ConvOptions::new([1, 1], [r, r], [1, 1], b),
+        );
+        let k = 2 * r + 1;
+        let (per_cell, length): (Vec<f32>, Vec<f32>) = offsets(n).into_iter().unzip();
+        let per_cell: Tensor<2> = Tensor::from_data(TensorData::new(per_cell, [1, k * k]), &device);
+        let length: Tensor<2> = Tensor::from_data(TensorData::new(length, [1, k * k]), &device);
+        let scales = self.log_scales.val().exp();
+        let sharp = scales.clone().slice(0..1).reshape([1, 1]);
+        let metres = scales.slice(1..2).reshape([1, 1]);
+        let mean = raw.reshape([b, k * k]) * per_cell;
+        let p = softmax(mean * sharp, 1);
+        (p * length).sum_dim(1).reshape([b]) * metres.reshape([1])
+    }
+}
+
 /// The whole Siamese network.
 #[derive(Module, Debug)]
 pub struct SiameseNet {
@@ -116,6 +184,8 @@ pub struct SiameseNet {
     pub global: Option<Branch>,
     /// The learned comparison head; `None` for the Euclidean distance.
     pub head: Option<LearnedHead>,
+    /// The correlation comparison; `None` unless the config asks for it.
+    pub correlation: Option<CorrelationHead>,
 }
 
 impl SiameseNet {
@@ -136,10 +206,13 @@ impl SiameseNet {
                 out: dense(cin, 1, device),
             }
         });
+        let correlation = (config.comparison == Comparison::Correlation)
+            .then(|| CorrelationHead::new(config, device));
         Self {
             local,
             global,
             head,
+            correlation,
         }
     }
 
@@ -155,6 +228,9 @@ impl SiameseNet {
 
     /// Predicted distance, metres, from two batches of embeddings.
     pub fn compare(&self, el: Tensor<2>, eg: Tensor<2>) -> Tensor<1> {
+        if let Some(c) = &self.correlation {
+            return c.compare(el, eg);
+        }
         match &self.head {
             None => {
                 let d2 = (el - eg).powi_scalar(2).sum_dim(1).clamp_min(1e-7);

@@ -304,6 +304,24 @@ fn pooling_dense_sharing_and_heads_equal_burn() {
             },
         ),
         (
+            "cut after 3 blocks, correlation",
+            ModelConfig {
+                depth: 3,
+                pooling: Pooling::None,
+                comparison: Comparison::Correlation,
+                ..base(s)
+            },
+        ),
+        (
+            "cut after 6 blocks, average pooling, odd size",
+            ModelConfig {
+                depth: 6,
+                local_cells: 37,
+                global_cells: 37,
+                ..base(s)
+            },
+        ),
+        (
             "alpha 1.0, odd size",
             ModelConfig {
                 alpha: 1.0,

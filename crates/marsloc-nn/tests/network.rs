@@ -105,6 +105,18 @@ fn parameter_counts_equal_keras_and_thesis_table_4_1() {
         store::value_count(&SiameseNet::new(&cfg, &d)),
         branch_param_count(&cfg, 80)
     );
+    // And with a cut backbone and the correlation head's two scalars.
+    let cut = ModelConfig {
+        alpha: 0.35,
+        depth: 6,
+        pooling: Pooling::None,
+        comparison: Comparison::Correlation,
+        ..ModelConfig::default()
+    };
+    assert_eq!(
+        store::value_count(&SiameseNet::new(&cut, &d)),
+        marsloc_nn::params::network_param_count(&cut)
+    );
 }
 
 #[test]
@@ -314,6 +326,25 @@ fn partial_convolution_gradients_match_finite_differences() {
 
 #[test]
 fn a_tiny_model_learns_a_fixed_batch() {
+    learns_a_fixed_batch(ModelConfig {
+        dropout: 0.0,
+        ..small(InputMode::Symconv)
+    });
+}
+
+#[test]
+fn a_cut_correlation_model_learns_a_fixed_batch() {
+    // Its gradient reaches the branches and the head's two scalars.
+    learns_a_fixed_batch(ModelConfig {
+        depth: 3,
+        pooling: Pooling::None,
+        comparison: Comparison::Correlation,
+        ..small(InputMode::Symconv)
+    });
+}
+
+fn learns_a_fixed_batch(cfg: ModelConfig) {
+    cfg.validate().unwrap();
     let ad = device().autodiff();
     ad.seed(7);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -321,10 +352,6 @@ fn a_tiny_model_learns_a_fixed_batch() {
     let local: Vec<f32> = (0..b).flat_map(|_| map(&mut rng, 32, true)).collect();
     let global: Vec<f32> = (0..b).flat_map(|_| map(&mut rng, 32, false)).collect();
     let truth: Vec<f32> = (0..b).map(|i| 2.0 + 3.0 * i as f32).collect();
-    let cfg = ModelConfig {
-        dropout: 0.0,
-        ..small(InputMode::Symconv)
-    };
     let mut net = SiameseNet::new(&cfg, &ad);
     let mut optim = AdamConfig::new().init();
     let loss_fn = Loss::new(LossKind::Mse, 15.0, 5.0);
@@ -354,10 +381,17 @@ fn a_tiny_model_learns_a_fixed_batch() {
 fn group_comparison_scores_every_local_against_every_global_of_its_group() {
     let d = device();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
-    for comparison in [Comparison::Euclidean, Comparison::Learned] {
+    for comparison in [
+        Comparison::Euclidean,
+        Comparison::Learned,
+        Comparison::Correlation,
+    ] {
+        let cut = comparison == Comparison::Correlation;
         let cfg = ModelConfig {
             comparison,
             learn_size: 4,
+            depth: if cut { 3 } else { 17 },
+            pooling: if cut { Pooling::None } else { Pooling::Avg },
             ..small(InputMode::Symconv)
         };
         let net = SiameseNet::new(&cfg, &d);

@@ -31,6 +31,7 @@
 //! [`Arithmetic`]; [`Engine::with_arithmetic`] chooses either way).
 
 pub mod conv3x3;
+pub mod correlate;
 pub mod dense;
 pub mod descriptors;
 pub mod embed;
@@ -226,7 +227,9 @@ struct BranchWeights {
     /// `[ky][kx][3][cout]`.
     stem: Pointwise,
     blocks: Vec<Block>,
-    head: Pointwise,
+    /// The last 1 x 1 convolution; absent in a backbone cut short
+    /// (`ModelConfig::depth`), which ends at its last block.
+    head: Option<Pointwise>,
     pooling: Pooling,
     dense1: Option<Dense>,
     dense2: Option<Dense>,
@@ -280,6 +283,8 @@ pub struct Engine {
     local: Branch,
     global: Branch,
     head: Option<(Option<Dense>, Dense)>,
+    /// The correlation comparison, when the config asks for it.
+    correlation: Option<correlate::Correlation>,
     chunk: usize,
     /// One (local, global) arena pair per thread.
     arenas: Vec<(Arena, Arena)>,
@@ -450,7 +455,7 @@ fn branch_weights(
     }
     let mut cin = stem_c;
     let mut blocks = Vec::with_capacity(BLOCKS.len());
-    for (id, spec) in BLOCKS.iter().enumerate() {
+    for (id, spec) in BLOCKS.iter().enumerate().take(cfg.depth) {
         let cout = block_channels(cfg.alpha, spec);
         let hidden = cin * spec.expansion;
         let p = format!("{bb}.blocks.{id}");
@@ -467,12 +472,18 @@ fn branch_weights(
         });
         cin = cout;
     }
-    let last = last_channels(cfg.alpha);
-    let head = t.pointwise(&format!("{bb}.head"), cin, last, true, eps)?;
-    let feat = match cfg.pooling {
-        Pooling::Avg | Pooling::Max => last,
-        Pooling::None => last * ModelConfig::feature_cells(cells).pow(2),
-    };
+    let head = (cfg.depth == BLOCKS.len())
+        .then(|| {
+            t.pointwise(
+                &format!("{bb}.head"),
+                cin,
+                last_channels(cfg.alpha),
+                true,
+                eps,
+            )
+        })
+        .transpose()?;
+    let feat = cfg.feature_len(cells);
     let dense1 = (cfg.dense1 > 0)
         .then(|| t.dense(&format!("{side}.dense1"), feat, cfg.dense1))
         .transpose()?;
@@ -493,6 +504,16 @@ fn branch_weights(
 }
 
 impl BranchWeights {
+    /// Channels of the last feature map: the last convolution's, or the
+    /// last block's in a backbone cut short.
+    fn channels(&self) -> usize {
+        match (&self.head, self.blocks.last()) {
+            (Some(head), _) => head.cout(),
+            (None, Some(b)) => b.project.cout(),
+            (None, None) => self.stem.cout(),
+        }
+    }
+
     /// The same weights with the pointwise layers of the blocks and the
     /// head in `arithmetic` (the stem's nine or 27 inputs stay f32).
     fn to(&self, arithmetic: Arithmetic) -> Self {
@@ -506,7 +527,7 @@ impl BranchWeights {
                     ..b.clone()
                 })
                 .collect(),
-            head: self.head.to(arithmetic),
+            head: self.head.as_ref().map(|h| h.to(arithmetic)),
             ..self.clone()
         }
     }
@@ -525,7 +546,7 @@ impl Branch {
                 g
             })
             .collect();
-        let last = weights.head.cout();
+        let last = weights.channels();
         let feat_len = match weights.pooling {
             Pooling::Avg | Pooling::Max => last,
             Pooling::None => last * n * n,
@@ -560,7 +581,7 @@ impl Branch {
                 .max(g.oh * g.ow * hidden.max(b.project.cout()));
             n = g.oh;
         }
-        big = big.max(n * n * w.head.cout());
+        big = big.max(n * n * w.channels());
         // Rows x codes of the widest int8 layer input.
         let (mut rows, mut codes) = (0, 0);
         let mut side = self.stem.oh;
@@ -573,8 +594,10 @@ impl Branch {
             codes = codes.max(g.oh * g.ow * b.project.codes_per_row());
             side = g.oh;
         }
-        rows = rows.max(side * side);
-        codes = codes.max(side * side * w.head.codes_per_row());
+        if let Some(head) = &w.head {
+            rows = rows.max(side * side);
+            codes = codes.max(side * side * head.codes_per_row());
+        }
         let q = if codes == 0 {
             QRows::default()
         } else {
@@ -683,10 +706,16 @@ impl Branch {
             side = g.oh;
         }
         let fhw = self.fcells * self.fcells;
-        w.head.apply(n * fhw, &a.x, &mut a.t1, &mut a.q);
-        let c = w.head.cout();
+        let features: &[f32] = match &w.head {
+            Some(head) => {
+                head.apply(n * fhw, &a.x, &mut a.t1, &mut a.q);
+                &a.t1
+            }
+            None => &a.x,
+        };
+        let c = w.channels();
         for i in 0..n {
-            let f = &a.t1[i * fhw * c..][..fhw * c];
+            let f = &features[i * fhw * c..][..fhw * c];
             let o = &mut a.feat[i * self.feat_len..][..self.feat_len];
             match w.pooling {
                 Pooling::Avg => pool(fhw, c, f, false, o),
@@ -1016,6 +1045,14 @@ impl Engine {
             }
             None
         };
+        let correlation = (config.comparison == Comparison::Correlation)
+            .then(|| {
+                let side = config.feature_cells(config.local_cells);
+                take.get("correlation.log_scales", &[2])
+                    .map(|v| correlate::Correlation::new(side, config.feature_channels(), &v))
+            })
+            .transpose()
+            .map_err(Error::Invalid)?;
         let mut engine = Self {
             config,
             scale_m,
@@ -1026,6 +1063,7 @@ impl Engine {
             local,
             global,
             head,
+            correlation,
             chunk: 8,
             arenas: Vec::new(),
         };
@@ -1128,6 +1166,9 @@ impl Engine {
 
     /// The predicted distance, metres, between a local and a global embedding.
     pub fn compare(&self, local: &[f32], global: &[f32]) -> f32 {
+        if let Some(c) = &self.correlation {
+            return c.distance(local, global);
+        }
         match &self.head {
             None => squared_distance(local, global).max(1e-7).sqrt(),
             Some((hidden, out)) => {
