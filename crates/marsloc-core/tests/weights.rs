@@ -19,9 +19,13 @@ fn f16_and_int8_copies_of_the_shipped_model_predict_nearly_the_same() {
     let dir = shipped();
     let mut f32_engine = Engine::load(&dir).unwrap();
     let tensors = read_safetensors(&dir.join("model.safetensors")).unwrap();
-    let f32_len = std::fs::metadata(dir.join("model.safetensors"))
-        .unwrap()
-        .len() as f64;
+    // The tensors' bytes, without the header of names and shapes (which
+    // every format keeps whole, and which is a tenth of a small model).
+    let payload = |bytes: &[u8]| {
+        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        (bytes.len() - 8 - header) as f64
+    };
+    let f32_len = payload(&std::fs::read(dir.join("model.safetensors")).unwrap());
     let terrain = synthesize(&TerrainConfig {
         width: 400,
         height: 400,
@@ -41,13 +45,16 @@ fn f16_and_int8_copies_of_the_shipped_model_predict_nearly_the_same() {
     // (format, at least this many times smaller, largest error over the mean)
     for (format, smaller, tolerance) in [
         (WeightFormat::F16, 1.95, 0.01),
-        (WeightFormat::Int8, 2.8, 0.08),
+        // int8 codes the 1 x 1 layers; the rest stays f32 (depthwise,
+        // batch norm, the stem: about a quarter of the bytes of the shipped
+        // six-block branches).
+        (WeightFormat::Int8, 2.0, 0.08),
     ] {
         let out = tempfile::tempdir().unwrap();
         let bytes = encode(&tensors, format).unwrap();
         std::fs::write(out.path().join("model.safetensors"), &bytes).unwrap();
         std::fs::copy(dir.join("model.toml"), out.path().join("model.toml")).unwrap();
-        let ratio = f32_len / bytes.len() as f64;
+        let ratio = f32_len / payload(&bytes);
         assert!(ratio >= smaller, "{format}: only {ratio:.2}x smaller");
         let mut engine = Engine::load(out.path()).unwrap();
         let worst = pairs
@@ -76,7 +83,8 @@ fn the_shipped_network_accepts_only_fixes_it_predicts_within_its_calibrated_dist
         .calibration()
         .expect("the shipped model is calibrated")
         .max_distance_m;
-    assert!(bar > 0.0 && bar < MAX_PREDICTED_DISTANCE_M, "{bar}");
+    // Calibration never sets the bar above the cap (it may reach it).
+    assert!(bar > 0.0 && bar <= MAX_PREDICTED_DISTANCE_M, "{bar}");
     let matcher = NetMatcher::new(engine);
     let floor = matcher.min_score_floor();
     assert!(

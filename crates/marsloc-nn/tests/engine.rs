@@ -476,10 +476,11 @@ fn the_shipped_model_in_int8_arithmetic_stays_within_two_percent_on_gale() {
         q.embed(side, &maps, &mut b).unwrap();
         let err = rel_rms(&b, &a);
         assert!(err > 0.0 && err < 0.02, "{side:?}: {err}");
-        // Distances between places move by well under a metre.
+        // Distances between neighbouring places (20 m apart, within what
+        // the network was trained to tell) move by well under a metre.
         for i in 1..n {
-            let d = f.compare(&a[..len], &a[i * len..][..len]);
-            let dq = q.compare(&b[..len], &b[i * len..][..len]);
+            let d = f.compare(&a[(i - 1) * len..][..len], &a[i * len..][..len]);
+            let dq = q.compare(&b[(i - 1) * len..][..len], &b[i * len..][..len]);
             assert!((d - dq).abs() < 0.5, "{side:?} {i}: {d} m, int8 {dq} m");
         }
     }

@@ -638,13 +638,28 @@ fn the_shipped_thesis_configs_parse_and_each_stage_starts_from_the_one_before() 
     // Stage 3 (an experiment's config) starts from stage 2.
     let stage3 = read_in(&models.join("../experiments/shipped_stage3"), "stage3.toml");
     assert_eq!(start_of(&stage3, "stage 3"), second.fingerprint());
-    // The shipped model, stage 5, starts from stage 3 with the same
-    // network, on new pairs.
-    let shipped = read("shipped.toml");
-    assert_eq!(shipped.model, stage2.model);
-    assert_ne!(shipped.seed, stage2.seed);
+    // Stage 5 starts from stage 3 with the same network, on new pairs.
+    let stage5 = read("shipped_stage5.toml");
+    assert_eq!(stage5.model, stage2.model);
+    assert_ne!(stage5.seed, stage2.seed);
     let third = Engine::load(&models.join("shipped_stage3")).unwrap();
-    assert_eq!(start_of(&shipped, "stage 5"), third.fingerprint());
-    let fifth = Engine::load(&models.join("shipped")).unwrap();
+    assert_eq!(start_of(&stage5, "stage 5"), third.fingerprint());
+    let fifth = Engine::load(&models.join("shipped_stage5")).unwrap();
     assert_ne!(fifth.fingerprint(), third.fingerprint());
+    // The shipped model keeps stage 5's first six blocks and compares the
+    // feature maps by correlation: its backbone starts from stage 5's.
+    let shipped = read("shipped.toml");
+    assert_eq!(shipped.model.depth, 6);
+    assert_eq!(shipped.model.comparison, Comparison::Correlation);
+    let Start::Backbone(dir) = &shipped.train.start else {
+        panic!("the shipped model starts from a backbone");
+    };
+    assert_eq!(
+        Engine::load(std::path::Path::new(dir))
+            .unwrap()
+            .fingerprint(),
+        fifth.fingerprint()
+    );
+    let now = Engine::load(&models.join("shipped")).unwrap();
+    assert_eq!(now.config(), &shipped.model);
 }
