@@ -76,6 +76,18 @@ pub enum Comparison {
     Correlation,
 }
 
+impl Comparison {
+    /// How it compares two embeddings, for messages: "by Euclidean
+    /// distance", "with a learned head", "by correlating feature maps".
+    pub fn how(self) -> &'static str {
+        match self {
+            Comparison::Euclidean => "by Euclidean distance",
+            Comparison::Learned => "with a learned head",
+            Comparison::Correlation => "by correlating feature maps",
+        }
+    }
+}
+
 /// The Siamese network of thesis figure 3.1, one field per option.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

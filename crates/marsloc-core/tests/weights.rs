@@ -20,7 +20,7 @@ fn f16_and_int8_copies_of_the_shipped_model_predict_nearly_the_same() {
     let mut f32_engine = Engine::load(&dir).unwrap();
     let tensors = read_safetensors(&dir.join("model.safetensors")).unwrap();
     // The tensors' bytes, without the header of names and shapes (which
-    // every format keeps whole, and which is a tenth of a small model).
+    // every format keeps whole, and which is 13 % of the shipped file).
     let payload = |bytes: &[u8]| {
         let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         (bytes.len() - 8 - header) as f64

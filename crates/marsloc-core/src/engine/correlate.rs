@@ -40,6 +40,9 @@ pub struct Correlation {
     channels: usize,
     sharpness: f32,
     metres_per_cell: f32,
+    /// [`offsets`] of `side`, computed once: every candidate of a search
+    /// is one comparison.
+    offsets: Vec<(f32, f32)>,
 }
 
 impl Correlation {
@@ -51,6 +54,7 @@ impl Correlation {
             channels,
             sharpness: log_scales[0].exp(),
             metres_per_cell: log_scales[1].exp(),
+            offsets: offsets(side),
         }
     }
 
@@ -60,22 +64,18 @@ impl Correlation {
     }
 
     /// The length of each map's embedding: `channels * side * side`.
-    pub fn len(&self) -> usize {
+    fn map_len(&self) -> usize {
         self.channels * self.side * self.side
-    }
-
-    /// Whether the maps are empty (never, for a valid config).
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 
     /// Mean products of the overlapping cells at each offset `(dy, dx)`,
     /// row-major over `-r..=r` x `-r..=r`, the global map moved by the
     /// offset: the softmax's inputs before the sharpness. Both maps are
-    /// channel-major (burn's flattening), `len()` values each.
+    /// channel-major (burn's flattening), `channels * side * side` values
+    /// each.
     pub fn scores(&self, local: &[f32], global: &[f32]) -> Vec<f32> {
         let (n, c, r) = (self.side, self.channels, self.radius());
-        assert!(local.len() == self.len() && global.len() == self.len());
+        assert!(local.len() == self.map_len() && global.len() == self.map_len());
         let p = n + 2 * r;
         let mut padded = vec![0.0f32; c * p * p];
         for ch in 0..c {
@@ -91,7 +91,7 @@ impl Correlation {
         };
         let mut s = correlate_valid(local, shape(n), &padded, shape(p))
             .expect("the padded map holds the template at every offset");
-        for (v, (per_cell, _)) in s.iter_mut().zip(offsets(n)) {
+        for (v, &(per_cell, _)) in s.iter_mut().zip(&self.offsets) {
             *v *= per_cell;
         }
         s
@@ -102,7 +102,7 @@ impl Correlation {
         let s = self.scores(local, global);
         let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let (mut z, mut acc) = (0.0f64, 0.0f64);
-        for (v, (_, length)) in s.iter().zip(offsets(self.side)) {
+        for (v, &(_, length)) in s.iter().zip(&self.offsets) {
             let e = f64::from((v - max) * self.sharpness).exp();
             z += e;
             acc += e * f64::from(length);

@@ -379,10 +379,11 @@ impl EmbeddingMap {
         }
         if let Some(dims) = dims {
             if model.comparison != crate::netconfig::Comparison::Euclidean {
-                return Err(Error::invalid(
-                    "--dims: the model compares embeddings with a learned head, so a projection \
+                return Err(Error::invalid(format!(
+                    "--dims: the model compares embeddings {}, so a projection \
                      (which keeps Euclidean distances) does not apply",
-                ));
+                    model.comparison.how()
+                )));
             }
             let dim = self.header.dim;
             let n = self.data.len() / dim.max(1);

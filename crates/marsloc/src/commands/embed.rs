@@ -158,8 +158,9 @@ pub fn run_embed(args: EmbedArgs) -> Result<()> {
                 bail!("--dims {d}: must be within 1..{dim} (the model's embedding length)")
             }
             Some(_) if engine.config().comparison != Comparison::Euclidean => bail!(
-                "--dims: {} compares embeddings with a learned head; a projection keeps Euclidean distances only",
-                model_dir.display()
+                "--dims: {} compares embeddings {}; a projection keeps Euclidean distances only",
+                model_dir.display(),
+                engine.config().comparison.how()
             ),
             _ => Some(engine),
         }

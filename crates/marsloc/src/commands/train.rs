@@ -129,7 +129,11 @@ fn read_config(args: &TrainArgs) -> Result<Valid<TrainConfig>> {
     cfg.model.alpha = args.alpha.unwrap_or(cfg.model.alpha);
     t.optimizer = args.optimizer.unwrap_or(t.optimizer);
     t.loss = args.loss.unwrap_or(t.loss);
-    Ok(Valid::new(cfg)?)
+    // A field the file set wrongly is named with the file.
+    match &args.config {
+        Some(p) => Valid::new(cfg).with_context(|| format!("{}", p.display())),
+        None => Ok(Valid::new(cfg)?),
+    }
 }
 
 /// Refuses, with --resume, the overrides a resumed run cannot take: it goes
