@@ -124,6 +124,13 @@ pub fn skew_centrosymmetric(x0: Tensor<4>, nan: Tensor<4>, coef: Tensor<2>) -> T
     );
     let [out, four] = coef.dims();
     let weight = coef.reshape([out, four, 1, 1]);
+    // The 1 x 1 layer on this crate's own operation where it runs (burn's
+    // generic convolution computes its weight gradient on the calling
+    // thread alone); burn's elsewhere, the same function.
+    #[cfg(feature = "flex")]
+    if crate::ops::own_ops().pointwise && crate::ops::runs_here(&diffs.device()) {
+        return crate::ops::pointwise(diffs, weight) * keep;
+    }
     let y = conv2d(
         diffs,
         weight,

@@ -45,6 +45,7 @@ use marsloc_core::engine::planar::{
 };
 use rayon::prelude::*;
 use std::borrow::Cow;
+use std::mem::MaybeUninit;
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -231,13 +232,12 @@ impl TrainingOps for Flex {
         let x = x.to_contiguous();
         let xs = f32s(&x);
         let kernels = kernels(&weight, p.c);
-        let mut out = vec![0.0f32; p.n * p.c * p.g.oh * p.g.ow];
-        out.par_chunks_mut(p.out_len().max(1))
-            .with_min_len(p.min_planes())
-            .enumerate()
-            .for_each_init(PlaneScratch::default, |scratch, (i, o)| {
-                depthwise_plane(&p.g, p.input(xs, i), &kernels[i % p.c], o, scratch)
-            });
+        let (out, _) = written_in_chunks(
+            p.n * p.c * p.g.oh * p.g.ow,
+            (p.out_len(), p.min_planes()),
+            PlaneScratch::default,
+            |scratch, i, o| depthwise_plane(&p.g, p.input(xs, i), &kernels[i % p.c], o, scratch),
+        );
         tensor(out, [p.n, p.c, p.g.oh, p.g.ow])
     }
 
@@ -246,13 +246,15 @@ impl TrainingOps for Flex {
         let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
         let (xs, ws) = (f32s(&x), f32s(&weight));
         let (plane_in, plane_out) = (s.cin * s.h * s.w, s.cout * s.out_plane());
-        let mut out = vec![0.0f32; n * plane_out];
-        out.par_chunks_mut(plane_out.max(1))
-            .enumerate()
-            .for_each(|(i, y)| {
+        let (out, _) = written_in_chunks(
+            n * plane_out,
+            (plane_out, 1),
+            || (),
+            |_, i, y| {
                 let xp = conv3x3::pad(&s, &xs[i * plane_in..][..plane_in]);
                 conv3x3::forward(&s, &xp, ws, y);
-            });
+            },
+        );
         let g = s.geometry();
         tensor(out, [n, s.cout, g.oh, g.ow])
     }
@@ -261,19 +263,19 @@ impl TrainingOps for Flex {
         let p = PointwiseShape::new(&x.shape(), &weight.shape());
         let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
         let (xs, ws) = (f32s(&x), f32s(&weight));
-        let mut out = vec![0.0f32; p.n * p.cout * p.hw];
-        if !out.is_empty() {
-            out.par_chunks_mut(p.group() * p.cout * p.hw)
-                .enumerate()
-                .for_each(|(k, y)| {
-                    let images = p.images(k);
-                    let xg = gather(xs, p.cin, p.hw, images.clone());
-                    let cols = images.len() * p.hw;
-                    into_gathered(y, p.cout, p.hw, images.len(), |yg| {
-                        product_rows((p.cout, cols, p.cin), (ws, p.cin, 1), (&xg, cols, 1), yg)
-                    });
+        let (out, _) = written_in_chunks(
+            p.n * p.cout * p.hw,
+            (p.group() * p.cout * p.hw, 1),
+            || (),
+            |_, k, y| {
+                let images = p.images(k);
+                let xg = gather(xs, p.cin, p.hw, images.clone());
+                let cols = images.len() * p.hw;
+                into_gathered(y, p.cout, p.hw, images.len(), |yg| {
+                    product_rows((p.cout, cols, p.cin), (ws, p.cin, 1), (&xg, cols, 1), yg)
                 });
-        }
+            },
+        );
         tensor(out, [p.n, p.cout, p.h, p.w])
     }
 
@@ -330,13 +332,54 @@ fn norm_forward(
             relu6,
         })
         .collect();
-    let mut out = vec![0.0f32; n * c * plane];
-    out.par_chunks_mut(plane.max(1))
-        .with_min_len((4096 / plane.max(1)).max(1))
-        .enumerate()
-        .for_each(|(i, o)| batch_norm_plane(&norms[i % c], &xs[i * plane..][..plane], o));
+    let (out, _) = written_in_chunks(
+        n * c * plane,
+        (plane, (4096 / plane.max(1)).max(1)),
+        || (),
+        |_, i, o| batch_norm_plane(&norms[i % c], &xs[i * plane..][..plane], o),
+    );
     let variance = moments.iter().map(|m| m.1).collect();
     (tensor(out, [n, c, h, w]), norms, variance)
+}
+
+/// A buffer of `len` values written chunk by chunk on rayon's threads, as
+/// `vec![0.0; len]` then `par_chunks_mut(chunk).with_min_len(min)` would:
+/// `f(scratch, k, values)` gets the `k`-th chunk (the last may be shorter),
+/// zeroed, with a `scratch` from `init` per task, and its results come
+/// back in chunk order.
+///
+/// Why not that: the buffer would be zeroed (or its fresh pages faulted
+/// in) on the thread that calls the layer, megabytes at a time while the
+/// others wait, about a tenth of a training step at alpha 1.0 on two
+/// threads, and then read from memory again by the kernels. Here each chunk
+/// is zeroed by the thread that fills it, just before, while it is in cache.
+fn written_in_chunks<S, T: Send>(
+    len: usize,
+    (chunk, min): (usize, usize),
+    init: impl Fn() -> S + Sync + Send,
+    f: impl Fn(&mut S, usize, &mut [f32]) -> T + Sync + Send,
+) -> (Vec<f32>, Vec<T>) {
+    let mut values: Vec<f32> = Vec::with_capacity(len);
+    let results = values.spare_capacity_mut()[..len]
+        .par_chunks_mut(chunk.max(1))
+        .with_min_len(min.max(1))
+        .enumerate()
+        .map_init(init, |scratch, (k, part)| {
+            part.fill(MaybeUninit::new(0.0));
+            // SAFETY: every element of `part` was initialised by the line
+            // above, and `MaybeUninit<f32>` has the layout of `f32`, so the
+            // slice is a valid `&mut [f32]` over the same exclusively
+            // borrowed memory, for as long as that borrow.
+            let part = unsafe { &mut *(part as *mut [MaybeUninit<f32>] as *mut [f32]) };
+            f(scratch, k, part)
+        })
+        .collect();
+    // SAFETY: the chunks cover the first `len` elements of the capacity
+    // (`len` was reserved above), and each chunk was initialised in full
+    // before its `f` ran; were any task to panic, the panic would leave
+    // this function before this line, with the length still 0.
+    unsafe { values.set_len(len) };
+    (values, results)
 }
 
 /// The mean and biased variance tensors of the channels' statistics.
@@ -434,28 +477,30 @@ impl Backward<Flex, 3> for NormBackward {
         let [n, c, h, w] = dims4(&x.shape(), "input");
         let plane = h * w;
         let xs = f32s(&x);
-        // The output gradient passed through the activation, then each
-        // channel's two sums over it, then the input gradient, all in place.
+        // The output gradient passed through the activation and each
+        // plane's two sums over it, in one pass while the plane is in
+        // cache; each channel's sums over its planes in image order; then
+        // the input gradient, all in place.
         let chunk = (4096 / plane.max(1)).max(1);
         let gxs = gx.storage_mut::<f32>();
-        gxs.par_chunks_mut(plane.max(1))
+        let plane_sums: Vec<[f64; 2]> = gxs
+            .par_chunks_mut(plane.max(1))
             .with_min_len(chunk)
             .enumerate()
-            .for_each(|(i, o)| batch_norm_plane_pass(&norms[i % c], &xs[i * plane..][..plane], o));
-        let sums: Vec<[f64; 2]> = (0..c)
-            .into_par_iter()
-            .map(|ci| {
+            .map(|(i, o)| {
+                let (norm, x) = (&norms[i % c], &xs[i * plane..][..plane]);
+                batch_norm_plane_pass(norm, x, o);
                 let mut acc = [0.0f64; 2];
-                for ni in 0..n {
-                    let at = (ni * c + ci) * plane;
-                    batch_norm_plane_sums(
-                        &norms[ci],
-                        &xs[at..][..plane],
-                        &gxs[at..][..plane],
-                        &mut acc,
-                    );
-                }
+                batch_norm_plane_sums(norm, x, o, &mut acc);
                 acc
+            })
+            .collect();
+        let sums: Vec<[f64; 2]> = (0..c)
+            .map(|ci| {
+                (0..n).fold([0.0f64; 2], |acc, ni| {
+                    let s = plane_sums.get(ni * c + ci).unwrap_or(&[0.0; 2]);
+                    [acc[0] + s[0], acc[1] + s[1]]
+                })
             })
             .collect();
         if let Some(node) = node_x {
@@ -536,14 +581,15 @@ impl PairGradients for DepthwiseBackward {
                 return gx;
             }
             let gs = f32s(&gout);
-            let mut gx = vec![0.0f32; p.n * p.c * p.in_len()];
-            gx.par_chunks_mut(p.in_len().max(1))
-                .with_min_len(p.min_planes())
-                .enumerate()
-                .for_each_init(PlaneScratch::default, |scratch, (i, gx)| {
+            let (gx, _) = written_in_chunks(
+                p.n * p.c * p.in_len(),
+                (p.in_len(), p.min_planes()),
+                PlaneScratch::default,
+                |scratch, i, gx| {
                     let k = &kernels[i % p.c];
                     depthwise_plane_x_grad(&p.g, k, p.output(gs, i), gx, scratch)
-                });
+                },
+            );
             tensor(gx, [p.n, p.c, p.g.h, p.g.w])
         });
         [gx, gw]
@@ -681,14 +727,11 @@ fn by_parts(
     w_len: Option<usize>,
     part: impl Fn(usize, Option<&mut [f32]>) -> Vec<f32> + Sync,
 ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
-    let mut gx = vec![0.0f32; if want_x { x_len } else { 0 }];
-    let shares: Vec<Vec<f32>> = if want_x && !gx.is_empty() {
-        gx.par_chunks_mut(chunk)
-            .enumerate()
-            .map(|(k, gx)| part(k, Some(gx)))
-            .collect()
+    let (gx, shares) = if want_x && x_len > 0 {
+        written_in_chunks(x_len, (chunk, 1), || (), |_, k, gx| part(k, Some(gx)))
     } else {
-        (0..parts).into_par_iter().map(|k| part(k, None)).collect()
+        let shares = (0..parts).into_par_iter().map(|k| part(k, None)).collect();
+        (Vec::new(), shares)
     };
     let gw = w_len.map(|len| {
         let mut gw = vec![0.0f32; len];
@@ -765,6 +808,11 @@ impl PairGradients for PointwiseBackward {
 /// with it every sum, is the same on any machine.
 pub const PRODUCT_COLUMNS: usize = 1024;
 
+/// Groups a [`pointwise`] batch is split into at least (where it has that
+/// many images), so that the deep layers' small maps, whose whole batch
+/// fits one product, still spread their gathering over the threads.
+pub const PRODUCT_GROUPS: usize = 4;
+
 /// Output rows of one task of [`product_rows`].
 const PRODUCT_ROWS: usize = 64;
 
@@ -800,7 +848,7 @@ impl PointwiseShape {
     fn group(&self) -> usize {
         PRODUCT_COLUMNS
             .div_ceil(self.hw.max(1))
-            .clamp(1, self.n.max(1))
+            .clamp(1, (self.n / PRODUCT_GROUPS).max(1))
     }
 
     /// The images of group `k`.
