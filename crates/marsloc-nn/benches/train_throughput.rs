@@ -22,6 +22,9 @@ use marsloc_nn::train::batch_tensors;
 use std::time::Instant;
 
 fn main() {
+    // SAFETY: first thing in `main`, before any other thread exists. As
+    // `marsloc train` does, so the table measures its path.
+    unsafe { marsloc_nn::allocator::keep_freed_memory() };
     // `train_throughput [STEPS] [--alpha A] [--own-only]`: the two flags
     // keep one width or the own-operations row alone, for paired runs.
     let args: Vec<String> = std::env::args().skip(1).collect();

@@ -14,6 +14,7 @@
 //! training.
 #![deny(missing_docs)]
 
+pub mod allocator;
 pub mod dense;
 pub mod device;
 pub mod error;

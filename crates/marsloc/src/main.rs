@@ -96,6 +96,11 @@ fn main() {
     default_sigpipe();
     let matches = negative_numbers(Cli::command()).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    if matches!(cli.command, Command::Train(_) | Command::Tune(_)) {
+        // SAFETY: no other thread exists yet: parsing starts none, and the
+        // interrupt handler and the worker pool start below.
+        unsafe { marsloc_nn::allocator::keep_freed_memory() };
+    }
     commands::interrupt::install();
     let threads = cli.threads;
     let result = match cli.command {
