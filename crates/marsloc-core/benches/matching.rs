@@ -1,9 +1,13 @@
 //! GA SLAM's NCC over a full 100 x 100 candidate grid with an 80 x 80
 //! gradient template on one thread: the FFT path against the direct sum,
 //! and census on the same grid, for a fully observed map (summed by FFT)
-//! and a quarter-observed one (summed directly). Prints a Markdown table. The terrain is generated (seeded synthesis).
+//! and a quarter-observed one (summed directly); and the learned network's
+//! correlation comparison over the same grid (the shipped model's 10 x 10
+//! x 16 feature maps, each candidate's map made up, as a search reads it
+//! from the embedding cache). Prints a Markdown table. The terrain is generated (seeded synthesis).
 //! `bench/ncc.sh` runs it beside OpenCV's `matchTemplate` on the same arrays.
 
+use marsloc_core::engine::correlate::Correlation;
 use marsloc_core::gradient::sobel_magnitude;
 use marsloc_core::matching::census::{census_scores, census_transform};
 use marsloc_core::matching::ncc::{CcorrPlan, Grid, ccorr_normed, ccorr_normed_direct};
@@ -81,6 +85,23 @@ fn main() {
         &|| census_scores(&ci, 179, 179, &sparse, 80, 80).unwrap(),
         40,
     );
+    // The shipped network's comparison: 10 x 10 cells of 16 channels,
+    // offsets up to 5 cells each way; 64 distinct candidate maps cycled.
+    let (side, channels) = (10, 16);
+    let corr = Correlation::new(side, channels, &[2.0f32.ln(), 0.0]);
+    let value = |i: usize, k: usize| (((i * 37 + k * 53) % 101) as f32 - 50.0) / 50.0;
+    let local_map: Vec<f32> = (0..side * side * channels).map(|i| value(i, 0)).collect();
+    let candidates: Vec<Vec<f32>> = (1..=64)
+        .map(|k| (0..side * side * channels).map(|i| value(i, k)).collect())
+        .collect();
+    let correlation_ms = time(
+        &|| {
+            (0..100 * 100)
+                .map(|i| corr.distance(&local_map, &candidates[i % 64]))
+                .collect()
+        },
+        5,
+    );
     println!(
         "| NCC (TM_CCORR_NORMED), 100 x 100 grid, 80 x 80 template, 1 thread | ms per full grid |"
     );
@@ -99,6 +120,9 @@ fn main() {
         "| marsloc census, a quarter of the map observed (summed directly) | {sparse_ms:.1} |"
     );
     println!("| census transforms of the window and the map | {transform_ms:.2} |");
+    println!(
+        "| the network's correlation comparison (10 x 10 x 16 maps, 121 offsets), every candidate | {correlation_ms:.1} |"
+    );
     // Inputs and scores for bench/ncc_opencv.py, which times OpenCV on the same arrays.
     if let Some(dir) = std::env::var_os("MARSLOC_NCC_DUMP") {
         let dir = std::path::PathBuf::from(dir);
