@@ -212,7 +212,11 @@ fn check(name: &str, cfg: ModelConfig, seed: u64) {
     ));
     let lg = engine.embedding_len(Side::Global);
     for i in 0..n {
-        let p = engine.compare(&el[i * len..][..len], &eg[i * lg..][..lg]);
+        let (local, global) = (&el[i * len..][..len], &eg[i * lg..][..lg]);
+        let p = engine.compare(local, global);
+        // A search's path, the local side prepared once, gives the same.
+        let prepared = engine.compare_prepared(&engine.prepare_local(local), global);
+        assert_eq!(p, prepared, "{name}: prepared local side");
         // Metres: relative above 1 m, and below it 0.1 mm absolute (a
         // learned head's output is a sum of thousands of terms that largely
         // cancel, so f32 rounding alone is of that order near 0).

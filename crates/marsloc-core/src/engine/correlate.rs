@@ -81,11 +81,23 @@ impl Correlation {
     /// channel-major (burn's flattening), `channels * side * side` values
     /// each.
     pub fn scores(&self, local: &[f32], global: &[f32]) -> Vec<f32> {
+        self.scores_laid_out(&self.lay_out(local), global)
+    }
+
+    /// A local map laid out as [`Self::distance_laid_out`] takes it, once
+    /// for all the candidates it is compared with.
+    pub fn lay_out(&self, local: &[f32]) -> Vec<f32> {
+        assert!(local.len() == self.map_len());
+        cell_major(local, self.channels)
+    }
+
+    /// [`Self::scores`] of a local map laid out by [`Self::lay_out`].
+    fn scores_laid_out(&self, local: &[f32], global: &[f32]) -> Vec<f32> {
         let (n, c) = (self.side, self.channels);
         assert!(local.len() == self.map_len() && global.len() == self.map_len());
-        let (local, global) = (cell_major(local, c), cell_major(global, c));
+        let global = cell_major(global, c);
         let mut s = vec![0.0f32; self.offsets.len()];
-        offset_sums(&local, &global, (n, c, self.radius()), &mut s);
+        offset_sums(local, &global, (n, c, self.radius()), &mut s);
         for (v, &(per_cell, _)) in s.iter_mut().zip(&self.offsets) {
             *v *= per_cell;
         }
@@ -94,7 +106,13 @@ impl Correlation {
 
     /// The predicted distance, metres, between two flattened feature maps.
     pub fn distance(&self, local: &[f32], global: &[f32]) -> f32 {
-        let s = self.scores(local, global);
+        self.distance_laid_out(&self.lay_out(local), global)
+    }
+
+    /// [`Self::distance`] of a local map laid out by [`Self::lay_out`]: a
+    /// search compares one local map with every candidate of its window.
+    pub fn distance_laid_out(&self, local: &[f32], global: &[f32]) -> f32 {
+        let s = self.scores_laid_out(local, global);
         let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let (mut z, mut acc) = (0.0f64, 0.0f64);
         for (v, &(_, length)) in s.iter().zip(&self.offsets) {

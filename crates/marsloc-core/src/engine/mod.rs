@@ -880,6 +880,11 @@ pub fn squared_distance(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// A local embedding made ready by [`Engine::prepare_local`], so the work
+/// that depends on the local side alone is done once per search.
+#[derive(Debug, Clone)]
+pub struct PreparedLocal(Vec<f32>);
+
 impl Engine {
     /// Loads a model directory (or its `model.safetensors`): `model.toml`
     /// gives the architecture, the weights must match it exactly. Weights
@@ -1162,6 +1167,24 @@ impl Engine {
                 .for_each(|(a, (m, o))| work(a, m, o));
         }
         Ok(())
+    }
+
+    /// A local embedding made ready for [`Self::compare_prepared`] with every
+    /// candidate of a search: laid out once for the correlation comparison
+    /// ([`correlate::Correlation::lay_out`]), as it is for the others.
+    pub fn prepare_local(&self, local: &[f32]) -> PreparedLocal {
+        PreparedLocal(match &self.correlation {
+            Some(c) => c.lay_out(local),
+            None => local.to_vec(),
+        })
+    }
+
+    /// [`Self::compare`] of a local embedding from [`Self::prepare_local`].
+    pub fn compare_prepared(&self, local: &PreparedLocal, global: &[f32]) -> f32 {
+        match &self.correlation {
+            Some(c) => c.distance_laid_out(&local.0, global),
+            None => self.compare(&local.0, global),
+        }
     }
 
     /// The predicted distance, metres, between a local and a global embedding.

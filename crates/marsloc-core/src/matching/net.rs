@@ -213,6 +213,7 @@ impl Matcher for NetMatcher {
             z
         });
         let width = self.cache.as_ref().map_or(dim, |c| c.width());
+        let prepared = engine.prepare_local(&el);
         let to_score = |d: f32| distance_score(f64::from(d), scale);
         // A learned head can predict a distance under 0; it means "here",
         // so scores stay in 0..1. `stored` is a cache entry (projected or not).
@@ -221,7 +222,7 @@ impl Matcher for NetMatcher {
                 let d = z.len() - 1;
                 to_score(Projection::distance(&z[..d], z[d], &e[..d], e[d]))
             }
-            None => to_score(engine.compare(&el, e)),
+            None => to_score(engine.compare_prepared(&prepared, e)),
         };
         let computed = |engine: &Engine, eg: &[f32]| match projection {
             Some(p) => {
@@ -229,7 +230,7 @@ impl Matcher for NetMatcher {
                 z[p.dims] = p.project(eg, &mut z[..p.dims]);
                 stored(engine, &z)
             }
-            None => to_score(engine.compare(&el, eg)),
+            None => to_score(engine.compare_prepared(&prepared, eg)),
         };
         // Candidates on the cache's grid are scored straight from it; the
         // rest go through the global branch in batches.
